@@ -116,6 +116,8 @@ Chin_L2""".split()
 
 LINEAR = ["Zygomatic_Major", "Angular_Depressor", "Frontalis_Inner", "Frontalis_Major", "Frontalis_Outer",
           "Labi_Nasi", "Inner_Labi_Nasi", "Lateral_Corigator", "Secondary_Frontalis"]
+#: The linear muscles streamer-face has beyond the book's nine (tools/build_rig.py), after them in channel order.
+EXTRA_LINEAR = ["Levator_Anguli_Oris", "Risorius", "Orbicularis_Oculi_Orbital", "Platysma"]
 
 
 @pytest.fixture(scope="module")
@@ -126,23 +128,25 @@ def face():
 def test_default_rig_is_the_projects_face_with_all_channels(face):
     assert face.name == rigs.DEFAULT_RIG == "streamer-face"
     assert "streamer-face" in rigs.list_rigs()
-    expected = [f"{side}_{m}" for m in LINEAR for side in ("Left", "Right")]
+    # The book's 18 first, in its order, then the further linear muscles, the 3 sphincters, the slides, the jaw.
+    expected = [f"{side}_{m}" for m in LINEAR + EXTRA_LINEAR for side in ("Left", "Right")]
     expected += ["Orbicularis_Oris", "Left_Orbicularis_Oculi", "Right_Orbicularis_Oculi", "jaw_forward", "jaw_left",
                  "jaw"]
     assert list(face.channels) == expected
     kinds = [m.kind for m in face.muscles]
-    assert kinds == ["linear"] * 18 + ["sphincter"] * 3 + ["slide"] * 2
+    n_linear = 2 * len(LINEAR + EXTRA_LINEAR)
+    assert kinds == ["linear"] * n_linear + ["sphincter"] * 3 + ["slide"] * 2
     lo, hi = face.ranges.T
     assert (hi > lo).all()
-    assert (lo[:21] == 0).all()                          # muscles pull; slides go either way
+    assert (lo[:n_linear + 3] == 0).all()                # muscles pull; slides go either way
     assert -0.15 < lo[-1] < 0 < 0.4 < hi[-1]             # the jaw opens, and closes a little past a relaxed neutral
-    assert (lo[21:23] < 0).all()
+    assert (lo[n_linear + 3:n_linear + 5] < 0).all()
 
 
 def test_left_muscles_sit_on_the_subjects_left(face):
     # x points toward the subject's left: every Left_* muscle's skin end has x > 0, its Right_* twin mirrors it.
     by_name = {m.name: m for m in face.muscles}
-    for m in LINEAR:
+    for m in LINEAR + EXTRA_LINEAR:
         left, right = by_name[f"Left_{m}"], by_name[f"Right_{m}"]
         assert left.head[0] > 0
         assert right.head == pytest.approx(left.head * [-1, 1, 1])
@@ -274,7 +278,28 @@ def test_bulge_round_trips_through_the_format(tmp_path, face):
                     for m in face.muscles)
     bulging = replace(face, muscles=muscles)
     again = rigs.load_rig(rigs.write_rig(bulging, tmp_path / "bulging"))
-    assert [(m.bulge, m.bulge_radius) for m in again.muscles if m.kind == "linear"] == [(0.5, 12.0)] * 18
+    assert [(m.bulge, m.bulge_radius) for m in again.muscles if m.kind == "linear"] == [(0.5, 12.0)] * len(
+        [m for m in face.muscles if m.kind == "linear"])
     q = face.contraction_vector({"Left_Zygomatic_Major": 2.0})
     assert np.abs(again.deform(q) - bulging.deform(q)).max() < 1e-3
     assert np.abs(bulging.deform(q) - face.deform(q)).max() > 1.0     # the bulge is really on
+
+
+def test_the_further_muscles_move_the_face_as_their_anatomy_says(face):
+    markers = face.marker_set("animface")
+    rest = dict(zip(markers.names, markers.positions(face.vertices)))
+
+    def moved(channel, marker):
+        q = face.contraction_vector({channel: face.ranges[face.channels.index(channel), 1]})
+        return dict(zip(markers.names, markers.positions(face.deform(q))))[marker] - rest[marker]
+
+    corner = moved("Left_Levator_Anguli_Oris", "Mouth_Lend")         # the corner goes up more than sideways
+    assert corner[1] > 4.0 and corner[1] > 2 * abs(corner[0])
+    corner = moved("Left_Risorius", "Mouth_Lend")          # drawn level toward the ear: out (+x on the left), back
+    assert corner[0] > 3.0 and corner[2] < -3.0 and abs(corner[1]) < 1.0
+    lip = moved("Left_Platysma", "Mouth_DownL")                      # the lower lip pulled down toward the neck
+    assert lip[1] < -3.0 and moved("Left_Platysma", "Mouth_Lend")[1] < -3.0
+    cheek, lid = moved("Left_Orbicularis_Oculi_Orbital", "Lcheek_Up"), moved("Left_Orbicularis_Oculi_Orbital",
+                                                                             "Leye_Up")
+    assert cheek[1] > 3.0 and np.linalg.norm(lid) < 0.5              # the cheek rises; the upper lid stays open
+    assert np.linalg.norm(moved("Left_Risorius", "Mouth_Rend")) < 1e-9   # each side moves its own side only

@@ -470,6 +470,22 @@ LINEAR = [
     ("Inner_Labi_Nasi",        (11.0, -31.0), (10.0, 8.0), 2.0, 6.0, 30.0, 0.15, 1.5),
     ("Lateral_Corigator",      (27.0, 38.0), (5.0, 25.0), 1.5, 6.0, 40.0, 0.15, 1.3),
     ("Secondary_Frontalis",    (31.0, 22.0), (30.0, 50.0), 1.5, 5.0, 30.0, 0.15, 1.25),
+    # Beyond the book's nine: muscles every face has that the book's set leaves out, placed by their anatomical
+    # origin and insertion (each is a FACS action's muscle). Without them the rig cannot lift a mouth corner
+    # straight up, draw it sideways, pull the lower lip and corners down toward the neck, or raise the cheek without
+    # closing the eye. Each was kept only if it lowered the AnimFace fit ratio (leave-one-out, see the README).
+    # Levator anguli oris (AU 13): canine fossa under the infraorbital foramen, deep under the lip elevators, to the
+    # modiolus just above the corner.
+    ("Levator_Anguli_Oris",    (30.0, -60.0), (20.0, -28.0), 2.0, 10.0, 30.0, 0.15, 1.4),
+    # Risorius (AU 20): from the fascia over the parotid and masseter, level with the corner, to the modiolus.
+    ("Risorius",               (31.0, -64.0), (72.0, -62.0), 2.0, 6.0, 30.0, 0.15, 1.4),
+    # Orbicularis oculi's orbital part, lower fibres (AU 6, the cheek raiser), on a channel of its own: in a real
+    # smile it lifts the cheek toward the medial palpebral ligament without the lid closure that the sphincter
+    # channel (and the orbital ring riding on it) brings.
+    ("Orbicularis_Oculi_Orbital", (48.0, -30.0), (14.0, 4.0), 2.0, 6.0, 35.0, 0.15, 1.4),
+    # Platysma's facial part (pars labialis, with the depressors in AU 20/25): from below the jaw line toward the
+    # clavicle (its tail below the mesh) to the modiolus and the lower lip's side, which it draws down and out.
+    ("Platysma",               (33.0, -70.0), (60.0, -140.0), 2.0, 10.0, 40.0, 0.15, 1.3),
 ]
 
 #: Peak skin movement (mm) of each linear muscle at the top of its range. The solve fits exaggerated takes
@@ -478,7 +494,8 @@ LINEAR = [
 PEAK_MM = {
     "Zygomatic_Major": 26.0, "Angular_Depressor": 14.3, "Frontalis_Inner": 11.0, "Frontalis_Major": 11.0,
     "Frontalis_Outer": 9.0, "Labi_Nasi": 15.6, "Inner_Labi_Nasi": 13.0, "Lateral_Corigator": 9.0,
-    "Secondary_Frontalis": 9.0,
+    "Secondary_Frontalis": 9.0, "Levator_Anguli_Oris": 14.0, "Risorius": 12.0, "Orbicularis_Oculi_Orbital": 10.0,
+    "Platysma": 10.0,
 }
 
 #: The soft tissue's widening as a muscle shortens (LinearMuscle.bulge_field): soft tissue is nearly
@@ -496,7 +513,8 @@ TISSUE_POISSON = 0.0
 TISSUE_RADIUS_MM = {
     "Zygomatic_Major": 12.0, "Angular_Depressor": 10.0, "Frontalis_Inner": 5.0, "Frontalis_Major": 5.0,
     "Frontalis_Outer": 5.0, "Labi_Nasi": 11.0, "Inner_Labi_Nasi": 9.0, "Lateral_Corigator": 6.0,
-    "Secondary_Frontalis": 6.0,
+    "Secondary_Frontalis": 6.0, "Levator_Anguli_Oris": 10.0, "Risorius": 10.0, "Orbicularis_Oculi_Orbital": 12.0,
+    "Platysma": 8.0,
 }
 
 # Low and far back: a hinge whose circle takes the chin down and back at about 60 degrees below horizontal, as a
@@ -606,12 +624,13 @@ EXPRESSIONS = {
     "surprise": {"Frontalis_Inner": 0.85, "Frontalis_Major": 0.85, "Frontalis_Outer": 0.7,
                  "Secondary_Frontalis": 0.5, "jaw": 0.45},
     "fear": {"Frontalis_Inner": 0.9, "Frontalis_Major": 0.4, "Lateral_Corigator": 0.45, "Secondary_Frontalis": 0.7,
-             "Angular_Depressor": 0.5, "jaw": 0.2},
+             "Angular_Depressor": 0.3, "Risorius": 0.55, "Platysma": 0.35, "jaw": 0.2},
     "disgust": {"Inner_Labi_Nasi": 0.9, "Labi_Nasi": 0.7, "Lateral_Corigator": 0.5, "Angular_Depressor": 0.35,
                 "Orbicularis_Oculi": 0.25},
     "anger": {"Lateral_Corigator": 0.95, "Labi_Nasi": 0.3, "Orbicularis_Oris": 0.6, "Orbicularis_Oculi": 0.3,
               "Frontalis_Outer": 0.15},
-    "happiness": {"Zygomatic_Major": 0.9, "Orbicularis_Oculi": 0.3, "Labi_Nasi": 0.15, "jaw": 0.1},
+    "happiness": {"Zygomatic_Major": 0.85, "Levator_Anguli_Oris": 0.3, "Orbicularis_Oculi_Orbital": 0.6,
+                  "Orbicularis_Oculi": 0.12, "Labi_Nasi": 0.15, "jaw": 0.1},
     "sadness": {"Frontalis_Inner": 0.8, "Lateral_Corigator": 0.4, "Angular_Depressor": 0.75,
                 "Secondary_Frontalis": 0.4, "Orbicularis_Oris": 0.15},
 }
@@ -706,7 +725,8 @@ def build() -> Rig:
         jaw_weights=np.round(jaw_weights, 4), deformable=deformable, landmarks=landmarks,
         marker_sets={"animface": markers}, expressions=expression_presets(channels, ranges), units="mm",
         description="The streamer project's own face: a parametric head built by tools/build_rig.py, "
-                    "18 Waters linear muscles, 3 sphincters and a jaw rotation",
+                    "Waters' 18 linear muscles, 4 more linear pairs (levator anguli oris, risorius, orbicularis "
+                    "oculi's orbital part, platysma), 3 sphincters, the jaw's slides and its rotation",
         meta={"axes": "x toward the subject's left, y up, z forward", "winding": "ccw"})
     return rig
 
