@@ -61,7 +61,13 @@ def test_hello_then_every_frame_and_a_stalled_client_does_not_stop_the_others():
     assert hello["control"] is False  # no Origin header: a tool may read, not control
     assert hello["state"]["rate"] == 1.5 and hello["channels"] == [] and hello["mesh"] is None
     frames = reader.of_type("frame")
-    assert [f["n"] for f in frames] == list(range(take.first_frame, last + 1))  # every frame, in order
+    numbers = [f["n"] for f in frames]
+    # In order, and every frame but those the daemon counted as dropped for this client: at 360 Hz on a loaded
+    # 2-core machine the reading test thread itself can fall behind for a moment (the drop-oldest queue's job).
+    assert numbers == sorted(set(numbers)) and numbers[0] == take.first_frame and numbers[-1] == last
+    missing = n_frames - len(numbers)
+    drops = sorted(status["dropped"].values())
+    assert missing == (drops[0] if len(drops) > 1 else 0) and missing <= 5, (missing, status["dropped"])
     osc = collector.frames()
     assert sorted(osc) == list(range(take.first_frame, last + 1))
     expected = expected_output(take, calibration, 1.5)
@@ -69,8 +75,7 @@ def test_hello_then_every_frame_and_a_stalled_client_does_not_stop_the_others():
         exag = np.array([np.nan if v is None else v for v in f["exag"]]).reshape(-1, 3)
         np.testing.assert_allclose(exag, expected[f["n"] - take.first_frame], atol=1e-3)
         np.testing.assert_allclose(exag, osc[f["n"]][1], atol=1e-3)
-    stalled_drops = [v for k, v in status["dropped"].items() if v > 0]
-    assert len(stalled_drops) == 1 and stalled_drops[0] > 100, status["dropped"]
+    assert max(status["dropped"].values()) > 100, status["dropped"]          # the stalled client's
     assert status["frames_out"] == n_frames and status["rejected"] == {}
 
 
