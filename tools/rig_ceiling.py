@@ -101,7 +101,7 @@ def main(argv=None):
                               dictionary_columns(rig, solver.rest_points, args.dictionary)])
             sub = disp[::10]
             residual = np.array([nnls(cols, d, maxiter=3000)[1] for d in sub])
-            cell = f"{float(np.sqrt((residual**2).sum() / (sub**2).sum())):.3f}"
+            cell = f"{ratio_of(residual, sub):.3f}"
         print(f"| {name} | {bounded:.3f} | {free:.3f} | {cell} |", flush=True)
 
 
