@@ -795,11 +795,14 @@ def build_pipeline(config: DaemonConfig):
 
 
 def build_solver(rig_name: str, calibration):
-    """The rig's contraction solver for this calibration, and the preview mesh (see :mod:`formats.wire`)."""
+    """The rig's contraction solver for this calibration (the rig adapted to the performer when the calibration
+    holds an adaptation for it), and the preview mesh (see :mod:`formats.wire`)."""
+    from streamer.core.adaptation import performer_rig
     from streamer.core.solve import ContractionSolver
     from streamer.rigs import load_rig
 
-    rig = load_rig(rig_name)
+    rig, status = performer_rig(load_rig(rig_name), calibration.rig_adaptation)
+    log.info("rig %s: %s", rig.name, status)
     solver = ContractionSolver(rig, calibration.markers, calibration.neutral)
     return solver, preview_mesh(rig, calibration, solver)
 

@@ -745,7 +745,7 @@ def check(rig: Rig):
     assert gap > 25.0, f"the jaw does not open the mouth ({gap:.1f} mm)"
     # Guard inert on markers over each channel's whole range.
     support = np.unique(rig.marker_sets["animface"].vertices)
-    fieldm = rig.field_at(rig.vertices[support], rig.deformable[support], rig.jaw_weights[support])
+    fieldm = rig.field_on(support)
     scale = 1.0 + rig.ranges[: len(rig.muscles), 1][:, None] * fieldm.collapse
     assert scale.min() >= 2 * GUARD_FLOOR, scale.min()
     assert skin.sum() < len(skin)

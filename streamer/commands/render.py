@@ -480,9 +480,19 @@ def load_source_take(args, rigs):
     if args.calibration:
         calibration = load_calibration(args.calibration)
     else:
-        log.info("no calibration given: calibrating on %s itself (the paper's setting)", label)
-        calibration = calibrate(take)
+        log.info("no calibration given: calibrating on %s itself (the paper's setting), adapting rig %s",
+                 label, rigs[0].name)
+        calibration = calibrate(take, rig=rigs[0] if can_solve(rigs[0], take.markers) else None)
     return take, calibration, label, expression_frames
+
+
+def adapted_to(rig, calibration):
+    """``rig`` adapted to the calibration's performer when the calibration holds an adaptation for it."""
+    from streamer.core.adaptation import performer_rig
+
+    rig, status = performer_rig(rig, calibration.rig_adaptation)
+    log.info("rig %s: %s", rig.name, status)
+    return rig
 
 
 def render_take(args, rigs, mode, out, view, platform) -> int:
@@ -491,6 +501,7 @@ def render_take(args, rigs, mode, out, view, platform) -> int:
 
     started = time.perf_counter()
     take, calibration, label, expression_frames = load_source_take(args, rigs)
+    rigs = [adapted_to(rig, calibration) for rig in rigs]
     solvable = [can_solve(rig, calibration.markers) for rig in rigs]
     if not solvable[0]:
         raise UsageError(f"rig {rigs[0].name} has no marker set for this take's markers "

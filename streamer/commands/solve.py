@@ -7,6 +7,10 @@ channel; the last line printed is a JSON summary with ``frames``, ``fit_rms_mm``
 observed markers and frames of the distance between the markers the solved contractions produce and the
 exaggerated markers) and ``displacement_rms_mm`` (likewise between the exaggerated markers and the neutral pose),
 both in the head's frame and in the take's units, over the markers the rig's marker set knows.
+
+When the calibration holds a rig adaptation for this rig (``streamer calibrate`` learns one by default,
+:mod:`streamer.core.adaptation`), the solve runs on the rig adapted to the performer; the summary's ``rig_fit``
+says which (``adapted``, ``as built``, or why the adaptation did not apply).
 """
 
 from __future__ import annotations
@@ -19,6 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from streamer.commands._common import existing_file, frame_range
+from streamer.core.adaptation import performer_rig
 from streamer.core.pipeline import exaggerate_take
 from streamer.core.solve import ContractionSolver
 from streamer.core.stabilise import neutral_pose, stabilise_frames
@@ -54,7 +59,9 @@ def contractions_csv(frame_numbers, times, channels, contractions) -> bytes:
 def run(args) -> int:
     take = read_take(args.take)
     cal = load_calibration(args.calibration)
-    rig = load_rig(args.rig)
+    rig, rig_fit = performer_rig(load_rig(args.rig), cal.rig_adaptation)
+    if rig_fit not in ("adapted", "as built"):
+        print(f"note: {rig_fit}")
     solver = ContractionSolver(rig, cal.markers, cal.neutral, marker_set=args.marker_set)
     work = take.reorder(cal.markers).in_units(cal.units)
     neutral = cal.neutral
@@ -86,7 +93,7 @@ def run(args) -> int:
     lo, hi = solver.ranges[:, 0], solver.ranges[:, 1]
     at_bound = np.isclose(contractions, hi[None, :], rtol=0, atol=1e-9 * (hi - lo)).mean(axis=0)
     print(json.dumps({
-        "output": str(args.output), "rig": rig.name, "rate": args.rate, "frames": int(len(contractions)),
+        "output": str(args.output), "rig": rig.name, "rig_fit": rig_fit, "rate": args.rate, "frames": int(len(contractions)),
         "channels": len(solver.channels), "markers_used": int(solver.used.sum()), "units": take.units,
         "fit_rms_mm": round(float(fit), 4), "displacement_rms_mm": round(float(disp), 4),
         "fit_ratio": round(float(fit / disp), 4) if disp > 0 else None,

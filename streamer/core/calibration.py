@@ -7,6 +7,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from streamer.core.adaptation import DEFAULT_STRENGTH, RigAdaptation, fit_adaptation
 from streamer.core.methods import DEFAULT_METHOD, FittedModel, NMFOptions, get_method
 from streamer.core.stabilise import (
     HeadStabiliser,
@@ -39,6 +40,8 @@ class Calibration:
         rate: frame rate of the calibration takes (Hz).
         nmf: the NMF options used.
         info: free-form provenance (take names, iterations, converged).
+        rig_adaptation: the performer's corrections to a rig's muscle fields (:mod:`streamer.core.adaptation`),
+            or None.
     """
 
     markers: tuple[str, ...]
@@ -53,6 +56,7 @@ class Calibration:
     rate: float = 60.0
     nmf: NMFOptions = NMFOptions()
     info: dict = field(default_factory=dict)
+    rig_adaptation: RigAdaptation | None = None
 
     @property
     def stable_names(self) -> tuple[str, ...]:
@@ -143,6 +147,9 @@ def calibrate(
     tol: float = 1e-6,
     params: dict | None = None,
     progress=None,
+    rig=None,
+    rig_strength: float = DEFAULT_STRENGTH,
+    rig_progress=None,
 ) -> Calibration:
     """Learn a calibration from one or more takes of one marker set (a range-of-motion set).
 
@@ -154,6 +161,11 @@ def calibrate(
         neutral: (start, end) frames of the first take; found automatically when None.
         regions: marker name -> region name, for per-region rates.
         progress: called as progress(sweep, divergence) during the NMF.
+        rig: a :class:`~streamer.core.muscles.Rig` to adapt to the performer from the same frames (None: no rig
+            adaptation); skipped, with the reason in ``info["rig_adaptation"]``, if the rig's marker sets hold too
+            few of the takes' markers.
+        rig_strength: the adaptation's ridge weight (:data:`streamer.core.adaptation.DEFAULT_STRENGTH`).
+        rig_progress: called as rig_progress(round, rounds, fit_ratio) during the rig adaptation.
     """
     takes = align_takes([takes] if isinstance(takes, Take) else list(takes))
     method_cls = get_method(method)
@@ -180,8 +192,16 @@ def calibrate(
         "frames": int(head.shape[0]),
         "nmf_sweeps": int(max(0, model.divergence.size - 1)),
     }
+    adaptation = None
+    if rig is not None:
+        try:
+            adaptation = fit_adaptation(rig, first.markers, neutral_positions, head, strength=rig_strength,
+                                        progress=rig_progress)
+            info["rig_adaptation"] = {"rig": rig.name, **adaptation.info}
+        except MarkerMismatchError as exc:
+            info["rig_adaptation"] = f"skipped: {exc}"
     return Calibration(
         markers=first.markers, units=first.units, method=method, model=model, neutral=neutral_positions,
         stable=stable_idx, neutral_window=(start, end), params=merged_params, regions=region_list,
-        rate=float(first.rate), nmf=options, info=info,
+        rate=float(first.rate), nmf=options, info=info, rig_adaptation=adaptation,
     )

@@ -489,9 +489,13 @@ class MuscleField:
         jaw: the jaw, or None.
         jaw_weights: (N,) weight of the jaw rotation at each point (needed with ``jaw``).
         guard_floor: the collapse guard's floor, or None for the unguarded formula.
+        corrections: (M, N, 3) displacement per unit contraction added to each muscle's own (a performer's rig
+            adaptation, :mod:`streamer.core.adaptation`), or None. They move no point toward a muscle's fixed
+            point, so they leave the collapse coefficients alone.
     """
 
-    def __init__(self, muscles, points, deformable=None, jaw=None, jaw_weights=None, guard_floor=GUARD_FLOOR):
+    def __init__(self, muscles, points, deformable=None, jaw=None, jaw_weights=None, guard_floor=GUARD_FLOOR,
+                 corrections=None):
         points = np.asarray(points, dtype=np.float64)
         n = points.shape[0]
         self.points = points
@@ -511,7 +515,16 @@ class MuscleField:
             v, c = muscle.field(points)
             vs[i] = np.where(mask[:, None], v, 0.0)
             cs[i] = np.where(mask, c, 0.0)
-        #: (M, N, 3) displacement per unit contraction; (M, N) collapse coefficients.
+        # The guard scales the muscles' own fields only: a correction is not a pull toward a fixed point.
+        self._own = vs
+        self._corrections = None
+        if corrections is not None:
+            corrections = np.asarray(corrections, dtype=np.float64)
+            if corrections.shape != vs.shape:
+                raise UsageError(f"corrections must be {vs.shape} (muscles, points, 3), got {corrections.shape}")
+            self._corrections = corrections
+            vs = vs + corrections
+        #: (M, N, 3) displacement per unit contraction (with the corrections); (M, N) collapse coefficients.
         self.directions = vs
         self.collapse = cs
         if jaw is not None:
@@ -541,7 +554,11 @@ class MuscleField:
                 with np.errstate(invalid="ignore", divide="ignore"):
                     phi = np.where(self.collapse != 0.0, (guarded - 1.0) / self.collapse, k)
                 slope = guard_slope(scale, self.guard_floor)
-        moved = self.points + np.einsum("mn,mnd->nd", phi, self.directions)
+        if slope is None:
+            return self.points + np.einsum("mn,mnd->nd", phi, self.directions), None
+        moved = self.points + np.einsum("mn,mnd->nd", phi, self._own)
+        if self._corrections is not None:
+            moved = moved + np.einsum("m,mnd->nd", q[:m], self._corrections)
         return moved, slope
 
     def deform(self, contractions) -> np.ndarray:
@@ -557,7 +574,12 @@ class MuscleField:
         q = np.asarray(contractions, dtype=np.float64)
         moved, slope = self._muscle_part(q)
         self.guard_active = slope is not None
-        cols = self.directions if slope is None else self.directions * slope[:, :, None]
+        if slope is None:
+            cols = self.directions
+        else:
+            cols = self._own * slope[:, :, None]
+            if self._corrections is not None:
+                cols = cols + self._corrections
         jac = np.empty((moved.shape[0], 3, self.n_channels))
         m = len(self.muscles)
         if self.jaw is None:
@@ -596,6 +618,9 @@ class Rig:
         marker_sets: name -> :class:`SurfacePoints` with regions.
         expressions: name -> {channel: contraction} presets.
         units: length unit of the mesh.
+        corrections: (M, V, 3) per muscle (the jaw's rotation has none) a displacement per unit contraction added
+            to the muscle's own at every vertex, or None (the rig as built). A performer's rig adaptation
+            (:mod:`streamer.core.adaptation`) sets them; rig files never hold them.
     """
 
     name: str
@@ -611,6 +636,7 @@ class Rig:
     units: str = "mm"
     description: str = ""
     meta: dict = field(default_factory=dict)
+    corrections: np.ndarray | None = None
 
     def __post_init__(self):
         vertices = np.asarray(self.vertices, dtype=np.float64)
@@ -643,6 +669,12 @@ class Rig:
         object.__setattr__(self, "muscles", tuple(self.muscles))
         object.__setattr__(self, "jaw_weights", jaw_weights)
         object.__setattr__(self, "deformable", deformable)
+        if self.corrections is not None:
+            corrections = np.asarray(self.corrections, dtype=np.float64)
+            if corrections.shape != (len(self.muscles), n, 3) or not np.isfinite(corrections).all():
+                raise UsageError(f"rig {self.name}: corrections must be finite ({len(self.muscles)}, {n}, 3), "
+                                 f"got {corrections.shape}")
+            object.__setattr__(self, "corrections", corrections)
 
     @property
     def channels(self) -> tuple[str, ...]:
@@ -666,14 +698,23 @@ class Rig:
         return q
 
     def field_at(self, points, deformable=None, jaw_weights=None, guard_floor=GUARD_FLOOR) -> MuscleField:
-        """A :class:`MuscleField` of this rig at arbitrary rest points (N, 3)."""
+        """A :class:`MuscleField` of this rig's muscles at arbitrary rest points (N, 3), without
+        :attr:`corrections` (they live on the vertices; use :meth:`field_on` there)."""
         return MuscleField(self.muscles, points, deformable=deformable, jaw=self.jaw,
                            jaw_weights=jaw_weights if self.jaw is not None else None, guard_floor=guard_floor)
+
+    def field_on(self, vertex_ids=None, guard_floor=GUARD_FLOOR) -> MuscleField:
+        """The summed model on the vertices ``vertex_ids`` (all when None), with the rig's corrections."""
+        ids = slice(None) if vertex_ids is None else np.asarray(vertex_ids, dtype=np.int64)
+        return MuscleField(self.muscles, self.vertices[ids], deformable=self.deformable[ids], jaw=self.jaw,
+                           jaw_weights=self.jaw_weights[ids] if self.jaw is not None else None,
+                           guard_floor=guard_floor,
+                           corrections=None if self.corrections is None else self.corrections[:, ids])
 
     @cached_property
     def mesh_field(self) -> MuscleField:
         """The summed model on every vertex (built on first use)."""
-        return self.field_at(self.vertices, self.deformable, self.jaw_weights)
+        return self.field_on()
 
     def deform(self, contractions) -> np.ndarray:
         """(V, 3) vertices at ``contractions`` (C,), summed form with the collapse guard."""
@@ -682,17 +723,20 @@ class Rig:
 
     def deform_sequential(self, contractions, guard_floor: float | None = None) -> np.ndarray:
         """(V, 3) the book's form: each muscle in channel order acts on the face the previous one left, then the
-        jaw. ``guard_floor=None`` (default) is the book's formula exactly."""
+        jaw. ``guard_floor=None`` (default) is the book's formula exactly. :attr:`corrections`, if any, are added
+        with each muscle's step."""
         q = self._check_contractions(contractions)
         points = self.vertices.copy()
         mask = self.deformable
-        for muscle, k in zip(self.muscles, q):
+        for i, (muscle, k) in enumerate(zip(self.muscles, q)):
             if k == 0.0:
                 continue
             if muscle.kind == "slide":
                 points += float(k) * self.jaw_weights[:, None] * muscle.direction
             else:
                 points[mask] = muscle.apply(points[mask], float(k), guard_floor)
+            if self.corrections is not None:
+                points += float(k) * self.corrections[i]
         if self.jaw is not None and q[-1] != 0.0:
             points = self.jaw.rotate(points, self.jaw_weights * q[-1])
         return points

@@ -213,6 +213,8 @@ class ContractionSolver:
         self._used_idx = np.flatnonzero(used)
         rig_idx = np.array([index[names[i]] for i in self._used_idx])
         surface = points.subset([points.names[i] for i in rig_idx])
+        #: The used markers' points on the rig (in the order of the used markers).
+        self.surface = surface
         self._stiffness = stiffness
         self._rig_points = surface.positions(rig.vertices)
         self.registration = register(neutral[used], self._rig_points, stiffness=stiffness)
@@ -224,8 +226,7 @@ class ContractionSolver:
         support, inverse = np.unique(surface.vertices, return_inverse=True)
         self._blend_idx = inverse.reshape(-1, 3)
         self._blend_w = surface.weights
-        self._field = rig.field_at(rig.vertices[support], rig.deformable[support], rig.jaw_weights[support],
-                                   guard_floor=GUARD_FLOOR)
+        self._field = rig.field_on(support, guard_floor=GUARD_FLOOR)
         self.rest_points = self._blend(rig.vertices[support])
         # The fast inner model is exact when the guard stays inert on the support over the whole box.
         knee = 2.0 * GUARD_FLOOR

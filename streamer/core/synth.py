@@ -239,7 +239,7 @@ def synthesize(rig: Rig, config: SynthConfig = SynthConfig(), marker_set: str = 
     q, segments = contraction_schedule(rig, config, rng)
     n = len(q)
     support, inverse = np.unique(points.vertices, return_inverse=True)
-    field = rig.field_at(rig.vertices[support], rig.deformable[support], rig.jaw_weights[support])
+    field = rig.field_on(support)
     blend = inverse.reshape(-1, 3)
     clean = np.empty((n, len(points.names), 3))
     for i in range(n):

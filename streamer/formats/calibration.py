@@ -28,6 +28,10 @@ Keys (shapes with K markers, n basis rows, r components, m calibration frames):
 ``params``          JSON object: the method's parameters
 ``nmf``             JSON object: rank, max_iter, tol
 ``info``            JSON object: provenance
+``rig_fit``         optional, the performer's rig adaptation (:mod:`streamer.core.adaptation`): JSON object
+                    with ``rig``, ``fingerprint``, ``marker_set``, ``strength``, ``info``; with
+                    ``rig_fit_markers`` (K',) and ``rig_fit_channels`` (M,) names and ``rig_fit_corrections``
+                    (M, K', 3) displacement per unit contraction at the rig's marker points (rig units)
 ==================  =========================================================================================
 """
 
@@ -38,6 +42,7 @@ from pathlib import Path
 
 import numpy as np
 
+from streamer.core.adaptation import RigAdaptation
 from streamer.core.calibration import Calibration
 from streamer.core.methods import METHODS, FittedModel, NMFOptions
 from streamer.errors import CalibrationFileError
@@ -74,7 +79,27 @@ def calibration_arrays(cal: Calibration) -> dict[str, np.ndarray]:
     }
     for key, value in cal.model.extra.items():
         arrays[key] = np.asarray(value)
+    fit = cal.rig_adaptation
+    if fit is not None:
+        arrays["rig_fit"] = np.array(json.dumps({"rig": fit.rig, "fingerprint": fit.fingerprint,
+                                                 "marker_set": fit.marker_set, "strength": fit.strength,
+                                                 "info": fit.info}, default=str))
+        arrays["rig_fit_markers"] = np.array(fit.markers, dtype=str)
+        arrays["rig_fit_channels"] = np.array(fit.channels, dtype=str)
+        arrays["rig_fit_corrections"] = fit.corrections
     return arrays
+
+
+def _rig_adaptation(data: dict) -> RigAdaptation | None:
+    if "rig_fit" not in data:
+        return None
+    meta = json.loads(str(data["rig_fit"]))
+    return RigAdaptation(
+        rig=str(meta["rig"]), fingerprint=str(meta["fingerprint"]), marker_set=str(meta["marker_set"]),
+        markers=tuple(str(m) for m in data["rig_fit_markers"].tolist()),
+        channels=tuple(str(c) for c in data["rig_fit_channels"].tolist()),
+        corrections=np.asarray(data["rig_fit_corrections"], dtype=np.float64),
+        strength=float(meta.get("strength", 0.0)), info=dict(meta.get("info", {})))
 
 
 def save_calibration(cal: Calibration, path) -> None:
@@ -169,4 +194,5 @@ def _from_arrays(data: dict) -> Calibration:
         regions=regions, rate=float(data["rate"]) if "rate" in data else 60.0,
         nmf=NMFOptions(**nmf) if nmf else NMFOptions(rank=max(r, 1)),
         info=json.loads(str(data["info"])) if "info" in data else {},
+        rig_adaptation=_rig_adaptation(data),
     )

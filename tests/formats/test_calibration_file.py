@@ -35,6 +35,8 @@ def documented_keys():
         key, text = match.groups()
         only = re.match(r"^((?:``[\w-]+``/?)+):", text)
         methods = tuple(re.findall(r"``([\w-]+)``", only.group(1))) if only else None
+        if text.startswith("optional"):
+            methods = ("optional",)          # present only with what it describes (checked on its own)
         keys.append((key, methods))
         keys += [(extra, methods) for extra in re.findall(r"; ``(\w+)`` \(", text)]
     return keys

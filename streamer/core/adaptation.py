@@ -1,0 +1,263 @@
+"""A performer's rig adaptation: each muscle's displacement field corrected to one performer's face, learnt at
+calibration from the calibration take (example-based rig adaptation, as in Li, Weise and Pauly, "Example-based
+facial rigging", SIGGRAPH 2010, and as production solvers fit a template rig to each actor).
+
+Why. A template rig's muscles move the skin the way its own face does. A performer's cheek raise, puff or pucker
+moves their markers in directions no placement of the template's muscles reaches: on the AnimFace Cheeks take the
+rig as built leaves 44% of the motion (root mean square) even with unbounded contractions, while three principal
+components of the same motion leave 35% (``tools/rig_ceiling.py``, README). So the calibration that learns the
+performer's NMF basis also learns how each of the rig's muscles moves *this* face.
+
+Model. Channel c moves marker point k by ``v_ck + d_ck`` per unit contraction: the template's field plus a
+correction. The frames' markers in the rig's frame are explained as ``y_t = x(q_t) + sum_c q_tc d_c`` with x the
+template's forward model (jaw included) and q_t the frame's contractions. Alternating, for a few rounds: solve
+every frame's contractions with the current rig (the solve itself: bounded, warm-started, the markers a frame
+lacks left out), then the corrections that best explain what the template leaves, by ridge least squares per
+marker point::
+
+    min_D  sum_t |r_tk - D_k s_t|^2 + lambda |D_k|^2,   r_tk = y_tk - x_k(q_t),   s_t = q_t / span
+
+(s_t: the contractions in units of each channel's declared range, so one ridge suits every channel; lambda =
+``strength`` times the mean over channels of ``sum_t s_tc^2``). The ridge pulls every correction toward zero, the
+rig as built: a channel the take hardly uses keeps its template field, and a performer the template already fits
+(a synthetic take made by the rig itself) leaves the rig as it was. The jaw's rotation gets no correction (its
+field is a rotation; its slides, which are displacements, do).
+
+On the mesh. The corrections are known at the marker points. Each marker's three support vertices take its
+correction (so the solve sees exactly what was fitted: the blend of three equal values is that value) and a
+biharmonic extension over the skin (the mesh's graph, uniform weights) carries them smoothly to the other
+deformable vertices, falling to zero by ``fade`` from the nearest marker (the back of the head and the neck stay
+as built). Following the mesh rather than space keeps the lips apart: a correction of the lower lip does not
+reach the upper lip across the mouth's opening.
+
+Pure: a rig, markers and frames in, a :class:`RigAdaptation` (small arrays) out; :func:`adapt_rig` turns it and
+the rig back into a :class:`~streamer.core.muscles.Rig` with :attr:`~streamer.core.muscles.Rig.corrections`.
+"""
+
+from __future__ import annotations
+
+import hashlib
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+import scipy.sparse as sp
+from scipy.sparse.csgraph import connected_components
+from scipy.sparse.linalg import splu
+
+from streamer.core.muscles import Rig
+from streamer.core.solve import ContractionSolver
+from streamer.errors import UsageError
+
+#: Ridge weight, relative to the mean energy of the channels' contractions (module docstring). Chosen on held-out
+#: frames (``tools/rig_fit_holdout.py``: fit on one half of a take, measured on the other half and on the other
+#: take): weaker leaves the held-out fit about the same and lets the fields drift further from the template.
+DEFAULT_STRENGTH = 0.3
+#: Alternating rounds (solve all frames, then refit the corrections). The third to sixth change the fit by < 1%.
+DEFAULT_ROUNDS = 5
+#: Frames used at most (evenly spaced over the takes): enough for a range-of-motion take, bounded time.
+DEFAULT_MAX_FRAMES = 3000
+
+
+@dataclass(frozen=True, eq=False)
+class RigAdaptation:
+    """A performer's corrections to a rig's muscle fields, at the rig's marker points.
+
+    Attributes:
+        rig: the rig's name.
+        fingerprint: digest of the rig as built (mesh, channels, ranges, the muscles' fields at the markers'
+            vertices, the marker set): the corrections only fit that rig.
+        marker_set: the rig marker set the corrections sit on.
+        markers: K marker names (the rig points they sit on).
+        channels: M corrected channels (the rig's muscles, in order).
+        corrections: (M, K, 3) displacement per unit contraction added at each marker point, rig frame and units.
+        strength: the ridge weight used.
+        info: provenance: frames, rounds, the fit on the calibration frames before and after.
+    """
+
+    rig: str
+    fingerprint: str
+    marker_set: str
+    markers: tuple[str, ...]
+    channels: tuple[str, ...]
+    corrections: np.ndarray
+    strength: float = DEFAULT_STRENGTH
+    info: dict = field(default_factory=dict)
+
+    def __post_init__(self):
+        corrections = np.asarray(self.corrections, dtype=np.float64)
+        shape = (len(self.channels), len(self.markers), 3)
+        if corrections.shape != shape or not np.isfinite(corrections).all():
+            raise UsageError(f"rig adaptation: corrections must be finite {shape}, got {corrections.shape}")
+        object.__setattr__(self, "corrections", corrections)
+        object.__setattr__(self, "markers", tuple(str(m) for m in self.markers))
+        object.__setattr__(self, "channels", tuple(str(c) for c in self.channels))
+
+
+def rig_fingerprint(rig: Rig, marker_set: str) -> str:
+    """A short digest of what the corrections depend on in ``rig`` as built (its corrections ignored)."""
+    points = rig.marker_set(marker_set)
+    support = np.unique(points.vertices)
+    template = _with_corrections(rig, None)
+    h = hashlib.sha1()
+    for arr in (rig.vertices, rig.triangles, rig.ranges, points.vertices, points.weights,
+                template.field_on(support).directions, rig.jaw_weights[support]):
+        h.update(np.ascontiguousarray(np.round(np.asarray(arr, dtype=np.float64), 6)).tobytes())
+    h.update("\0".join(rig.channels + points.names).encode())
+    return h.hexdigest()[:16]
+
+
+def _marker_corrections(rig: Rig, surface, corrections: np.ndarray) -> np.ndarray:
+    """(M, V, 3) vertex corrections holding ``corrections`` (M, K, 3) on each marker's support vertices only (what
+    the solve reads); a vertex two markers share takes their mean."""
+    out = np.zeros((len(rig.muscles), len(rig.vertices), 3))
+    count = np.zeros(len(rig.vertices))
+    for k, verts in enumerate(surface.vertices):
+        for v in np.unique(verts):
+            out[:, v] += corrections[:, k]
+            count[v] += 1
+    hit = count > 0
+    out[:, hit] /= count[hit][None, :, None]
+    return out
+
+
+def _with_corrections(rig: Rig, vertex_corrections: np.ndarray | None) -> Rig:
+    return replace(rig, meta=dict(rig.meta), corrections=vertex_corrections)
+
+
+def _fit_ratio(solver: ContractionSolver, targets: np.ndarray, q: np.ndarray) -> float:
+    model = np.array([solver.forward_rig(qq) for qq in q])
+    rest = solver.rest_points[None]
+    seen = np.isfinite(targets[..., 0])
+    err = np.sum((model - targets) ** 2, axis=-1)[seen].sum()
+    disp = np.sum((targets - rest) ** 2, axis=-1)[seen].sum()
+    return float(np.sqrt(err / disp)) if disp > 0 else 0.0
+
+
+def fit_adaptation(rig: Rig, markers, neutral, frames, *, strength: float = DEFAULT_STRENGTH,
+                   rounds: int = DEFAULT_ROUNDS, max_frames: int = DEFAULT_MAX_FRAMES,
+                   marker_set: str | None = None, progress=None) -> RigAdaptation:
+    """Learn a performer's :class:`RigAdaptation` of ``rig`` from their head-frame ``frames`` (T, K, 3) and
+    ``neutral`` (K, 3) pose (calibration's marker order ``markers``). ``progress(round, rounds, fit_ratio)`` is
+    called after each round (fit_ratio: the solve's fit_rms / displacement_rms on these frames so far).
+
+    Raises :class:`~streamer.errors.MarkerMismatchError` when too few markers are in the rig's marker set, and
+    UsageError when the frames hold no motion to learn from.
+    """
+    if rig.corrections is not None:
+        raise UsageError(f"rig {rig.name} is already adapted; fit from the rig as built")
+    if not strength > 0:
+        raise UsageError(f"rig adaptation strength must be > 0, got {strength}")
+    frames = np.asarray(frames, dtype=np.float64)
+    if frames.ndim != 3 or frames.shape[1:] != (len(markers), 3):
+        raise UsageError(f"frames must be (T, {len(markers)}, 3), got {frames.shape}")
+    if len(frames) > max_frames:
+        frames = frames[np.linspace(0, len(frames) - 1, max_frames).round().astype(int)]
+    template = ContractionSolver(rig, markers, neutral, marker_set=marker_set)
+    surface = template.surface
+    targets = np.array([template.targets(f) for f in frames])            # (T, K, 3) rig frame, NaN: missing
+    seen = np.isfinite(targets[..., 0])
+    if not np.any(np.sum((targets - template.rest_points[None]) ** 2, axis=-1)[seen] > 0):
+        raise UsageError("the calibration frames do not move: nothing to adapt the rig to")
+    m = len(rig.muscles)
+    span = (template.ranges[:, 1] - template.ranges[:, 0])[:m]
+    corrections = np.zeros((m, len(surface.names), 3))
+    solver, before = template, None
+    for r in range(1, int(rounds) + 1):
+        q = solver.solve_take(frames)
+        ratio = _fit_ratio(solver, targets, q)
+        before = ratio if before is None else before
+        if progress is not None:
+            progress(r, rounds, ratio)
+        left = targets - np.array([template.forward_rig(qq) for qq in q])   # what the rig as built leaves
+        s = q[:, :m] / span                                                  # contractions in range units
+        ridge = strength * float(np.mean(np.sum(s**2, axis=0)))
+        if ridge <= 0:
+            break                                                            # no muscle moved: nothing to learn
+        for k in range(len(surface.names)):
+            rows = seen[:, k]
+            sk = s[rows]
+            gram = sk.T @ sk
+            gram.flat[:: m + 1] += ridge
+            corrections[:, k] = np.linalg.solve(gram, sk.T @ left[rows, k]) / span[:, None]
+        solver = ContractionSolver(_with_corrections(rig, _marker_corrections(rig, surface, corrections)),
+                                   markers, neutral, marker_set=template.marker_set)
+    after = _fit_ratio(solver, targets, solver.solve_take(frames))
+    info = {"frames": int(len(frames)), "rounds": int(rounds), "fit_ratio_template": round(before, 4),
+            "fit_ratio_adapted": round(after, 4)}
+    return RigAdaptation(rig=rig.name, fingerprint=rig_fingerprint(rig, template.marker_set),
+                         marker_set=template.marker_set, markers=surface.names, channels=rig.channels[:m],
+                         corrections=corrections, strength=float(strength), info=info)
+
+
+def mesh_laplacian(n_vertices: int, triangles: np.ndarray) -> sp.csr_matrix:
+    """The mesh graph's uniform Laplacian (degree minus adjacency), (V, V) sparse."""
+    tri = np.asarray(triangles, dtype=np.int64)
+    i = np.concatenate([tri[:, 0], tri[:, 1], tri[:, 2], tri[:, 1], tri[:, 2], tri[:, 0]])
+    j = np.concatenate([tri[:, 1], tri[:, 2], tri[:, 0], tri[:, 0], tri[:, 1], tri[:, 2]])
+    adjacency = sp.coo_matrix((np.ones(len(i)), (i, j)), shape=(n_vertices, n_vertices)).tocsr()
+    adjacency.data[:] = 1.0                                                  # an edge counts once
+    degree = np.asarray(adjacency.sum(axis=1)).ravel()
+    return (sp.diags(degree) - adjacency).tocsr()
+
+
+def extend_to_mesh(rig: Rig, adaptation: RigAdaptation, fade: float | None = None) -> np.ndarray:
+    """(M, V, 3) vertex corrections: the adaptation's marker corrections on their support vertices, carried
+    biharmonically over the deformable skin, zero from ``fade`` (rig units; default 1.5 times the median
+    distance between a marker and its nearest neighbour) away from every marker point."""
+    points = rig.marker_set(adaptation.marker_set).subset(adaptation.markers)
+    fixed_values = _marker_corrections(rig, points, adaptation.corrections)
+    n = len(rig.vertices)
+    marked = np.zeros(n, bool)
+    marked[np.unique(points.vertices)] = True
+    marker_xyz = points.positions(rig.vertices)
+    if fade is None:
+        gaps = np.linalg.norm(marker_xyz[:, None] - marker_xyz[None], axis=-1)
+        np.fill_diagonal(gaps, np.inf)
+        fade = 1.5 * float(np.median(gaps.min(axis=1)))
+    nearest = np.min(np.linalg.norm(rig.vertices[:, None] - marker_xyz[None], axis=-1), axis=1)
+    zero = (~rig.deformable | (nearest >= fade)) & ~marked
+    # Skin pieces that no marker reaches (and that the fade does not pin) stay as built, too.
+    laplacian = mesh_laplacian(n, rig.triangles)
+    _, label = connected_components(laplacian != 0, directed=False)
+    reached = np.isin(label, np.unique(label[marked]))
+    zero |= ~reached & ~marked
+    free = ~(marked | zero)
+    out = np.zeros_like(fixed_values)
+    out[:, marked] = fixed_values[:, marked]
+    if free.any():
+        bilaplacian = (laplacian @ laplacian).tocsc()
+        free_idx, fixed_idx = np.flatnonzero(free), np.flatnonzero(~free)
+        system = splu(bilaplacian[free_idx][:, free_idx].tocsc())
+        known = out[:, fixed_idx].transpose(1, 0, 2).reshape(len(fixed_idx), -1)   # (F, M * 3)
+        rhs = -(bilaplacian[free_idx][:, fixed_idx] @ known)
+        out[:, free_idx] = system.solve(np.asarray(rhs)).reshape(len(free_idx), len(rig.muscles), 3) \
+            .transpose(1, 0, 2)
+    return out
+
+
+def adapt_rig(rig: Rig, adaptation: RigAdaptation) -> Rig:
+    """``rig`` with the adaptation's corrections on its vertices. Raises UsageError if the adaptation was
+    learnt for another rig (its name or fingerprint differs)."""
+    if adaptation.rig != rig.name or adaptation.fingerprint != rig_fingerprint(rig, adaptation.marker_set):
+        raise UsageError(f"the rig adaptation was learnt for rig {adaptation.rig!r} as it was then "
+                         f"(fingerprint {adaptation.fingerprint}); rig {rig.name!r} differs")
+    if adaptation.channels != rig.channels[: len(rig.muscles)]:
+        raise UsageError(f"the rig adaptation's channels differ from rig {rig.name}'s")
+    adapted = _with_corrections(rig, extend_to_mesh(rig, adaptation))
+    adapted.meta["adapted"] = {"strength": adaptation.strength, **adaptation.info}
+    return adapted
+
+
+def performer_rig(rig: Rig, adaptation: RigAdaptation | None) -> tuple[Rig, str]:
+    """The rig to solve and show a performer on: ``rig`` adapted by their calibration's ``adaptation`` when it
+    was learnt for this rig, else ``rig`` as built. Returns ``(rig, status)``: status is ``"adapted"``,
+    ``"as built"`` (no adaptation) or a sentence saying why the adaptation does not apply (another rig, or this
+    rig changed since)."""
+    if adaptation is None:
+        return rig, "as built"
+    if adaptation.rig != rig.name:
+        return rig, f"the calibration's rig adaptation is for rig {adaptation.rig!r}, not {rig.name!r}: rig as built"
+    try:
+        return adapt_rig(rig, adaptation), "adapted"
+    except UsageError as exc:
+        return rig, f"{exc}: rig as built (calibrate again to adapt it)"
