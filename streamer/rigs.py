@@ -20,7 +20,15 @@ from pathlib import Path
 
 import numpy as np
 
-from streamer.core.muscles import JawRotation, JawSlide, LinearMuscle, Rig, SphincterMuscle, SurfacePoints
+from streamer.core.muscles import (
+    JawRotation,
+    JawSlide,
+    LinearMuscle,
+    Rig,
+    SphincterMuscle,
+    SurfacePoints,
+    TissueRegion,
+)
 from streamer.errors import RigError, UsageError
 
 #: The project's own rig, used when no rig is named.
@@ -124,7 +132,12 @@ def _muscle_from_json(entry, where):
                                push=float(entry.get("push", 0.0)), low=low, high=high, **extra)
     if kind == "slide":
         return JawSlide(name=entry["name"], direction=entry["direction"], low=low, high=high)
-    raise RigError(f"{where}: muscle type must be 'linear', 'sphincter' or 'slide', got {kind!r}")
+    if kind == "region":
+        return TissueRegion(name=entry["name"], centre=entry["centre"], semi_axes=entry["semi_axes"],
+                            direction=entry.get("direction", (0.0, 0.0, 0.0)),
+                            outward=float(entry.get("outward", 0.0)), source=entry.get("source", (0.0, 0.0, 0.0)),
+                            low=low, high=high)
+    raise RigError(f"{where}: muscle type must be 'linear', 'sphincter', 'slide' or 'region', got {kind!r}")
 
 
 def _read_bytes(folder, name: str) -> bytes:
@@ -209,6 +222,10 @@ def rig_to_json(rig: Rig) -> dict:
                 muscles[-1].update(bulge=m.bulge, bulge_radius=m.bulge_radius, outward=_r(m.outward, 6))
         elif isinstance(m, JawSlide):
             muscles.append({"name": m.name, "type": "slide", "direction": _r(m.direction, 6), "range": [m.low, m.high]})
+        elif isinstance(m, TissueRegion):
+            muscles.append({"name": m.name, "type": "region", "centre": _r(m.centre), "semi_axes": _r(m.semi_axes),
+                            "direction": _r(m.direction, 6), "outward": m.outward, "source": _r(m.source),
+                            "range": [m.low, m.high]})
         else:
             axes = [None if not math.isfinite(a) else round(float(a), 4) for a in m.semi_axes]
             muscles.append({"name": m.name, "type": "sphincter", "centre": _r(m.centre), "semi_axes": axes,

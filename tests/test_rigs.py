@@ -118,6 +118,9 @@ LINEAR = ["Zygomatic_Major", "Angular_Depressor", "Frontalis_Inner", "Frontalis_
           "Labi_Nasi", "Inner_Labi_Nasi", "Lateral_Corigator", "Secondary_Frontalis"]
 #: The linear muscles streamer-face has beyond the book's nine (tools/build_rig.py), after them in channel order.
 EXTRA_LINEAR = ["Levator_Anguli_Oris", "Risorius", "Orbicularis_Oculi_Orbital", "Platysma"]
+#: Its tissue regions, after the jaw's slides (side regions left then right, then the lips).
+REGIONS = ["Left_Cheek_Puff", "Right_Cheek_Puff", "Left_Cheek_Raise", "Right_Cheek_Raise", "Upper_Lip_Protrude",
+           "Lower_Lip_Protrude"]
 
 
 @pytest.fixture(scope="module")
@@ -128,14 +131,15 @@ def face():
 def test_default_rig_is_the_projects_face_with_all_channels(face):
     assert face.name == rigs.DEFAULT_RIG == "streamer-face"
     assert "streamer-face" in rigs.list_rigs()
-    # The book's 18 first, in its order, then the further linear muscles, the 3 sphincters, the slides, the jaw.
+    # The book's 18 first, in its order, then the further linear muscles, the 3 sphincters, the slides, the tissue
+    # regions, the jaw.
     expected = [f"{side}_{m}" for m in LINEAR + EXTRA_LINEAR for side in ("Left", "Right")]
     expected += ["Orbicularis_Oris", "Left_Orbicularis_Oculi", "Right_Orbicularis_Oculi", "jaw_forward", "jaw_left",
-                 "jaw"]
+                 *REGIONS, "jaw"]
     assert list(face.channels) == expected
     kinds = [m.kind for m in face.muscles]
     n_linear = 2 * len(LINEAR + EXTRA_LINEAR)
-    assert kinds == ["linear"] * n_linear + ["sphincter"] * 3 + ["slide"] * 2
+    assert kinds == ["linear"] * n_linear + ["sphincter"] * 3 + ["slide"] * 2 + ["region"] * len(REGIONS)
     lo, hi = face.ranges.T
     assert (hi > lo).all()
     assert (lo[:n_linear + 3] == 0).all()                # muscles pull; slides go either way
@@ -303,3 +307,24 @@ def test_the_further_muscles_move_the_face_as_their_anatomy_says(face):
                                                                              "Leye_Up")
     assert cheek[1] > 3.0 and np.linalg.norm(lid) < 0.5              # the cheek rises; the upper lid stays open
     assert np.linalg.norm(moved("Left_Risorius", "Mouth_Rend")) < 1e-9   # each side moves its own side only
+
+
+def test_the_tissue_regions_move_the_face_as_their_actions_do(face):
+    markers = face.marker_set("animface")
+    rest = dict(zip(markers.names, markers.positions(face.vertices)))
+
+    def moved(channel, marker, end=1):
+        q = face.contraction_vector({channel: face.ranges[face.channels.index(channel), end]})
+        return dict(zip(markers.names, markers.positions(face.deform(q))))[marker] - rest[marker]
+
+    puff = moved("Left_Cheek_Puff", "Lcheek_Down")             # the cheek blown out: sideways (+x on the left)
+    assert puff[0] > 4.0 and puff[0] > abs(puff[1])
+    assert moved("Left_Cheek_Puff", "Lcheek_Down", end=0)[0] < -1.0     # sucked in: the other way
+    assert np.linalg.norm(moved("Left_Cheek_Puff", "Rcheek_Down")) < 1e-9
+    raised = moved("Left_Cheek_Raise", "Lcheek_Up")            # the cheek up and forward, the lower lid with it
+    assert raised[1] > 6.0 and raised[2] > 1.0 and moved("Left_Cheek_Raise", "Leye_Down")[1] > 2.0
+    assert np.linalg.norm(moved("Left_Cheek_Raise", "Leye_Up")) < 0.5 * raised[1]
+    upper, lower = moved("Upper_Lip_Protrude", "Mouth_Up"), moved("Upper_Lip_Protrude", "Mouth_Down")
+    assert upper[2] > 8.0 and np.linalg.norm(lower) < 0.1 * upper[2]       # one lip, not the other
+    lower = moved("Lower_Lip_Protrude", "Mouth_Down")
+    assert lower[2] > 8.0 and np.linalg.norm(moved("Lower_Lip_Protrude", "Mouth_Up")) < 0.1 * lower[2]

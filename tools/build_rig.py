@@ -19,7 +19,9 @@ Muscles are placed by anatomy on this face (heads on the skin, tails on the bone
 chosen so that its upper end moves the skin by a plausible peak amount (``PEAK_MM``) and the collapse guard stays
 inert on every marker point within the range. Besides its rotation (channel ``jaw``) the jaw slides forward and
 sideways (``jaw_forward``, ``jaw_left``, mm), as a mandible does: the AnimFace jaw take spends two thirds of its
-length protruding and shifting the jaw, which no muscle and no rotation can follow.
+length protruding and shifting the jaw, which no muscle and no rotation can follow. Six tissue regions (``TissueRegion``)
+move what no muscle pulling skin toward a bone can: the cheeks puffed out or sucked in, the cheek's fat pad riding
+up in a smile, each lip pushed forward in a pout (``TISSUE_REGIONS``, ``LIP_REGIONS``).
 
 Run:  .venv/bin/python tools/build_rig.py [--out rigs/streamer-face] [--preview PNG]
 """
@@ -41,7 +43,7 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from streamer.core.muscles import (  # noqa: E402
-    GUARD_FLOOR, JawRotation, JawSlide, LinearMuscle, Rig, SphincterMuscle, SurfacePoints)
+    GUARD_FLOOR, JawRotation, JawSlide, LinearMuscle, Rig, SphincterMuscle, SurfacePoints, TissueRegion)
 from streamer.rigs import write_rig  # noqa: E402
 
 NAME = "streamer-face"
@@ -539,6 +541,41 @@ ORBITAL_PEAK_MM = 10.4
 #: The orbital fibres arise from the medial orbital margin (nasal bone, maxilla's frontal process) and loop back to
 #: it: the ring is tied there, its pull fading to nothing at the medial rim (toward the midline).
 ORBITAL_ANCHOR = ORBIT_RIM[0]
+#: Tissue moved as a whole (TissueRegion): the actions no muscle pulling skin toward a bone produces. Placed by
+#: anatomy on the skin (centre x, y), not fitted to a take; the side ones mirror. Ranges in mm at the centre hold a
+#: strong real action times the exaggeration, as PEAK_MM's convention.
+#: name, centre (x, y), semi-axes, direction, outward, source, range
+TISSUE_REGIONS = [
+    # AU 33-35, cheek blow / puff / suck: the cheek's wall over the buccinator (from the modiolus back toward the
+    # masseter's front edge, between the upper and lower molars' level), pushed outward from the mouth's cavity
+    # by the air in it; negative, drawn in. A full puff bulges the cheek about 8 mm.
+    ("Cheek_Puff", (50.0, -60.0), (30.0, 24.0, 35.0), (0.0, 0.0, 0.0), 1.0, (15.0, -62.0, -40.0), (-5.0, 12.0)),
+    # AU 6's cheek rise: the malar fat pad over the cheekbone, squeezed by orbicularis oculi's orbital part and
+    # zygomatic major, rides up and bulges forward, lifting the lower lid and the eye's outer corner with it (up
+    # 8-14 mm and forward 3-6 in a strong smile).
+    ("Cheek_Raise", (46.0, -26.0), (32.0, 32.0, 42.0), (0.0, 1.0, 0.0), 0.4, (0.0, -20.0, -80.0), (0.0, 12.0)),
+]
+#: The lips pushed forward (AU 18 pucker, AU 22 funneler: orbicularis oris' marginal part everting them), each lip
+#: on its own as they are in a pout; negative, rolled in (AU 28). Midline regions, one channel each.
+LIP_REGIONS = [
+    ("Upper_Lip_Protrude", (0.0, -50.0), (34.0, 14.0, 30.0), (0.0, 0.0, 1.0), 0.0, (0.0, 0.0, 0.0), (-5.0, 12.0)),
+    ("Lower_Lip_Protrude", (0.0, -77.0), (32.0, 13.0, 30.0), (0.0, 0.0, 1.0), 0.0, (0.0, 0.0, 0.0), (-5.0, 12.0)),
+]
+
+
+def tissue_regions(surface):
+    """The TissueRegion channels: each side region left then right, then the lips."""
+    out = []
+    mirror = np.array([-1.0, 1.0, 1.0])
+    for name, (x, y), axes, direction, outward, source, (low, high) in TISSUE_REGIONS:
+        for side, m in (("Left", np.ones(3)), ("Right", mirror)):
+            out.append(TissueRegion(f"{side}_{name}", skin_point(surface, x, y, 0.0) * m, axes,
+                                    np.array(direction) * m, outward, np.array(source) * m, low, high))
+    for name, (x, y), axes, direction, outward, source, (low, high) in LIP_REGIONS:
+        out.append(TissueRegion(name, skin_point(surface, x, y, 0.0), axes, direction, outward, source, low, high))
+    return out
+
+
 # The neutral a calibration captures is a relaxed face, and a relaxed jaw rests a little open (the freeway space:
 # 2 to 4 mm between the teeth), so clenching or a closed-lip smile closes it past the neutral: the range reaches
 # 0.08 rad (about 7 mm at the chin) below it. The top, 0.6 rad, is a wide-open mouth a little exaggerated.
@@ -630,7 +667,7 @@ EXPRESSIONS = {
     "anger": {"Lateral_Corigator": 0.95, "Labi_Nasi": 0.3, "Orbicularis_Oris": 0.6, "Orbicularis_Oculi": 0.3,
               "Frontalis_Outer": 0.15},
     "happiness": {"Zygomatic_Major": 0.85, "Levator_Anguli_Oris": 0.3, "Orbicularis_Oculi_Orbital": 0.6,
-                  "Orbicularis_Oculi": 0.12, "Labi_Nasi": 0.15, "jaw": 0.1},
+                  "Orbicularis_Oculi": 0.12, "Labi_Nasi": 0.15, "Cheek_Raise": 0.5, "jaw": 0.1},
     "sadness": {"Frontalis_Inner": 0.8, "Lateral_Corigator": 0.4, "Angular_Depressor": 0.75,
                 "Secondary_Frontalis": 0.4, "Orbicularis_Oris": 0.15},
 }
@@ -697,6 +734,7 @@ def build() -> Rig:
     support = np.unique(marker_vertices)
     muscles = set_ranges(linear + sphincters, vertices, deformable, support)
     muscles += [JawSlide(name, direction, low, high) for name, direction, (low, high) in JAW_SLIDES]
+    muscles += tissue_regions(surface)
     markers = SurfacePoints(tuple(names), marker_vertices, bary, tuple(layout[n][1] for n in names),
                             "The 41 AnimFace markers (github.com/bigoMay/AnimFace) on the skin under each marker")
 
@@ -726,7 +764,8 @@ def build() -> Rig:
         marker_sets={"animface": markers}, expressions=expression_presets(channels, ranges), units="mm",
         description="The streamer project's own face: a parametric head built by tools/build_rig.py, "
                     "Waters' 18 linear muscles, 4 more linear pairs (levator anguli oris, risorius, orbicularis "
-                    "oculi's orbital part, platysma), 3 sphincters, the jaw's slides and its rotation",
+                    "oculi's orbital part, platysma), 3 sphincters, the jaw's slides, 6 tissue regions (cheek puff and "
+                    "raise, each lip pushed forward) and the jaw's rotation",
         meta={"axes": "x toward the subject's left, y up, z forward", "winding": "ccw"})
     return rig
 

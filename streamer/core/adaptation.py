@@ -20,8 +20,11 @@ marker point::
 (s_t: the contractions in units of each channel's declared range, so one ridge suits every channel; lambda =
 ``strength`` times the mean over channels of ``sum_t s_tc^2``). The ridge pulls every correction toward zero, the
 rig as built: a channel the take hardly uses keeps its template field, and a performer the template already fits
-(a synthetic take made by the rig itself) leaves the rig as it was. The jaw's rotation gets no correction (its
-field is a rotation; its slides, which are displacements, do).
+(a synthetic take made by the rig itself) leaves the rig as it was. It is also local: at a marker a muscle barely
+reaches (its own field there a small fraction of its largest), the ridge on that muscle's correction is that much
+stronger, so a muscle is reshaped where it acts and does not take over another region's motion (the brow's
+muscles and the mouth move together in a take; without this the fit gave the brow muscles the mouth's motion).
+The jaw's rotation gets no correction (its field is a rotation; its slides, which are displacements, do).
 
 On the mesh. The corrections are known at the marker points. Each marker's three support vertices take its
 correction (so the solve sees exactly what was fitted: the blend of three equal values is that value) and a
@@ -54,6 +57,13 @@ from streamer.errors import UsageError
 DEFAULT_STRENGTH = 0.3
 #: Alternating rounds (solve all frames, then refit the corrections). The third to sixth change the fit by < 1%.
 DEFAULT_ROUNDS = 5
+#: Locality: at a marker where a muscle's own field is the fraction ``reach`` of its largest, the ridge on its
+#: correction is ``reach ** -REACH_POWER`` times stronger (``reach`` floored at ``REACH_FLOOR``). Without it the
+#: adaptation gave the brow's muscles the mouth's motion (they move together in a take: 56-90% of those muscles'
+#: own field size moved onto the mouth and chin markers); with it, 2-3%. (Power 2 leaves none there but fits the
+#: held-out frames worse: ``tools/rig_fit_holdout.py``.)
+REACH_POWER = 1.0
+REACH_FLOOR = 0.01
 #: Frames used at most (evenly spaced over the takes): enough for a range-of-motion take, bounded time.
 DEFAULT_MAX_FRAMES = 3000
 
@@ -104,6 +114,14 @@ def rig_fingerprint(rig: Rig, marker_set: str) -> str:
         h.update(np.ascontiguousarray(np.round(np.asarray(arr, dtype=np.float64), 6)).tobytes())
     h.update("\0".join(rig.channels + points.names).encode())
     return h.hexdigest()[:16]
+
+
+def muscle_fields_at(rig: Rig, points) -> np.ndarray:
+    """(M, K, 3) each muscle's displacement per unit contraction at the surface ``points`` (rig as built or
+    adapted: its vertex fields, blended)."""
+    support, inverse = np.unique(points.vertices, return_inverse=True)
+    directions = rig.field_on(support).directions                             # (M, n, 3)
+    return np.einsum("kj,mkjd->mkd", points.weights, directions[:, inverse.reshape(-1, 3)])
 
 
 def _marker_corrections(rig: Rig, surface, corrections: np.ndarray) -> np.ndarray:
@@ -161,6 +179,10 @@ def fit_adaptation(rig: Rig, markers, neutral, frames, *, strength: float = DEFA
     m = len(rig.muscles)
     span = (template.ranges[:, 1] - template.ranges[:, 0])[:m]
     corrections = np.zeros((m, len(surface.names), 3))
+    # Each muscle is corrected where it acts: the ridge grows where its own field is weak (module docstring).
+    own = np.linalg.norm(muscle_fields_at(rig, surface), axis=-1)               # (M, K)
+    reach = own / np.maximum(own.max(axis=1, keepdims=True), 1e-300)
+    local = np.maximum(reach, REACH_FLOOR) ** -REACH_POWER
     solver, before = template, None
     for r in range(1, int(rounds) + 1):
         q = solver.solve_take(frames)
@@ -177,7 +199,7 @@ def fit_adaptation(rig: Rig, markers, neutral, frames, *, strength: float = DEFA
             rows = seen[:, k]
             sk = s[rows]
             gram = sk.T @ sk
-            gram.flat[:: m + 1] += ridge
+            gram.flat[:: m + 1] += ridge * local[:, k]
             corrections[:, k] = np.linalg.solve(gram, sk.T @ left[rows, k]) / span[:, None]
         solver = ContractionSolver(_with_corrections(rig, _marker_corrections(rig, surface, corrections)),
                                    markers, neutral, marker_set=template.marker_set)

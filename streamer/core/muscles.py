@@ -428,7 +428,81 @@ class JawSlide:
         return w[:, None] * self.direction, np.zeros(len(points))
 
 
-Muscle = LinearMuscle | SphincterMuscle | JawSlide
+@dataclass(frozen=True, eq=False)
+class TissueRegion:
+    """A region of soft tissue moved as a whole: what no muscle pulling skin toward a bone produces.
+
+    Three facial actions move tissue this way and every face rig has them (FACS AU 33-35 cheek blow, puff and
+    suck; AU 6's bunching of the cheek's fat pad; AU 18/22's lips pushed forward). Air pressure in the mouth
+    pushes the cheek's wall outward from the mouth's cavity; the malar fat pad, squeezed by orbicularis oculi's
+    orbital part and zygomatic major, rides up over the cheekbone and bulges forward; orbicularis oris' marginal
+    part everts the lips forward. Model: a smooth weight ``w = (1 - r^2)^2`` over the ellipsoid ``centre``,
+    ``semi_axes`` (r its elliptic radius; 0 outside) times a displacement ``direction + outward * u(p)``, u(p) the
+    unit vector from ``source`` to the point, scaled so that one unit of contraction moves the centre 1 rig unit.
+    Linear in the contraction and never guarded (it pulls toward no point). A negative contraction moves the
+    tissue the other way (the cheeks sucked in, the lips rolled in).
+
+    Attributes:
+        name: channel name.
+        centre: (3,) the region's centre (on the skin).
+        semi_axes: (3,) the ellipsoid's semi-axes, rig units.
+        direction: (3,) the fixed part of the displacement (may be zero).
+        outward: weight of the part pointing away from ``source``.
+        source: (3,) the point the outward part points away from (the mouth's cavity, the head's inside).
+        low, high: the declared valid range (rig units moved at the centre).
+    """
+
+    name: str
+    centre: np.ndarray
+    semi_axes: np.ndarray
+    direction: np.ndarray = (0.0, 0.0, 0.0)
+    outward: float = 0.0
+    source: np.ndarray = (0.0, 0.0, 0.0)
+    low: float = 0.0
+    high: float = 10.0
+    kind = "region"
+
+    def __post_init__(self):
+        object.__setattr__(self, "centre", _vec3(self.centre, f"{self.name}: centre"))
+        axes = _vec3(self.semi_axes, f"{self.name}: semi_axes")
+        if not (axes > 0).all():
+            raise UsageError(f"{self.name}: semi_axes must be > 0, got {self.semi_axes!r}")
+        object.__setattr__(self, "semi_axes", axes)
+        object.__setattr__(self, "direction", _vec3(self.direction, f"{self.name}: direction"))
+        object.__setattr__(self, "source", _vec3(self.source, f"{self.name}: source"))
+        outward = float(self.outward)
+        if not math.isfinite(outward):
+            raise UsageError(f"{self.name}: outward must be finite, got {self.outward!r}")
+        object.__setattr__(self, "outward", outward)
+        if np.linalg.norm(self._raw(self.centre[None])[0]) < 1e-9:
+            raise UsageError(f"{self.name}: the region does not move its centre (zero direction and outward part)")
+        low, high = _check_range(self.name, self.low, self.high)
+        object.__setattr__(self, "low", low)
+        object.__setattr__(self, "high", high)
+
+    def _raw(self, points: np.ndarray) -> np.ndarray:
+        away = points - self.source
+        norm = np.linalg.norm(away, axis=1, keepdims=True)
+        away = np.divide(away, norm, out=np.zeros_like(away), where=norm > 0)
+        return self.direction[None] + self.outward * away
+
+    def weight(self, points: np.ndarray) -> np.ndarray:
+        """(N,) the region's smooth weight at ``points`` (1 at the centre, 0 on and beyond the ellipsoid)."""
+        r2 = np.sum(((np.asarray(points, dtype=np.float64) - self.centre) / self.semi_axes) ** 2, axis=1)
+        return np.where(r2 < 1.0, (1.0 - r2) ** 2, 0.0)
+
+    def field(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``(v, c)``: v the displacement per unit contraction, c = 0 (nothing to collapse toward)."""
+        points = np.asarray(points, dtype=np.float64)
+        scale = 1.0 / np.linalg.norm(self._raw(self.centre[None])[0])
+        return self.weight(points)[:, None] * self._raw(points) * scale, np.zeros(len(points))
+
+    def apply(self, points: np.ndarray, k: float, guard_floor=None) -> np.ndarray:
+        """``points`` moved by contraction ``k`` (the sequential form's step; unguarded, it is linear)."""
+        return points + k * self.field(points)[0]
+
+
+Muscle = LinearMuscle | SphincterMuscle | JawSlide | TissueRegion
 
 
 @dataclass(frozen=True, eq=False)

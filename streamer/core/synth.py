@@ -99,14 +99,18 @@ def _envelope(n: int, attack: int, sustain: int, release: int) -> np.ndarray:
     return env
 
 
-def _pairs(channels) -> list[list[int]]:
-    """Channel groups for the between-expression activity: each channel alone, then each Left/Right pair."""
+def _pairs(channels) -> tuple[list[list[int]], list[list[int]]]:
+    """Channel groups for the between-expression activity: ``(cover, groups)``. ``groups``: each channel alone,
+    then each Left/Right pair; ``cover``: the fewest of them that hold every channel (the pairs and the channels
+    in none), visited first so that even a short take moves every channel."""
     groups = [[i] for i in range(len(channels))]
     index = {c: i for i, c in enumerate(channels)}
     for i, c in enumerate(channels):
         if c.startswith("Left_") and f"Right_{c[5:]}" in index:
             groups.append([i, index[f"Right_{c[5:]}"]])
-    return groups
+    paired = {i for g in groups if len(g) == 2 for i in g}
+    cover = [g for g in groups if len(g) == 2 or g[0] not in paired]
+    return cover, groups
 
 
 def contraction_schedule(rig: Rig, config: SynthConfig, rng: np.random.Generator):
@@ -123,8 +127,8 @@ def contraction_schedule(rig: Rig, config: SynthConfig, rng: np.random.Generator
     if missing:
         raise UsageError(f"rig {rig.name} lacks expression presets: {', '.join(missing)}")
     order = list(rng.permutation(len(EXPRESSIONS)))
-    groups = _pairs(rig.channels)
-    group_order = list(rng.permutation(len(groups)))
+    cover, groups = _pairs(rig.channels)
+    group_order = [cover[i] for i in rng.permutation(len(cover))]
     jaw = rig.channels.index("jaw") if "jaw" in rig.channels else None
     left = np.array([c.startswith("Left_") for c in rig.channels])
     right = np.array([c.startswith("Right_") for c in rig.channels])
@@ -148,7 +152,8 @@ def contraction_schedule(rig: Rig, config: SynthConfig, rng: np.random.Generator
         segments.append((name, t, t + len(env)))
         t += len(env)
         # Other activity: bumps of two channel groups (single channels, left/right pairs) at a time, taken in a
-        # shuffled order that visits every group, so each channel moves outside the expressions too.
+        # shuffled order that first covers every channel, then visits every group, so each channel moves outside
+        # the expressions too.
         for _ in range(int(rng.integers(4, 7))):
             if t >= n:
                 break
@@ -156,9 +161,9 @@ def contraction_schedule(rig: Rig, config: SynthConfig, rng: np.random.Generator
             env = _envelope(min(a + s + r, n - t), a, s, r)
             for _ in range(2):
                 if not group_order:
-                    group_order = list(rng.permutation(len(groups)))
+                    group_order = [groups[i] for i in rng.permutation(len(groups))]
                 amount = rng.uniform(0.25, 0.9)
-                group = groups[group_order.pop()]
+                group = group_order.pop()
                 # A channel whose range reaches below rest (a jaw slide) moves either way.
                 below = rest[group[0]] - lo[group[0]]
                 side = -below if below > 0 and rng.uniform() < 0.5 else reach[group[0]]

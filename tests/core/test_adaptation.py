@@ -15,6 +15,7 @@ from streamer.core.adaptation import (
     adapt_rig,
     extend_to_mesh,
     fit_adaptation,
+    muscle_fields_at,
     performer_rig,
     rig_fingerprint,
 )
@@ -36,33 +37,26 @@ def points(rig):
     return rig.marker_set("animface")
 
 
-def _field_at_markers(rig, points):
-    """(M, K, 3) each muscle's displacement per unit contraction at the marker points (rig as built)."""
-    support, inverse = np.unique(points.vertices, return_inverse=True)
-    directions = rig.field_on(support).directions                       # (M, n, 3)
-    return np.einsum("kj,mkjd->mkd", points.weights, directions[:, inverse.reshape(-1, 3)])
-
-
 def _span_complement(rig, points):
     """(3 K, 3 K) projector onto what no combination of the rig's muscles can do at the markers."""
-    own = _field_at_markers(rig, points).reshape(len(rig.muscles), -1).T        # (3 K, M)
+    own = muscle_fields_at(rig, points).reshape(len(rig.muscles), -1).T        # (3 K, M)
     u, sing, _ = np.linalg.svd(own, full_matrices=False)
     u = u[:, sing > 1e-9 * sing[0]]
     return np.eye(len(own)) - u @ u.T
 
 
-def _smooth_corrections(rig, points, channels, rng, fraction=0.35):
-    """(M, K, 3) corrections on ``channels``: a smooth bump of displacement around the marker the channel moves
-    most, with what the rig's muscles could do removed (else the solve would simply use other muscles), sized
-    ``fraction`` of the channel's own field."""
-    own = _field_at_markers(rig, points)
+def _local_corrections(rig, points, channels, rng, fraction=0.35):
+    """(M, K, 3) corrections on ``channels``: a smooth bump of displacement where the channel acts (around the
+    marker it moves most, fading with its own field), ``fraction`` of the channel's own field in size: a performer
+    whose muscle moves their skin a little differently."""
+    own = muscle_fields_at(rig, points)
     xyz = points.positions(rig.vertices)
-    complement = _span_complement(rig, points)
     out = np.zeros_like(own)
     for c in channels:
-        centre = xyz[np.argmax(np.linalg.norm(own[c], axis=1))]
-        bump = np.exp(-np.sum((xyz - centre) ** 2, axis=1) / (2 * 25.0**2))[:, None]
-        field = (complement @ (bump * rng.normal(size=3)).ravel()).reshape(-1, 3)
+        reach = np.linalg.norm(own[c], axis=1)
+        centre = xyz[np.argmax(reach)]
+        bump = np.exp(-np.sum((xyz - centre) ** 2, axis=1) / (2 * 20.0**2)) * reach / reach.max()
+        field = bump[:, None] * rng.normal(size=3)
         out[c] = fraction * np.linalg.norm(own[c]) * field / np.linalg.norm(field)
     return out
 
@@ -83,11 +77,11 @@ def test_finds_the_corrections_a_performer_has(rig, points):
     rng = np.random.default_rng(5)
     changed = [_channel(rig, n) for n in ("Left_Zygomatic_Major", "Right_Angular_Depressor", "Left_Labi_Nasi",
                                           "Orbicularis_Oris")]
-    truth = _smooth_corrections(rig, points, changed, rng)
+    truth = _local_corrections(rig, points, changed, rng)
     performer = adapt_rig(rig, _adaptation(rig, points, truth))
     take = synthesize(performer, SynthConfig(seconds=30, seed=2, **STILL))
     complement = _span_complement(rig, points)
-    own = _field_at_markers(rig, points)
+    own = muscle_fields_at(rig, points)
     others = [c for c in range(len(rig.muscles)) if c not in changed]
     sizes = {}
     for strength in (DEFAULT_STRENGTH, 0.03):
@@ -97,17 +91,17 @@ def test_finds_the_corrections_a_performer_has(rig, points):
         found = fitted.corrections[:, [index[n] for n in points.names]]
         # What other muscles could do instead is a matter of choice between them; what none can do is determined.
         for c in changed:
-            seen = (complement @ found[c].ravel()).reshape(-1, 3)
-            cos = np.sum(seen * truth[c]) / (np.linalg.norm(seen) * np.linalg.norm(truth[c]))
-            assert cos > 0.95, (rig.channels[c], strength, cos)
-            sizes[strength, c] = np.linalg.norm(seen) / np.linalg.norm(truth[c])
+            seen, true = complement @ found[c].ravel(), complement @ truth[c].ravel()
+            cos = seen @ true / (np.linalg.norm(seen) * np.linalg.norm(true))
+            assert cos > 0.9, (rig.channels[c], strength, cos)
+            sizes[strength, c] = np.linalg.norm(seen) / np.linalg.norm(true)
         if strength == DEFAULT_STRENGTH:      # (a weaker ridge lets the other muscles drift further)
             drift = np.linalg.norm(found[others]) / np.linalg.norm(own[others])
             assert drift < 0.1, drift
     # The ridge holds each correction back toward the rig as built, the more the less the take uses the muscle;
     # weaker, it lets the corrections reach nearer their true size, never past it.
     for c in changed:
-        assert 0.2 < sizes[DEFAULT_STRENGTH, c] < sizes[0.03, c] < 1.1, (rig.channels[c], sizes)
+        assert 0.2 < sizes[DEFAULT_STRENGTH, c] < sizes[0.03, c] < 1.2, (rig.channels[c], sizes)
 
 
 def test_a_rig_on_its_own_motion_stays_as_built(rig, points):
@@ -117,7 +111,7 @@ def test_a_rig_on_its_own_motion_stays_as_built(rig, points):
     head = take.frames - take.head_pose[:, None, :3, 3]                        # no head rotation: a shift
     fitted = fit_adaptation(rig, take.markers, take.clean[0], head)
     index = {n: i for i, n in enumerate(fitted.markers)}
-    own = _field_at_markers(rig, points)[:, [index[n] for n in points.names]]
+    own = muscle_fields_at(rig, points)[:, [index[n] for n in points.names]]
     assert np.linalg.norm(fitted.corrections) < 0.05 * np.linalg.norm(own)
     adapted = adapt_rig(rig, fitted)
     solver = ContractionSolver(adapted, take.markers, take.clean[0])

@@ -291,3 +291,23 @@ def test_sphincter_orbital_ring_checks_its_parameters():
         SphincterMuscle("oculi", centre=(0.0, 0.0, 0.0), semi_axes=(4.0, 3.0), ring_axes=(10.0, 0.0), ring_pull=0.3)
     with pytest.raises(UsageError):
         SphincterMuscle("oculi", centre=(0.0, 0.0, 0.0), semi_axes=(4.0, 3.0), ring_width=0.0, ring_pull=0.3)
+
+
+def test_tissue_region_moves_its_centre_one_unit_per_contraction_and_fades_to_its_edge():
+    region = mm.TissueRegion("puff", centre=(10.0, 0.0, 0.0), semi_axes=(4.0, 2.0, 2.0), outward=1.0,
+                             source=(0.0, 0.0, 0.0), low=-2.0, high=5.0)
+    points = np.array([[10.0, 0.0, 0.0], [12.0, 0.0, 0.0], [10.0, 1.0, 0.0], [14.0, 0.0, 0.0], [10.0, 3.0, 0.0]])
+    v, c = region.field(points)
+    assert np.all(c == 0)
+    np.testing.assert_allclose(v[0], [1.0, 0.0, 0.0], atol=1e-15)           # away from the source, 1 unit
+    np.testing.assert_allclose(v[1], [(1 - 0.25) ** 2, 0.0, 0.0], atol=1e-15)  # half way out: (1 - r^2)^2
+    away = np.array([10.0, 1.0, 0.0]) / np.hypot(10.0, 1.0)
+    np.testing.assert_allclose(v[2], (1 - 0.25) ** 2 * away, atol=1e-15)
+    assert np.all(v[3:] == 0)                                                # on and past the ellipsoid
+    np.testing.assert_allclose(region.apply(points, -2.0), points - 2.0 * v)   # linear, either way
+    fixed = mm.TissueRegion("up", centre=(0.0, 0.0, 0.0), semi_axes=(1.0, 1.0, 1.0), direction=(0.0, 2.0, 0.0))
+    np.testing.assert_allclose(fixed.field(np.zeros((1, 3)))[0], [[0.0, 1.0, 0.0]])
+    with pytest.raises(UsageError, match="does not move"):
+        mm.TissueRegion("nothing", centre=(0.0, 0.0, 0.0), semi_axes=(1.0, 1.0, 1.0))
+    with pytest.raises(UsageError, match="semi_axes"):
+        mm.TissueRegion("flat", centre=(0.0, 0.0, 0.0), semi_axes=(1.0, 0.0, 1.0), outward=1.0, source=(0, 0, -1))

@@ -162,7 +162,9 @@ def test_set_neutral_re_registers(face):
     frame = markers.positions(face.deform(q))
     shifted = rest + [0.0, 0.0, 3.0]            # the performer leaned 3 mm forward (in the head frame)
     solver.set_neutral(shifted)
-    assert solver.solve(frame + [0.0, 0.0, 3.0], start=np.zeros(len(q))) == pytest.approx(q, abs=1e-4)
+    span = face.ranges[:, 1] - face.ranges[:, 0]
+    error = (solver.solve(frame + [0.0, 0.0, 3.0], start=np.zeros(len(q))) - q) / span
+    assert np.abs(error).max() < 1e-4            # (of each channel's range: mm-ranged channels span 10-20)
     with pytest.raises(UsageError):
         solver.set_neutral(np.full_like(rest, np.nan))
 
