@@ -304,3 +304,38 @@ def test_record_refuses_an_unknown_format_before_listening(tmp_path):
                                 timeout=30)
         assert "cannot record to a .mp4" in result.stderr, (command, result.stderr)
         assert result.returncode == 2, command
+
+
+def test_the_daemon_solves_and_shows_the_rig_adapted_to_the_performer():
+    """A calibration holding a rig adaptation: the daemon's solver runs on the adapted rig, and the preview's mesh
+    basis (what the page deforms the face with) carries the corrections; one for another rig is not applied."""
+    import dataclasses
+
+    from streamer.core.adaptation import RigAdaptation, rig_fingerprint
+    from streamer.core.calibration import calibrate
+    from streamer.core.synth import SynthConfig, synthesize
+    from streamer.core.take import Take
+    from streamer.daemon import build_solver
+    from streamer.rigs import load_rig
+
+    rig = load_rig("streamer-face")
+    synth = synthesize(rig, SynthConfig(seconds=4, seed=1))
+    take = Take(markers=synth.markers, frames=synth.frames, rate=synth.rate, units="mm")
+    cal = calibrate(take, stable="ForeHead_M,ForeHead_L,ForeHead_R,NoseTop", neutral=(0, 30), max_iter=20)
+    points = rig.marker_set("animface")
+    m = len(rig.muscles)
+    corrections = np.zeros((m, len(points.names), 3))
+    corrections[rig.channels.index("Left_Zygomatic_Major"), points.names.index("Lcheek_Up")] = (0.0, 2.0, 1.0)
+    adaptation = RigAdaptation(rig=rig.name, fingerprint=rig_fingerprint(rig, "animface"), marker_set="animface",
+                               markers=points.names, channels=rig.channels[:m], corrections=corrections)
+    solver, mesh = build_solver("streamer-face", dataclasses.replace(cal, rig_adaptation=adaptation))
+    assert solver.rig.corrections is not None
+    cheek = points.vertices[points.names.index("Lcheek_Up")]
+    change = mesh["basis"] - rig.mesh_field.directions
+    np.testing.assert_allclose(change[rig.channels.index("Left_Zygomatic_Major"), cheek], [[0.0, 2.0, 1.0]] * 3)
+    others = [c for c in range(m) if c != rig.channels.index("Left_Zygomatic_Major")]
+    assert np.all(change[others] == 0) and np.abs(change).max() < 1.1 * 2.0   # smooth around it, no more
+    solver, mesh = build_solver("streamer-face",
+                                dataclasses.replace(cal, rig_adaptation=dataclasses.replace(adaptation, rig="other")))
+    assert solver.rig.corrections is None
+    np.testing.assert_array_equal(mesh["basis"], rig.mesh_field.directions)

@@ -211,3 +211,24 @@ def test_bad_input_through_the_installed_command(streamer_process, tmp_path):
     assert last_line(result.stderr).startswith("streamer calibrate: error:") and "garbage.c3d" in result.stderr
     result = streamer_process("calibrate", tmp_path / "absent.trc", "-o", tmp_path / "cal.npz")
     assert result.returncode == 2 and "absent.trc" in last_line(result.stderr)
+
+
+def test_calibrate_adapts_the_rig_to_the_performer_unless_told_not_to(cli, animface_excerpts, tmp_path):
+    path = tmp_path / "adapted.npz"
+    code, out, err = cli("calibrate", animface_excerpts["Cheeks"], "-o", path, "--neutral", "0:30",
+                         "--iterations", "50")
+    assert code == 0, err
+    fit = json.loads(out.strip().splitlines()[-1])["rig_fit"]
+    assert fit["rig"] == "streamer-face" and fit["frames"] == 300
+    assert fit["fit_ratio_adapted"] < 0.8 * fit["fit_ratio_template"]
+    assert "rig streamer-face adapted to the performer" in out
+    cal = load(path)
+    assert cal["rig_fit_corrections"].shape == (len(cal["rig_fit_channels"]), 41, 3)
+    assert json.loads(str(cal["rig_fit"]))["rig"] == "streamer-face"
+    plain = tmp_path / "plain.npz"
+    code, out, err = cli("calibrate", animface_excerpts["Cheeks"], "-o", plain, "--neutral", "0:30",
+                         "--iterations", "50", "--no-rig-fit")
+    assert code == 0, err
+    assert json.loads(out.strip().splitlines()[-1])["rig_fit"] == "off" and "rig_fit" not in load(plain)
+    # The NMF part is the same either way.
+    np.testing.assert_array_equal(load(plain)["basis"], cal["basis"])

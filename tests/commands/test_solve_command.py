@@ -88,15 +88,24 @@ def test_solve_errors(synth_files, capsys, tmp_path):
 
 
 @pytest.mark.skipif(not (DATA / "animface" / "JawMoCap.c3d").exists(), reason=f"AnimFace takes not found in {DATA}")
-def test_animface_jaw_take_at_rate_1_5(tmp_path, capsys):
-    take = DATA / "animface" / "JawMoCap.c3d"
-    cal = tmp_path / "jaw.npz"
-    assert cli.main(["-q", "calibrate", str(take), "-o", str(cal), "--iterations", "100"]) == 0
-    capsys.readouterr()
-    out = tmp_path / "jaw.csv"
-    assert cli.main(["solve", str(take), "-c", str(cal), "--rate", "1.5", "-o", str(out)]) == 0
-    summary = _last_json(capsys)
-    assert summary["frames"] == 1590 and summary["markers_used"] == 41
-    assert summary["units"] == "mm"
-    assert 5.0 < summary["displacement_rms_mm"] < 15.0
-    assert summary["fit_rms_mm"] < 0.7 * summary["displacement_rms_mm"]
+@pytest.mark.parametrize("name, frames", [("JawMoCap", 1590), ("CheeksMoCap", 1499)])
+def test_animface_takes_at_rate_1_5_meet_the_fit_figure(name, frames, tmp_path, capsys):
+    """The issue's figure: fit_rms at most 35% of displacement_rms at Θ = 1.5, on the rig adapted to the performer
+    by the calibration (skull markers named, as the data README says); the rig as built is far off on Cheeks."""
+    take = DATA / "animface" / f"{name}.c3d"
+    ratios = {}
+    for fit in ("adapted", "as built"):
+        cal = tmp_path / f"{fit}.npz"
+        assert cli.main(["-q", "calibrate", str(take), "-o", str(cal), "--neutral", "0:30",
+                         "--stable", "ForeHead_M,ForeHead_L,ForeHead_R,NoseTop",
+                         *(["--no-rig-fit"] if fit == "as built" else [])]) == 0
+        capsys.readouterr()
+        out = tmp_path / "q.csv"
+        assert cli.main(["solve", str(take), "-c", str(cal), "--rate", "1.5", "-o", str(out)]) == 0
+        summary = _last_json(capsys)
+        assert summary["rig_fit"] == fit
+        assert summary["frames"] == frames and summary["markers_used"] == 41 and summary["units"] == "mm"
+        assert 5.0 < summary["displacement_rms_mm"] < 15.0
+        ratios[fit] = summary["fit_rms_mm"] / summary["displacement_rms_mm"]
+    assert ratios["adapted"] <= 0.35, ratios
+    assert ratios["adapted"] < 0.8 * ratios["as built"], ratios
