@@ -88,10 +88,12 @@ def percentiles(values_ms):
 def calibrations(take, folder: Path):
     from streamer.core.calibration import calibrate
     from streamer.formats.calibration import save_calibration
+    from streamer.rigs import load_rig
 
     out = {}
+    rig = load_rig("streamer-face")
     for rank in (8, 16):
-        cal = calibrate(take, components=rank, neutral=(0, 30))
+        cal = calibrate(take, components=rank, neutral=(0, 30), rig=rig)   # the rig adapted, as `calibrate` does
         path = folder / f"jaw-r{rank}.npz"
         save_calibration(cal, path)
         out[rank] = (cal, path)
@@ -99,15 +101,16 @@ def calibrations(take, folder: Path):
 
 
 def bench_processing(take, cals):
+    from streamer.core.adaptation import performer_rig
     from streamer.core.frames import MarkerFrame
     from streamer.core.pipeline import Pipeline
     from streamer.core.solve import ContractionSolver
     from streamer.rigs import load_rig
 
-    rig = load_rig("streamer-face")
     frames = take.reorder(cals[8][0].markers).frames
     rows = []
     for rank, (cal, _) in cals.items():
+        rig, _ = performer_rig(load_rig("streamer-face"), cal.rig_adaptation)
         for with_solve in (False, True):
             solver = ContractionSolver(rig, cal.markers, cal.neutral) if with_solve else None
             pipeline = Pipeline(cal, rate=1.5, stats="running", solver=solver)

@@ -1,8 +1,9 @@
 #!/usr/bin/env python3
 """Per-frame cost of the contraction solve, beside scipy's bounded least squares on the same frames.
 
-Frames: the built-in synthetic take (head frame, 0.1 mm noise, occlusion gaps) and, when ../shared/data is there,
-the two AnimFace takes exaggerated at Θ = 1.5 by the live pipeline, in the head frame. For each frame set:
+Frames: the built-in synthetic take (head frame, 0.1 mm noise, occlusion gaps) on the rig as built and, when
+../shared/data is there, the two AnimFace takes exaggerated at Θ = 1.5 by the live pipeline, in the head frame, on
+the rig adapted to the performer by the calibration (as ``streamer solve`` runs them). For each frame set:
 
 * ``ContractionSolver``: the solve the pipeline runs (Gauss-Newton over the jaw's rotation, active-set box QP,
   warm start from the previous frame);
@@ -44,17 +45,20 @@ def synth_frames(rig, n):
     return take.markers, take.clean[0], head[:n]
 
 
-def animface_frames(name, n):
+def animface_frames(rig, name, n):
+    """(the rig adapted to the performer, markers, neutral, head-frame frames at Θ = 1.5), as ``streamer solve``
+    after a plain ``streamer calibrate``."""
+    from streamer.core.adaptation import performer_rig
     from streamer.core.calibration import calibrate
     from streamer.core.pipeline import exaggerate_take
     from streamer.core.stabilise import stabilise_frames
     from streamer.formats.takes import read_take
 
     take = read_take(DATA / f"{name}MoCap.c3d")
-    cal = calibrate(take, max_iter=100)
+    cal = calibrate(take, max_iter=100, rig=rig)
     out = exaggerate_take(take, cal, 1.5).reorder(cal.markers)
     head, _ = stabilise_frames(out.frames, cal.stabiliser())
-    return cal.markers, cal.neutral, head[:n]
+    return performer_rig(rig, cal.rig_adaptation)[0], cal.markers, cal.neutral, head[:n]
 
 
 def timed(fn, frames, warmup=30):
@@ -123,7 +127,7 @@ def main(argv=None):
     bench("synthetic take (streamer synth, seed 0)", rig, *synth_frames(rig, args.frames))
     for name in ("Jaw", "Cheeks"):
         if (DATA / f"{name}MoCap.c3d").exists():
-            bench(f"AnimFace {name}MoCap at rate 1.5 (head frame)", rig, *animface_frames(name, args.frames))
+            bench(f"AnimFace {name}MoCap at rate 1.5 (head frame, rig adapted)", *animface_frames(rig, name, args.frames))
         else:
             print(f"\nAnimFace {name}MoCap: not found in {DATA}, skipped")
 
