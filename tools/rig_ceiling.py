@@ -93,10 +93,10 @@ def main(argv=None):
         free = ratio_of(frame_targets - (jac @ coef).T, frame_targets - rest[None])
         cell = "-"
         if args.dictionary:
-            # NNLS over the rig's columns (slides and jaw both ways) and the dictionary, in the rig's frame.
-            model_frame = solver._model.frame if solver._model is not None else np.eye(3)
-            rig_cols = np.einsum("ji,kjc->kic", model_frame, jac.reshape(-1, 3, jac.shape[1])).reshape(jac.shape)
-            signed = [i for i, c in enumerate(rig.channels) if c.startswith("jaw")]
+            # NNLS over the rig's columns (those whose range reaches below rest both ways) and the dictionary, in
+            # the rig's frame.
+            rig_cols = np.einsum("ji,kjc->kic", solver.solve_frame, jac.reshape(-1, 3, jac.shape[1])).reshape(jac.shape)
+            signed = list(np.flatnonzero(rig.ranges[:, 0] < 0))       # channels that go both ways
             cols = np.hstack([rig_cols, -rig_cols[:, signed],
                               dictionary_columns(rig, solver.rest_points, args.dictionary)])
             sub = disp[::10]

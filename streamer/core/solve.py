@@ -358,6 +358,12 @@ class ContractionSolver:
         self.last_rounds, self.last_steps = rounds, steps
         return self._low + self._span * x
 
+    @property
+    def solve_frame(self) -> np.ndarray:
+        """(3, 3) rows: the axes, in rig coordinates, of the frame the solve works in (the jaw's hinge frame when
+        the fast model applies); :meth:`linear_problem`'s rows are in it."""
+        return self._model.frame.copy() if self._model is not None else np.eye(3)
+
     def linear_problem(self, markers):
         """The frame's linearised problem in contraction units, for a peer solver: ``(A, b, lower, upper)`` with
         ``min |A q - b|^2, lower <= q <= upper`` the problem ``linearised=True`` solves (without the ridge).
