@@ -30,7 +30,7 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from streamer.core.adaptation import DEFAULT_STRENGTH, adapt_rig, fit_adaptation  # noqa: E402
+from streamer.core.adaptation import DEFAULT_STRENGTH, adapt_rig, fit_adaptation, muscle_fields_at  # noqa: E402
 from streamer.core.calibration import calibrate  # noqa: E402
 from streamer.core.pipeline import exaggerate_take  # noqa: E402
 from streamer.core.solve import ContractionSolver  # noqa: E402
@@ -68,9 +68,7 @@ def ratio(*sums) -> float:
 
 def field_change(rig, adaptation) -> float:
     """RMS of the corrections over RMS of the muscles' own fields at the markers, per unit of each range."""
-    points = rig.marker_set(adaptation.marker_set).subset(adaptation.markers)
-    support, inverse = np.unique(points.vertices, return_inverse=True)
-    own = np.einsum("kj,mkjd->mkd", points.weights, rig.field_on(support).directions[:, inverse.reshape(-1, 3)])
+    own = muscle_fields_at(rig, rig.marker_set(adaptation.marker_set).subset(adaptation.markers))
     span = (rig.ranges[:, 1] - rig.ranges[:, 0])[: len(rig.muscles), None, None]
     return float(np.linalg.norm(adaptation.corrections * span) / np.linalg.norm(own * span))
 

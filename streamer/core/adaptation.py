@@ -53,7 +53,8 @@ from streamer.errors import UsageError
 
 #: Ridge weight, relative to the mean energy of the channels' contractions (module docstring). Chosen on held-out
 #: frames (``tools/rig_fit_holdout.py``: fit on one half of a take, measured on the other half and on the other
-#: take): weaker leaves the held-out fit about the same and lets the fields drift further from the template.
+#: take): stronger (1) fits them worse; weaker (0.1) about as well (better on one take, worse on the other) and
+#: moves the fields further from the rig as built.
 DEFAULT_STRENGTH = 0.3
 #: Alternating rounds (solve all frames, then refit the corrections). The third to sixth change the fit by < 1%.
 DEFAULT_ROUNDS = 5
@@ -165,6 +166,8 @@ def fit_adaptation(rig: Rig, markers, neutral, frames, *, strength: float = DEFA
         raise UsageError(f"rig {rig.name} is already adapted; fit from the rig as built")
     if not strength > 0:
         raise UsageError(f"rig adaptation strength must be > 0, got {strength}")
+    if int(rounds) < 1:
+        raise UsageError(f"rig adaptation needs at least one round, got {rounds}")
     frames = np.asarray(frames, dtype=np.float64)
     if frames.ndim != 3 or frames.shape[1:] != (len(markers), 3):
         raise UsageError(f"frames must be (T, {len(markers)}, 3), got {frames.shape}")
@@ -183,8 +186,9 @@ def fit_adaptation(rig: Rig, markers, neutral, frames, *, strength: float = DEFA
     own = np.linalg.norm(muscle_fields_at(rig, surface), axis=-1)               # (M, K)
     reach = own / np.maximum(own.max(axis=1, keepdims=True), 1e-300)
     local = np.maximum(reach, REACH_FLOOR) ** -REACH_POWER
-    solver, before = template, None
+    solver, before, done = template, None, 0
     for r in range(1, int(rounds) + 1):
+        done = r
         q = solver.solve_take(frames)
         ratio = _fit_ratio(solver, targets, q)
         before = ratio if before is None else before
@@ -204,7 +208,7 @@ def fit_adaptation(rig: Rig, markers, neutral, frames, *, strength: float = DEFA
         solver = ContractionSolver(_with_corrections(rig, _marker_corrections(rig, surface, corrections)),
                                    markers, neutral, marker_set=template.marker_set)
     after = _fit_ratio(solver, targets, solver.solve_take(frames))
-    info = {"frames": int(len(frames)), "rounds": int(rounds), "fit_ratio_template": round(before, 4),
+    info = {"frames": int(len(frames)), "rounds": done, "fit_ratio_template": round(before, 4),
             "fit_ratio_adapted": round(after, 4)}
     return RigAdaptation(rig=rig.name, fingerprint=rig_fingerprint(rig, template.marker_set),
                          marker_set=template.marker_set, markers=surface.names, channels=rig.channels[:m],

@@ -168,6 +168,8 @@ def calibrate(
         rig_progress: called as rig_progress(round, rounds, fit_ratio) during the rig adaptation.
     """
     takes = align_takes([takes] if isinstance(takes, Take) else list(takes))
+    if rig is not None and not rig_strength > 0:     # before the NMF's work, not after it
+        raise UsageError(f"rig adaptation strength must be > 0, got {rig_strength}")
     method_cls = get_method(method)
     first = takes[0]
     all_frames = np.concatenate([t.frames for t in takes], axis=0)
@@ -193,7 +195,9 @@ def calibrate(
         "nmf_sweeps": int(max(0, model.divergence.size - 1)),
     }
     adaptation = None
-    if rig is not None:
+    if rig is not None and not rig.marker_sets:
+        info["rig_adaptation"] = f"skipped: rig {rig.name} has no marker set to solve from"
+    elif rig is not None:
         try:
             adaptation = fit_adaptation(rig, first.markers, neutral_positions, head, strength=rig_strength,
                                         progress=rig_progress)

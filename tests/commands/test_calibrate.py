@@ -232,3 +232,20 @@ def test_calibrate_adapts_the_rig_to_the_performer_unless_told_not_to(cli, animf
     assert json.loads(out.strip().splitlines()[-1])["rig_fit"] == "off" and "rig_fit" not in load(plain)
     # The NMF part is the same either way.
     np.testing.assert_array_equal(load(plain)["basis"], cal["basis"])
+
+
+def test_a_rig_it_cannot_adapt_is_skipped_with_the_reason(cli, animface_excerpts, tmp_path):
+    """Waters' face has no marker set (it gives no regions either): the calibration is made, the rig fit is not,
+    and the summary says why; a bad strength is a one-line usage error."""
+    from pathlib import Path
+
+    waters = Path(__file__).resolve().parents[2].parent / "shared" / "data" / "waters-simpleface"
+    if waters.exists():
+        code, out, err = cli("calibrate", animface_excerpts["Cheeks"], "-o", tmp_path / "w.npz", "--neutral",
+                             "0:30", "--iterations", "20", "--rig", waters)
+        assert code == 0, err
+        assert "no marker set" in json.loads(out.strip().splitlines()[-1])["rig_fit"]
+        assert "rig not adapted" in out
+    code, out, err = cli("calibrate", animface_excerpts["Cheeks"], "-o", tmp_path / "s.npz", "--neutral", "0:30",
+                         "--iterations", "20", "--rig-fit-strength", "0")
+    assert code == 2 and "strength" in last_line(err) and "Traceback" not in err
