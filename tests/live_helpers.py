@@ -54,8 +54,11 @@ def live_files() -> dict:
 
         take = read_take(JAW)
         marker_set = load_rig("streamer-face").marker_sets["animface"]  # its regions: brows, mouth, jaw, ...
+        # The rig adapted to the performer, as `streamer calibrate` does: the live tests run the daemon's solver
+        # and the preview on the adapted rig.
         calibration = calibrate(take.slice(0, 400), components=8, max_iter=200, neutral=(0, 30),
-                                regions=dict(zip(marker_set.names, marker_set.regions)))
+                                regions=dict(zip(marker_set.names, marker_set.regions)),
+                                rig=load_rig("streamer-face"))
         save_calibration(calibration, folder / "jaw.npz")
         excerpt = take.slice(EXCERPT_START, EXCERPT_STOP)
         write_take(excerpt, folder / "excerpt.npz")

@@ -93,13 +93,15 @@ def replay(take, to, *extra, speed=3.0):
 
 @pytest.mark.skipif(shutil.which("oscdump") is None, reason="liblo-tools (oscdump) is not installed")
 def test_replay_through_the_daemon_equals_exaggerate(tmp_path):
+    from streamer.core.adaptation import performer_rig
     from streamer.core.solve import ContractionSolver
     from streamer.rigs import load_rig
     from streamer.sinks import load_vmc_map
 
     files = live_files()
     take, calibration = files["excerpt"], files["calibration_obj"]
-    rig = load_rig("streamer-face")
+    rig, status = performer_rig(load_rig("streamer-face"), calibration.rig_adaptation)
+    assert status == "adapted"            # so the contractions below are the adapted rig's, as the daemon's must be
     results = []
     expected = expected_output(take, calibration, 1.5, results=results,
                                solver=ContractionSolver(rig, calibration.markers, calibration.neutral))

@@ -199,6 +199,9 @@ def test_shipped_example_vmc_map_fits_the_default_rig():
     # a fully contracted channel drives its blend shapes to at most 1, the jaw's to exactly 1
     assert blend.apply(top).max() <= 1.0
     assert blend.apply(top)[blend.names.index("jawOpen")] == pytest.approx(1.0)
+    puffed = blend.apply(rig.contraction_vector({"Left_Cheek_Puff": 12.0, "Right_Cheek_Puff": 12.0}))
+    assert puffed[blend.names.index("cheekPuff")] == pytest.approx(1.0, abs=0.01)
+    assert blend.apply(rig.contraction_vector({"Left_Cheek_Puff": -5.0}))[blend.names.index("cheekPuff")] == 0.0
     values = blend.apply(rig.contraction_vector({"Left_Zygomatic_Major": 1.9}))
     assert values[blend.names.index("mouthSmileLeft")] == pytest.approx(1.0, abs=0.01)
     assert values[blend.names.index("mouthSmileRight")] == 0.0

@@ -1,4 +1,5 @@
-"""Waters' muscle model, pure: linear muscles, sphincters, the jaw rotation and a face rig built from them.
+"""Waters' muscle model, pure: linear muscles, sphincters, the jaw rotation and slides, tissue regions (what no
+muscle pulling skin toward a bone produces: :class:`TissueRegion`), and a face rig built from them.
 
 Two forms of the forward model (DESIGN.md section 3):
 
