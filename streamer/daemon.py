@@ -277,6 +277,9 @@ class Daemon:
             pipeline, mesh, regions, units = build_pipeline(config)
         self.pipeline = pipeline
         self.mesh = mesh
+        # The mesh basis goes to each page as one message per channel after the hello (formats.wire): encoded once.
+        basis = None if mesh is None else mesh.get("basis")
+        self._basis_messages = [] if basis is None else [wire.encode_basis(c, b) for c, b in enumerate(basis)]
         self.regions = regions or {}
         self.units = units or "mm"
         self.markers = tuple(pipeline.markers)
@@ -728,8 +731,11 @@ class Daemon:
         self._client_serial += 1
         peer = connection.remote_address
         name = f"ws#{self._client_serial} {format_hostport(*peer[:2]) if peer else '?'}"
-        client = ClientQueue(name, self.config.client_queue)
+        # (room for the hello, the basis messages behind it and a minute of status pushes)
+        client = ClientQueue(name, self.config.client_queue, control_maxlen=64 + len(self._basis_messages))
         client.put_control(self._hello(role == "control"))
+        for message in self._basis_messages:
+            client.put_control(message)
         self.clients.add(client)
         log.info("client %s connected (%s)", name, "control" if role == "control" else "read only")
         writer = asyncio.create_task(self._ws_writer(connection, client))

@@ -256,7 +256,11 @@ _NUMBER_LIST = re.compile(r"\[\s*((?:-?[\d.eE+-]+|null)(?:\s*,\s*(?:-?[\d.eE+-]+
 
 
 def write_rig(rig: Rig, folder) -> Path:
-    """Write ``rig`` as ``folder/rig.json`` + ``folder/mesh.npz``; returns the folder."""
+    """Write ``rig`` as ``folder/rig.json`` + ``folder/mesh.npz``; returns the folder. A rig adapted to a
+    performer is refused: the file format holds rigs as built (the adaptation lives in the calibration)."""
+    if rig.corrections is not None:
+        raise UsageError(f"rig {rig.name} is adapted to a performer; write the rig as built (its adaptation lives "
+                         "in the performer's calibration)")
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
     buf = io.BytesIO()

@@ -247,3 +247,29 @@ def test_region_rate_by_osc_applies_to_that_region_only():
     mouth_error = max(np.nanmax(np.abs(out[i][1][mouth] - frames[i][mouth])) for i in range(60, 90))
     assert others > 1.0            # Θ = 1.5 elsewhere
     assert mouth_error < 0.01, mouth_error     # the mouth at Θ = 1: the input (to float32 precision)
+
+
+def test_the_page_gets_the_adapted_face_one_channel_a_message_after_the_hello():
+    """With a rig the hello carries the mesh and says how many basis messages follow; each muscle channel's
+    displacement then comes in a message of its own (the adapted rig moves most of the face with most channels:
+    about 5 MB as one message, more than a client takes by default), and together they are the daemon's basis."""
+    from streamer.daemon import build_solver
+
+    files = live_files()
+    daemon = make_daemon(rig="streamer-face")
+    reader = Reader(f"ws://{daemon.ws}/stream")           # the websockets client's default limit: 1 MiB a message
+    try:
+        wait_for(lambda: reader.of_type("hello"), 10, what="the hello")
+        channels = reader.of_type("hello")[0]["mesh"]["basis_channels"]
+        wait_for(lambda: len(reader.of_type("basis")) == channels, 10, what="every channel's basis")
+    finally:
+        reader.close()
+        daemon.stop()
+    solver, mesh = build_solver("streamer-face", files["calibration_obj"])
+    assert solver.rig.corrections is not None and channels == len(mesh["basis"]) == len(solver.rig.muscles)
+    assert [m["type"] for m in reader.messages[:channels + 1]] == ["hello"] + ["basis"] * channels
+    for message in reader.of_type("basis"):
+        got = np.zeros_like(mesh["basis"][0])
+        got[message["index"]] = np.reshape(message["delta"], (-1, 3))
+        np.testing.assert_allclose(got, mesh["basis"][message["channel"]], atol=1e-6)
+    assert sorted(m["channel"] for m in reader.of_type("basis")) == list(range(channels))

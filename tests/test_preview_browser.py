@@ -55,7 +55,8 @@ def test_page_shows_the_face_moving_and_its_slider_sets_the_rate(tmp_path):
                 page = context.new_page()
                 page.on("pageerror", lambda exc: errors.append(str(exc)))
                 page.goto(f"http://{daemon.ws}/")
-                page.wait_for_function("window.preview && preview.hello && preview.drawCount > 10", timeout=30000)
+                page.wait_for_function("window.preview && preview.hello && preview.drawCount > 10 && "
+                                       "preview.basisReceived === preview.hello.mesh.basis_channels", timeout=30000)
                 hello = page.evaluate("({control: preview.hello.control, mesh: !!preview.hello.mesh, "
                                       "channels: preview.hello.channels.length, gl: preview.lastError})")
                 assert hello == {"control": True, "mesh": True, "gl": None,

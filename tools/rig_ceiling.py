@@ -95,7 +95,7 @@ def main(argv=None):
         if args.dictionary:
             # NNLS over the rig's columns (those whose range reaches below rest both ways) and the dictionary, in
             # the rig's frame.
-            rig_cols = np.einsum("ji,kjc->kic", solver.solve_frame, jac.reshape(-1, 3, jac.shape[1])).reshape(jac.shape)
+            rig_cols = np.einsum("ji,kjc->kic", solver.working_frame, jac.reshape(-1, 3, jac.shape[1])).reshape(jac.shape)
             signed = list(np.flatnonzero(rig.ranges[:, 0] < 0))       # channels that go both ways
             cols = np.hstack([rig_cols, -rig_cols[:, signed],
                               dictionary_columns(rig, solver.rest_points, args.dictionary)])

@@ -42,15 +42,25 @@ def add_arguments(p):
 
 
 class RigFitProgress(Progress):
-    """Progress of the rig adaptation's rounds, with the fit so far."""
+    """Progress of the rig adaptation's refits, with the fit so far, on its own line after the NMF's."""
 
-    def __init__(self):
-        super().__init__("rig fit round", DEFAULT_ROUNDS)
+    def __init__(self, before: Progress):
+        super().__init__("rig fit", DEFAULT_ROUNDS)
+        self.before = before
+        self.started = False
 
     def __call__(self, step: int, rounds: int, ratio: float) -> None:  # type: ignore[override]
-        self.total = rounds
-        if self.enabled:
-            print(f"\r{self.label}: {step}/{rounds}  fit ratio {ratio:.3f}   ", end="", file=sys.stderr, flush=True)
+        if not self.enabled:
+            return
+        if not self.started:
+            self.before.done()                 # end the NMF's line before this one starts
+            self.started = True
+        print(f"\r{self.label}: {step}/{rounds} refits, fit ratio {ratio:.3f}   ", end="", file=sys.stderr,
+              flush=True)
+
+    def done(self) -> None:
+        if self.started:
+            print(file=sys.stderr)
 
 
 def run(args) -> int:
@@ -62,14 +72,16 @@ def run(args) -> int:
     regions = regions_for(takes[0].markers, args.rig, args.marker_set)
     rig = None if args.no_rig_fit else load_rig(args.rig)
     progress = Progress("NMF sweep", args.iterations)
-    rig_progress = RigFitProgress()
+    rig_progress = RigFitProgress(progress)
     cal = calibrate(
         takes, method=args.method, components=args.components, stable=args.stable, neutral=args.neutral,
         regions=regions, max_iter=args.iterations, tol=args.tol, progress=progress,
         rig=rig, rig_strength=args.rig_fit_strength, rig_progress=rig_progress,
     )
-    progress.done()
-    rig_progress.done()
+    if rig_progress.started:
+        rig_progress.done()
+    else:
+        progress.done()
     save_calibration(cal, args.output)
     div = cal.model.divergence
     summary = {

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import io
 import json
+import sys
 import time
 from pathlib import Path
 
@@ -61,7 +62,7 @@ def run(args) -> int:
     cal = load_calibration(args.calibration)
     rig, rig_fit = performer_rig(load_rig(args.rig), cal.rig_adaptation)
     if rig_fit not in ("adapted", "as built"):
-        print(f"note: {rig_fit}")
+        print(f"note: {rig_fit}", file=sys.stderr)
     solver = ContractionSolver(rig, cal.markers, cal.neutral, marker_set=args.marker_set)
     work = take.reorder(cal.markers).in_units(cal.units)
     neutral = cal.neutral

@@ -4,30 +4,36 @@ facial rigging", SIGGRAPH 2010, and as production solvers fit a template rig to 
 
 Why. A template rig's muscles move the skin the way its own face does. A performer's cheek raise, puff or pucker
 moves their markers in directions no placement of the template's muscles reaches: on the AnimFace Cheeks take the
-rig as built leaves 44% of the motion (root mean square) even with unbounded contractions, while three principal
-components of the same motion leave 35% (``tools/rig_ceiling.py``, README). So the calibration that learns the
-performer's NMF basis also learns how each of the rig's muscles moves *this* face.
+rig's first 32 channels left 44% of the motion (root mean square) even with unbounded contractions (the tissue
+regions brought that to 35%, bounded 46%), while three principal components of the same motion leave 35%
+(``tools/rig_ceiling.py``, README). So the calibration that learns the performer's NMF basis also learns how each
+of the rig's muscles moves *this* face.
 
 Model. Channel c moves marker point k by ``v_ck + d_ck`` per unit contraction: the template's field plus a
-correction. The frames' markers in the rig's frame are explained as ``y_t = x(q_t) + sum_c q_tc d_c`` with x the
-template's forward model (jaw included) and q_t the frame's contractions. Alternating, for a few rounds: solve
-every frame's contractions with the current rig (the solve itself: bounded, warm-started, the markers a frame
-lacks left out), then the corrections that best explain what the template leaves, by ridge least squares per
-marker point::
+correction. The frames' markers in the rig's frame are explained as ``y_t = x(q_t) + J_tk sum_c q_tc d_ck`` with x
+the template's forward model and ``J_tk`` the jaw's rotation at the marker (the rig adds the corrections before
+the jaw turns the lower face, so the fit turns each residual back by the marker's jaw angle). Alternating, for a
+few rounds: solve every frame's contractions with the current rig (the solve itself: bounded, warm-started, the
+markers a frame lacks left out), then the corrections that best explain what the template leaves, by ridge least
+squares per marker point::
 
-    min_D  sum_t |r_tk - D_k s_t|^2 + lambda |D_k|^2,   r_tk = y_tk - x_k(q_t),   s_t = q_t / span
+    min_D  sum_t |r_tk - D_k s_t|^2 + lambda |D_k|^2,   r_tk = J_tk^T (y_tk - x_k(q_t)),   s_t = q_t / span
 
 (s_t: the contractions in units of each channel's declared range, so one ridge suits every channel; lambda =
-``strength`` times the mean over channels of ``sum_t s_tc^2``). The ridge pulls every correction toward zero, the
-rig as built: a channel the take hardly uses keeps its template field, and a performer the template already fits
-(a synthetic take made by the rig itself) leaves the rig as it was. It is also local: at a marker a muscle barely
-reaches (its own field there a small fraction of its largest), the ridge on that muscle's correction is that much
-stronger, so a muscle is reshaped where it acts and does not take over another region's motion (the brow's
+``strength`` times the mean over channels of ``sum_t s_tc^2`` for the rig as built, fixed for all rounds, so each
+round lowers the one penalised objective). The ridge pulls every correction toward zero, the rig as built: a
+channel the take hardly uses keeps its template field, and a performer the template already fits (a synthetic take
+made by the rig itself) leaves the rig as it was. It is also local: at a marker a muscle barely reaches (its own
+field there a small fraction of its largest anywhere on the face), the ridge on that muscle's correction is that
+much stronger, so a muscle is reshaped where it acts and does not take over another region's motion (the brow's
 muscles and the mouth move together in a take; without this the fit gave the brow muscles the mouth's motion).
-The jaw's rotation gets no correction (its field is a rotation; its slides, which are displacements, do).
+The jaw's rotation gets no correction (its field is a rotation; its slides, which are displacements, do), nor does
+a channel whose range starts above zero (its correction would act at rest). Frames with fewer than three markers
+seen (the solve keeps the previous frame's answer there) teach nothing.
 
 On the mesh. The corrections are known at the marker points. Each marker's three support vertices take its
-correction (so the solve sees exactly what was fitted: the blend of three equal values is that value) and a
+correction (so the solve sees exactly what was fitted: the blend of three equal values is that value; where two
+markers share a vertex it holds their mean, which streamer-face's marker set never needs) and a
 biharmonic extension over the skin (the mesh's graph, uniform weights) carries them smoothly to the other
 deformable vertices, falling to zero by ``fade`` from the nearest marker (the back of the head and the neck stay
 as built). Following the mesh rather than space keeps the lips apart: a correction of the lower lip does not
@@ -40,6 +46,7 @@ the rig back into a :class:`~streamer.core.muscles.Rig` with :attr:`~streamer.co
 from __future__ import annotations
 
 import hashlib
+import math
 from dataclasses import dataclass, field, replace
 
 import numpy as np
@@ -53,16 +60,17 @@ from streamer.errors import UsageError
 
 #: Ridge weight, relative to the mean energy of the channels' contractions (module docstring). Chosen on held-out
 #: frames (``tools/rig_fit_holdout.py``: fit on one half of a take, measured on the other half and on the other
-#: take): stronger (1) fits them worse; weaker (0.1) about as well (better on one take, worse on the other) and
-#: moves the fields further from the rig as built.
+#: take): stronger fits them worse (1: about as well on Cheeks, worse on Jaw; 3: worse on both) and fits the
+#: frames it saw worse too.
 DEFAULT_STRENGTH = 0.3
-#: Alternating rounds (solve all frames, then refit the corrections). The third to sixth change the fit by < 1%.
-DEFAULT_ROUNDS = 5
+#: Alternating rounds (solve all frames, then refit the corrections). Each lowers the one objective; by the eighth
+#: a round changes the fit ratio on the AnimFace takes by under 2% of itself at the default strength.
+DEFAULT_ROUNDS = 8
 #: Locality: at a marker where a muscle's own field is the fraction ``reach`` of its largest, the ridge on its
 #: correction is ``reach ** -REACH_POWER`` times stronger (``reach`` floored at ``REACH_FLOOR``). Without it the
 #: adaptation gave the brow's muscles the mouth's motion (they move together in a take: 56-90% of those muscles'
-#: own field size moved onto the mouth and chin markers); with it, 2-3%. (Power 2 leaves none there but fits the
-#: held-out frames worse: ``tools/rig_fit_holdout.py``.)
+#: own field size moved onto the mouth and chin markers); with it, 2-3%. (Power 2 leaves none there but fits
+#: every column of ``tools/rig_fit_holdout.py`` worse.)
 REACH_POWER = 1.0
 REACH_FLOOR = 0.01
 #: Frames used at most (evenly spaced over the takes): enough for a range-of-motion take, bounded time.
@@ -102,6 +110,10 @@ class RigAdaptation:
         object.__setattr__(self, "corrections", corrections)
         object.__setattr__(self, "markers", tuple(str(m) for m in self.markers))
         object.__setattr__(self, "channels", tuple(str(c) for c in self.channels))
+        if len(set(self.markers)) != len(self.markers) or len(set(self.channels)) != len(self.channels):
+            raise UsageError("rig adaptation: duplicate marker or channel names")
+        if not (math.isfinite(self.strength) and self.strength > 0):
+            raise UsageError(f"rig adaptation: strength must be > 0, got {self.strength}")
 
 
 def rig_fingerprint(rig: Rig, marker_set: str) -> str:
@@ -109,10 +121,13 @@ def rig_fingerprint(rig: Rig, marker_set: str) -> str:
     points = rig.marker_set(marker_set)
     support = np.unique(points.vertices)
     template = _with_corrections(rig, None)
+    field_at_support = template.field_on(support)
+    jaw = () if rig.jaw is None else (rig.jaw.pivot, rig.jaw.axis)
     h = hashlib.sha1()
-    for arr in (rig.vertices, rig.triangles, rig.ranges, points.vertices, points.weights,
-                template.field_on(support).directions, rig.jaw_weights[support]):
-        h.update(np.ascontiguousarray(np.round(np.asarray(arr, dtype=np.float64), 6)).tobytes())
+    for arr in (rig.vertices, rig.triangles, rig.ranges, points.vertices, points.weights, field_at_support.directions,
+                field_at_support.collapse, rig.jaw_weights[support], rig.deformable[support], *jaw):
+        # (+ 0.0: a rounded -0.0 has other bytes than 0.0)
+        h.update(np.ascontiguousarray(np.round(np.asarray(arr, dtype=np.float64), 6) + 0.0).tobytes())
     h.update("\0".join(rig.channels + points.names).encode())
     return h.hexdigest()[:16]
 
@@ -139,6 +154,23 @@ def _marker_corrections(rig: Rig, surface, corrections: np.ndarray) -> np.ndarra
     return out
 
 
+def _unturn(rig: Rig, surface):
+    """``unturn(residuals (T, K, 3), q (T, C))``: each marker's residual turned back by its jaw angle (its blended
+    jaw weight times the frame's opening), into the frame the corrections are added in, before the jaw turns them.
+    The identity for a rig without a jaw."""
+    if rig.jaw is None:
+        return lambda residuals, q: residuals
+    weight = np.einsum("kj,kj->k", surface.weights, rig.jaw_weights[surface.vertices])       # (K,)
+    axis = rig.jaw.axis
+
+    def unturn(residuals, q):
+        angle = -weight[None, :] * q[:, -1:]                                                 # (T, K)
+        cos, sin = np.cos(angle)[..., None], np.sin(angle)[..., None]
+        along = (residuals @ axis)[..., None] * axis
+        return residuals * cos + np.cross(axis, residuals) * sin + along * (1.0 - cos)
+    return unturn
+
+
 def _with_corrections(rig: Rig, vertex_corrections: np.ndarray | None) -> Rig:
     return replace(rig, meta=dict(rig.meta), corrections=vertex_corrections)
 
@@ -156,8 +188,9 @@ def fit_adaptation(rig: Rig, markers, neutral, frames, *, strength: float = DEFA
                    rounds: int = DEFAULT_ROUNDS, max_frames: int = DEFAULT_MAX_FRAMES,
                    marker_set: str | None = None, progress=None) -> RigAdaptation:
     """Learn a performer's :class:`RigAdaptation` of ``rig`` from their head-frame ``frames`` (T, K, 3) and
-    ``neutral`` (K, 3) pose (calibration's marker order ``markers``). ``progress(round, rounds, fit_ratio)`` is
-    called after each round (fit_ratio: the solve's fit_rms / displacement_rms on these frames so far).
+    ``neutral`` (K, 3) pose (calibration's marker order ``markers``). ``progress(refits, rounds, fit_ratio)`` is
+    called before each refit and once at the end (fit_ratio: the solve's fit_rms / displacement_rms on these
+    frames with the corrections so far; 0 refits: the rig as built).
 
     Raises :class:`~streamer.errors.MarkerMismatchError` when too few markers are in the rig's marker set, and
     UsageError when the frames hold no motion to learn from.
@@ -180,34 +213,44 @@ def fit_adaptation(rig: Rig, markers, neutral, frames, *, strength: float = DEFA
     if not np.any(np.sum((targets - template.rest_points[None]) ** 2, axis=-1)[seen] > 0):
         raise UsageError("the calibration frames do not move: nothing to adapt the rig to")
     m = len(rig.muscles)
-    span = (template.ranges[:, 1] - template.ranges[:, 0])[:m]
+    low, high = template.ranges[:m, 0], template.ranges[:m, 1]
+    span = high - low
+    adaptable = np.flatnonzero(low <= 0)           # (a range above zero would put the correction on at rest)
     corrections = np.zeros((m, len(surface.names), 3))
     # Each muscle is corrected where it acts: the ridge grows where its own field is weak (module docstring).
     own = np.linalg.norm(muscle_fields_at(rig, surface), axis=-1)               # (M, K)
-    reach = own / np.maximum(own.max(axis=1, keepdims=True), 1e-300)
+    peak = np.linalg.norm(rig.field_on().directions, axis=-1).max(axis=1)       # (M,) anywhere on the face
+    reach = own / np.maximum(peak, 1e-12 * max(float(peak.max()), 1e-300))[:, None]
     local = np.maximum(reach, REACH_FLOOR) ** -REACH_POWER
-    solver, before, done = template, None, 0
+    # Frames that teach: at least three markers seen (else the solve returns the previous frame's answer).
+    teaching = seen & (seen.sum(axis=1) >= 3)[:, None]
+    unturn = _unturn(rig, surface)
+    solver, before, ridge, done = template, None, None, 0
     for r in range(1, int(rounds) + 1):
-        done = r
         q = solver.solve_take(frames)
         ratio = _fit_ratio(solver, targets, q)
         before = ratio if before is None else before
         if progress is not None:
-            progress(r, rounds, ratio)
-        left = targets - np.array([template.forward_rig(qq) for qq in q])   # what the rig as built leaves
-        s = q[:, :m] / span                                                  # contractions in range units
-        ridge = strength * float(np.mean(np.sum(s**2, axis=0)))
-        if ridge <= 0:
-            break                                                            # no muscle moved: nothing to learn
+            progress(r - 1, rounds, ratio)
+        left = unturn(targets - np.array([template.forward_rig(qq) for qq in q]), q)   # what the rig leaves
+        s = q[:, adaptable] / span[adaptable]                                          # in range units
+        if ridge is None:
+            ridge = strength * float(np.mean(np.sum(s**2, axis=0)))     # fixed from here: one objective
+        if ridge <= 0 or not len(adaptable):
+            break                                                        # no muscle moved: nothing to learn
+        n = len(adaptable)
         for k in range(len(surface.names)):
-            rows = seen[:, k]
+            rows = teaching[:, k]
             sk = s[rows]
             gram = sk.T @ sk
-            gram.flat[:: m + 1] += ridge * local[:, k]
-            corrections[:, k] = np.linalg.solve(gram, sk.T @ left[rows, k]) / span[:, None]
+            gram.flat[:: n + 1] += ridge * local[adaptable, k]
+            corrections[adaptable, k] = np.linalg.solve(gram, sk.T @ left[rows, k]) / span[adaptable, None]
+        done = r
         solver = ContractionSolver(_with_corrections(rig, _marker_corrections(rig, surface, corrections)),
                                    markers, neutral, marker_set=template.marker_set)
     after = _fit_ratio(solver, targets, solver.solve_take(frames))
+    if progress is not None:
+        progress(done, rounds, after)
     info = {"frames": int(len(frames)), "rounds": done, "fit_ratio_template": round(before, 4),
             "fit_ratio_adapted": round(after, 4)}
     return RigAdaptation(rig=rig.name, fingerprint=rig_fingerprint(rig, template.marker_set),
@@ -269,6 +312,10 @@ def adapt_rig(rig: Rig, adaptation: RigAdaptation) -> Rig:
                          f"(fingerprint {adaptation.fingerprint}); rig {rig.name!r} differs")
     if adaptation.channels != rig.channels[: len(rig.muscles)]:
         raise UsageError(f"the rig adaptation's channels differ from rig {rig.name}'s")
+    unknown = set(adaptation.markers) - set(rig.marker_set(adaptation.marker_set).names)
+    if unknown:
+        raise UsageError(f"the rig adaptation names markers rig {rig.name}'s set {adaptation.marker_set!r} lacks: "
+                         f"{', '.join(sorted(unknown)[:4])}")
     adapted = _with_corrections(rig, extend_to_mesh(rig, adaptation))
     adapted.meta["adapted"] = {"strength": adaptation.strength, **adaptation.info}
     return adapted

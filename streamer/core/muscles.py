@@ -685,7 +685,7 @@ class Rig:
         name: the rig's name.
         vertices: (V, 3) rest positions, in ``units``.
         triangles: (F, 3) int vertex indices, counter-clockwise seen from outside unless the rig says otherwise.
-        muscles: linear muscles, sphincters and jaw slides, in channel order.
+        muscles: linear muscles, sphincters, jaw slides and tissue regions, in channel order.
         jaw: the jaw rotation (its channel comes last), or None.
         jaw_weights: (V,) jaw weight per vertex (zeros without a jaw).
         deformable: (V,) bool, vertices the muscles move (eyeballs, teeth: False).

@@ -359,7 +359,7 @@ class ContractionSolver:
         return self._low + self._span * x
 
     @property
-    def solve_frame(self) -> np.ndarray:
+    def working_frame(self) -> np.ndarray:
         """(3, 3) rows: the axes, in rig coordinates, of the frame the solve works in (the jaw's hinge frame when
         the fast model applies); :meth:`linear_problem`'s rows are in it."""
         return self._model.frame.copy() if self._model is not None else np.eye(3)

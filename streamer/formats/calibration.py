@@ -99,7 +99,7 @@ def _rig_adaptation(data: dict) -> RigAdaptation | None:
         markers=tuple(str(m) for m in data["rig_fit_markers"].tolist()),
         channels=tuple(str(c) for c in data["rig_fit_channels"].tolist()),
         corrections=np.asarray(data["rig_fit_corrections"], dtype=np.float64),
-        strength=float(meta.get("strength", 0.0)), info=dict(meta.get("info", {})))
+        strength=float(meta["strength"]), info=dict(meta.get("info", {})))
 
 
 def save_calibration(cal: Calibration, path) -> None:

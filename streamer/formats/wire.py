@@ -13,17 +13,25 @@ Server to client:
      "control": true | false,          # may this client send control messages (see below)
      "outputs": [{"name": "osc 127.0.0.1:9001", "kind": "osc", "enabled": true}, ...],
      "mesh": null | {"vertices": [V*3], "triangles": [T*3],
-                     "basis": [M x {"index": [n vertex indices], "delta": [n*3]}] | null,
+                     "basis_channels": M,
                      "jaw": null | {"channel": j, "pivot": [3], "axis": [3], "weights": [V]},
                      "to_mesh": [16] | null}}
 
-  ``mesh.vertices`` is the rig's rest mesh (x1, y1, z1, x2, ...), ``mesh.triangles`` vertex indices. ``mesh.basis[c]``
-  is the displacement per unit of channel ``c`` (the first M channels, the muscles) of the vertices it moves
-  (sparse: ``delta[3i:3i+3]`` is vertex ``index[i]``'s; all others stay): the page draws
-  ``vertices + sum_c k_c basis[c]`` (the rig's summed model, the one the contraction solve inverts), then rotates
-  each vertex about the jaw's hinge (``pivot``, unit ``axis``) by ``weights[v] * k_j`` radians. ``to_mesh`` is a
+  ``mesh.vertices`` is the rig's rest mesh (x1, y1, z1, x2, ...), ``mesh.triangles`` vertex indices. ``to_mesh`` is a
   row-major 4 x 4 transform from the head frame (marker coordinates with the head motion taken out) to the mesh's
   space, so markers can be drawn over the face.
+
+* ``basis``, ``mesh.basis_channels`` of them right after the hello, one per muscle channel c (the first M
+  channels)::
+
+    {"type": "basis", "channel": c, "index": [n vertex indices], "delta": [n*3]}
+
+  channel c's displacement per unit contraction of the vertices it moves (sparse: ``delta[3i:3i+3]`` is vertex
+  ``index[i]``'s; all others stay). The page draws ``vertices + sum_c k_c basis[c]`` (the rig's summed model, the one
+  the contraction solve inverts), then rotates each vertex about the jaw's hinge (``pivot``, unit ``axis``) by
+  ``weights[v] * k_j`` radians. One message per channel, not one for the whole basis in the hello: a rig adapted
+  to its performer moves most of the face with most channels (about 5 MB of JSON for streamer-face), more than a
+  WebSocket client takes in one message by default (1 MiB); a channel's message stays well under that.
 
 * ``frame``, one per processed frame, in order::
 
@@ -61,7 +69,7 @@ import numpy as np
 
 from streamer.errors import InputError
 
-WIRE_VERSION = 1
+WIRE_VERSION = 2            # 2: the mesh basis in one ``basis`` message per channel, after the hello
 
 #: Decimals kept for coordinates and contractions on the wire (0.1 micrometre for mm takes).
 COORD_DECIMALS = 4
@@ -112,8 +120,9 @@ def _dumps(obj) -> str:
 
 def encode_hello(*, markers, channels, units, regions, state, control, outputs, mesh=None) -> str:
     """The hello message. ``mesh``: None or a dict with ``vertices`` (V, 3), ``triangles`` (T, 3) int,
-    ``basis`` (M, V, 3) or None, ``jaw`` (None or a dict: ``channel`` int, ``pivot`` (3,), ``axis`` (3,),
-    ``weights`` (V,)), ``to_mesh`` (4, 4) or None."""
+    ``basis`` (M, V, 3) or None (its channels go in :func:`encode_basis` messages; the hello says how many),
+    ``jaw`` (None or a dict: ``channel`` int, ``pivot`` (3,), ``axis`` (3,), ``weights`` (V,)), ``to_mesh`` (4, 4)
+    or None."""
     wire_mesh = None
     if mesh is not None:
         basis = mesh.get("basis")
@@ -122,7 +131,7 @@ def encode_hello(*, markers, channels, units, regions, state, control, outputs, 
         wire_mesh = {
             "vertices": _flat(mesh["vertices"], 5),
             "triangles": np.asarray(mesh["triangles"], dtype=np.int64).reshape(-1).tolist(),
-            "basis": None if basis is None else [_sparse(b) for b in np.asarray(basis, dtype=np.float64)],
+            "basis_channels": 0 if basis is None else int(np.asarray(basis).shape[0]),
             "jaw": None if jaw is None else {
                 "channel": int(jaw["channel"]), "pivot": _flat(jaw["pivot"], 6), "axis": _flat(jaw["axis"], 9),
                 "weights": _flat(jaw["weights"], 5)},
@@ -134,6 +143,12 @@ def encode_hello(*, markers, channels, units, regions, state, control, outputs, 
         "regions": {k: list(v) for k, v in (regions or {}).items()},
         "state": _jsonable(state), "control": bool(control), "outputs": list(outputs), "mesh": wire_mesh,
     })
+
+
+def encode_basis(channel: int, displacement) -> str:
+    """A ``basis`` message: channel ``channel``'s displacement per unit contraction (V, 3), sparse."""
+    return _dumps({"type": "basis", "channel": int(channel),
+                   **_sparse(np.asarray(displacement, dtype=np.float64))})
 
 
 def encode_frame(number: int, time: float, original, exaggerated, head_pose, contractions,

@@ -106,7 +106,8 @@
     const rest = new Float32Array(m.vertices);
     mesh = {
       rest, deformed: new Float32Array(rest.length), normals: new Float32Array(rest.length),
-      basis: (m.basis || []).map((b) => ({ index: Uint32Array.from(b.index), delta: new Float32Array(b.delta) })),
+      // filled by the "basis" messages that follow the hello, one per channel (until then a channel moves nothing)
+      basis: Array.from({ length: m.basis_channels || 0 }, () => ({ index: new Uint32Array(0), delta: new Float32Array(0) })),
       jaw: m.jaw || null,
       triangles: new Uint16Array(m.triangles.length), toMesh: m.to_mesh, count: m.triangles.length,
     };
@@ -264,6 +265,13 @@
     if (socket && socket.readyState === WebSocket.OPEN && preview.control) socket.send(JSON.stringify(obj));
   }
 
+  function onBasis(b) {
+    // One channel's displacement per unit contraction (sparse), sent after the hello.
+    if (!mesh || !(b.channel >= 0 && b.channel < mesh.basis.length)) return;
+    mesh.basis[b.channel] = { index: Uint32Array.from(b.index), delta: new Float32Array(b.delta) };
+    preview.basisReceived = (preview.basisReceived || 0) + 1;
+  }
+
   function onHello(h) {
     preview.hello = h;
     preview.control = h.control;
@@ -335,6 +343,7 @@
       const m = JSON.parse(event.data);
       if (m.type === "frame") onFrame(m);
       else if (m.type === "hello") onHello(m);
+      else if (m.type === "basis") onBasis(m);
       else if (m.type === "state") onState(m.state);
       else if (m.type === "status") {
         preview.daemonDropped = m.dropped;

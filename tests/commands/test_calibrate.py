@@ -4,6 +4,7 @@ and projection, and its bad-input paths (one-line errors, exit 1 or 2, no traceb
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -234,18 +235,21 @@ def test_calibrate_adapts_the_rig_to_the_performer_unless_told_not_to(cli, animf
     np.testing.assert_array_equal(load(plain)["basis"], cal["basis"])
 
 
+WATERS = Path(__file__).resolve().parents[2].parent / "shared" / "data" / "waters-simpleface"
+
+
+@pytest.mark.skipif(not WATERS.exists(), reason=f"Waters' SimpleFace files not found in {WATERS}")
 def test_a_rig_it_cannot_adapt_is_skipped_with_the_reason(cli, animface_excerpts, tmp_path):
     """Waters' face has no marker set (it gives no regions either): the calibration is made, the rig fit is not,
-    and the summary says why; a bad strength is a one-line usage error."""
-    from pathlib import Path
+    and the summary says why."""
+    code, out, err = cli("calibrate", animface_excerpts["Cheeks"], "-o", tmp_path / "w.npz", "--neutral",
+                         "0:30", "--iterations", "20", "--rig", WATERS)
+    assert code == 0, err
+    assert "no marker set" in json.loads(out.strip().splitlines()[-1])["rig_fit"]
+    assert "rig not adapted" in out
 
-    waters = Path(__file__).resolve().parents[2].parent / "shared" / "data" / "waters-simpleface"
-    if waters.exists():
-        code, out, err = cli("calibrate", animface_excerpts["Cheeks"], "-o", tmp_path / "w.npz", "--neutral",
-                             "0:30", "--iterations", "20", "--rig", waters)
-        assert code == 0, err
-        assert "no marker set" in json.loads(out.strip().splitlines()[-1])["rig_fit"]
-        assert "rig not adapted" in out
+
+def test_a_bad_rig_fit_strength_is_a_one_line_usage_error(cli, animface_excerpts, tmp_path):
     code, out, err = cli("calibrate", animface_excerpts["Cheeks"], "-o", tmp_path / "s.npz", "--neutral", "0:30",
                          "--iterations", "20", "--rig-fit-strength", "0")
     assert code == 2 and "strength" in last_line(err) and "Traceback" not in err

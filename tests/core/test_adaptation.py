@@ -22,7 +22,7 @@ from streamer.core.adaptation import (
 from streamer.core.solve import ContractionSolver
 from streamer.core.synth import SynthConfig, synthesize
 from streamer.errors import UsageError
-from streamer.rigs import load_rig
+from streamer.rigs import load_rig, write_rig
 
 STILL = dict(noise_mm=0.0, gaps_per_marker_minute=0.0, head_rotation_deg=0.0, head_translation_mm=0.0)
 
@@ -99,7 +99,7 @@ def test_finds_the_corrections_a_performer_has(rig, points):
             drift = np.linalg.norm(found[others]) / np.linalg.norm(own[others])
             assert drift < 0.1, drift
     # The ridge holds each correction back toward the rig as built, the more the less the take uses the muscle;
-    # weaker, it lets the corrections reach nearer their true size, never past it.
+    # weaker, it lets the corrections reach nearer their true size (and not far past it).
     for c in changed:
         assert 0.2 < sizes[DEFAULT_STRENGTH, c] < sizes[0.03, c] < 1.2, (rig.channels[c], sizes)
 
@@ -140,7 +140,8 @@ def test_the_mesh_carries_exactly_the_fitted_corrections_under_the_markers(rig, 
     nearest = np.min(np.linalg.norm(rig.vertices[:, None] - points.positions(rig.vertices)[None], axis=-1), axis=1)
     far = nearest > 60.0
     assert far.sum() > 100 and np.all(on_mesh[:, far] == 0)
-    # Between markers the field is smooth and no larger than what the markers hold.
+    # Between markers the field is smooth and not much larger than what the markers hold (a biharmonic
+    # extension may overshoot a little: it has no maximum principle).
     assert np.abs(on_mesh).max() <= 1.5 * np.abs(corrections).max()
 
 
@@ -176,6 +177,10 @@ def test_a_rig_it_was_not_learnt_for_is_used_as_built(rig, points):
     changed = dataclasses.replace(rig, muscles=(changed_muscle, *rig.muscles[1:]))
     same, status = performer_rig(changed, adaptation)
     assert same is changed and "differs" in status
+    moved_jaw = dataclasses.replace(rig, jaw=dataclasses.replace(rig.jaw, pivot=rig.jaw.pivot + [0.0, 0.0, 5.0]))
+    assert "differs" in performer_rig(moved_jaw, adaptation)[1]            # the jaw is part of what was fitted
+    with pytest.raises(UsageError, match="adapted to a performer"):
+        write_rig(adapted, "/nonexistent/never-written")                   # rig files hold rigs as built
     with pytest.raises(UsageError, match="already adapted"):
         fit_adaptation(adapted, points.names, points.positions(rig.vertices), np.zeros((3, len(points.names), 3)))
 

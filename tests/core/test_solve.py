@@ -187,13 +187,13 @@ def test_linearised_mode_is_the_bounded_linear_problem_scipy_solves(face):
         assert est == pytest.approx(ref, abs=1e-7 * (hi - lo).max()), trial
 
 
-def test_solve_frame_is_the_frame_the_linear_problem_is_in(face):
-    """``solve_frame`` turns the linear problem's rows back into the rig's frame: there they are the rig's own
+def test_working_frame_is_the_frame_the_linear_problem_is_in(face):
+    """``working_frame`` turns the linear problem's rows back into the rig's frame: there they are the rig's own
     linearised displacement basis at the marker points."""
     markers = face.marker_set("animface")
     rest = markers.positions(face.vertices)
     solver = ContractionSolver(face, markers.names, rest)
-    frame = solver.solve_frame
+    frame = solver.working_frame
     np.testing.assert_allclose(frame @ frame.T, np.eye(3), atol=1e-12)
     np.testing.assert_allclose(frame[0], face.jaw.axis, atol=1e-12)           # first axis along the hinge
     a = solver.linear_problem(rest)[0].reshape(len(rest), 3, -1)               # (K, 3, C) per unit contraction

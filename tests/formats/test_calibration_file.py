@@ -36,7 +36,7 @@ def documented_keys():
         only = re.match(r"^((?:``[\w-]+``/?)+):", text)
         methods = tuple(re.findall(r"``([\w-]+)``", only.group(1))) if only else None
         if text.startswith("optional"):
-            methods = ("optional",)          # present only with what it describes (checked on its own)
+            methods = ("optional",)          # present only with what it describes (test_a_rig_adaptation_...)
         keys.append((key, methods))
         keys += [(extra, methods) for extra in re.findall(r"; ``(\w+)`` \(", text)]
     return keys
@@ -268,3 +268,89 @@ def test_calibration_for_other_markers_than_the_take(calibrations, tmp_path):
 def test_writing_where_no_folder_exists(calibrations, tmp_path):
     with pytest.raises(CalibrationFileError, match="cannot write"):
         save_calibration(calibrations["paper"], tmp_path / "no" / "such" / "cal.npz")
+
+
+@pytest.fixture(scope="module")
+def adapted(calibrations):
+    """The paper calibration holding a hand-made adaptation of the built-in rig (the file does not care that its
+    markers are not the rig's: the rig's markers are named in the adaptation itself)."""
+    import dataclasses
+
+    from streamer.core.adaptation import RigAdaptation, rig_fingerprint
+    from streamer.rigs import load_rig
+
+    rig = load_rig("streamer-face")
+    points = rig.marker_set("animface")
+    m = len(rig.muscles)
+    corrections = np.random.default_rng(4).normal(scale=0.2, size=(m, len(points.names), 3))
+    fit = RigAdaptation(rig=rig.name, fingerprint=rig_fingerprint(rig, "animface"), marker_set="animface",
+                        markers=points.names, channels=rig.channels[:m], corrections=corrections, strength=0.3,
+                        info={"frames": 200, "rounds": 8})
+    return dataclasses.replace(calibrations["paper"], rig_adaptation=fit), rig
+
+
+def test_a_rig_adaptation_round_trips_with_its_documented_keys(adapted, tmp_path):
+    from streamer.core.adaptation import performer_rig
+
+    cal, rig = adapted
+    path = tmp_path / "adapted.npz"
+    save_calibration(cal, path)
+    with np.load(path, allow_pickle=False) as npz:
+        files = set(npz.files)
+    optional = {key for key, methods in documented_keys() if methods == ("optional",)}
+    assert optional == {"rig_fit"} and {"rig_fit", "rig_fit_markers", "rig_fit_channels",
+                                        "rig_fit_corrections"} <= files
+    back = load_calibration(path).rig_adaptation
+    fit = cal.rig_adaptation
+    assert (back.rig, back.fingerprint, back.marker_set, back.markers, back.channels, back.strength, back.info) == (
+        fit.rig, fit.fingerprint, fit.marker_set, fit.markers, fit.channels, fit.strength, fit.info)
+    np.testing.assert_array_equal(back.corrections, fit.corrections)
+    assert performer_rig(rig, back)[1] == "adapted"
+
+
+def test_a_calibration_without_a_rig_adaptation_loads_as_none(calibrations, tmp_path):
+    path = tmp_path / "plain.npz"
+    save_calibration(calibrations["paper"], path)
+    assert load_calibration(path).rig_adaptation is None
+
+
+@pytest.mark.parametrize("change, fragment", [
+    ("meta_list", "inconsistent"), ("no_strength", "strength"), ("zero_strength", "strength"),
+    ("no_markers", "rig_fit_markers"), ("shape", "corrections"), ("nan", "finite"), ("duplicate", "duplicate"),
+])
+def test_a_damaged_rig_adaptation_is_a_calibration_file_error(change, fragment, adapted, tmp_path):
+    arrays = saved_arrays(adapted[0], tmp_path)
+    meta = json.loads(str(arrays["rig_fit"]))
+    if change == "meta_list":
+        arrays["rig_fit"] = np.array("[1, 2]")
+    elif change == "no_strength":
+        del meta["strength"]
+        arrays["rig_fit"] = np.array(json.dumps(meta))
+    elif change == "zero_strength":
+        arrays["rig_fit"] = np.array(json.dumps({**meta, "strength": 0.0}))
+    elif change == "no_markers":
+        del arrays["rig_fit_markers"]
+    elif change == "shape":
+        arrays["rig_fit_corrections"] = arrays["rig_fit_corrections"][:, :-1]
+    elif change == "nan":
+        arrays["rig_fit_corrections"][0, 0, 0] = np.nan
+    elif change == "duplicate":
+        arrays["rig_fit_markers"][1] = arrays["rig_fit_markers"][0]
+    path = tmp_path / "damaged.npz"
+    np.savez(path, **arrays)
+    expect_error(path, fragment)
+
+
+def test_an_adaptation_naming_markers_the_rig_lacks_falls_back_to_the_rig_as_built(adapted, tmp_path):
+    """A readable file whose adaptation names a marker the rig has not (edited, or from another rig's version):
+    solve, render and serve get the rig as built and a sentence saying why, not a crash."""
+    from streamer.core.adaptation import performer_rig
+
+    arrays = saved_arrays(adapted[0], tmp_path)
+    arrays["rig_fit_markers"][0] = "Bogus"
+    path = tmp_path / "bogus.npz"
+    np.savez(path, **arrays)
+    rig = adapted[1]
+    same, status = performer_rig(rig, load_calibration(path).rig_adaptation)
+    assert same is rig and "Bogus" in status
+

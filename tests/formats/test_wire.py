@@ -40,7 +40,9 @@ def test_hello_layout():
     assert hello["state"] == {"rate": 1.5, "region_rates": {}, "method": "selective", "x": None}
     assert hello["mesh"]["vertices"] == [0, 0, 0, 1, 0, 0, 0, 1, 0.5]
     assert hello["mesh"]["triangles"] == [0, 1, 2]
-    assert hello["mesh"]["basis"] == [{"index": [1], "delta": [0.1, 0, 0]}]  # sparse: only vertex 1 moves
+    assert hello["mesh"]["basis_channels"] == 1 and "basis" not in hello["mesh"]   # it follows, a channel a message
+    basis = json.loads(wire.encode_basis(0, mesh["basis"][0]))
+    assert basis == {"type": "basis", "channel": 0, "index": [1], "delta": [0.1, 0, 0]}  # sparse: only vertex 1
     assert hello["mesh"]["jaw"] == {"channel": 1, "pivot": [0, 0, 0], "axis": [1, 0, 0], "weights": [0, 0, 1]}
     assert len(hello["mesh"]["to_mesh"]) == 16
     assert json.loads(wire.encode_hello(markers=(), channels=(), units="mm", regions=None, state={},
