@@ -731,8 +731,9 @@ class Daemon:
         self._client_serial += 1
         peer = connection.remote_address
         name = f"ws#{self._client_serial} {format_hostport(*peer[:2]) if peer else '?'}"
-        # (room for the hello, the basis messages behind it and a minute of status pushes)
-        client = ClientQueue(name, self.config.client_queue, control_maxlen=64 + len(self._basis_messages))
+        # (room for the basis messages behind the hello, on top of the usual control backlog)
+        client = ClientQueue(name, self.config.client_queue,
+                             control_maxlen=ClientQueue.CONTROL_MAXLEN + len(self._basis_messages))
         client.put_control(self._hello(role == "control"))
         for message in self._basis_messages:
             client.put_control(message)

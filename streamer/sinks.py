@@ -236,7 +236,10 @@ class ClientQueue:
     ``put_frame``, ``put_state`` and ``put_control`` never block; one writer task awaits :meth:`get`.
     """
 
-    def __init__(self, name: str, maxlen: int, control_maxlen: int = 64):
+    #: Control messages kept waiting at most by default (a minute of status pushes and more).
+    CONTROL_MAXLEN = 64
+
+    def __init__(self, name: str, maxlen: int, control_maxlen: int = CONTROL_MAXLEN):
         if maxlen < 1 or control_maxlen < 2:
             raise UsageError(f"client queue lengths must be at least 1 (frames) and 2 (control), got {maxlen}, "
                              f"{control_maxlen}")

@@ -112,8 +112,15 @@ class RigAdaptation:
         object.__setattr__(self, "channels", tuple(str(c) for c in self.channels))
         if len(set(self.markers)) != len(self.markers) or len(set(self.channels)) != len(self.channels):
             raise UsageError("rig adaptation: duplicate marker or channel names")
-        if not (math.isfinite(self.strength) and self.strength > 0):
-            raise UsageError(f"rig adaptation: strength must be > 0, got {self.strength}")
+        object.__setattr__(self, "strength", check_strength(self.strength))
+
+
+def check_strength(strength) -> float:
+    """``strength`` as a float; a UsageError unless it is finite and > 0."""
+    value = float(strength)
+    if not (math.isfinite(value) and value > 0):
+        raise UsageError(f"rig adaptation strength must be > 0, got {strength}")
+    return value
 
 
 def rig_fingerprint(rig: Rig, marker_set: str) -> str:
@@ -197,8 +204,7 @@ def fit_adaptation(rig: Rig, markers, neutral, frames, *, strength: float = DEFA
     """
     if rig.corrections is not None:
         raise UsageError(f"rig {rig.name} is already adapted; fit from the rig as built")
-    if not strength > 0:
-        raise UsageError(f"rig adaptation strength must be > 0, got {strength}")
+    check_strength(strength)
     if int(rounds) < 1:
         raise UsageError(f"rig adaptation needs at least one round, got {rounds}")
     frames = np.asarray(frames, dtype=np.float64)

@@ -7,7 +7,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from streamer.core.adaptation import DEFAULT_STRENGTH, RigAdaptation, fit_adaptation
+from streamer.core.adaptation import DEFAULT_STRENGTH, RigAdaptation, check_strength, fit_adaptation
 from streamer.core.methods import DEFAULT_METHOD, FittedModel, NMFOptions, get_method
 from streamer.core.stabilise import (
     HeadStabiliser,
@@ -165,11 +165,11 @@ def calibrate(
             adaptation); skipped, with the reason in ``info["rig_adaptation"]``, if the rig's marker sets hold too
             few of the takes' markers.
         rig_strength: the adaptation's ridge weight (:data:`streamer.core.adaptation.DEFAULT_STRENGTH`).
-        rig_progress: called as rig_progress(round, rounds, fit_ratio) during the rig adaptation.
+        rig_progress: called as rig_progress(refits, rounds, fit_ratio) during the rig adaptation.
     """
     takes = align_takes([takes] if isinstance(takes, Take) else list(takes))
-    if rig is not None and not rig_strength > 0:     # before the NMF's work, not after it
-        raise UsageError(f"rig adaptation strength must be > 0, got {rig_strength}")
+    if rig is not None:
+        check_strength(rig_strength)                 # before the NMF's work, not after it
     method_cls = get_method(method)
     first = takes[0]
     all_frames = np.concatenate([t.frames for t in takes], axis=0)
