@@ -17,8 +17,8 @@ import pytest
 from streamer.core.take import Take
 
 REPO = Path(__file__).resolve().parents[1]
-#: The team's shared reference data (../shared/data beside the checkout); never copied into the repository.
-SHARED_DATA = REPO.parent / "shared" / "data"
+#: Reference data copied into the repository (tests/data/README.md names each source and licence).
+SHARED_DATA = REPO / "tests" / "data"
 ANIMFACE = SHARED_DATA / "animface"
 
 

@@ -25,7 +25,7 @@ import pytest
 from streamer.sources import OutputAssembler
 
 REPO = Path(__file__).resolve().parents[1]
-ANIMFACE = REPO.parent / "shared" / "data" / "animface"
+ANIMFACE = REPO / "tests" / "data" / "animface"
 JAW = ANIMFACE / "JawMoCap.c3d"
 
 #: The excerpt the live tests replay: frames [EXCERPT_START, EXCERPT_STOP) of JawMoCap (60 Hz): the jaw opens (by

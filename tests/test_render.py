@@ -21,7 +21,7 @@ from streamer import render
 from streamer.errors import UsageError
 
 REPO = Path(__file__).resolve().parents[1]
-WATERS = REPO.parent / "shared" / "data" / "waters-simpleface"
+WATERS = REPO / "tests" / "data" / "waters-simpleface"
 needs_waters = pytest.mark.skipif(not (WATERS / "waters_face_full_mirrored.obj").exists(),
                                   reason=f"Waters SimpleFace data not found at {WATERS}")
 

@@ -9,7 +9,7 @@ from streamer import rigs
 from streamer.errors import RigError, UsageError
 
 REPO = Path(__file__).resolve().parents[1]
-WATERS = REPO.parent / "shared" / "data" / "waters-simpleface"
+WATERS = REPO / "tests" / "data" / "waters-simpleface"
 needs_waters = pytest.mark.skipif(not (WATERS / "expressions-reference.npz").exists(),
                                   reason=f"Waters SimpleFace data not found at {WATERS}")
 
@@ -107,7 +107,7 @@ def test_bad_rig_json_is_an_input_error(tmp_path):
 
 # ------------------------------------------------------------------------------------------ the project's rig
 
-#: The 41 AnimFace marker names, as ../shared/data/README.md lists them.
+#: The 41 AnimFace marker names, as tests/data/README.md lists them.
 ANIMFACE = """ForeHead_M ForeHead_L ForeHead_R Leyebrow_M Leyebrow_Inside Leyebrow_Outside Eyebrow_Center Reyebrow_M
 Reyebrow_Inside Reyebrow_Outside NoseTop NoseHead NoseHead_L NoseHead_R Leye_Up Leye_Down Leye_Inside Leye_Outside
 Reye_Up Reye_Down Reye_Inside Reye_Outside Lcheek_Up Lcheek_Down Lcheek_Outside Rcheek_Up Rcheek_Down Rcheek_Outside

@@ -2,7 +2,7 @@
 """Benchmark of the live path: per-frame processing, end-to-end latency beside a bare python-osc relay, codec cost
 beside python-osc's, how many performers one 2-core machine sustains at 120 Hz, and how fast the daemon stops.
 
-    OPENBLAS_NUM_THREADS=1 .venv/bin/python tools/bench_daemon.py [--data ../shared/data/animface] [--seconds 4]
+    OPENBLAS_NUM_THREADS=1 .venv/bin/python tools/bench_daemon.py [--data tests/data/animface] [--seconds 4]
 
 1. Processing: ``Pipeline.push`` on every frame of the JawMoCap take (41 markers), calibrated at rank 8 and 16,
    without and with the muscle solve (rig streamer-face), statistics "running" (the daemon's default); p50/p99.
@@ -36,7 +36,7 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 import numpy as np  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
-DEFAULT_DATA = REPO.parent / "shared" / "data" / "animface"
+DEFAULT_DATA = REPO / "tests" / "data" / "animface"
 
 RELAY_SOURCE = r"""
 import asyncio, sys

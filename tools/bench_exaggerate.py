@@ -3,7 +3,7 @@
 `streamer exaggerate` runs) and the per-frame cost of the live pipeline (p50, p99 of Pipeline.push), for every
 causal method, in one process. `uniform` (one multiply-add per marker) is the floor the others compare with.
 
-    OPENBLAS_NUM_THREADS=1 .venv/bin/python tools/bench_exaggerate.py [--take ../shared/data/animface/JawMoCap.c3d]
+    OPENBLAS_NUM_THREADS=1 .venv/bin/python tools/bench_exaggerate.py [--take tests/data/animface/JawMoCap.c3d]
 """
 
 from __future__ import annotations
@@ -23,7 +23,7 @@ from streamer.core.methods import METHODS  # noqa: E402
 from streamer.core.pipeline import Pipeline, exaggerate_take  # noqa: E402
 from streamer.formats.takes import read_take  # noqa: E402
 
-DEFAULT_TAKE = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "animface" / "JawMoCap.c3d"
+DEFAULT_TAKE = Path(__file__).resolve().parents[1] / "tests" / "data" / "animface" / "JawMoCap.c3d"
 
 
 def main(argv=None) -> int:

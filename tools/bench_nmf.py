@@ -5,7 +5,7 @@ Both NMFs start from the same B and E (NNDSVDa), run the same number of sweeps a
 stop (scikit-learn: ``NMF(beta_loss='kullback-leibler', solver='mu', init='custom', tol=0)``), in one process.
 Prints wall time and the final divergence D(M || BE) (evaluated in float64 by one function for both).
 
-    OPENBLAS_NUM_THREADS=1 .venv/bin/python tools/bench_nmf.py [--data ../shared/data/animface]
+    OPENBLAS_NUM_THREADS=1 .venv/bin/python tools/bench_nmf.py [--data tests/data/animface]
 """
 
 from __future__ import annotations
@@ -56,7 +56,7 @@ def time_it(fn, repeats):
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--data", type=Path, default=Path(__file__).resolve().parents[1].parent / "shared" / "data" / "animface")
+    ap.add_argument("--data", type=Path, default=Path(__file__).resolve().parents[1] / "tests" / "data" / "animface")
     ap.add_argument("--rank", type=int, default=8)
     ap.add_argument("--iterations", type=int, default=500)
     ap.add_argument("--repeats", type=int, default=3)

@@ -2,7 +2,7 @@
 """Per-frame cost of the contraction solve, beside scipy's bounded least squares on the same frames.
 
 Frames: the built-in synthetic take (head frame, 0.1 mm noise, occlusion gaps) on the rig as built and, when
-../shared/data is there, the two AnimFace takes exaggerated at Θ = 1.5 by the live pipeline, in the head frame, on
+tests/data is there, the two AnimFace takes exaggerated at Θ = 1.5 by the live pipeline, in the head frame, on
 the rig adapted to the performer by the calibration (as ``streamer solve`` runs them). For each frame set:
 
 * ``ContractionSolver``: the solve the pipeline runs (Gauss-Newton over the jaw's rotation, active-set box QP,
@@ -31,7 +31,7 @@ from scipy.optimize import lsq_linear  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
-DATA = REPO.parent / "shared" / "data" / "animface"
+DATA = REPO / "tests" / "data" / "animface"
 
 from streamer.core.solve import ContractionSolver  # noqa: E402
 from streamer.core.synth import SynthConfig, synthesize  # noqa: E402

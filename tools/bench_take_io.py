@@ -4,7 +4,7 @@
 C3D against ezc3d (C++ with Python bindings); TRC against numpy's ``genfromtxt`` (which parses the same numbers
 but no header); NPZ against a bare ``numpy.load``. Best of ``--repeat`` runs, in milliseconds.
 
-    OPENBLAS_NUM_THREADS=1 .venv/bin/python tools/bench_take_io.py [--data ../shared/data/animface] [--repeat 7]
+    OPENBLAS_NUM_THREADS=1 .venv/bin/python tools/bench_take_io.py [--data tests/data/animface] [--repeat 7]
 """
 
 from __future__ import annotations
@@ -45,7 +45,7 @@ def ezc3d_write(take, path):
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--data", type=Path, default=Path(__file__).resolve().parents[2] / "shared" / "data" /
+    parser.add_argument("--data", type=Path, default=Path(__file__).resolve().parents[1] / "tests" / "data" /
                         "animface")
     parser.add_argument("--repeat", type=int, default=7)
     args = parser.parse_args()

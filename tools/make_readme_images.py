@@ -8,9 +8,9 @@ Images (each is one `streamer render` command; the tool prints it before running
 
 * ``grid-synth.png``: the seed paper's Fig. 3 on the built-in synthetic performance: rows = the six expressions at
   their peaks in the synth schedule, columns = Θ 1.0, 1.2, 1.5; the project's rig (solved) beside Waters' book face
-  (driven by the same contractions, by channel name). Needs ../shared/data/waters-simpleface for the second face;
+  (driven by the same contractions, by channel name). Needs tests/data/waters-simpleface for the second face;
   without it the grid has the project's rig only.
-* ``grid-cheeks.png`` and ``grid-jaw.png``: the two real AnimFace takes (../shared/data/animface), each calibrated
+* ``grid-cheeks.png`` and ``grid-jaw.png``: the two real AnimFace takes (tests/data/animface), each calibrated
   on itself (the paper's setting), three-quarter view with markers (blue: captured, orange: exaggerated). Rows are
   frames chosen by a stated rule on the captured markers, not by eye: Cheeks' widest mouth (the smile: largest
   Mouth_Lend-Mouth_Rend distance) and narrowest (the pucker); Jaw's widest opening (largest Mouth_Up-Mouth_Down
@@ -29,7 +29,7 @@ from pathlib import Path
 import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
-DATA = REPO.parent / "shared" / "data"
+DATA = REPO / "tests" / "data"
 WATERS = DATA / "waters-simpleface"
 ANIMFACE = DATA / "animface"
 OUT = REPO / "docs" / "images"

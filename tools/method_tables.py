@@ -2,7 +2,7 @@
 """The README's method comparison: runs `streamer compare` same-take and cross-take on the AnimFace takes and on
 two synthetic takes (gaps, head motion, noise), at Θ = 1.5, and prints the tables as Markdown.
 
-    OPENBLAS_NUM_THREADS=1 .venv/bin/python tools/method_tables.py [--data ../shared/data/animface] [-o OUT_DIR]
+    OPENBLAS_NUM_THREADS=1 .venv/bin/python tools/method_tables.py [--data tests/data/animface] [-o OUT_DIR]
 
 Same-take: calibrate on the take, neutral = its frames 0:30. Cross-take: calibrate on the other take (neutral its
 0:30), re-capture the neutral from the exaggerated take's 0:30, as a performer does before a live session.
@@ -28,7 +28,7 @@ def streamer(argv) -> int:
         return _streamer(argv)
 
 METHODS = ("selective", "paper", "caricature", "uniform", "cartoon", "cartoon-causal")
-DEFAULT_DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "animface"
+DEFAULT_DATA = Path(__file__).resolve().parents[1] / "tests" / "data" / "animface"
 
 
 def quality_rows(report: Path, rate: str = "1.5") -> dict:

@@ -67,7 +67,7 @@ def main(argv=None):
     p.add_argument("--rig", default=DEFAULT_RIG)
     p.add_argument("--rate", type=float, default=1.5)
     p.add_argument("--dictionary", type=int, default=20, help="random muscle pairs to add (0: skip; keep 2 x pairs + channels well under 3 x markers, or any motion fits)")
-    p.add_argument("--data", default=str(REPO.parent / "shared" / "data" / "animface"))
+    p.add_argument("--data", default=str(REPO / "tests" / "data" / "animface"))
     args = p.parse_args(argv)
     rig = load_rig(args.rig)
     print(f"rig {rig.name} ({len(rig.channels)} channels), Θ = {args.rate}, fit_rms / displacement_rms:")

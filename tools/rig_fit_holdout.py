@@ -78,7 +78,7 @@ def main(argv=None):
     p.add_argument("--rig", default=DEFAULT_RIG)
     p.add_argument("--rate", type=float, default=1.5)
     p.add_argument("--strength", default=str(DEFAULT_STRENGTH), help="comma-separated ridge weights")
-    p.add_argument("--data", default=str(REPO.parent / "shared" / "data" / "animface"))
+    p.add_argument("--data", default=str(REPO / "tests" / "data" / "animface"))
     args = p.parse_args(argv)
     rig = load_rig(args.rig)
     strengths = [float(s) for s in args.strength.split(",")]

@@ -3,7 +3,7 @@
 and cross-take, over a grid of full_at x knee_ratio x catch_up. Prints one row per setting and whether it meets the
 targets (peak gain within Θ ± 3% on every mover, pop ratio <= 1.1, subtle-motion gain <= 1.15).
 
-    OPENBLAS_NUM_THREADS=1 .venv/bin/python tools/selective_sweep.py [--data ../shared/data/animface]
+    OPENBLAS_NUM_THREADS=1 .venv/bin/python tools/selective_sweep.py [--data tests/data/animface]
 
 Calibration: neutral = frames 0:30, skull markers ForeHead_M/L/R and NoseTop (the data's README); cross-take
 re-captures the neutral from the exaggerated take's frames 0:30. The figures are streamer.core.metrics'.
@@ -27,7 +27,7 @@ from streamer.core.stabilise import neutral_pose, stabilise_frames  # noqa: E402
 from streamer.formats.takes import read_take  # noqa: E402
 
 SKULL = "ForeHead_M,ForeHead_L,ForeHead_R,NoseTop"
-DEFAULT_DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "animface"
+DEFAULT_DATA = Path(__file__).resolve().parents[1] / "tests" / "data" / "animface"
 
 
 def head_frames(take, cal, window):

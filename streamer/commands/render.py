@@ -63,12 +63,12 @@ class ContractionsFileError(InputError):
 
 EXAMPLES = """examples:
   streamer render --synth --grid -o grid.png                       # Fig. 3 on the built-in performance
-  streamer render --synth --grid --rig streamer-face --rig ../shared/data/waters-simpleface -o grid.png
+  streamer render --synth --grid --rig streamer-face --rig tests/data/waters-simpleface -o grid.png
   streamer render take.c3d -c calib.npz --grid --expression-frames smile=209,pucker=823 -o grid.png
   streamer render take.c3d -c calib.npz --rate 1.5 --frame 388 --markers -o frame.png
   streamer render take.c3d -c calib.npz --frames 300:420 -o clip.mp4  # or clip.gif, or a folder
   streamer render --contractions contractions.csv --frames 0:120 -o frames/
-  streamer render --rig ../shared/data/waters-simpleface --preset Happiness -o happy.png
+  streamer render --rig tests/data/waters-simpleface --preset Happiness -o happy.png
 
 The whole take is exaggerated and solved in order (the live pipeline's state depends on every earlier frame),
 whichever frames are drawn. Rigs after the first that lack the take's marker set are driven by the first rig's

@@ -235,7 +235,7 @@ def test_calibrate_adapts_the_rig_to_the_performer_unless_told_not_to(cli, animf
     np.testing.assert_array_equal(load(plain)["basis"], cal["basis"])
 
 
-WATERS = Path(__file__).resolve().parents[2].parent / "shared" / "data" / "waters-simpleface"
+WATERS = Path(__file__).resolve().parents[1] / "data" / "waters-simpleface"
 
 
 @pytest.mark.skipif(not WATERS.exists(), reason=f"Waters' SimpleFace files not found in {WATERS}")

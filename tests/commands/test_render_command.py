@@ -15,7 +15,7 @@ from streamer.commands import render as render_cmd
 from streamer.errors import UsageError
 
 REPO = Path(__file__).resolve().parents[2]
-WATERS = REPO.parent / "shared" / "data" / "waters-simpleface"
+WATERS = REPO / "tests" / "data" / "waters-simpleface"
 
 pytestmark = pytest.mark.skipif(not (WATERS / "faceline.dat").exists(),
                                 reason=f"Waters SimpleFace data not found at {WATERS}")
@@ -138,7 +138,7 @@ def test_usage_errors(tmp_path, capsys):
 # ----------------------------------------------------------------------------------------------------------------
 # Takes: exaggerated with the live pipeline, solved on the project's rig
 
-ANIMFACE = REPO.parent / "shared" / "data" / "animface"
+ANIMFACE = REPO / "tests" / "data" / "animface"
 needs_animface = pytest.mark.skipif(not (ANIMFACE / "CheeksMoCap.c3d").exists(),
                                     reason=f"AnimFace takes not found at {ANIMFACE}")
 

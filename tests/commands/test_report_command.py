@@ -15,7 +15,7 @@ from streamer.core.take import Take
 from streamer.formats.takes import read_take, write_take
 
 REPO = Path(__file__).resolve().parents[2]
-ANIMFACE = REPO.parent / "shared" / "data" / "animface"
+ANIMFACE = REPO / "tests" / "data" / "animface"
 SKULL = "Skull_A,Skull_B,Skull_C"
 MARKERS = ("Skull_A", "Skull_B", "Skull_C", "Cheek", "Mouth_Up", "Mouth_Down", "Chin")
 

@@ -9,7 +9,7 @@ import pytest
 from streamer import cli
 
 REPO = Path(__file__).resolve().parents[2]
-DATA = REPO.parent / "shared" / "data"
+DATA = REPO / "tests" / "data"
 
 
 def _last_json(capsys):
@@ -28,7 +28,7 @@ def synth_files(tmp_path_factory):
     folder = tmp_path_factory.mktemp("solve")
     take, truth, cal = folder / "demo.c3d", folder / "truth.npz", folder / "cal.npz"
     assert cli.main(["-q", "synth", "--seconds", "24", "--seed", "11", "-o", str(take), "--truth", str(truth)]) == 0
-    # The skull markers named, as for AnimFace takes (../shared/data/README.md): left to itself, the automatic choice
+    # The skull markers named, as for AnimFace takes (tests/data/README.md): left to itself, the automatic choice
     # can take four markers that move together in a short take (the lower lids, say) for the skull.
     assert cli.main(["-q", "calibrate", str(take), "-o", str(cal), "--iterations", "100",
                      "--stable", "ForeHead_M,ForeHead_L,ForeHead_R,NoseTop"]) == 0

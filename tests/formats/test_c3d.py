@@ -16,7 +16,7 @@ from streamer.formats.takes import read_take, write_take
 
 ezc3d = pytest.importorskip("ezc3d", reason="ezc3d (test dependency) is the independent C3D implementation")
 
-ANIMFACE = Path(__file__).resolve().parents[3] / "shared" / "data" / "animface"
+ANIMFACE = Path(__file__).resolve().parents[1] / "data" / "animface"
 TAKES = ("JawMoCap", "CheeksMoCap")
 needs_animface = pytest.mark.skipif(not ANIMFACE.is_dir(), reason=f"shared AnimFace data not found at {ANIMFACE}")
 

@@ -14,7 +14,7 @@ from streamer.core.take import Take
 from streamer.errors import TakeFormatError, UsageError
 from streamer.formats.takes import TAKE_EXTENSIONS, read_take, write_take
 
-ANIMFACE = Path(__file__).resolve().parents[3] / "shared" / "data" / "animface"
+ANIMFACE = Path(__file__).resolve().parents[1] / "data" / "animface"
 needs_animface = pytest.mark.skipif(not ANIMFACE.is_dir(), reason=f"shared AnimFace data not found at {ANIMFACE}")
 
 

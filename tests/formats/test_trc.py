@@ -12,7 +12,7 @@ from streamer.errors import TakeFormatError
 from streamer.formats.takes import read_take, write_take
 from streamer.formats.trc import decode_trc, encode_trc
 
-ANIMFACE = Path(__file__).resolve().parents[3] / "shared" / "data" / "animface"
+ANIMFACE = Path(__file__).resolve().parents[1] / "data" / "animface"
 needs_animface = pytest.mark.skipif(not ANIMFACE.is_dir(), reason=f"shared AnimFace data not found at {ANIMFACE}")
 
 # The marker list as the data README states it.
