@@ -48,3 +48,32 @@ class FrameResult:
     head_pose: np.ndarray
     exaggerated_head: np.ndarray | None = None
     neutral_captured: bool = False
+
+
+@dataclass(frozen=True, eq=False)
+class SubjectMarkers:
+    """One subject's labelled markers in a frame from a capture system (a NatNet marker set, a QTM label prefix).
+
+    Attributes:
+        names: the marker names as the source labels them, without the subject's prefix.
+        positions: (N, 3) float64 in the source's own units and axes; NaN rows are missing (occluded) markers.
+    """
+
+    names: tuple[str, ...]
+    positions: np.ndarray
+
+
+@dataclass(frozen=True, eq=False)
+class CaptureFrame:
+    """One frame from a capture system, every subject it streams, before mapping onto any calibration.
+
+    Attributes:
+        number: the source's frame number.
+        time: the source's time stamp in seconds.
+        subjects: {subject name: its markers}; one subject per performer (NatNet: the marker set's name; QTM: the
+            label prefix or body name).
+    """
+
+    number: int
+    time: float
+    subjects: dict
