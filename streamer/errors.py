@@ -49,3 +49,23 @@ class UsageError(StreamerError, ValueError):
 
 class OfflineOnlyError(UsageError):
     """A method that needs future frames was asked to run live."""
+
+
+class OscRejected(InputError):
+    """An incoming OSC message was refused. ``reason`` is one of ``streamer.formats.osc.REJECT_REASONS``."""
+
+    def __init__(self, reason: str, problem: str, address: str | None = None):
+        self.reason = reason
+        self.problem = problem
+        self.address = address
+        super().__init__(f"{address}: {problem}" if address else problem)
+
+
+class WireRejected(InputError):
+    """A WebSocket client's message was refused; ``reason`` is "malformed", "unknown_type", "bad_value" or
+    "forbidden"."""
+
+    def __init__(self, reason: str, problem: str):
+        self.reason = reason
+        self.problem = problem
+        super().__init__(problem)

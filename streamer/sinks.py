@@ -1,14 +1,12 @@
-"""Where processed frames go: OSC out, VMC out, WebSocket clients (bounded drop-oldest queues), a recorder.
+"""The daemon's output ends that touch the system: UDP transports, the recorder's spool, the VMC map file.
 
-Sinks never block the live path: UDP sends are non-blocking (a full buffer or a vanished receiver is counted, not
-waited for), a WebSocket client's queue drops its oldest frame when full, and the recorder appends to a spool file
-that becomes a take when it is closed.
+What goes out is decided and encoded by the live session (:mod:`streamer.live.outputs`); these only carry it.
+UDP sends are non-blocking (a full buffer or a vanished receiver raises, and the daemon counts it), and the
+recorder appends to a spool file that becomes a take when it is closed.
 """
 
 from __future__ import annotations
 
-import asyncio
-import collections
 import logging
 import os
 import socket
@@ -22,7 +20,6 @@ import numpy as np
 
 from streamer.core.take import Take
 from streamer.errors import UsageError
-from streamer.formats import osc
 
 log = logging.getLogger("streamer.sinks")
 
@@ -39,74 +36,28 @@ def _resolve(host: str, port: int):
     return family, address
 
 
-class UdpSink:
-    """Base of the UDP sinks: one non-blocking socket, send errors counted (``errors``) and reported.
+class UdpTransport:
+    """One UDP destination: a non-blocking socket connected to it, so the kernel binds it to the interface whose
+    route reaches the destination (loopback for 127.0.0.1) instead of every interface. ``send`` raises
+    :class:`OSError` (buffer full, receiver gone: an ICMP error surfaces on a later send); the caller counts it."""
 
-    ``report(kind, text)`` is called on each failed send; the daemon rate-limits what it logs.
-    """
-
-    kind = "udp"
-
-    def __init__(self, host: str, port: int, report=None):
-        self.host, self.port = host, port
-        family, self.address = _resolve(host, port)
+    def __init__(self, host: str, port: int):
+        family, address = _resolve(host, port)
         self.sock = socket.socket(family, socket.SOCK_DGRAM)
         self.sock.setblocking(False)
-        self.name = f"{self.kind} {host}:{port}"
-        self.enabled = True
-        self.sent = 0       # datagrams
-        self.errors = 0     # datagrams that could not be sent
-        self.report = report or (lambda kind, text: None)
+        try:
+            self.sock.connect(address)
+        except OSError as exc:
+            self.sock.close()
+            raise UsageError(f"cannot send to {host}:{port}: {exc.strerror or exc}") from exc
+        self.send = self.sock.send
 
-    def _send(self, datagrams) -> None:
-        sendto, address = self.sock.sendto, self.address
-        for datagram in datagrams:
-            try:
-                sendto(datagram, address)
-                self.sent += 1
-            except OSError as exc:  # buffer full, receiver gone (ICMP), network down: count, go on
-                self.errors += 1
-                self.report(f"send_{self.kind}", f"{self.name}: {exc.strerror or exc}")
-
-    def stats(self) -> dict:
-        return {"name": self.name, "kind": self.kind, "enabled": self.enabled, "sent": self.sent,
-                "errors": self.errors}
-
-    def describe(self) -> dict:
-        return {"name": self.name, "kind": self.kind, "enabled": self.enabled}
+    @property
+    def local_address(self):
+        return self.sock.getsockname()
 
     def close(self) -> None:
         self.sock.close()
-
-
-class OscSink(UdpSink):
-    """``/streamer/markers`` and ``/streamer/muscles`` per frame, the names on request (see :mod:`formats.osc`)."""
-
-    kind = "osc"
-
-    def __init__(self, host: str, port: int, markers, channels, report=None, max_datagram: int = osc.MAX_DATAGRAM):
-        super().__init__(host, port, report)
-        self.markers_encoder = osc.FrameEncoder(osc.OUT_MARKERS, len(markers), 3, max_datagram)
-        self.muscles_encoder = (osc.FrameEncoder(osc.OUT_MUSCLES, len(channels), 1, max_datagram)
-                                if channels else None)
-        self._names = osc.encode_names(osc.OUT_MARKER_NAMES, markers, max_datagram)
-        if channels:
-            self._names += osc.encode_names(osc.OUT_MUSCLE_NAMES, channels, max_datagram)
-
-    def send_frame(self, number: int, time: float, exaggerated: np.ndarray, contractions) -> None:
-        """``exaggerated``: (K, 3); ``contractions``: (C,) or None."""
-        self.send_markers(number, time, exaggerated)
-        self.send_muscles(number, time, contractions)
-
-    def send_markers(self, number: int, time: float, exaggerated: np.ndarray) -> None:
-        self._send(self.markers_encoder.encode(number, time, exaggerated))
-
-    def send_muscles(self, number: int, time: float, contractions) -> None:
-        if self.muscles_encoder is not None and contractions is not None:
-            self._send(self.muscles_encoder.encode(number, time, contractions))
-
-    def send_names(self) -> None:
-        self._send(self._names)
 
 
 @dataclass(frozen=True, eq=False)
@@ -200,100 +151,6 @@ def load_vmc_map(path, channels) -> BlendMap:
     return parse_vmc_map(text, channels, str(path))
 
 
-class VmcSink(UdpSink):
-    """VMC protocol: blend shape values, one Apply per frame (see :mod:`formats.osc`)."""
-
-    kind = "vmc"
-
-    def __init__(self, host: str, port: int, blend_map: BlendMap, report=None, max_datagram: int = osc.MAX_DATAGRAM):
-        super().__init__(host, port, report)
-        self.blend_map = blend_map
-        self.encoder = osc.VmcEncoder(blend_map.names, max_datagram)
-
-    def send_frame(self, number: int, time: float, exaggerated, contractions) -> None:
-        self.send_muscles(number, time, contractions)
-
-    def send_markers(self, number: int, time: float, exaggerated) -> None:
-        pass  # VMC carries blend shapes only
-
-    def send_muscles(self, number: int, time: float, contractions) -> None:
-        if contractions is None:
-            return
-        self._send(self.encoder.encode(time, self.blend_map.apply(contractions)))
-
-    def send_names(self) -> None:
-        pass
-
-
-class ClientQueue:
-    """A WebSocket client's outbox: control messages (hello, acks, errors, state, status) and frames, kept apart.
-
-    Control messages are few and always delivered first, in order. Beyond ``control_maxlen`` waiting (a client that
-    stopped reading through a minute of status pushes) the oldest are dropped, except the latest state message,
-    which is never dropped: a stalled client may miss intermediate states but always gets the current one. Frames
-    drop their oldest beyond ``maxlen`` (counted in ``dropped``).
-
-    ``put_frame``, ``put_state`` and ``put_control`` never block; one writer task awaits :meth:`get`.
-    """
-
-    #: Control messages kept waiting at most by default (a minute of status pushes and more).
-    CONTROL_MAXLEN = 64
-
-    def __init__(self, name: str, maxlen: int, control_maxlen: int = CONTROL_MAXLEN):
-        if maxlen < 1 or control_maxlen < 2:
-            raise UsageError(f"client queue lengths must be at least 1 (frames) and 2 (control), got {maxlen}, "
-                             f"{control_maxlen}")
-        self.name = name
-        self.frames: collections.deque = collections.deque(maxlen=maxlen)
-        self.control: collections.deque = collections.deque()  # bounded by hand: see put_control
-        self.control_maxlen = control_maxlen
-        self._latest_state = None  # the newest state message, while it waits in ``control``
-        self._ready = asyncio.Event()
-        self.dropped = 0
-        self.sent = 0
-        self.closed = False
-
-    def put_frame(self, text) -> None:
-        if len(self.frames) == self.frames.maxlen:
-            self.dropped += 1
-        self.frames.append(text)
-        self._ready.set()
-
-    def put_control(self, text) -> None:
-        control = self.control
-        control.append(text)
-        if len(control) > self.control_maxlen:
-            if control[0] is self._latest_state:
-                del control[1]  # the oldest other message goes; the current state stays
-            else:
-                control.popleft()
-        self._ready.set()
-
-    def put_state(self, text) -> None:
-        """A state message: queued like any control message, and never the one dropped while it is the latest."""
-        self._latest_state = text
-        self.put_control(text)
-
-    async def get(self):
-        """The next message (control first); None once :meth:`close` was called."""
-        while True:
-            if self.closed:
-                return None
-            if self.control:
-                text = self.control.popleft()
-                if text is self._latest_state:
-                    self._latest_state = None
-                return text
-            if self.frames:
-                return self.frames.popleft()
-            self._ready.clear()
-            await self._ready.wait()
-
-    def close(self) -> None:
-        self.closed = True
-        self._ready.set()
-
-
 class Recorder:
     """Records the exaggerated frames the daemon streams and writes them as a take when closed.
 
@@ -317,7 +174,7 @@ class Recorder:
         self.units = units
         self.rate = rate
         self.writer = writer
-        self.kind, self.name, self.enabled = "recorder", f"recorder {path}", True
+        self.name = f"recorder {path}"
         self._dtype = spool_dtype(len(self.markers))
         parent = check_record_path(self.path, check_format=writer is None)
         fd, self._spool_path = tempfile.mkstemp(prefix=".streamer-record-", suffix=".spool", dir=parent)
@@ -327,13 +184,7 @@ class Recorder:
         self.closed = False
         self.failed: str | None = None  # why spooling stopped (then the recorder is disabled for good)
 
-    def send_frame(self, number: int, time: float, exaggerated, contractions) -> None:
-        self.send_markers(number, time, exaggerated)
-
-    def send_muscles(self, number: int, time: float, contractions) -> None:
-        pass  # the recorder writes a marker take
-
-    def send_markers(self, number: int, time: float, exaggerated) -> None:
+    def write(self, number: int, time: float, exaggerated) -> None:
         """Spool one frame. A write that fails (disk full) disables the recorder and raises: the frames spooled so
         far are kept and written as the take on :meth:`close`."""
         if self.failed is not None:
@@ -346,19 +197,8 @@ class Recorder:
             self._spool.write(record.tobytes())
         except OSError as exc:
             self.failed = f"spooling frame {number}: {exc.strerror or exc}"
-            self.enabled = False
             raise
         self.frames += 1
-
-    def send_names(self) -> None:
-        pass
-
-    def stats(self) -> dict:
-        return {"name": self.name, "kind": self.kind, "enabled": self.enabled, "frames": self.frames,
-                "failed": self.failed}
-
-    def describe(self) -> dict:
-        return {"name": self.name, "kind": self.kind, "enabled": self.enabled}
 
     @property
     def spool_path(self) -> str:

@@ -17,66 +17,12 @@ import numpy as np
 from streamer.core.take import Take
 from streamer.errors import UsageError
 from streamer.formats import osc
+from streamer.live.config import format_hostport, parse_hostport  # noqa: F401  (re-exported: one parser of addresses)
 
 log = logging.getLogger(__name__)
 
-#: A sender whose frame number falls back after at least this long a silence starts a new run.
-NEW_RUN_PAUSE_S = 1.0
-
 #: Receive buffer asked of the kernel for the input socket (bytes): room for a few hundred frames of 41 markers.
 INPUT_RCVBUF = 1 << 20
-
-
-def parse_hostport(text: str, what: str = "address") -> tuple[str, int]:
-    """``"HOST:PORT"`` (or ``"[v6]:PORT"``) to ``(host, port)``; port 0 means "any free port"."""
-    text = str(text).strip()
-    host, sep, port = text.rpartition(":")
-    if not sep or not host:
-        raise UsageError(f"{what} {text!r}: expected HOST:PORT, e.g. 127.0.0.1:9000")
-    if host.startswith("[") and host.endswith("]"):
-        host = host[1:-1]
-    try:
-        number = int(port)
-    except ValueError:
-        raise UsageError(f"{what} {text!r}: port {port!r} is not a number") from None
-    if not 0 <= number <= 65535:
-        raise UsageError(f"{what} {text!r}: port must be 0 to 65535")
-    return host, number
-
-
-def format_hostport(host: str, port: int) -> str:
-    return f"[{host}]:{port}" if ":" in host else f"{host}:{port}"
-
-
-class FrameOrder:
-    """Late, repeated and restarted frame numbers.
-
-    A frame number not above the last accepted one is "late" (below) or "repeated" (equal), unless the sender was
-    silent for :data:`NEW_RUN_PAUSE_S` or more: then it is a "new_run". :meth:`classify` changes nothing;
-    :meth:`accept` records a frame once it has really been used, so a rejected frame never becomes the last one.
-    """
-
-    def __init__(self, new_run_pause: float = NEW_RUN_PAUSE_S):
-        self.new_run_pause = new_run_pause
-        self.last_number: int | None = None
-        self.last_arrival: float | None = None
-        self.runs = 0
-
-    def classify(self, number: int, arrival: float) -> str:
-        """"ok", "new_run", "late" or "repeated" for a frame arriving at ``arrival`` (seconds, any clock)."""
-        if self.last_number is None:
-            return "ok"
-        if number > self.last_number:
-            return "ok"
-        if arrival - self.last_arrival >= self.new_run_pause:
-            return "new_run"
-        return "repeated" if number == self.last_number else "late"
-
-    def accept(self, number: int, arrival: float, kind: str = "ok") -> None:
-        if kind == "new_run" or self.last_number is None:
-            self.runs += 1
-        self.last_number = number
-        self.last_arrival = arrival
 
 
 def open_udp(host: str, port: int, *, rcvbuf: int | None = INPUT_RCVBUF) -> socket.socket:

@@ -237,7 +237,7 @@ def test_config_file_keys_and_flags_that_override_them(tmp_path):
     daemon = DaemonProcess("--config", config, "--rate", "1.0")
     try:
         status = daemon.status()
-        wait_for(lambda: "status: in 0, out 0" in daemon.stderr(), 10, what="a periodic status line")
+        wait_for(lambda: "status: in 0, rejected {}" in daemon.stderr(), 10, what="a periodic status line")
     finally:
         daemon.stop()
         collector.close()
@@ -264,8 +264,12 @@ def test_usage_errors_at_start(tmp_path):
         return subprocess.run(streamer_command("serve", *args), capture_output=True, text=True, env=child_env(),
                               timeout=60)
 
-    result = serve("-c", files["calibration"], "--osc-in", "127.0.0.1:0", "--ws", "off", "--vmc-out", "127.0.0.1:9")
-    assert result.returncode == 2 and "--vmc-out needs muscle channels" in result.stderr
+    result = serve("-c", files["calibration"], "--rig", "none", "--osc-in", "127.0.0.1:0", "--ws", "off",
+                   "--vmc-out", "127.0.0.1:9")
+    assert result.returncode == 2 and "VMC needs muscle channels" in result.stderr
+    result = serve("-c", files["calibration"], "--osc-in", "127.0.0.1:0", "--ws", "off", "--osc-out",
+                   "127.0.0.1:9?max_rate=fast")
+    assert result.returncode == 2 and "max_rate must be a number" in result.stderr
     result = serve("-c", tmp_path / "absent.npz", "--ws", "off")
     assert result.returncode == 1 and "absent.npz" in result.stderr
     result = serve("-c", files["calibration"], "--osc-in", "127.0.0.1:0", "--ws", "off", "--osc-out", "nowhere")

@@ -21,7 +21,7 @@ from streamer.sources import Replayer, ReplaySchedule, UdpSender
 
 def make_daemon(collector=None, **changes):
     files = live_files()
-    values = dict(calibration=files["calibration"], stats="frozen", osc_in="127.0.0.1:0", ws="127.0.0.1:0",
+    values = dict(calibration=files["calibration"], rig="none", stats="frozen", osc_in="127.0.0.1:0", ws="127.0.0.1:0",
                   osc_out=(collector.address,) if collector else (), client_queue=16, status_interval=60.0,
                   input_backlog=256)  # tests that count every frame must not lose any to a stall of a busy machine
     values.update(changes)

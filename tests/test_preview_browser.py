@@ -74,9 +74,10 @@ def test_page_shows_the_face_moving_and_its_slider_sets_the_rate(tmp_path):
                 assert stats["daemonMs"] is not None  # the page shows the daemon's latency
                 ARTIFACTS.mkdir(exist_ok=True)
                 page.screenshot(path=str(ARTIFACTS / "preview.png"))
-                # moving the slider: keyboard Home puts it at its minimum, Θ = 1
-                page.focus("#rate")
-                page.keyboard.press("Home")
+                # the slider reaches the range the daemon takes live (0 to 3); set to Θ = 1
+                assert page.evaluate("[document.getElementById('rate').min, document.getElementById('rate').max]") \
+                    == ["0", "3"]
+                page.fill("#rate", "1")
                 assert page.evaluate("document.getElementById('rate').value") == "1"
                 changed_after = int(wait_for(lambda: re.search(r"rate 1.5 -> 1.0 after frame (\d+)", daemon.stderr()),
                                              10, what="the daemon to take the new rate").group(1))

@@ -1,18 +1,15 @@
-"""Sinks: OSC and VMC over real loopback sockets read by python-osc, blend maps, client queues, the recorder."""
+"""The daemon's output ends: UDP transports on real loopback sockets, VMC blend maps, the recorder."""
 
-import asyncio
 import socket
 from pathlib import Path
 
 import numpy as np
 import pytest
-from pythonosc.osc_bundle import OscBundle
-from pythonosc.osc_message import OscMessage as PyOscMessage
 
 from streamer.errors import TakeFormatError, UsageError
 from streamer.formats.takes import read_take
-from streamer.sinks import (BlendMap, ClientQueue, OscSink, Recorder, VmcSink, assemble_take, load_vmc_map,
-                            parse_vmc_map, read_spool)
+from streamer.sinks import (BlendMap, Recorder, UdpTransport, assemble_take, load_vmc_map, parse_vmc_map,
+                            read_spool)
 
 
 @pytest.fixture
@@ -24,58 +21,47 @@ def receiver():
     sock.close()
 
 
-def test_osc_sink_sends_frames_and_names(receiver):
-    sink = OscSink("127.0.0.1", receiver.getsockname()[1], ["a", "b"], ["jaw", "smile"])
+def test_udp_transport_binds_to_the_interface_that_reaches_its_destination(receiver):
+    """Issue 11.9: output sockets bound 0.0.0.0 (every interface); connected, they take the route's (loopback)."""
+    transport = UdpTransport("127.0.0.1", receiver.getsockname()[1])
     try:
-        sink.send_names()
-        sink.send_frame(3, 0.25, np.array([[1, 2, 3], [4, 5, np.nan]]), np.array([0.1, 0.2]))
-        sink.send_frame(4, 0.3, np.zeros((2, 3)), None)  # no contractions: markers only
-        got = [PyOscMessage(receiver.recv(2048)) for _ in range(5)]
+        assert transport.local_address[0] == "127.0.0.1"
+        transport.send(b"/x\x00\x00,\x00\x00\x00")
+        data, peer = receiver.recvfrom(64)
+        assert data == b"/x\x00\x00,\x00\x00\x00" and peer == transport.local_address
     finally:
-        sink.close()
-    assert [m.address for m in got] == ["/streamer/markers/names", "/streamer/muscles/names", "/streamer/markers",
-                                         "/streamer/muscles", "/streamer/markers"]
-    assert got[0].params == ["a", "b"] and got[1].params == ["jaw", "smile"]
-    assert got[2].params[:7] == [3, 0.25, 1, 2, 3, 4, 5] and np.isnan(got[2].params[7])
-    assert got[3].params == [3, 0.25, pytest.approx(0.1), pytest.approx(0.2)]
-    assert got[4].params[0] == 4
-    assert sink.stats()["sent"] == 5 and sink.stats()["errors"] == 0
+        transport.close()
 
 
-def test_osc_sink_survives_a_vanished_receiver():
-    """A renderer that quits leaves a closed port: sends go on without raising, and reach it when it is back."""
+def test_udp_transport_reports_a_vanished_receiver_and_reaches_it_when_back():
+    """A renderer that quits leaves a closed port: a later send raises (counted by the daemon), none blocks, and
+    sends reach it again once it is back."""
     probe = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     probe.bind(("127.0.0.1", 0))
     port = probe.getsockname()[1]
-    sink = OscSink("127.0.0.1", port, ["a"], [])
+    transport = UdpTransport("127.0.0.1", port)
     probe.close()  # the renderer vanishes
+    errors = 0
     try:
-        for n in range(50):
-            sink.send_frame(n, n / 60, np.zeros((1, 3)), None)
+        for _ in range(20):
+            try:
+                transport.send(b"/x\x00\x00,\x00\x00\x00")
+            except ConnectionRefusedError:
+                errors += 1
+        assert errors > 0
         back = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         back.bind(("127.0.0.1", port))
         back.settimeout(2)
-        sink.send_frame(99, 1.0, np.ones((1, 3)), None)
-        assert PyOscMessage(back.recv(2048)).params[0] == 99
+        for _ in range(3):  # the first send after the ICMP error may report it once more
+            try:
+                transport.send(b"/y\x00\x00,\x00\x00\x00")
+                break
+            except ConnectionRefusedError:
+                pass
+        assert back.recv(64) == b"/y\x00\x00,\x00\x00\x00"
         back.close()
     finally:
-        sink.close()
-
-
-def test_vmc_sink_one_apply_per_frame(receiver):
-    blend = BlendMap(("jawOpen", "mouthSmileLeft"), np.array([[2.0, 0.0], [0.0, 1.0]]), 0.0, 1.0)
-    sink = VmcSink("127.0.0.1", receiver.getsockname()[1], blend)
-    try:
-        sink.send_frame(1, 0.5, None, np.array([0.2, 1.7]))
-        sink.send_frame(2, 0.6, None, None)  # no contractions: nothing to send
-        sink.send_frame(3, 0.7, None, np.array([0.7, -0.1]))
-        bundles = [OscBundle(receiver.recv(2048)) for _ in range(2)]
-    finally:
-        sink.close()
-    frames = [[(m.address, m.params) for m in b] for b in bundles]
-    assert frames[0] == [("/VMC/Ext/OK", [1]), ("/VMC/Ext/T", [0.5]), ("/VMC/Ext/Blend/Val", ["jawOpen", pytest.approx(0.4)]),
-                         ("/VMC/Ext/Blend/Val", ["mouthSmileLeft", 1.0]), ("/VMC/Ext/Blend/Apply", [])]
-    assert frames[1][2:4] == [("/VMC/Ext/Blend/Val", ["jawOpen", 1.0]), ("/VMC/Ext/Blend/Val", ["mouthSmileLeft", 0.0])]
+        transport.close()
 
 
 def test_vmc_map_parsing():
@@ -107,34 +93,13 @@ def test_vmc_map_file_not_found(tmp_path):
         load_vmc_map(tmp_path / "absent.toml", ("a",))
 
 
-def test_client_queue_drops_oldest_frames_and_keeps_control():
-    async def scenario():
-        queue = ClientQueue("c", maxlen=3)
-        queue.put_control("hello")
-        for i in range(10):
-            queue.put_frame(f"frame {i}")
-        queue.put_control("state")
-        got = [await queue.get() for _ in range(5)]
-        waiter = asyncio.ensure_future(queue.get())
-        await asyncio.sleep(0.01)
-        assert not waiter.done()  # an empty queue waits ...
-        queue.put_frame("frame 10")
-        assert await asyncio.wait_for(waiter, 1) == "frame 10"  # ... until something comes
-        queue.close()
-        return got, queue.dropped, await queue.get()
-
-    got, dropped, after_close = asyncio.run(scenario())
-    assert got == ["hello", "state", "frame 7", "frame 8", "frame 9"]
-    assert dropped == 7 and after_close is None
-
-
 def test_recorder_writes_a_take_with_gaps_missing(tmp_path):
     path = tmp_path / "rec.npz"
     recorder = Recorder(path, ("a", "b"), "mm")
     frames = {n: np.full((2, 3), float(n)) for n in (10, 11, 12, 14, 15)}  # 13 never arrived
     frames[12][1] = np.nan
     for n, f in frames.items():
-        recorder.send_frame(n, 1.0 + (n - 10) / 60, f, None)
+        recorder.write(n, 1.0 + (n - 10) / 60, f)
     recorder.close()
     take = read_take(path)
     assert take.markers == ("a", "b") and take.n_frames == 6 and take.first_frame == 10
@@ -169,7 +134,7 @@ def test_recorder_keeps_the_spool_when_the_take_cannot_be_written(tmp_path, capl
     recorder = Recorder(path, ("a", "b"), "mm")
     frames = {n: np.full((2, 3), float(n)) for n in range(5, 9)}
     for n, f in frames.items():
-        recorder.send_frame(n, n / 60, f, None)
+        recorder.write(n, n / 60, f)
     path.mkdir()  # something else took the name: the final rename fails, as on a full disk
     with pytest.raises(TakeFormatError, match="cannot write"):
         recorder.close()
@@ -205,32 +170,3 @@ def test_shipped_example_vmc_map_fits_the_default_rig():
     values = blend.apply(rig.contraction_vector({"Left_Zygomatic_Major": 1.9}))
     assert values[blend.names.index("mouthSmileLeft")] == pytest.approx(1.0, abs=0.01)
     assert values[blend.names.index("mouthSmileRight")] == 0.0
-
-
-def test_client_queue_never_loses_the_latest_state():
-    """A client that stops reading for longer than its control queue holds still gets the current state."""
-    async def drain(queue, n):
-        got = [await queue.get() for _ in range(n)]
-        queue.close()
-        return got
-
-    queue = ClientQueue("c", maxlen=2, control_maxlen=4)
-    queue.put_control("hello")
-    queue.put_state("state rate 1.2")
-    for i in range(10):
-        queue.put_control(f"status {i}")  # a status push a second while the client is stalled
-    assert asyncio.run(drain(queue, 4)) == ["state rate 1.2", "status 7", "status 8", "status 9"]
-
-    queue = ClientQueue("c", maxlen=2, control_maxlen=4)
-    queue.put_state("state rate 1.2")
-    queue.put_state("state rate 1.1")
-    for i in range(10):
-        queue.put_control(f"status {i}")
-        queue.put_frame(f"frame {i}")
-    queue.put_state("state rate 1.0")  # once newer, an older state may go like any other message
-    queue.put_control("ack")
-    assert asyncio.run(drain(queue, 6)) == ["status 8", "status 9", "state rate 1.0", "ack", "frame 8", "frame 9"]
-    queue = ClientQueue("c", maxlen=2)  # a reader keeping up gets every change, in order
-    queue.put_state("a")
-    queue.put_state("b")
-    assert asyncio.run(drain(queue, 2)) == ["a", "b"]

@@ -9,7 +9,7 @@ from pythonosc.osc_message import OscMessage as PyOscMessage
 from streamer.core.take import Take
 from streamer.errors import UsageError
 from streamer.formats import osc
-from streamer.sources import (FrameOrder, OutputAssembler, Replayer, ReplaySchedule, UdpSender, drain,
+from streamer.sources import (OutputAssembler, Replayer, ReplaySchedule, UdpSender, drain,
                               format_hostport, open_udp, parse_hostport)
 
 
@@ -29,23 +29,6 @@ def test_parse_hostport_refuses(text):
 
 def test_format_hostport():
     assert format_hostport("::1", 5) == "[::1]:5" and format_hostport("127.0.0.1", 5) == "127.0.0.1:5"
-
-
-def test_frame_order_late_repeated_and_new_run():
-    order = FrameOrder(new_run_pause=1.0)
-    assert order.classify(10, 0.0) == "ok"
-    order.accept(10, 0.0)
-    assert order.classify(11, 0.01) == "ok"
-    assert order.classify(10, 0.02) == "repeated"
-    assert order.classify(3, 0.02) == "late"
-    # classify changes nothing: a rejected frame never becomes the last one
-    assert order.last_number == 10
-    order.accept(12, 0.03)
-    assert order.classify(1, 0.5) == "late"       # fell back without a pause: late
-    assert order.classify(1, 1.03) == "new_run"   # after a second of silence: the sender started again
-    order.accept(1, 1.03, "new_run")
-    assert order.runs == 2 and order.last_number == 1
-    assert order.classify(2, 1.04) == "ok"
 
 
 def test_drain_reads_what_waits_without_blocking():

@@ -66,7 +66,7 @@ def run(args) -> int:
                     if len(values) != len(recorder.markers):
                         bad += 1
                         continue
-                    recorder.send_frame(number, t, values, None)
+                    recorder.write(number, t, values)
                     last_at = time.monotonic()
                 if args.frames is not None and recorder is not None and recorder.frames >= args.frames:
                     stopping.append(True)

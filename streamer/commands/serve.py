@@ -27,7 +27,11 @@ def _pairs(values, what: str) -> dict:
 def add_arguments(parser) -> None:
     parser.add_argument("--config", metavar="FILE.toml", help="config file (keys: see the README); flags override it")
     parser.add_argument("-c", "--calibration", metavar="CALIB.npz", help="the performer's calibration")
-    parser.add_argument("--rig", help="rig for the muscle solve and the preview's face (built-in name or folder)")
+    parser.add_argument("--performer", action="append", metavar="NAME=CALIB.npz",
+                        help="one performer of several (repeatable): NAME is the performer's subject in the capture "
+                             "stream (NatNet marker set, QTM label prefix) and its OSC prefix (/mocap/NAME/frame)")
+    parser.add_argument("--rig", help="rig for the muscle solve and the preview's face (built-in name or folder; "
+                                      "default: the rig the calibration was adapted for; 'none' for markers only)")
     parser.add_argument("--rate", type=float, metavar="THETA", help="exaggeration rate (default 1.5)")
     parser.add_argument("--region-rate", action="append", metavar="REGION=THETA", help="rate of one region")
     parser.add_argument("--param", action="append", metavar="NAME=VALUE", help="a method parameter")
@@ -37,10 +41,17 @@ def add_arguments(parser) -> None:
     parser.add_argument("--stats-time-constant", type=float, metavar="S",
                         help="seconds over which running statistics forget (default 30)")
     parser.add_argument("--osc-in", metavar="HOST:PORT", help="where /mocap/frame arrives (default 127.0.0.1:9000)")
-    parser.add_argument("--osc-out", action="append", metavar="HOST:PORT",
-                        help="send /streamer/markers and /streamer/muscles here (repeatable)")
-    parser.add_argument("--vmc-out", action="append", metavar="HOST:PORT",
-                        help="send the VMC protocol here (repeatable; needs --rig)")
+    parser.add_argument("--allow-from", action="append", metavar="ADDRESS[/BITS]",
+                        help="a network that may send frames and control over OSC (repeatable; default loopback only)")
+    parser.add_argument("--control-token", metavar="TOKEN",
+                        help="the token control requests must carry (default: generated and printed when listening "
+                             "beyond loopback; 'off' for none)")
+    parser.add_argument("--osc-out", action="append", metavar="HOST:PORT[?OPTIONS]",
+                        help="send /streamer/markers and /streamer/muscles here (repeatable; options: "
+                             "max_rate=HZ, performer=NAME)")
+    parser.add_argument("--vmc-out", action="append", metavar="HOST:PORT[?OPTIONS]",
+                        help="send the VMC protocol here (repeatable; needs a rig; options: max_rate=HZ, "
+                             "performer=NAME)")
     parser.add_argument("--vmc-map", metavar="FILE.toml",
                         help="channel -> blend shape mapping for VMC ('example' for the shipped ARKit-style one)")
     parser.add_argument("--ws", metavar="HOST:PORT",
@@ -49,18 +60,36 @@ def add_arguments(parser) -> None:
                         help="a web origin allowed to control the daemon besides its own page (repeatable)")
     parser.add_argument("--record", metavar="TAKE", help="record the exaggerated stream to this take file")
     parser.add_argument("--client-queue", type=int, metavar="N", help="frames queued per WebSocket client")
+    parser.add_argument("--max-clients", type=int, metavar="N",
+                        help="WebSocket clients served at once (default 64; more are refused)")
     parser.add_argument("--input-backlog", type=int, metavar="N",
                         help="waiting input frames beyond which the oldest are dropped (default 32)")
     parser.add_argument("--status-interval", type=float, metavar="S", help="seconds between status log lines")
 
 
+def _performers(values):
+    from pathlib import Path
+
+    from streamer.live.config import PerformerConfig
+
+    performers = []
+    for text in values or ():
+        name, sep, path = text.partition("=")
+        if not sep or not name or not path:
+            raise UsageError(f"--performer {text!r}: expected NAME=CALIB.npz")
+        performers.append(PerformerConfig(name, Path(path)))
+    return tuple(performers) or None
+
+
 def config_from_args(args):
-    from streamer.daemon import load_config, make_config
+    from streamer.live.config import load_config, make_config
 
     file_values = load_config(args.config) if args.config else {}
     ws = args.ws
     overrides = {
-        "calibration": args.calibration, "rig": args.rig, "rate": args.rate,
+        "calibration": args.calibration, "performers": _performers(args.performer), "rig": args.rig,
+        "rate": args.rate, "allow_from": tuple(args.allow_from) if args.allow_from else None,
+        "control_token": args.control_token, "max_clients": args.max_clients,
         "region_rates": _pairs(args.region_rate, "--region-rate"), "params": _pairs(args.param, "--param"),
         "stats": args.stats, "stats_time_constant": args.stats_time_constant, "osc_in": args.osc_in,
         "osc_out": tuple(args.osc_out) if args.osc_out else None,
@@ -86,7 +115,9 @@ def run(args) -> int:
         # One machine-readable line on standard output, for scripts (and tests) that start the daemon.
         print(json.dumps({"event": "listening", **listening}), flush=True)
         if "ws" in listening:
-            print(f"preview: http://{listening['ws']}/", file=sys.stderr, flush=True)
+            token = listening.get("control_token")
+            print(f"preview: http://{listening['ws']}/" + (f"?token={token}" if token else ""), file=sys.stderr,
+                  flush=True)
 
     serve(config, ready)
     return 0

@@ -6,8 +6,9 @@ Input (what a mocap system sends to ``streamer serve``):
   marker, NaN for a missing one), in the calibration's marker order, or in the order the sender declared last with
 * ``/mocap/markers``: ``K`` ``s``, the sender's marker names. The daemon maps them to the calibration's by name;
   calibration markers the sender does not name are missing, names the calibration does not know are ignored.
-* Control: ``/streamer/rate f`` (the global rate), ``/streamer/rate/REGION f``, ``/streamer/neutral i`` (capture the
-  next ``i`` frames as the neutral pose). Numbers may be sent as ``i``, ``f`` or ``d``.
+* Control: ``/streamer/rate f``, ``/streamer/rate/REGION f``, ``/streamer/neutral i`` and more, decoded by
+  :mod:`streamer.live.controls` (one vocabulary with the WebSocket's JSON).
+* With several performers, each sends ``/mocap/NAME/frame`` and ``/mocap/NAME/markers`` (NAME: the performer's).
 
 Bundles (nested too) are unpacked in order and their timetags are ignored: a frame is processed when it arrives.
 A datagram may carry at most :data:`MAX_MESSAGES` messages (bundles nested at most :data:`MAX_BUNDLE_DEPTH` deep);
@@ -47,7 +48,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from streamer.core.take import duplicate_names
-from streamer.errors import InputError
+from streamer.errors import OscRejected  # noqa: F401  (raised here; part of this codec's interface)
 
 #: Largest datagram the daemon sends: 1500-byte Ethernet MTU minus 20 (IPv4) and 8 (UDP) header bytes.
 MAX_DATAGRAM = 1472
@@ -91,17 +92,6 @@ REJECT_REASONS = (
     "unknown_markers",  # /mocap/markers names none of the calibration's markers
     "too_many",         # a datagram of more than MAX_MESSAGES messages
 )
-
-
-class OscRejected(InputError):
-    """An incoming OSC message was refused. ``reason`` is one of :data:`REJECT_REASONS`."""
-
-    def __init__(self, reason: str, problem: str, address: str | None = None):
-        assert reason in REJECT_REASONS, reason
-        self.reason = reason
-        self.problem = problem
-        self.address = address
-        super().__init__(f"{address}: {problem}" if address else problem)
 
 
 @dataclass(frozen=True)
@@ -402,18 +392,6 @@ class DecodedFrame:
     positions: np.ndarray
 
 
-@dataclass(frozen=True)
-class ControlMessage:
-    """A control request: ``kind`` is "rate", "region_rate" or "neutral"; ``region`` for "region_rate"."""
-
-    kind: str
-    value: float | int
-    region: str | None = None
-
-
-_NUMBER_TAGS = frozenset("ifdh")
-
-
 class FrameDecoder:
     """Turns ``/mocap/frame`` and ``/mocap/markers`` messages into frames in the calibration's marker order.
 
@@ -421,10 +399,13 @@ class FrameDecoder:
 
     Args:
         markers: the calibration's K marker names.
+        address: the frame address it decodes (``/mocap/frame``, or ``/mocap/NAME/frame`` for one performer of
+            several).
     """
 
-    def __init__(self, markers):
+    def __init__(self, markers, address: str = FRAME_ADDRESS):
         self.markers = tuple(markers)
+        self.address = address
         self._index = {name: i for i, name in enumerate(self.markers)}
         self.sender_markers: tuple[str, ...] | None = None
         self._n_floats = 3 * len(self.markers)
@@ -435,7 +416,7 @@ class FrameDecoder:
         """{(prefix bytes, total length): time format} of a plain /mocap/frame for ``n_floats`` coordinates."""
         layouts = {}
         for time_tag, fmt, size in (("d", ">d", 8), ("f", ">f", 4)):
-            head = message_header(FRAME_ADDRESS, "i" + time_tag + "f" * n_floats)
+            head = message_header(self.address, "i" + time_tag + "f" * n_floats)
             layouts[head] = (len(head) + 4 + size + 4 * n_floats, fmt, size)
         return layouts
 
@@ -455,7 +436,7 @@ class FrameDecoder:
         (number,) = struct.unpack_from(">i", data, pos)
         (time,) = struct.unpack_from(fmt, data, pos + 4)
         if not math.isfinite(time):
-            raise OscRejected("non_finite", f"frame {number}: time is {time}", FRAME_ADDRESS)
+            raise OscRejected("non_finite", f"frame {number}: time is {time}", self.address)
         coords = np.frombuffer(data, dtype=">f4", count=self._n_floats, offset=pos + 4 + size)
         coords = coords.astype(np.float64).reshape(-1, 3)
         return self._finish(number, time, coords)
@@ -502,7 +483,7 @@ class FrameDecoder:
         """Missing markers as whole rows, Inf refused, mapped to the calibration's order. ``coords`` is owned."""
         if not np.isfinite(coords).all():  # the common case costs one check
             if np.isinf(coords).any():
-                raise OscRejected("non_finite", f"frame {number}: infinite coordinate", FRAME_ADDRESS)
+                raise OscRejected("non_finite", f"frame {number}: infinite coordinate", self.address)
             coords[np.isnan(coords).any(axis=1)] = np.nan  # a marker is missing as a whole
         if self._src is not None:
             positions = np.full((len(self.markers), 3), np.nan)
@@ -510,34 +491,3 @@ class FrameDecoder:
         else:
             positions = coords
         return DecodedFrame(number, time, positions)
-
-
-def decode_control(message: OscMessage) -> ControlMessage:
-    """Decode ``/streamer/rate``, ``/streamer/rate/REGION`` or ``/streamer/neutral``; raises :class:`OscRejected`."""
-    address, types = message.address, message.types
-    if address == NEUTRAL_ADDRESS:
-        if len(types) != 1:
-            raise OscRejected("bad_count", f"expected one frame count, got {len(types)} arguments", address)
-        value = message.args[0]
-        if types in "fd" and isinstance(value, float) and value.is_integer():
-            value = int(value)  # many OSC controllers only send floats
-        elif types not in "ih":
-            raise OscRejected("bad_types", f"expected ',i', got ',{types}'", address)
-        if value < 1:
-            raise OscRejected("bad_value", f"frame count must be at least 1, got {value}", address)
-        return ControlMessage("neutral", int(value))
-    if address == RATE_ADDRESS or address.startswith(RATE_ADDRESS + "/"):
-        if len(types) != 1:
-            raise OscRejected("bad_count", f"expected one rate, got {len(types)} arguments", address)
-        if types not in _NUMBER_TAGS:
-            raise OscRejected("bad_types", f"expected ',f', got ',{types}'", address)
-        value = float(message.args[0])
-        if not math.isfinite(value):
-            raise OscRejected("non_finite", f"rate is {value}", address)
-        if address == RATE_ADDRESS:
-            return ControlMessage("rate", value)
-        region = address[len(RATE_ADDRESS) + 1:]
-        if not region or "/" in region:
-            raise OscRejected("unknown_address", "expected /streamer/rate/REGION", address)
-        return ControlMessage("region_rate", value, region)
-    raise OscRejected("unknown_address", "not a control address", address)

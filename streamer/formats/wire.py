@@ -7,7 +7,8 @@ Server to client:
 
 * ``hello``, once, first::
 
-    {"type": "hello", "version": 1,
+    {"type": "hello", "version": 3,
+     "performer": this connection's performer, "performers": [every performer's name],
      "markers": [K names], "channels": [C names], "units": "mm",
      "regions": {region: [marker names]}, "state": {...pipeline state: rate, region rates, parameters...},
      "control": true | false,          # may this client send control messages (see below)
@@ -39,64 +40,38 @@ Server to client:
      "orig": [K*3] input markers, "exag": [K*3] exaggerated markers (capture space, null where missing),
      "head": [16] | null   row-major head pose (head frame -> capture space),
      "c": [C] | null       contractions in channel order,
-     "proc_ms": time from the datagram's arrival to this message, in ms,
-     "sent": the daemon's wall clock (Unix seconds) when it queued this message}
+     "end_to_end_ms": time from the frame's arrival to its markers going out, in ms (/status's end_to_end),
+     "sent": the daemon's wall clock (Unix seconds) when it queued this message,
+     "performer": the performer's name}
 
   A client that reads too slowly loses its oldest frames (gaps in ``n``); it never slows the others.
 
 * ``state`` after any change of rate, parameters or outputs: ``{"type": "state", "state": {...}, "outputs": [...]}``.
 * ``status`` about once a second: ``{"type": "status", "status": {.../status JSON...}, "dropped": n}`` where
   ``dropped`` counts the frames this client lost to its full queue.
-* ``ack`` and ``error`` answer control messages: ``{"type": "ack", "request": ...}``,
-  ``{"type": "error", "reason": ..., "problem": ...}``.
+* ``ack`` and ``error`` answer control messages: ``{"type": "error", "reason": ..., "problem": ...}``.
 
-Client to server (control; accepted only where the hello said ``"control": true``)::
+* ``ack`` carries the request as applied: ``{"type": "ack", "request": {"type": "set_rate", "value": 1.3}}``.
 
-    {"type": "set_rate", "value": 1.3}
-    {"type": "set_region_rate", "region": "mouth", "value": 1.2}
-    {"type": "capture_neutral", "frames": 30}
-    {"type": "set_param", "name": NAME, "value": VALUE}
-    {"type": "set_output", "name": OUTPUT NAME, "enabled": false}
+Client to server: the control requests of :mod:`streamer.live.controls` (accepted only where the hello said
+``"control": true``).
 """
 
 from __future__ import annotations
 
 import json
 import math
-from dataclasses import dataclass
 
 import numpy as np
 
-from streamer.errors import InputError
+from streamer.errors import WireRejected  # noqa: F401  (raised here; part of this codec's interface)
 
-WIRE_VERSION = 2            # 2: the mesh basis in one ``basis`` message per channel, after the hello
+WIRE_VERSION = 3            # 2: the mesh basis in one ``basis`` message per channel, after the hello;
+                            # 3: performers, ``end_to_end_ms`` (was ``proc_ms``), acks carry the request
 
 #: Decimals kept for coordinates and contractions on the wire (0.1 micrometre for mm takes).
 COORD_DECIMALS = 4
 CONTRACTION_DECIMALS = 5
-
-CONTROL_TYPES = ("set_rate", "set_region_rate", "capture_neutral", "set_param", "set_output")
-
-#: Largest control message accepted, in characters (a page never needs more).
-MAX_CONTROL_CHARS = 4096
-
-
-class WireRejected(InputError):
-    """A client's message was refused; ``reason`` is "malformed", "unknown_type", "bad_value" or "forbidden"."""
-
-    def __init__(self, reason: str, problem: str):
-        self.reason = reason
-        self.problem = problem
-        super().__init__(problem)
-
-
-@dataclass(frozen=True)
-class ControlRequest:
-    """A decoded control message. ``kind`` is one of :data:`CONTROL_TYPES`; unused fields are None."""
-
-    kind: str
-    value: float | int | bool | str | None = None
-    name: str | None = None
 
 
 def _flat(values, decimals: int):
@@ -118,7 +93,8 @@ def _dumps(obj) -> str:
     return json.dumps(obj, separators=(",", ":"), allow_nan=False)
 
 
-def encode_hello(*, markers, channels, units, regions, state, control, outputs, mesh=None) -> str:
+def encode_hello(*, markers, channels, units, regions, state, control, outputs, mesh=None, performer=None,
+                 performers=()) -> str:
     """The hello message. ``mesh``: None or a dict with ``vertices`` (V, 3), ``triangles`` (T, 3) int,
     ``basis`` (M, V, 3) or None (its channels go in :func:`encode_basis` messages; the hello says how many),
     ``jaw`` (None or a dict: ``channel`` int, ``pivot`` (3,), ``axis`` (3,), ``weights`` (V,)), ``to_mesh`` (4, 4)
@@ -138,7 +114,7 @@ def encode_hello(*, markers, channels, units, regions, state, control, outputs, 
             "to_mesh": None if to_mesh is None else _flat(to_mesh, 9),
         }
     return _dumps({
-        "type": "hello", "version": WIRE_VERSION,
+        "type": "hello", "version": WIRE_VERSION, "performer": performer, "performers": list(performers),
         "markers": list(markers), "channels": list(channels), "units": units,
         "regions": {k: list(v) for k, v in (regions or {}).items()},
         "state": _jsonable(state), "control": bool(control), "outputs": list(outputs), "mesh": wire_mesh,
@@ -152,7 +128,7 @@ def encode_basis(channel: int, displacement) -> str:
 
 
 def encode_frame(number: int, time: float, original, exaggerated, head_pose, contractions,
-                 proc_ms: float, sent: float) -> str:
+                 end_to_end_ms: float, sent: float, performer: str | None = None) -> str:
     """One frame message. ``original``/``exaggerated``: (K, 3); ``head_pose``: (4, 4) or None;
     ``contractions``: (C,) or None."""
     return _dumps({
@@ -160,7 +136,7 @@ def encode_frame(number: int, time: float, original, exaggerated, head_pose, con
         "orig": _flat(original, COORD_DECIMALS), "exag": _flat(exaggerated, COORD_DECIMALS),
         "head": None if head_pose is None else _flat(head_pose, 7),
         "c": None if contractions is None else _flat(contractions, CONTRACTION_DECIMALS),
-        "proc_ms": round(float(proc_ms), 4), "sent": round(float(sent), 6),
+        "end_to_end_ms": round(float(end_to_end_ms), 4), "sent": round(float(sent), 6), "performer": performer,
     })
 
 
@@ -172,8 +148,11 @@ def encode_status(status, dropped: int) -> str:
     return _dumps({"type": "status", "status": _jsonable(status), "dropped": int(dropped)})
 
 
-def encode_ack(request: ControlRequest) -> str:
-    return _dumps({"type": "ack", "request": request.kind, "name": request.name, "value": _jsonable(request.value)})
+def encode_ack(request) -> str:
+    """The answer to an applied control request (a :mod:`streamer.live.controls` request)."""
+    from streamer.live.controls import describe
+
+    return _dumps({"type": "ack", "request": _jsonable(describe(request))})
 
 
 def encode_error(reason: str, problem: str) -> str:
@@ -193,58 +172,3 @@ def _jsonable(value):
     if isinstance(value, float) and not math.isfinite(value):
         return None
     return value
-
-
-def _number(obj, key) -> float:
-    value = obj.get(key)
-    if isinstance(value, bool) or not isinstance(value, (int, float)):
-        raise WireRejected("bad_value", f"{obj['type']}: {key!r} must be a number, got {value!r}")
-    try:
-        finite = math.isfinite(value)
-    except OverflowError:  # JSON integers have no size limit: one beyond a float's range is refused, not fatal
-        finite = False
-    if not finite:
-        raise WireRejected("bad_value", f"{obj['type']}: {key!r} must be finite")
-    return value
-
-
-def _name(obj, key) -> str:
-    value = obj.get(key)
-    if not isinstance(value, str) or not value:
-        raise WireRejected("bad_value", f"{obj['type']}: {key!r} must be a non-empty string, got {value!r}")
-    return value
-
-
-def decode_control(text) -> ControlRequest:
-    """Decode a client's control message; raises :class:`WireRejected`."""
-    if not isinstance(text, str):
-        raise WireRejected("malformed", "control messages are JSON text, not binary")
-    if len(text) > MAX_CONTROL_CHARS:
-        raise WireRejected("malformed", f"control message longer than {MAX_CONTROL_CHARS} characters")
-    try:
-        obj = json.loads(text)
-    except ValueError as exc:
-        raise WireRejected("malformed", f"not JSON: {exc}") from exc
-    if not isinstance(obj, dict) or not isinstance(obj.get("type"), str):
-        raise WireRejected("malformed", "a control message is a JSON object with a string 'type'")
-    kind = obj["type"]
-    if kind == "set_rate":
-        return ControlRequest(kind, float(_number(obj, "value")))
-    if kind == "set_region_rate":
-        return ControlRequest(kind, float(_number(obj, "value")), _name(obj, "region"))
-    if kind == "capture_neutral":
-        frames = _number(obj, "frames")
-        if frames != int(frames) or frames < 1:
-            raise WireRejected("bad_value", f"capture_neutral: 'frames' must be a positive integer, got {frames}")
-        return ControlRequest(kind, int(frames))
-    if kind == "set_param":
-        value = obj.get("value")
-        if not isinstance(value, (int, float, str, bool)) or (isinstance(value, float) and not math.isfinite(value)):
-            raise WireRejected("bad_value", f"set_param: 'value' must be a number, string or boolean, got {value!r}")
-        return ControlRequest(kind, value, _name(obj, "name"))
-    if kind == "set_output":
-        enabled = obj.get("enabled")
-        if not isinstance(enabled, bool):
-            raise WireRejected("bad_value", f"set_output: 'enabled' must be true or false, got {enabled!r}")
-        return ControlRequest(kind, enabled, _name(obj, "name"))
-    raise WireRejected("unknown_type", f"unknown control message type {kind!r}; known: {', '.join(CONTROL_TYPES)}")

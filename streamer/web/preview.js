@@ -285,7 +285,7 @@
     for (const region of Object.keys(h.regions || {})) {
       const label = document.createElement("label");
       const input = document.createElement("input");
-      Object.assign(input, { type: "range", min: "1", max: "2", step: "0.05", disabled: !h.control });
+      Object.assign(input, { type: "range", min: "0", max: "3", step: "0.05", disabled: !h.control });
       input.dataset.region = region;
       label.textContent = "Θ " + region + ": ";
       const value = document.createElement("b");
@@ -297,6 +297,22 @@
       regionsBox.appendChild(label);
       regionsBox.appendChild(input);
     }
+    // Several performers: a picker that reloads the page on the chosen one (its own stream, hello and face).
+    const picker = document.getElementById("performer");
+    const performers = h.performers || [];
+    document.getElementById("performers").hidden = performers.length < 2;
+    picker.textContent = "";
+    for (const name of performers) {
+      const option = document.createElement("option");
+      option.value = option.textContent = name;
+      option.selected = name === h.performer;
+      picker.appendChild(option);
+    }
+    picker.onchange = () => {
+      const query = new URLSearchParams(location.search);
+      query.set("performer", picker.value);
+      location.search = query.toString();
+    };
     onState(h.state);
   }
 
@@ -320,7 +336,7 @@
     preview.lastFrame = f;
     latest = f;
     arrivals.push(now);
-    daemonMs.push(f.proc_ms);
+    daemonMs.push(f.end_to_end_ms);
     transportMs.push(Date.now() - f.sent * 1000);
     while (arrivals.length && arrivals[0] < now - 1000) { arrivals.shift(); daemonMs.shift(); transportMs.shift(); }
   }
@@ -332,7 +348,14 @@
   }
 
   function connect() {
-    socket = new WebSocket((location.protocol === "https:" ? "wss://" : "ws://") + location.host + "/stream");
+    // The page's own query carries the control token (printed by the daemon when it listens beyond loopback) and
+    // the performer to show; both go on to the stream.
+    const query = new URLSearchParams(location.search);
+    const params = new URLSearchParams();
+    if (query.get("token")) params.set("token", query.get("token"));
+    if (query.get("performer")) params.set("performer", query.get("performer"));
+    const suffix = params.toString() ? "?" + params.toString() : "";
+    socket = new WebSocket((location.protocol === "https:" ? "wss://" : "ws://") + location.host + "/stream" + suffix);
     socket.onopen = () => { preview.connected = true; };
     socket.onclose = () => {
       preview.connected = false;
@@ -349,7 +372,9 @@
         preview.daemonDropped = m.dropped;
         preview.rejected = Object.values(m.status.rejected || {}).reduce((a, b) => a + b, 0);
       } else if (m.type === "error") { message.textContent = m.problem; preview.lastError = m.problem; }
-      else if (m.type === "ack" && m.request === "capture_neutral") message.textContent = "neutral capture started";
+      else if (m.type === "ack" && m.request && m.request.type === "capture_neutral") {
+        message.textContent = "neutral capture started";
+      }
     };
   }
 

@@ -46,7 +46,6 @@ def test_parse_literal_frame():
 def test_parse_literal_bundle_ignores_its_timetag():
     [message] = osc.parse_datagram(RATE_BUNDLE)
     assert message == osc.OscMessage("/streamer/rate", "f", (1.25,))
-    assert osc.decode_control(message) == osc.ControlMessage("rate", 1.25)
 
 
 def test_encode_matches_literal_frame():
@@ -309,33 +308,6 @@ def test_markers_of_another_calibration_are_refused_and_change_nothing():
 def test_bad_frames_are_rejected_by_kind(message, reason):
     with pytest.raises(osc.OscRejected) as info:
         osc.FrameDecoder(["a", "b"]).decode(message)
-    assert info.value.reason == reason
-
-
-@pytest.mark.parametrize("message, expected", [
-    (osc.OscMessage("/streamer/rate", "f", (1.3,)), osc.ControlMessage("rate", 1.3)),
-    (osc.OscMessage("/streamer/rate", "i", (1,)), osc.ControlMessage("rate", 1.0)),
-    (osc.OscMessage("/streamer/rate/mouth", "d", (1.2,)), osc.ControlMessage("region_rate", 1.2, "mouth")),
-    (osc.OscMessage("/streamer/neutral", "i", (30,)), osc.ControlMessage("neutral", 30)),
-    (osc.OscMessage("/streamer/neutral", "f", (30.0,)), osc.ControlMessage("neutral", 30)),
-])
-def test_control_messages(message, expected):
-    assert osc.decode_control(message) == expected
-
-
-@pytest.mark.parametrize("message, reason", [
-    (osc.OscMessage("/streamer/rate", "s", ("fast",)), "bad_types"),
-    (osc.OscMessage("/streamer/rate", "", ()), "bad_count"),
-    (osc.OscMessage("/streamer/rate", "ff", (1.0, 2.0)), "bad_count"),
-    (osc.OscMessage("/streamer/rate", "f", (float("nan"),)), "non_finite"),
-    (osc.OscMessage("/streamer/rate/", "f", (1.0,)), "unknown_address"),
-    (osc.OscMessage("/streamer/neutral", "f", (2.5,)), "bad_types"),
-    (osc.OscMessage("/streamer/neutral", "i", (0,)), "bad_value"),
-    (osc.OscMessage("/streamer/other", "i", (0,)), "unknown_address"),
-])
-def test_bad_control_messages(message, reason):
-    with pytest.raises(osc.OscRejected) as info:
-        osc.decode_control(message)
     assert info.value.reason == reason
 
 

@@ -1,4 +1,4 @@
-"""WebSocket JSON layout: literal expected messages, control decoding and its refusals."""
+"""WebSocket JSON layout: literal expected messages (control decoding: tests/live/test_controls.py)."""
 
 import json
 
@@ -12,10 +12,11 @@ def test_frame_message_literal():
     text = wire.encode_frame(
         12, 0.2, original=np.array([[1.0, 2.0, 3.0], [np.nan, np.nan, np.nan]]),
         exaggerated=np.array([[1.123456789, 2.0, 3.0], [np.nan, np.nan, np.nan]]),
-        head_pose=None, contractions=np.array([0.5, 0.0]), proc_ms=0.123456, sent=1700000000.25)
+        head_pose=None, contractions=np.array([0.5, 0.0]), end_to_end_ms=0.123456, sent=1700000000.25,
+        performer="jaw")
     assert text == ('{"type":"frame","n":12,"t":0.2,"orig":[1.0,2.0,3.0,null,null,null],'
-                    '"exag":[1.1235,2.0,3.0,null,null,null],"head":null,"c":[0.5,0.0],"proc_ms":0.1235,'
-                    '"sent":1700000000.25}')
+                    '"exag":[1.1235,2.0,3.0,null,null,null],"head":null,"c":[0.5,0.0],"end_to_end_ms":0.1235,'
+                    '"sent":1700000000.25,"performer":"jaw"}')
 
 
 def test_frame_message_is_strict_json_with_head_pose():
@@ -33,8 +34,10 @@ def test_hello_layout():
     hello = json.loads(wire.encode_hello(
         markers=("a", "b"), channels=("jaw",), units="mm", regions={"mouth": ("a",)},
         state={"rate": 1.5, "region_rates": {}, "method": np.str_("selective"), "x": np.float64(np.inf)},
-        control=True, outputs=[{"name": "osc 127.0.0.1:9", "kind": "osc", "enabled": True}], mesh=mesh))
-    assert hello["type"] == "hello" and hello["version"] == wire.WIRE_VERSION
+        control=True, outputs=[{"name": "osc 127.0.0.1:9", "kind": "osc", "enabled": True}], mesh=mesh,
+        performer="jaw", performers=("jaw", "cheeks")))
+    assert hello["type"] == "hello" and hello["version"] == wire.WIRE_VERSION == 3
+    assert hello["performer"] == "jaw" and hello["performers"] == ["jaw", "cheeks"]
     assert hello["markers"] == ["a", "b"] and hello["channels"] == ["jaw"] and hello["units"] == "mm"
     assert hello["regions"] == {"mouth": ["a"]} and hello["control"] is True
     assert hello["state"] == {"rate": 1.5, "region_rates": {}, "method": "selective", "x": None}
@@ -49,40 +52,10 @@ def test_hello_layout():
                                         control=False, outputs=[]))["mesh"] is None
 
 
-@pytest.mark.parametrize("text, expected", [
-    ('{"type":"set_rate","value":1.3}', wire.ControlRequest("set_rate", 1.3)),
-    ('{"type":"set_rate","value":1}', wire.ControlRequest("set_rate", 1.0)),
-    ('{"type":"set_region_rate","region":"mouth","value":1.2}', wire.ControlRequest("set_region_rate", 1.2, "mouth")),
-    ('{"type":"capture_neutral","frames":30}', wire.ControlRequest("capture_neutral", 30)),
-    ('{"type":"capture_neutral","frames":30.0}', wire.ControlRequest("capture_neutral", 30)),
-    ('{"type":"set_param","name":"gain_softness","value":0.5}', wire.ControlRequest("set_param", 0.5, "gain_softness")),
-    ('{"type":"set_output","name":"vmc 127.0.0.1:39539","enabled":false}',
-     wire.ControlRequest("set_output", False, "vmc 127.0.0.1:39539")),
-])
-def test_control_requests(text, expected):
-    assert wire.decode_control(text) == expected
 
 
-@pytest.mark.parametrize("text, reason", [
-    (b'{"type":"set_rate","value":1.3}', "malformed"),
-    ("not json", "malformed"),
-    ("[1, 2]", "malformed"),
-    ('{"value": 1}', "malformed"),
-    ('{"type":"set_rate","value":"1.3"}', "bad_value"),
-    ('{"type":"set_rate","value":true}', "bad_value"),
-    ('{"type":"set_rate","value":NaN}', "bad_value"),
-    ('{"type":"set_rate","value":Infinity}', "bad_value"),
-    ('{"type":"set_region_rate","value":1.2}', "bad_value"),
-    ('{"type":"set_rate","value":1' + "0" * 400 + '}', "bad_value"),           # an int beyond a float's range
-    ('{"type":"capture_neutral","frames":1' + "0" * 400 + '}', "bad_value"),
-    ('{"type":"capture_neutral","frames":0}', "bad_value"),
-    ('{"type":"capture_neutral","frames":2.5}', "bad_value"),
-    ('{"type":"set_param","name":"x","value":[1]}', "bad_value"),
-    ('{"type":"set_output","name":"x","enabled":"no"}', "bad_value"),
-    ('{"type":"shutdown"}', "unknown_type"),
-    ('{"type":"set_rate","value":1.3,"pad":"' + "x" * 5000 + '"}', "malformed"),
-])
-def test_bad_control_requests(text, reason):
-    with pytest.raises(wire.WireRejected) as info:
-        wire.decode_control(text)
-    assert info.value.reason == reason
+def test_ack_carries_the_request_as_applied():
+    from streamer.live.controls import SetRegionRate
+
+    assert json.loads(wire.encode_ack(SetRegionRate("mouth", 1.2))) == {
+        "type": "ack", "request": {"type": "set_region_rate", "region": "mouth", "value": 1.2}}

@@ -1,0 +1,91 @@
+"""A WebSocket client's outbox, pure: control messages, frames and bulk data kept apart.
+
+Three lanes, taken in this order by the client's writer:
+
+1. **control** (hello, acks, errors, state, status): few, always delivered, in order. Beyond ``control_maxlen``
+   waiting (a client that stopped reading through a minute of status pushes) the oldest are dropped, except the
+   latest state message, which is never dropped: a stalled client may miss intermediate states but always gets
+   the current one.
+2. **frames**: the newest ``maxlen``; older ones are dropped (counted in ``dropped``). A slow client loses its
+   oldest frames and never slows anyone else.
+3. **bulk** (the preview mesh's basis, megabytes for an adapted rig): sent only when no frame is waiting, so a
+   page that is still loading its face never delays its frames, and the pump paces bulk sends across clients.
+
+Nothing here blocks or awaits: the pump sets :attr:`ClientQueue.notify` to wake its writer when a message arrives.
+"""
+
+from __future__ import annotations
+
+import collections
+
+from streamer.errors import UsageError
+
+
+class ClientQueue:
+    #: Control messages kept waiting at most by default (a minute of status pushes and more).
+    CONTROL_MAXLEN = 64
+
+    def __init__(self, name: str, maxlen: int, control_maxlen: int = CONTROL_MAXLEN, performer: str | None = None,
+                 control: bool = False):
+        if maxlen < 1 or control_maxlen < 2:
+            raise UsageError(f"client queue lengths must be at least 1 (frames) and 2 (control), got {maxlen}, "
+                             f"{control_maxlen}")
+        self.name = name
+        self.performer = performer
+        self.control_allowed = control
+        self.frames: collections.deque = collections.deque(maxlen=maxlen)
+        self.control: collections.deque = collections.deque()  # bounded by hand: see put_control
+        self.bulk: collections.deque = collections.deque()
+        self.control_maxlen = control_maxlen
+        self._latest_state = None  # the newest state message, while it waits in ``control``
+        self.dropped = 0
+        self.sent = 0
+        self.closed = False
+        #: Called (no arguments) whenever a message is queued; the pump's wake-up.
+        self.notify = _nothing
+
+    def put_frame(self, text) -> None:
+        if len(self.frames) == self.frames.maxlen:
+            self.dropped += 1
+        self.frames.append(text)
+        self.notify()
+
+    def put_control(self, text) -> None:
+        control = self.control
+        control.append(text)
+        if len(control) > self.control_maxlen:
+            if control[0] is self._latest_state:
+                del control[1]  # the oldest other message goes; the current state stays
+            else:
+                control.popleft()
+        self.notify()
+
+    def put_state(self, text) -> None:
+        """A state message: queued like any control message, and never the one dropped while it is the latest."""
+        self._latest_state = text
+        self.put_control(text)
+
+    def put_bulk(self, texts) -> None:
+        self.bulk.extend(texts)
+        self.notify()
+
+    def next_message(self) -> tuple[str, object] | None:
+        """``(lane, message)`` of the next message to send ("control", "frame" or "bulk"), or None."""
+        if self.control:
+            text = self.control.popleft()
+            if text is self._latest_state:
+                self._latest_state = None
+            return "control", text
+        if self.frames:
+            return "frame", self.frames.popleft()
+        if self.bulk:
+            return "bulk", self.bulk.popleft()
+        return None
+
+    def close(self) -> None:
+        self.closed = True
+        self.notify()
+
+
+def _nothing() -> None:
+    pass

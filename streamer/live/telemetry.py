@@ -1,0 +1,53 @@
+"""Counting and logging for the live session: rate-limited fault logs and latency percentiles. Pure (the clock is
+injected)."""
+
+from __future__ import annotations
+
+import logging
+import time
+
+import numpy as np
+
+#: Percentiles are computed over this many most recent frames.
+LATENCY_WINDOW = 4096
+
+
+class KindLog:
+    """Logs a fault of each kind at most once per ``interval`` seconds, then how many more came meanwhile."""
+
+    def __init__(self, logger, interval: float, clock=time.monotonic):
+        self.logger, self.interval, self.clock = logger, interval, clock
+        self._last: dict[str, float] = {}
+        self._suppressed: dict[str, int] = {}
+
+    def __call__(self, kind: str, text: str, level: int = logging.WARNING, exc_info=None) -> None:
+        now = self.clock()
+        last = self._last.get(kind)
+        if last is not None and now - last < self.interval:
+            self._suppressed[kind] = self._suppressed.get(kind, 0) + 1
+            return
+        more = self._suppressed.pop(kind, 0)
+        suffix = f" (and {more} more in the last {now - last:.0f} s)" if more else ""
+        self.logger.log(level, "%s: %s%s", kind, text, suffix, exc_info=exc_info)
+        self._last[kind] = now
+
+
+class LatencyWindow:
+    """The last :data:`LATENCY_WINDOW` durations (ns) and their percentiles in ms."""
+
+    def __init__(self, size: int = LATENCY_WINDOW):
+        self._values = np.zeros(size, dtype=np.int64)
+        self._count = 0
+
+    def add(self, ns: int) -> None:
+        self._values[self._count % len(self._values)] = ns
+        self._count += 1
+
+    def summary(self) -> dict:
+        n = min(self._count, len(self._values))
+        if n == 0:
+            return {"count": 0, "p50": None, "p99": None, "max": None}
+        values = self._values[:n] / 1e6
+        p50, p99 = np.percentile(values, [50, 99])
+        return {"count": int(self._count), "p50": round(float(p50), 4), "p99": round(float(p99), 4),
+                "max": round(float(values.max()), 4)}

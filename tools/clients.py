@@ -1,0 +1,139 @@
+"""Hundreds of WebSocket clients connecting to `streamer serve` while OSC streams at 240 Hz, plus one that stalls:
+the OSC output must lose nothing and stay fast.
+
+    OPENBLAS_NUM_THREADS=1 .venv/bin/python tools/clients.py [--clients 300] [--rounds 3] [--rate 240]
+        [--rig streamer-face] [--max-clients 64]
+
+Each round connects the clients at once (each is sent the hello and, with a rig, the preview's mesh basis: about
+5 MB for the adapted rig), reads for a few seconds, and disconnects them. End to end is measured by this process
+(send time to receive time of each frame's /streamer/markers, one clock), beside the daemon's own /status.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import socket
+import threading
+import time
+
+import numpy as np
+
+from live_rig import Daemon, Receiver, calibration, frame_datagram, machine
+
+
+def crowd(ws: str, n: int, seconds: float) -> dict:
+    """``n`` clients connect at once, read for ``seconds``, leave; how many got in, were refused, got the basis."""
+    from websockets.asyncio.client import connect
+    from websockets.exceptions import InvalidStatus
+
+    result = {"connected": 0, "refused": 0, "failed": 0, "complete_basis": 0, "frames": 0}
+
+    async def client():
+        try:
+            async with connect(f"ws://{ws}/stream", max_size=None, compression=None, open_timeout=30) as connection:
+                result["connected"] += 1
+                deadline = time.monotonic() + seconds
+                basis_expected = basis = None
+                while time.monotonic() < deadline:
+                    try:
+                        text = await asyncio.wait_for(connection.recv(), max(0.01, deadline - time.monotonic()))
+                    except asyncio.TimeoutError:
+                        break
+                    if text.startswith('{"type":"hello"'):
+                        import json
+
+                        mesh = json.loads(text)["mesh"]
+                        basis_expected, basis = (mesh or {}).get("basis_channels", 0), 0
+                    elif text.startswith('{"type":"basis"'):
+                        basis += 1
+                    elif text.startswith('{"type":"frame"'):
+                        result["frames"] += 1
+                if basis_expected is not None and basis == basis_expected:
+                    result["complete_basis"] += 1
+        except InvalidStatus:
+            result["refused"] += 1
+        except (OSError, asyncio.TimeoutError, Exception):
+            result["failed"] += 1
+
+    async def main():
+        await asyncio.gather(*(client() for _ in range(n)))
+
+    asyncio.run(main())
+    return result
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--clients", type=int, default=300)
+    parser.add_argument("--rounds", type=int, default=3)
+    parser.add_argument("--rate", type=float, default=240.0)
+    parser.add_argument("--seconds", type=float, default=6.0, help="seconds each round's clients stay")
+    parser.add_argument("--rig", default="streamer-face", help="'none' for no mesh basis")
+    parser.add_argument("--max-clients", type=int, default=64)
+    args = parser.parse_args()
+    path, cal, take = calibration()
+    data = take.reorder(cal.markers).frames
+    rx = Receiver()
+    daemon = Daemon(path, rx.port, "--max-clients", str(args.max_clients), rig=args.rig)
+    stalled = socket.create_connection(("127.0.0.1", int(daemon.ws.rsplit(":", 1)[1])))
+    stalled.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)
+    stalled.sendall((f"GET /stream HTTP/1.1\r\nHost: {daemon.ws}\r\nUpgrade: websocket\r\nConnection: Upgrade\r\n"
+                     "Sec-WebSocket-Key: dGhlIHNhbXBsZSBub25jZQ==\r\nSec-WebSocket-Version: 13\r\n\r\n").encode())
+    tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    sent_at: dict[int, float] = {}
+    stop = threading.Event()
+    n_sent = [0]
+
+    def stream():
+        interval, start, n = 1.0 / args.rate, time.perf_counter(), 0
+        while not stop.is_set():
+            due = start + n * interval
+            now = time.perf_counter()
+            if due > now:
+                time.sleep(due - now)
+            sent_at[n] = time.perf_counter()
+            tx.sendto(frame_datagram(n, n / args.rate, data[n % len(data)]), daemon.osc_in)
+            n += 1
+            n_sent[0] = n
+
+    sender = threading.Thread(target=stream, daemon=True)
+    sender.start()
+    time.sleep(2.0)
+    rounds = []
+    try:
+        for _ in range(args.rounds):
+            first = n_sent[0]
+            outcome = crowd(daemon.ws, args.clients, args.seconds)
+            last = n_sent[0]
+            rounds.append((first, last, outcome))
+            time.sleep(1.0)
+        stop.set()
+        sender.join(2)
+        time.sleep(0.5)
+        status = daemon.status()
+    finally:
+        stop.set()
+        stalled.close()
+        daemon.stop()
+        rx.close()
+    print(f"# clients: {machine()}; {args.clients} clients a round x {args.rounds}, OSC at {args.rate:g} Hz, rig "
+          f"{args.rig}, max_clients {args.max_clients}\n")
+    print("| round | OSC frames sent | lost | end-to-end p50 ms | p99 ms | max ms | clients in | refused | failed | "
+          "got the whole basis |")
+    print("|---|---|---|---|---|---|---|---|---|---|")
+    for i, (first, last, outcome) in enumerate(rounds, 1):
+        numbers = range(first, last)
+        lost = sum(1 for n in numbers if n not in rx.frames)
+        latency = np.array([(rx.frames[n][0] - sent_at[n]) * 1e3 for n in numbers if n in rx.frames])
+        p50, p99, worst = (np.percentile(latency, [50, 99]).tolist() + [latency.max()]) if len(latency) else [0] * 3
+        print(f"| {i} | {last - first:,} | {lost} | {p50:.2f} | {p99:.2f} | {worst:.2f} | {outcome['connected']} | "
+              f"{outcome['refused']} | {outcome['failed']} | {outcome['complete_basis']} |")
+    total_lost = n_sent[0] - len(rx.frames)
+    print(f"\nall rounds: {n_sent[0]:,} frames sent, {total_lost} lost; the daemon counted "
+          f"{status['rejected']}; its end-to-end p99 {status['latency_ms']['end_to_end']['p99']} ms")
+    return 0 if total_lost == 0 else 1
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
