@@ -26,6 +26,7 @@ COMMAND_MODULES = (
     "solve",
     "render",
     "serve",
+    "control",
     "replay",
     "record",
 )

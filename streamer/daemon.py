@@ -333,7 +333,7 @@ class Daemon:
                         await connection.send(text)
                     await asyncio.sleep(0)  # let the frame path run between two bulk messages
                 else:
-                    await connection.send(text)
+                    await connection.send(text, text=True)  # frames come as UTF-8 bytes, the rest as str
                 client.sent += 1
         except ConnectionClosed:
             pass

@@ -6,8 +6,8 @@ Three lanes, taken in this order by the client's writer:
    waiting (a client that stopped reading through a minute of status pushes) the oldest are dropped, except the
    latest state message, which is never dropped: a stalled client may miss intermediate states but always gets
    the current one.
-2. **frames**: the newest ``maxlen``; older ones are dropped (counted in ``dropped``). A slow client loses its
-   oldest frames and never slows anyone else.
+2. **frames** (JSON as UTF-8 bytes, encoded once for every client): the newest ``maxlen``; older ones are
+   dropped (counted in ``dropped``). A slow client loses its oldest frames and never slows anyone else.
 3. **bulk** (the preview mesh's basis, megabytes for an adapted rig): sent only when no frame is waiting, so a
    page that is still loading its face never delays its frames, and the pump paces bulk sends across clients.
 

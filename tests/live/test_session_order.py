@@ -1,8 +1,8 @@
-"""One sender's frame order: late, repeated, restarted, absurd numbers and times."""
+"""The session's frame order of one sender: late, repeated, restarted, absurd numbers and times."""
 
 import math
 
-from streamer.live.order import Arrival, FrameOrder
+from streamer.live.session import Arrival, FrameOrder
 
 
 def accept(order, n, t, arrival):

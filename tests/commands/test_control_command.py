@@ -1,0 +1,39 @@
+"""`streamer control` (python-osc on the sending side) against a running daemon."""
+
+import subprocess
+
+import pytest
+
+from live_helpers import ThreadDaemon, child_env, live_files, streamer_command, wait_for
+from streamer.daemon import DaemonConfig
+
+
+def control(*args):
+    return subprocess.run(streamer_command("control", *args), capture_output=True, text=True, env=child_env(),
+                          timeout=60)
+
+
+def test_control_sets_rates_and_starts_a_neutral_capture():
+    files = live_files()
+    daemon = ThreadDaemon(DaemonConfig(calibration=files["calibration"], rig="none", osc_in="127.0.0.1:0",
+                                       ws="127.0.0.1:0", status_interval=60.0))
+    address = "%s:%d" % daemon.osc_in
+    try:
+        result = control(address, "--rate", "1.25", "--region-rate", "mouth=1.6", "--neutral", "30")
+        assert result.returncode == 0, result.stderr
+        assert result.stdout.splitlines() == ["sent /streamer/rate 1.25", "sent /streamer/rate/mouth 1.6",
+                                              "sent /streamer/neutral 30"]
+        state = wait_for(lambda: (s := daemon.status()["state"])["capturing_neutral"] and s, 10,
+                         what="the requests to apply")
+        assert state["rate"] == 1.25 and state["region_rates"] == {"mouth": pytest.approx(1.6)}  # (OSC's float32)
+        result = control(address, "--rate", "9")   # out of range: refused by the daemon, counted
+        wait_for(lambda: daemon.status()["rejected"].get("bad_control") == 1, 10, what="the refusal")
+    finally:
+        daemon.stop()
+
+
+def test_control_needs_something_to_send():
+    result = control("127.0.0.1:9")
+    assert result.returncode == 2 and "nothing to send" in result.stderr
+    result = control("127.0.0.1:9", "--output", "osc x=maybe")
+    assert result.returncode == 2 and "NAME=on" in result.stderr
