@@ -373,9 +373,13 @@ class LiveSession:
     # -------------------------------------------------------------------------------------------- OSC input
 
     def receive_datagrams(self, batch):
-        """Handle a batch of :class:`~streamer.sources.Datagram` (data, peer, arrival_ns), in order; yields
-        :class:`Send` items as each is ready. The pump must exhaust the iterator."""
-        events = self._decode_batch(batch)
+        """Handle a batch of :class:`~streamer.sources.Datagram` (data, peer, arrival_ns), in order. Decodes the
+        whole batch at once, then returns an iterator that processes its frames and yields :class:`Send` items as
+        each is ready (so a frame's markers go out before its muscles are solved): the pump must exhaust it."""
+        return self._act(self._decode_batch(batch))
+
+    def _act(self, events):
+        """Second pass: per performer only the newest ``input_backlog`` frames; controls in their place."""
         skip = collections.Counter()
         for kind, performer, *_ in events:
             if kind == "frame":
