@@ -1,4 +1,4 @@
-"""Shared fixtures: the shared data folder, and small synthetic takes whose answers are known by construction.
+"""Shared fixtures: the reference data folder, and small synthetic takes whose answers are known by construction.
 
 A synthetic take is a face in its own head frame (a rest pose plus a few expression patterns of the non-skull
 markers, switched on by smooth activations) seen through a known rigid head motion. The head holds still at pose
@@ -18,25 +18,20 @@ from streamer.core.take import Take
 
 REPO = Path(__file__).resolve().parents[1]
 #: Reference data copied into the repository (tests/data/README.md names each source and licence).
-SHARED_DATA = REPO / "tests" / "data"
-ANIMFACE = SHARED_DATA / "animface"
+REFERENCE_DATA = REPO / "tests" / "data"
+ANIMFACE = REFERENCE_DATA / "animface"
 
 
 @pytest.fixture(scope="session")
-def shared_data() -> Path:
-    """The shared data folder; tests that need it skip (with the reason) only where it is absent."""
-    if not SHARED_DATA.is_dir():
-        pytest.skip(f"shared data folder not found at {SHARED_DATA} (tests on real takes need it)")
-    return SHARED_DATA
+def reference_data() -> Path:
+    """The reference data folder, part of the repository: a missing file there fails the test that reads it."""
+    return REFERENCE_DATA
 
 
 @pytest.fixture(scope="session")
-def animface(shared_data) -> Path:
+def animface(reference_data) -> Path:
     """The AnimFace takes (JawMoCap, CheeksMoCap as .c3d and .trc)."""
-    folder = shared_data / "animface"
-    if not (folder / "JawMoCap.c3d").is_file() or not (folder / "CheeksMoCap.c3d").is_file():
-        pytest.skip(f"AnimFace takes not found in {folder}")
-    return folder
+    return reference_data / "animface"
 
 
 def rotation_about(axis, degrees: float) -> np.ndarray:
@@ -272,7 +267,7 @@ def horn():
 # ------------------------------------------------------------------------------------------ real takes, C3D
 def read_c3d_points(path) -> tuple[np.ndarray, list[str], dict]:
     """(T, K, 3) points (NaN where missing), labels and the parsed file, read by ezc3d: an independent reader."""
-    ezc3d = pytest.importorskip("ezc3d", reason="ezc3d (test dependency) is the independent C3D reader")
+    import ezc3d  # a test dependency: the independent C3D reader
     c = ezc3d.c3d(str(path))
     labels = list(c["parameters"]["POINT"]["LABELS"]["value"])
     index = 2

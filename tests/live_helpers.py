@@ -41,8 +41,6 @@ def live_files() -> dict:
     The calibration is fitted on JawMoCap frames 0:400 (rank 8, 200 sweeps: enough for a stable basis; the live
     tests check transport against ``exaggerate_take`` of the same calibration, not the calibration's quality).
     """
-    if not JAW.is_file():
-        pytest.skip(f"AnimFace takes not found in {ANIMFACE} (the live tests replay a real take)")
     if "files" not in _cache:
         from streamer.core.calibration import calibrate
         from streamer.formats.calibration import load_calibration, save_calibration

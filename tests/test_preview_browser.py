@@ -9,6 +9,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from playwright import sync_api as playwright  # a test dependency; the browser itself is a system package
 
 from live_helpers import REPO, DaemonProcess, UdpCollector, child_env, live_files, streamer_command, wait_for
 from streamer.core.frames import MarkerFrame
@@ -16,7 +17,8 @@ from streamer.core.pipeline import Pipeline
 from streamer.rigs import load_rig
 
 CHROMIUM = shutil.which("chromium") or "/usr/bin/chromium"
-#: DESIGN.md section 5: the flags headless Chromium needs here (WebGL through SwiftShader).
+#: The flags headless Chromium needs on a machine without a GPU: WebGL runs through SwiftShader, which recent
+#: Chromium enables with --disable-gpu only together with --enable-unsafe-swiftshader.
 FLAGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
          "--disable-background-networking", "--disable-component-update", "--disable-sync",
          "--enable-unsafe-swiftshader"]
@@ -25,7 +27,6 @@ ARTIFACTS = REPO / "test-artifacts"
 #: switch from 1.5 to 1 (measured for switches every 6 frames of the looped excerpt), so identity is checked after.
 SETTLE_FRAMES = 50
 
-playwright = pytest.importorskip("playwright.sync_api", reason="python playwright is not installed")
 pytestmark = pytest.mark.skipif(not Path(CHROMIUM).exists(), reason=f"no Chromium at {CHROMIUM}")
 
 

@@ -22,8 +22,6 @@ from streamer.errors import UsageError
 
 REPO = Path(__file__).resolve().parents[1]
 WATERS = REPO / "tests" / "data" / "waters-simpleface"
-needs_waters = pytest.mark.skipif(not (WATERS / "waters_face_full_mirrored.obj").exists(),
-                                  reason=f"Waters SimpleFace data not found at {WATERS}")
 
 SIZE = 120
 BACKGROUND = (1.0, 1.0, 1.0)
@@ -38,8 +36,6 @@ def renderer():
 @pytest.fixture(scope="module")
 def waters():
     """(rest vertices, triangles, happiness vertices) of Waters' face: the OBJ, and the reference npz's smile."""
-    if not (WATERS / "waters_face_full_mirrored.obj").exists():
-        pytest.skip(f"Waters SimpleFace data not found at {WATERS}")
     mesh = trimesh.load(WATERS / "waters_face_full_mirrored.obj", process=False)
     ref = np.load(WATERS / "expressions-reference.npz")
     happy = ref["deformed_vertices"][list(ref["expressions"]).index("Happiness")]

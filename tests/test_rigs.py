@@ -10,8 +10,6 @@ from streamer.errors import RigError, UsageError
 
 REPO = Path(__file__).resolve().parents[1]
 WATERS = REPO / "tests" / "data" / "waters-simpleface"
-needs_waters = pytest.mark.skipif(not (WATERS / "expressions-reference.npz").exists(),
-                                  reason=f"Waters SimpleFace data not found at {WATERS}")
 
 
 @pytest.fixture(scope="module")
@@ -19,7 +17,6 @@ def waters():
     return rigs.load_rig(WATERS)
 
 
-@needs_waters
 def test_waters_reader_builds_the_mirrored_welded_face(waters):
     ref = np.load(WATERS / "expressions-reference.npz")
     assert waters.vertices.shape == (478, 3)
@@ -31,7 +28,6 @@ def test_waters_reader_builds_the_mirrored_welded_face(waters):
         assert waters.contraction_vector(waters.expressions[name]) == pytest.approx(row, abs=0)
 
 
-@needs_waters
 def test_waters_macros_reproduce_the_independent_reference(waters):
     ref = np.load(WATERS / "expressions-reference.npz")
     for name, q, expected in zip(ref["expressions"], ref["contractions"], ref["deformed_vertices"]):
@@ -41,7 +37,6 @@ def test_waters_macros_reproduce_the_independent_reference(waters):
         assert np.abs(got - expected).max() < 1e-9, name
 
 
-@needs_waters
 def test_waters_ranges_cover_the_books_macros(waters):
     ranges = waters.ranges
     for values in waters.expressions.values():
@@ -83,7 +78,6 @@ def test_simpleface_errors_name_the_file(tmp_path):
         rigs.load_rig("no-such-rig-name")
 
 
-@needs_waters
 def test_rig_format_round_trip(tmp_path, waters):
     folder = rigs.write_rig(waters, tmp_path / "copy")
     again = rigs.load_rig(folder)

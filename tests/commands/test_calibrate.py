@@ -238,7 +238,6 @@ def test_calibrate_adapts_the_rig_to_the_performer_unless_told_not_to(cli, animf
 WATERS = Path(__file__).resolve().parents[1] / "data" / "waters-simpleface"
 
 
-@pytest.mark.skipif(not WATERS.exists(), reason=f"Waters' SimpleFace files not found in {WATERS}")
 def test_a_rig_it_cannot_adapt_is_skipped_with_the_reason(cli, animface_excerpts, tmp_path):
     """Waters' face has no marker set (it gives no regions either): the calibration is made, the rig fit is not,
     and the summary says why."""

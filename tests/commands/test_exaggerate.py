@@ -153,8 +153,7 @@ def test_region_rate_keeps_a_region_unchanged(cli, calibrations, animface_excerp
     from streamer.formats.calibration import load_calibration
 
     cal = load_calibration(calibrations["Jaw", "selective"])
-    if "jaw" not in cal.region_names():
-        pytest.skip("the built-in rig's marker set gives these markers no 'jaw' region")
+    assert "jaw" in cal.region_names()   # the built-in rig's AnimFace marker set has a jaw region
     out = tmp_path / "out.c3d"
     code, _, err = cli("exaggerate", animface_excerpts["Jaw"], "-c", calibrations["Jaw", "selective"],
                        "--rate", "1.5", "--region-rate", "jaw=1.0", "-o", out)

@@ -17,8 +17,6 @@ from streamer.errors import UsageError
 REPO = Path(__file__).resolve().parents[2]
 WATERS = REPO / "tests" / "data" / "waters-simpleface"
 
-pytestmark = pytest.mark.skipif(not (WATERS / "faceline.dat").exists(),
-                                reason=f"Waters SimpleFace data not found at {WATERS}")
 
 
 @pytest.fixture(scope="module")
@@ -139,15 +137,11 @@ def test_usage_errors(tmp_path, capsys):
 # Takes: exaggerated with the live pipeline, solved on the project's rig
 
 ANIMFACE = REPO / "tests" / "data" / "animface"
-needs_animface = pytest.mark.skipif(not (ANIMFACE / "CheeksMoCap.c3d").exists(),
-                                    reason=f"AnimFace takes not found at {ANIMFACE}")
 
 
 @pytest.fixture(scope="module")
 def short_take(tmp_path_factory):
     """The first 4 s of the Cheeks take (a smile at about frame 110) and a calibration made on it, as files."""
-    if not (ANIMFACE / "CheeksMoCap.c3d").exists():
-        pytest.skip(f"AnimFace takes not found at {ANIMFACE}")
     from streamer.core.calibration import calibrate
     from streamer.formats.calibration import save_calibration
     from streamer.formats.takes import read_take, write_take
@@ -160,7 +154,6 @@ def short_take(tmp_path_factory):
     return folder / "cheeks.npz", folder / "cheeks-calib.npz", take, calibration
 
 
-@needs_animface
 def test_take_frame_shows_the_contractions_the_pipeline_solves(tmp_path, short_take, capsys):
     # The picture of frame 110 at Θ 1.5 is the rig deformed by the contractions that the live pipeline and the solve
     # give for it, run here directly, written as a contractions file and rendered through that source.
@@ -185,7 +178,6 @@ def test_take_frame_shows_the_contractions_the_pipeline_solves(tmp_path, short_t
     assert np.array_equal(png(via_take), png(via_csv))
 
 
-@needs_animface
 def test_take_grid_layout_and_rates(tmp_path, short_take, capsys):
     take_path, calib_path, _, _ = short_take
     out = tmp_path / "grid.png"
@@ -209,7 +201,6 @@ def test_take_grid_layout_and_rates(tmp_path, short_take, capsys):
         assert np.abs(cell(b, 1, 0) - cell(b, 0, 0)).max() > 40  # the smile is not the rest face
 
 
-@needs_animface
 def test_take_markers_in_two_colours(tmp_path, short_take):
     take_path, calib_path, _, _ = short_take
     out = tmp_path / "m.png"
@@ -220,7 +211,6 @@ def test_take_markers_in_two_colours(tmp_path, short_take):
     assert ((r - b > 100) & (r - g > 60)).sum() > 20  # exaggerated, orange (they moved off the blue ones)
 
 
-@needs_animface
 def test_take_needs_a_rig_with_its_markers(tmp_path, short_take, capsys):
     take_path, calib_path, _, _ = short_take
     assert cli.main(["render", str(take_path), "-c", str(calib_path), "--rig", str(WATERS), "--frame", "0",

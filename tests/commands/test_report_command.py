@@ -96,7 +96,6 @@ def test_report_errors_name_the_problem(files, tmp_path, capsys):
     assert exit_info.value.code == 2
 
 
-@pytest.mark.skipif(not (ANIMFACE / "JawMoCap.c3d").exists(), reason=f"AnimFace takes not found at {ANIMFACE}")
 def test_report_on_a_real_take_with_the_paper_method(tmp_path):
     # The first 8 s of the jaw take (its big opening is at 5.5-8 s), calibrated with the seed's Eq. 6.
     short = read_take(ANIMFACE / "JawMoCap.c3d").slice(0, 480)

@@ -81,13 +81,12 @@ def test_rate_scales_the_displacement_and_keeps_the_ranges(synth_files, capsys):
 def test_solve_errors(synth_files, capsys, tmp_path):
     folder, take, truth, cal = synth_files
     waters = DATA / "waters-simpleface"
-    if waters.exists():            # a rig without a marker set cannot be solved from markers
-        assert cli.main(["solve", str(take), "-c", str(cal), "--rig", str(waters), "-o", str(tmp_path / "x.csv")]) == 2
-        assert "marker set" in capsys.readouterr().err
+    # A rig without a marker set cannot be solved from markers.
+    assert cli.main(["solve", str(take), "-c", str(cal), "--rig", str(waters), "-o", str(tmp_path / "x.csv")]) == 2
+    assert "marker set" in capsys.readouterr().err
     assert cli.main(["solve", str(take), "-c", str(cal), "--rig", "no-such-rig", "-o", str(tmp_path / "x.csv")]) == 2
 
 
-@pytest.mark.skipif(not (DATA / "animface" / "JawMoCap.c3d").exists(), reason=f"AnimFace takes not found in {DATA}")
 @pytest.mark.parametrize("name, frames", [("JawMoCap", 1590), ("CheeksMoCap", 1499)])
 def test_animface_takes_at_rate_1_5_meet_the_fit_figure(name, frames, tmp_path, capsys):
     """The issue's figure: fit_rms at most 35% of displacement_rms at Θ = 1.5, on the rig adapted to the performer

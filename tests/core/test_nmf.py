@@ -270,8 +270,7 @@ def test_rank_at_the_limit_and_bad_values_behind_the_mask_are_accepted():
 # ------------------------------------------------------------------------------------- fit: scikit-learn peer
 @pytest.mark.parametrize("sweeps", [1, 20, 300])
 def test_divergence_no_worse_than_scikit_learn_from_the_same_start(sweeps):
-    pytest.importorskip("sklearn")
-    from sklearn.decomposition import NMF
+    from sklearn.decomposition import NMF  # a test dependency: the peer NMF
 
     m = noisy_matrix(n=60, m=400, seed=21)
     rng = np.random.default_rng(4)

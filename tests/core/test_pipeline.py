@@ -344,8 +344,7 @@ def test_neutral_range_outside_the_take_is_a_usage_error(scene):
 
 def test_offline_only_methods_refuse_to_run_live():
     offline = [name for name, m in METHODS.items() if not m.causal]
-    if not offline:
-        pytest.skip("no offline-only method is registered")
+    assert offline, "the offline-only method (cartoon) is registered"
     s = make_synthetic_take(200, seed=38)
     cal = calibrate(s.take, method=offline[0], neutral=(0, 30))
     with pytest.raises(OfflineOnlyError):

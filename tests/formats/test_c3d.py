@@ -6,6 +6,7 @@ import math
 import struct
 from pathlib import Path
 
+import ezc3d  # a test dependency: the independent C3D implementation
 import numpy as np
 import pytest
 
@@ -14,11 +15,8 @@ from streamer.errors import TakeFormatError
 from streamer.formats.c3d import decode_c3d, encode_c3d
 from streamer.formats.takes import read_take, write_take
 
-ezc3d = pytest.importorskip("ezc3d", reason="ezc3d (test dependency) is the independent C3D implementation")
-
 ANIMFACE = Path(__file__).resolve().parents[1] / "data" / "animface"
 TAKES = ("JawMoCap", "CheeksMoCap")
-needs_animface = pytest.mark.skipif(not ANIMFACE.is_dir(), reason=f"shared AnimFace data not found at {ANIMFACE}")
 
 
 # --------------------------------------------------------------------------------------- independent C3D builder
@@ -154,7 +152,6 @@ def _ezc3d_points(path) -> tuple[np.ndarray, list[str], dict]:
 
 # ---------------------------------------------------------------------------------------------- real files
 
-@needs_animface
 @pytest.mark.parametrize("name", TAKES)
 def test_animface_reads_like_ezc3d(name):
     path = ANIMFACE / f"{name}.c3d"
@@ -171,7 +168,6 @@ def test_animface_reads_like_ezc3d(name):
     assert take.meta["c3d_processor"] == "intel"
 
 
-@needs_animface
 @pytest.mark.parametrize("name", TAKES)
 def test_animface_c3d_agrees_with_its_trc(name):
     c3d = read_take(ANIMFACE / f"{name}.c3d")
@@ -184,7 +180,6 @@ def test_animface_c3d_agrees_with_its_trc(name):
     np.testing.assert_allclose(c3d.frames, trc.frames, rtol=0, atol=1e-4)
 
 
-@needs_animface
 def test_ours_written_is_read_by_ezc3d_with_gaps(tmp_path):
     take = read_take(ANIMFACE / "JawMoCap.c3d")
     frames = take.frames.copy()
@@ -360,11 +355,8 @@ def test_float32_round_trip_precision_and_gaps():
 
 # ---------------------------------------------------------------------------------------------- bad files
 
-def _real_or_built() -> bytes:
-    path = ANIMFACE / "CheeksMoCap.c3d"
-    if path.is_file():
-        return path.read_bytes()
-    return build_c3d(_known_points(200, 41), labels=[f"m{i}" for i in range(41)])
+def _real_c3d_bytes() -> bytes:
+    return (ANIMFACE / "CheeksMoCap.c3d").read_bytes()
 
 
 def _expect_problem(tmp_path, data: bytes, fragment: str):
@@ -386,28 +378,28 @@ def test_garbage_bytes(tmp_path):
 
 
 def test_truncated_header(tmp_path):
-    _expect_problem(tmp_path, _real_or_built()[:300], "truncated header")
+    _expect_problem(tmp_path, _real_c3d_bytes()[:300], "truncated header")
 
 
 def test_truncated_data_block(tmp_path):
-    data = _real_or_built()
+    data = _real_c3d_bytes()
     error = _expect_problem(tmp_path, data[: len(data) - 20_000], "truncated data")
     assert "complete frames" in error.problem
 
 
 def test_header_claims_more_frames_than_present(tmp_path):
-    data = bytearray(_real_or_built())
+    data = bytearray(_real_c3d_bytes())
     last = struct.unpack_from("<H", data, 8)[0]
     struct.pack_into("<H", data, 8, last + 500)
     _expect_problem(tmp_path, bytes(data), "truncated data")
 
 
 def test_cut_inside_the_parameter_section(tmp_path):
-    _expect_problem(tmp_path, _real_or_built()[:512 + 100], "parameter section")
+    _expect_problem(tmp_path, _real_c3d_bytes()[:512 + 100], "parameter section")
 
 
 def test_unknown_parameter_type(tmp_path):
-    data = bytearray(_real_or_built())
+    data = bytearray(_real_c3d_bytes())
     start = 512 * (data[0] - 1) + 4
     used = data.index(b"USED", start)  # POINT:USED: name, offset word, then the type byte
     data[used + 6] = 7
@@ -415,7 +407,7 @@ def test_unknown_parameter_type(tmp_path):
 
 
 def test_unknown_processor(tmp_path):
-    data = bytearray(_real_or_built())
+    data = bytearray(_real_c3d_bytes())
     data[512 * (data[0] - 1) + 3] = 99
     _expect_problem(tmp_path, bytes(data), "unknown processor type 99")
 
@@ -450,7 +442,7 @@ def test_last_frame_before_first(tmp_path):
 def test_flipped_bytes_and_cuts_never_escape_as_raw_errors():
     """Random damage in the header and parameters (and random cuts) either still decodes or is a TakeFormatError
     with a specific problem, not the generic wrapper of an unexpected parser exception."""
-    original = _real_or_built()
+    original = _real_c3d_bytes()
     rng = np.random.default_rng(1234)
     param_end = 512 * (original[0] - 1) + 512 * original[512 * (original[0] - 1) + 2]
     outcomes = {"read": 0, "rejected": 0}

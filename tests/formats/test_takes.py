@@ -15,7 +15,6 @@ from streamer.errors import TakeFormatError, UsageError
 from streamer.formats.takes import TAKE_EXTENSIONS, read_take, write_take
 
 ANIMFACE = Path(__file__).resolve().parents[1] / "data" / "animface"
-needs_animface = pytest.mark.skipif(not ANIMFACE.is_dir(), reason=f"shared AnimFace data not found at {ANIMFACE}")
 
 
 def gappy_take(n_frames=60, markers=("Nose", "Chin", "Brow_L", "Brow R", "Mouth,Corner"), seed=4, **fields):
@@ -99,7 +98,6 @@ def test_float64_round_trip_is_exact(tmp_path, extension):
     assert back.times.tolist() == take.times.tolist()
 
 
-@needs_animface
 @pytest.mark.parametrize("extension", TAKE_EXTENSIONS)
 def test_animface_c3d_through_every_format(tmp_path, extension):
     take = read_take(ANIMFACE / "JawMoCap.c3d")
@@ -111,7 +109,6 @@ def test_animface_c3d_through_every_format(tmp_path, extension):
     assert (back.rate, back.units, back.first_frame, back.start_time) == (60.0, "mm", 1, 0.0)
 
 
-@needs_animface
 def test_default_precision_follows_the_source(tmp_path):
     c3d = read_take(ANIMFACE / "JawMoCap.c3d")
     write_take(c3d, tmp_path / "short.csv")

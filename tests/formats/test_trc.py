@@ -13,7 +13,6 @@ from streamer.formats.takes import read_take, write_take
 from streamer.formats.trc import decode_trc, encode_trc
 
 ANIMFACE = Path(__file__).resolve().parents[1] / "data" / "animface"
-needs_animface = pytest.mark.skipif(not ANIMFACE.is_dir(), reason=f"shared AnimFace data not found at {ANIMFACE}")
 
 # The marker list as the data README states it.
 ANIMFACE_MARKERS = (
@@ -50,7 +49,6 @@ ROWS = [
 ]
 
 
-@needs_animface
 @pytest.mark.parametrize("name, n_frames", [("JawMoCap", 1590), ("CheeksMoCap", 1499)])
 def test_animface_trc(name, n_frames):
     path = ANIMFACE / f"{name}.trc"
@@ -117,7 +115,6 @@ def test_round_trip_with_gaps(tmp_path, dtype):
         np.testing.assert_allclose(back.frames, frames, rtol=2 ** -23, atol=0)
 
 
-@needs_animface
 def test_animface_round_trip_is_exact(tmp_path):
     take = read_take(ANIMFACE / "CheeksMoCap.trc")
     write_take(take, tmp_path / "copy.trc")
@@ -172,7 +169,6 @@ def test_bad_trc(tmp_path, data, fragment):
     assert fragment in _problem(tmp_path, data)
 
 
-@needs_animface
 def test_truncated_real_file(tmp_path):
     data = (ANIMFACE / "JawMoCap.trc").read_bytes()
     cut = data[: len(data) // 2]
