@@ -5,7 +5,7 @@ several colours (for example the captured markers in one colour and the exaggera
 camera that frames the face by itself. Around that: PNG output, image folders, videos (ffmpeg, or GIF without
 it) and the labelled grid of the seed paper's Fig. 3 (rows = expressions, columns = Θ, one block per face model).
 
-GL facts this module is built around (DESIGN.md section 5):
+GL facts this module is built around (docs/design.md section 5):
 
 * PyOpenGL picks its platform once, when it is first imported, from ``PYOPENGL_PLATFORM``. So the choice is made
   before anything imports pyrender: :func:`select_platform` honours a platform set in the environment, and

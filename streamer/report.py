@@ -5,7 +5,7 @@ Two layers:
 * :func:`evaluate` runs a calibration's method on a take at several rates (through the same
   :func:`~streamer.core.pipeline.exaggerate_take` the ``exaggerate`` command uses, timed) and measures it:
   head-frame curves, the change rate (Fig. 2), each marker's largest distance from neutral (Table 1), the quality
-  figures of DESIGN.md section 2, the Θ = 1 identity and lip crossings. An :class:`Evaluation` holds the numbers.
+  figures of docs/design.md section 2, the Θ = 1 identity and lip crossings. An :class:`Evaluation` holds the numbers.
 * :func:`write_report` (one take, one calibration: ``streamer report``) and :func:`write_comparison` (methods x
   takes: ``streamer compare``) draw the plots with matplotlib's Agg canvas (no pyplot, no display, no global
   backend switch) and write ``DIR/report.md``.
@@ -386,7 +386,7 @@ PAPER_TABLE_NOTE = ("Θ = 1 is the method's own output at Θ = 1, as in the pape
                     "but `caricature`); the quality figures compare with the input.")
 
 FIGURE_NOTES = [
-    "Figures as defined in DESIGN.md section 2, in the head frame: *movers* are the 8 markers that move most "
+    "Figures as defined in the project's docs/design.md (section 2), in the head frame: *movers* are the 8 markers that move most "
     "(skull-rigid ones left out); *peak gain* is each mover's largest distance from neutral at Θ over the same at "
     "Θ = 1; *pop ratio* is the larger of the largest frame-to-frame step of any marker at Θ over Θ × the input's, "
     "and the same per mover (above 1 the output jumps harder than plain scaling); *subtle gain* is the median over "
@@ -438,7 +438,7 @@ def write_report(ev: Evaluation, out_dir, *, curve_names=None) -> Path:
         lines += [
             "> The `paper` method reproduces Eq. 6 as printed, not the paper's reported numbers: those grow exactly "
             "by Θ (164.02 / 109.37 = 1.4997), which uniform scaling gives and Eq. 6 as printed does not "
-            "(DESIGN.md sections 1 and 2).", "",
+            "(the project's docs/design.md, sections 1 and 2).", "",
         ]
     lines += ["## Fig. 1: markers over time", "", "![marker curves](fig1-marker-curves.png)", ""]
     lines += ["## Fig. 2: change rate", "",
@@ -482,7 +482,7 @@ def write_comparison(evaluations, out_dir, *, curve_names=None, setup_lines=()) 
     lines += [f"- Rates: {', '.join(f'{r:g}' for r in sorted({1.0, *rates}))}; plots at Θ = {top:g}.", ""]
     lines += [
         "> `paper` reproduces Eq. 6 as printed, not the paper's reported numbers (which grow exactly by Θ, as "
-        "uniform scaling does; DESIGN.md section 1). `caricature` gives f − 0.5 r at Θ = 1 by its definition, so "
+        "uniform scaling does; the project's docs/design.md, section 1). `caricature` gives f − 0.5 r at Θ = 1 by its definition, so "
         "its identity error is not a fault.", "",
     ]
     lines += ["## Quality figures", ""] + FIGURE_NOTES + [""]

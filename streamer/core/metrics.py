@@ -1,4 +1,4 @@
-"""Quality figures of an exaggeration (DESIGN.md section 2) and the paper's validation curves (Fig. 2, Table 1).
+"""Quality figures of an exaggeration (docs/design.md section 2) and the paper's validation curves (Fig. 2, Table 1).
 
 Everything here is pure and works on head-frame arrays: ``(T, K, 3)`` marker positions after head stabilisation,
 with NaN rows for missing markers, and the neutral pose ``(K, 3)`` in the same frame and units. "Distance" is the
@@ -29,7 +29,7 @@ SUBTLE_MIN_FRAMES = 10
 
 @dataclass(frozen=True)
 class QualityFigures:
-    """The quality figures of one exaggerated take (definitions in DESIGN.md section 2).
+    """The quality figures of one exaggerated take (definitions in docs/design.md section 2).
 
     Attributes:
         rate: the exaggeration rate Θ the output was made with.

@@ -1,7 +1,7 @@
 """Waters' muscle model, pure: linear muscles, sphincters, the jaw rotation and slides, tissue regions (what no
 muscle pulling skin toward a bone produces: :class:`TissueRegion`), and a face rig built from them.
 
-Two forms of the forward model (DESIGN.md section 3):
+Two forms of the forward model (docs/design.md section 3):
 
 * **sequential** (the book's code): each linear muscle acts on the face as the previous one left it,
   ``P' = T + (1 + A R)(P - T)``. Not linear in the contractions. :meth:`Rig.deform_sequential` reproduces the
@@ -233,7 +233,7 @@ class LinearMuscle:
 class SphincterMuscle:
     """A sphincter (orbicularis oris, orbicularis oculi): squeezes an ellipse toward its centre.
 
-    The published variant DESIGN.md section 3 quotes: for ``p = P - C``, ``f = 1 - sqrt(x^2/lx^2 + y^2/ly^2)``,
+    The published variant docs/design.md section 3 describes: for ``p = P - C``, ``f = 1 - sqrt(x^2/lx^2 + y^2/ly^2)``,
     affected where ``f >= 0``, ``P' = P - k f (lx x / |p|, ly y / |p|, 0)``, plus a forward push for the lips.
     Here ``|p|`` is the in-plane distance, the depth semi-axis ``lz`` (default infinite: the published 2D form)
     lets a rig keep the squeeze off the back of a head, and ``push`` moves the points forward (+z) by

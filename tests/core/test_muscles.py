@@ -1,4 +1,4 @@
-"""Waters' muscle model against answers worked out by hand from the formulas of DESIGN.md section 3."""
+"""Waters' muscle model against answers worked out by hand from the formulas of docs/design.md section 3."""
 
 import math
 
@@ -51,7 +51,7 @@ def test_linear_muscle_leaves_points_outside_its_zone_alone():
 
 
 def test_unguarded_formula_collapses_and_the_guard_prevents_it():
-    # DESIGN.md: at 65 degrees a vertex inside fall_start reaches the tail at k = 1 / (1/cos 65 - 1) ~ 0.73.
+    # docs/design.md section 3: at 65 degrees a vertex inside fall_start reaches the tail at k = 1 / (1/cos 65 - 1) ~ 0.73.
     m = _muscle(zone=65.0, fs=1.0, fe=4.0)
     p = np.array([[0.5, 0.0, 0.0]])
     k_tail = 1.0 / (1.0 / math.cos(math.radians(65.0)) - 1.0)
