@@ -475,7 +475,7 @@ LINEAR = [
     # Beyond the book's nine: muscles every face has that the book's set leaves out, placed by their anatomical
     # origin and insertion (each is a FACS action's muscle). Without them the rig cannot lift a mouth corner
     # straight up, draw it sideways, pull the lower lip and corners down toward the neck, or raise the cheek without
-    # closing the eye. Each was kept only if it lowered the AnimFace fit ratio (leave-one-out, see the README).
+    # closing the eye. Each was kept only if it lowered the AnimFace fit ratio (leave-one-out, when it was added).
     # Levator anguli oris (AU 13): canine fossa under the infraorbital foramen, deep under the lip elevators, to the
     # modiolus just above the corner.
     ("Levator_Anguli_Oris",    (30.0, -60.0), (20.0, -28.0), 2.0, 10.0, 30.0, 0.15, 1.4),

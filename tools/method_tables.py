@@ -1,6 +1,6 @@
 #!/usr/bin/env python
-"""The README's method comparison: runs `streamer compare` same-take and cross-take on the AnimFace takes and on
-two synthetic takes (gaps, head motion, noise), at Θ = 1.5, and prints the tables as Markdown.
+"""The method comparison of docs/methods.md: runs `streamer compare` same-take and cross-take on the AnimFace
+takes and on two synthetic takes (gaps, head motion, noise), at Θ = 1.5, and prints the tables as Markdown.
 
     OPENBLAS_NUM_THREADS=1 .venv/bin/python tools/method_tables.py [--data tests/data/animface] [-o OUT_DIR]
 
