@@ -181,13 +181,13 @@ def calibrate(
         raise UsageError(f"neutral range {start}:{end} is outside the first take's {first.n_frames} frames")
     neutral_positions, stabiliser = neutral_pose(first.frames, stable_idx, (start, end), first.markers)
     head = np.concatenate([stabilise_frames(t.frames, stabiliser)[0] for t in takes], axis=0)
-    n_rows = 3 * first.n_markers * (2 if method == "selective" else 1)
+    n_rows = method_cls.basis_rows(first.n_markers)
     rank = int(components)
     if method_cls.uses_nmf and not 1 <= rank <= min(n_rows, head.shape[0]):
         raise UsageError(f"--components must be between 1 and {min(n_rows, head.shape[0])}, got {rank}")
     options = NMFOptions(rank=rank, max_iter=int(max_iter), tol=float(tol))
     model = method_cls.fit(head, neutral_positions, options, progress)
-    merged_params = {**getattr(method_cls, "default_params", {}), **(params or {})}
+    merged_params = {**method_cls.default_params, **(params or {})}
     region_list = tuple((regions or {}).get(m, "") for m in first.markers)
     info = {
         "takes": [t.meta.get("source", f"take {i + 1}") for i, t in enumerate(takes)],

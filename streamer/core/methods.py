@@ -101,6 +101,20 @@ class Method:
     causal: ClassVar[bool] = True
     uses_nmf: ClassVar[bool] = True
     summary: ClassVar[str] = ""
+    #: Basis rows per marker: x, y, z (the sign-split methods have two of each).
+    rows_per_marker: ClassVar[int] = 3
+    #: The method's tunable parameters and their defaults (changeable live, stored in the calibration).
+    default_params: ClassVar[dict] = {}
+
+    @classmethod
+    def basis_rows(cls, n_markers: int) -> int:
+        """The basis's row count n for ``n_markers`` markers."""
+        return cls.rows_per_marker * int(n_markers)
+
+    @classmethod
+    def extra_shapes(cls, n_markers: int) -> dict[str, tuple[int, ...]]:
+        """The shapes of the arrays :meth:`fit` puts in ``FittedModel.extra`` (what a calibration file must hold)."""
+        return {}
 
     @classmethod
     def fit(cls, head: np.ndarray, neutral: np.ndarray, options: NMFOptions, progress=None) -> FittedModel:
@@ -194,6 +208,10 @@ def _fit_offset_nmf(head, options, progress) -> FittedModel:
 class PaperMethod(Method):
     name = "paper"
     summary = "Chin & Lee Eq. 6 exactly: NMF of offset coordinates, hard 2σ switch, residual x Θ"
+
+    @classmethod
+    def extra_shapes(cls, n_markers):
+        return {"offset": (3 * int(n_markers),)}
 
     @classmethod
     def fit(cls, head, neutral, options, progress=None):
@@ -491,6 +509,11 @@ class SelectiveMethod(Method):
     #: ranges per second (never faster than its recent speed allows). On the AnimFace takes every value of
     #: full_at in 0.35-0.45, knee_ratio in 0.4-0.6 and catch_up in 2-8 meets the targets (README, methods).
     default_params: ClassVar[dict] = {"full_at": 0.4, "knee_ratio": 0.5, "slope_margin": 0.095, "catch_up": 4.0}
+    rows_per_marker = 6
+
+    @classmethod
+    def extra_shapes(cls, n_markers):
+        return {key: (int(n_markers),) for key in ("marker_scale", "stats_scale_ratio", "noise")}
 
     @classmethod
     def fit(cls, head, neutral, options, progress=None):
@@ -550,6 +573,10 @@ class CartoonMethod(Method):
     causal = False
     uses_nmf = False
     summary = "Cartoon Animation Filter x - A (x * LoG), centred kernel (offline only)"
+
+    @classmethod
+    def extra_shapes(cls, n_markers):
+        return {"sigma": (1,)}
 
     @classmethod
     def fit(cls, head, neutral, options, progress=None):

@@ -42,7 +42,6 @@ from __future__ import annotations
 import csv
 import io
 import math
-import os
 import re
 import zipfile
 from pathlib import Path
@@ -52,6 +51,7 @@ import numpy as np
 from streamer.core.take import UNIT_TO_MM, Take, duplicate_names
 from streamer.errors import TakeFormatError, UsageError
 from streamer.formats._cells import CellError, decode_guarded, decode_text, encode_rows, parse_table
+from streamer.formats._files import write_atomically
 from streamer.formats.c3d import decode_c3d, encode_c3d
 from streamer.formats.trc import decode_trc, encode_trc
 
@@ -88,12 +88,9 @@ def write_take(take: Take, path, *, dtype=None) -> None:
     dtype = _write_dtype(take, extension, dtype)
     encoder = {".c3d": encode_c3d, ".trc": encode_trc, ".csv": encode_csv, ".npz": encode_npz}[extension]
     data = encoder(take, dtype, str(path))
-    temporary = path.with_name(f".{path.name}.{os.getpid()}.tmp")
     try:
-        temporary.write_bytes(data)
-        os.replace(temporary, path)
+        write_atomically(path, data)
     except OSError as exc:
-        temporary.unlink(missing_ok=True)
         raise TakeFormatError(path, f"cannot write the file: {exc.strerror or exc}") from exc
 
 

@@ -354,3 +354,152 @@ def test_an_adaptation_naming_markers_the_rig_lacks_falls_back_to_the_rig_as_bui
     same, status = performer_rig(rig, load_calibration(path).rig_adaptation)
     assert same is rig and "Bogus" in status
 
+
+
+# ------------------------------------------------------------------------------------------------- crafted keys
+# Issue 11 item 7: each file below is built key by key; each must give a one-line error naming the key, before
+# anything uses the value.
+
+
+def crafted(cal, tmp_path, **changes):
+    arrays = saved_arrays(cal, tmp_path)
+    for key, value in changes.items():
+        if value is None:
+            del arrays[key]
+        else:
+            arrays[key] = value
+    path = tmp_path / "crafted.npz"
+    np.savez(path, **arrays)
+    return path
+
+
+@pytest.mark.parametrize("method, key, value, fragment", [
+    ("paper", "neutral", "nan", "must be finite"),
+    ("paper", "neutral", "inf", "must be finite"),
+    ("paper", "neutral_window", np.array([3]), "expected 2"),
+    ("paper", "neutral_window", np.array([9, 3]), "START < END"),
+    ("paper", "neutral_window", np.array([0.0, 30.0]), "whole-number"),
+    ("selective", "params", np.array("[1, 2]"), "JSON object"),
+    ("selective", "params", np.array('{"full_at": NaN}'), "params.full_at"),
+    ("selective", "params", np.array('{"full_at": "0.4"}'), "params.full_at"),
+    ("selective", "params", np.array('{"full_at": -1}'), "params.full_at"),
+    ("selective", "params", np.array('{"gain": 2}'), "unknown parameter 'gain'"),
+    ("paper", "info", np.array("[" * 5000 + "]" * 5000), "nests deeper"),
+    ("paper", "info", np.array('{"a": ' * 100 + "1" + "}" * 100), "nests deeper"),
+    ("selective", "noise", "nan", "must be finite"),
+    ("selective", "marker_scale", "negative", "must not be negative"),
+    ("paper", "stable", np.array([0.0, 1.0, 2.9]), "whole-number"),
+    ("paper", "stable", np.array([0, 1]), "at least 3"),
+    ("paper", "stable", np.array([0, 0, 1]), "twice"),
+    ("paper", "weight_mean", "nan", "must be finite"),
+    ("paper", "weight_std", "negative", "must not be negative"),
+    ("paper", "weights", "inf", "must be finite"),
+    ("paper", "offset", "nan", "must be finite"),
+    ("paper", "markers", np.array([1, 2, 3]), "text array"),
+    ("paper", "markers", "duplicate", "duplicate"),
+    ("paper", "units", np.array("furlong"), "furlong"),
+    ("paper", "method", np.array(["paper"]), "text scalar"),
+    ("paper", "rate", np.array(np.nan), "finite"),
+    ("paper", "rate", np.array(0.0), "positive"),
+    ("paper", "nmf", np.array('{"rank": 1.5}'), "nmf.rank"),
+    ("paper", "nmf", np.array('{"rank": 2, "evil": 1}'), "evil"),
+    ("paper", "version", np.array(1.0), "version"),
+    ("cartoon", "sigma", np.array([0.0]), "sigma"),
+])
+def test_every_key_is_checked_before_use(method, key, value, fragment, calibrations, tmp_path):
+    cal = calibrations[method]
+    if isinstance(value, str) and value in ("nan", "inf", "negative", "duplicate"):
+        array = saved_arrays(cal, tmp_path)[key].copy()
+        if value == "duplicate":
+            array[1] = array[0]
+        else:
+            array.flat[0] = {"nan": np.nan, "inf": np.inf, "negative": -1.0}[value]
+        value = array
+    path = crafted(cal, tmp_path, **{key: value})
+    error = expect_error(path, key, fragment)
+    assert error.__traceback__ is not None
+
+
+def test_a_float_stable_is_refused_not_truncated(calibrations, tmp_path):
+    stable = saved_arrays(calibrations["paper"], tmp_path)["stable"]
+    path = crafted(calibrations["paper"], tmp_path, stable=stable.astype(np.float64) + 0.5)
+    expect_error(path, "'stable'", "whole-number")
+
+
+def deflate_bomb(path, arrays: dict, key: str, shape: tuple[int, int]):
+    """``arrays`` as an NPZ plus member ``key``: a float64 array of ``shape`` of zeros, deflated. The deflate
+    stream repeats one fully flushed block of 16 MiB of zeros (a full flush makes each copy stand alone), so the
+    file is small and quick to build while its member truly inflates to the whole array. The CRC is not that of
+    the data (computing it would read gigabytes): the file must be refused before any of it is read."""
+    import io
+    import struct
+    import zlib
+
+    header = io.BytesIO()
+    np.lib.format.write_array_header_1_0(header, {"descr": "<f8", "fortran_order": False, "shape": shape})
+    chunk = 1 << 24
+    body = shape[0] * shape[1] * 8
+    compressor = zlib.compressobj(9, zlib.DEFLATED, -15)
+    block = compressor.compress(bytes(chunk)) + compressor.flush(zlib.Z_FULL_FLUSH)
+    stream = zlib.compressobj(9, zlib.DEFLATED, -15)
+    head = stream.compress(header.getvalue()) + stream.flush(zlib.Z_FULL_FLUSH)
+    deflated = head + block * (body // chunk) + zlib.compressobj(9, zlib.DEFLATED, -15).flush()
+    size = len(header.getvalue()) + chunk * (body // chunk)
+    buffer = io.BytesIO()
+    np.savez(buffer, **arrays)
+    with zipfile.ZipFile(buffer) as good:
+        members = [(info.filename, good.read(info.filename)) for info in good.infolist()]
+    out = io.BytesIO()
+    central = []
+    entries = [(name, data, zlib.crc32(data), 0, data, len(data)) for name, data in members]
+    entries.append((f"{key}.npy", None, 0, 8, deflated, size))
+    for name, _data, crc, method, stored, full in entries:
+        offset = out.tell()
+        encoded = name.encode()
+        out.write(struct.pack("<IHHHHHIIIHH", 0x04034B50, 20, 0, method, 0, 0, crc, len(stored), full,
+                              len(encoded), 0) + encoded + stored)
+        central.append(struct.pack("<IHHHHHHIIIHHHHHII", 0x02014B50, 20, 20, 0, method, 0, 0, crc, len(stored),
+                                   full, len(encoded), 0, 0, 0, 0, 0, offset) + encoded)
+    start = out.tell()
+    out.write(b"".join(central))
+    out.write(struct.pack("<IHHHHIIH", 0x06054B50, 0, 0, len(central), len(central), out.tell() - start, start, 0))
+    path.write_bytes(out.getvalue())
+
+
+def test_weights_that_would_inflate_to_2_gb_are_refused_before_inflating(calibrations, tmp_path):
+    import resource
+
+    arrays = saved_arrays(calibrations["paper"], tmp_path)
+    del arrays["weights"]
+    path = tmp_path / "bomb.npz"
+    deflate_bomb(path, arrays, "weights", (8, 2**28 // 8))      # 2 GiB of float64
+    assert path.stat().st_size < 3 * 2**20
+    with zipfile.ZipFile(path) as archive:
+        assert archive.getinfo("weights.npy").file_size > 2 * 10**9
+    before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    expect_error(path, "'weights'", "declares", "uncompressed")
+    assert resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - before < 200_000   # kB: nothing was inflated
+
+
+def test_a_failed_write_leaves_the_old_calibration_readable(calibrations, tmp_path, monkeypatch):
+    """Issue 11 item 8: the new bytes go to a temporary file beside the old one; a failure (here the file-size
+    limit, as a full disk would) leaves the old file intact and no temporary behind."""
+    import resource
+
+    path = tmp_path / "cal.npz"
+    save_calibration(calibrations["paper"], path)
+    old = path.read_bytes()
+    soft, hard = resource.getrlimit(resource.RLIMIT_FSIZE)
+    import signal
+
+    previous = signal.signal(signal.SIGXFSZ, signal.SIG_IGN)   # a write past the limit then fails with EFBIG
+    resource.setrlimit(resource.RLIMIT_FSIZE, (1024, hard))
+    try:
+        with pytest.raises(CalibrationFileError, match="cannot write"):
+            save_calibration(calibrations["selective"], path)
+    finally:
+        resource.setrlimit(resource.RLIMIT_FSIZE, (soft, hard))
+        signal.signal(signal.SIGXFSZ, previous)
+    assert path.read_bytes() == old
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["cal.npz"]
+    assert load_calibration(path).method == "paper"
