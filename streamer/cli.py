@@ -32,14 +32,9 @@ COMMAND_MODULES = (
 
 
 def _load_commands():
-    commands = []
-    for name in COMMAND_MODULES:
-        try:
-            commands.append(importlib.import_module(f"streamer.commands.{name}"))
-        except ModuleNotFoundError as exc:
-            if exc.name != f"streamer.commands.{name}":
-                raise
-    return commands
+    # Every command listed ships with the package: one that does not import is a broken install, and says so
+    # with its traceback rather than vanishing from --help.
+    return [importlib.import_module(f"streamer.commands.{name}") for name in COMMAND_MODULES]
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -4,6 +4,10 @@
   the problem; the daemon counts and logs these and goes on.
 * :class:`UsageError`: the API or the configuration was misused (wrong arguments, impossible options).
 
+Every public exception of the package is defined here (the live session's own rejections, ``OscRejected`` and
+``WireRejected``, join them when the live package settles). A problem with a file is a :class:`FileError`: its
+message always starts with the file's path.
+
 Causes are chained with ``raise ... from`` so a parser's own exception is kept for debugging but never shown as
 the headline.
 """
@@ -17,22 +21,37 @@ class InputError(StreamerError):
     """Data from outside is malformed, truncated, inconsistent or does not fit."""
 
 
-class TakeFormatError(InputError):
+class FileError(InputError):
+    """A file cannot be read or written, or holds something wrong: ``path: problem``, on one line."""
+
+    def __init__(self, path, problem: str):
+        self.path = str(path)
+        self.problem = problem
+        super().__init__(f"{self.path}: {problem}")
+
+
+class TakeFormatError(FileError):
     """A take file cannot be read or written: names the file and the problem."""
 
-    def __init__(self, path, problem: str):
-        self.path = str(path)
-        self.problem = problem
-        super().__init__(f"{self.path}: {problem}")
 
-
-class CalibrationFileError(InputError):
+class CalibrationFileError(FileError):
     """A calibration file is not one, is from a newer version, or is inconsistent."""
 
-    def __init__(self, path, problem: str):
-        self.path = str(path)
-        self.problem = problem
-        super().__init__(f"{self.path}: {problem}")
+
+class MarkerSetError(FileError):
+    """A marker-set file (marker -> region) cannot be read or is malformed."""
+
+
+class ContractionsFileError(FileError):
+    """A contractions CSV (as ``streamer solve`` writes it) cannot be read or written."""
+
+
+class TruthFileError(FileError):
+    """A synthetic take's truth file (``streamer synth --truth``) cannot be read or written."""
+
+
+class ImageWriteError(FileError):
+    """An image, image folder or video cannot be written where it was asked to go."""
 
 
 class MarkerMismatchError(InputError):
@@ -41,6 +60,14 @@ class MarkerMismatchError(InputError):
 
 class RigError(InputError):
     """A rig file or folder is malformed."""
+
+
+class RenderUnavailableError(StreamerError):
+    """No offscreen GL platform works on this machine (or the process already fixed an unusable one)."""
+
+
+class VideoError(StreamerError):
+    """A video could not be written (encoder missing or failed)."""
 
 
 class UsageError(StreamerError, ValueError):

@@ -35,28 +35,12 @@ from typing import Iterable, Sequence
 
 import numpy as np
 
-from streamer.errors import InputError, StreamerError, UsageError
+from streamer.errors import ImageWriteError, RenderUnavailableError, StreamerError, UsageError, VideoError
 
 log = logging.getLogger(__name__)
 
 #: Offscreen GL platforms, in the order :func:`select_platform` tries them.
 PLATFORMS = ("egl", "osmesa")
-
-
-class RenderUnavailableError(StreamerError):
-    """No offscreen GL platform works on this machine (or the process already fixed an unusable one)."""
-
-
-class VideoError(StreamerError):
-    """A video could not be written (encoder missing or failed)."""
-
-
-class ImageWriteError(InputError):
-    """An image, image folder or video cannot be written where it was asked to go: names the path."""
-
-    def __init__(self, path, problem: str):
-        self.path = str(path)
-        super().__init__(f"{path}: {problem}")
 
 
 # --------------------------------------------------------------------------------------------------------------

@@ -30,6 +30,7 @@ from streamer.core.muscles import (
     TissueRegion,
 )
 from streamer.errors import RigError, UsageError
+from streamer.formats._files import NpzTooLarge, check_npz_sizes, load_npz
 
 #: The project's own rig, used when no rig is named.
 DEFAULT_RIG = "streamer-face"
@@ -147,6 +148,46 @@ def _read_bytes(folder, name: str) -> bytes:
         raise _rig_error(folder.joinpath(name), f"cannot read: {exc.strerror or exc}") from exc
 
 
+#: A rig's mesh NPZ, uncompressed, at the most (the built-in face is about 1 MB).
+MAX_MESH_BYTES = 256 * 2**20
+
+
+def _read_mesh(folder, mesh_name: str):
+    """(vertices (V, 3), triangles (F, 3), jaw_weights (V,), deformable (V,)) from the rig's mesh NPZ, each
+    checked for type, shape and finiteness; every problem is a RigError naming the mesh file."""
+    where = folder.joinpath(mesh_name)
+    data = _read_bytes(folder, mesh_name)
+    try:
+        check_npz_sizes(data, MAX_MESH_BYTES, MAX_MESH_BYTES)
+        arrays = load_npz(data)
+    except NpzTooLarge as exc:
+        raise _rig_error(where, f"not a rig mesh: {exc}") from None
+    # Damage shows as almost anything from zipfile, zlib and numpy's header parser: all mean "not readable".
+    except Exception as exc:  # noqa: BLE001 - a decoder's failure, reported with the file's name
+        raise _rig_error(where, f"not a rig mesh (not a readable NPZ: {exc})") from exc
+    for key in ("vertices", "triangles"):
+        if key not in arrays:
+            raise _rig_error(where, f"not a rig mesh (no {key!r})")
+    vertices, triangles = arrays["vertices"], arrays["triangles"]
+    if vertices.dtype.kind not in "fiu" or vertices.ndim != 2 or vertices.shape[1:] != (3,):
+        raise _rig_error(where, f"'vertices' must be a (V, 3) number array, got {vertices.dtype} {vertices.shape}")
+    vertices = vertices.astype(np.float64)
+    if not np.isfinite(vertices).all():
+        raise _rig_error(where, "'vertices' must be finite")
+    n = len(vertices)
+    if triangles.dtype.kind not in "iu" or triangles.ndim != 2 or triangles.shape[1:] != (3,):
+        raise _rig_error(where, f"'triangles' must be an (F, 3) integer array, got {triangles.dtype} {triangles.shape}")
+    if triangles.size and (triangles.min() < 0 or triangles.max() >= n):
+        raise _rig_error(where, "a triangle names a vertex that does not exist")
+    jaw_weights = arrays.get("jaw_weights", np.zeros(n))
+    deformable = arrays.get("deformable", np.ones(n, bool))
+    if jaw_weights.dtype.kind not in "fiu" or jaw_weights.shape != (n,) or not np.isfinite(jaw_weights).all():
+        raise _rig_error(where, f"'jaw_weights' must be {n} finite numbers, got {jaw_weights.dtype} {jaw_weights.shape}")
+    if deformable.dtype.kind not in "biu" or deformable.shape != (n,):
+        raise _rig_error(where, f"'deformable' must be {n} flags, got {deformable.dtype} {deformable.shape}")
+    return vertices, triangles.astype(np.int64), jaw_weights.astype(np.float64), deformable.astype(bool)
+
+
 def read_rig(folder) -> Rig:
     """A rig from a folder (a path or an importlib Traversable) holding rig.json and its mesh file."""
     folder = Path(folder) if isinstance(folder, str) else folder
@@ -155,20 +196,19 @@ def read_rig(folder) -> Rig:
         doc = json.loads(_read_bytes(folder, "rig.json").decode("utf-8"))
     except (UnicodeDecodeError, json.JSONDecodeError) as exc:
         raise _rig_error(where, f"not valid JSON: {exc}") from exc
+    except RecursionError:
+        raise _rig_error(where, "not valid JSON: nested too deeply") from None
     if not isinstance(doc, dict) or doc.get("format") != RIG_FORMAT:
         raise _rig_error(where, f"not a {RIG_FORMAT} file (no \"format\": \"{RIG_FORMAT}\")")
-    if int(doc.get("version", 0)) > RIG_VERSION:
-        raise _rig_error(where, f"rig format version {doc.get('version')} is newer than this program's {RIG_VERSION}")
+    version = doc.get("version", 0)
+    if isinstance(version, bool) or not isinstance(version, int):
+        raise _rig_error(where, f"\"version\" must be a whole number, got {version!r}")
+    if version > RIG_VERSION:
+        raise _rig_error(where, f"rig format version {version} is newer than this program's {RIG_VERSION}")
     mesh_name = doc.get("mesh", "mesh.npz")
-    try:
-        with np.load(io.BytesIO(_read_bytes(folder, mesh_name)), allow_pickle=False) as mesh:
-            vertices = mesh["vertices"]
-            triangles = mesh["triangles"]
-            n = len(vertices)
-            jaw_weights = mesh["jaw_weights"] if "jaw_weights" in mesh else np.zeros(n)
-            deformable = mesh["deformable"] if "deformable" in mesh else np.ones(n, bool)
-    except (OSError, ValueError, KeyError) as exc:
-        raise _rig_error(folder.joinpath(mesh_name), f"not a rig mesh ({exc})") from exc
+    if not isinstance(mesh_name, str) or not mesh_name or "/" in mesh_name or "\\" in mesh_name:
+        raise _rig_error(where, f"\"mesh\" must name a file in the rig's folder, got {mesh_name!r}")
+    vertices, triangles, jaw_weights, deformable = _read_mesh(folder, mesh_name)
     try:
         muscles = tuple(_muscle_from_json(m, f"{where}: muscle {m.get('name', i)}")
                         for i, m in enumerate(doc.get("muscles", [])))
@@ -191,7 +231,9 @@ def read_rig(folder) -> Rig:
             meta={"source": str(folder), "axes": doc.get("axes", ""), "winding": doc.get("winding", "ccw")})
     except RigError:
         raise
-    except (KeyError, TypeError, ValueError) as exc:  # UsageError is a ValueError: the file is at fault here
+    # What a hostile description makes the builders raise (UsageError is a ValueError: the file is at fault
+    # here; AttributeError: an entry that should be an object is not).
+    except (KeyError, TypeError, ValueError, AttributeError, IndexError, OverflowError) as exc:
         raise _rig_error(where, f"malformed rig description: {exc!r}") from exc
 
 

@@ -3,11 +3,14 @@
 from __future__ import annotations
 
 import argparse
+import logging
 import sys
 import time
 from pathlib import Path
 
-from streamer.errors import UsageError
+from streamer.errors import StreamerError, UsageError
+
+log = logging.getLogger(__name__)
 
 
 def frame_range(text: str) -> tuple[int, int]:
@@ -56,8 +59,6 @@ def regions_for(markers, rig_name=None, marker_set: str | None = None) -> dict[s
 
     Returns an empty mapping when no rig is available or no marker set fits (regions are then unavailable).
     """
-    from pathlib import Path
-
     from streamer.formats.markerset import read_marker_set
     from streamer.rigs import load_rig
 
@@ -71,9 +72,11 @@ def regions_for(markers, rig_name=None, marker_set: str | None = None) -> dict[s
 
     try:
         rig = load_rig(rig_name)
-    except Exception:
+    except StreamerError as exc:
         if rig_name is not None or marker_set is not None:
             raise
+        # Regions are optional when nobody asked for a rig; a damaged built-in rig is still worth a warning.
+        log.warning("no regions from the built-in rig: %s", exc)
         return {}
     sets = getattr(rig, "marker_sets", {}) or {}
     if marker_set is not None:

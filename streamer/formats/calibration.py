@@ -70,6 +70,9 @@ MAX_FILE_BYTES = 512 * 2**20
 #: The JSON entries (params, nmf, info, rig_fit): longest text and deepest nesting accepted.
 MAX_JSON_CHARS = 1_000_000
 MAX_JSON_DEPTH = 32
+#: The largest magnitude a stored number may have: a kilometre in micrometres, far beyond any face in any unit,
+#: and small enough that the per-frame arithmetic (squares, products of two) cannot overflow.
+MAX_MAGNITUDE = 1e9
 
 
 def calibration_arrays(cal: Calibration) -> dict[str, np.ndarray]:
@@ -248,6 +251,8 @@ class _Keys:
         out = value.astype(np.float64)
         if finite and not np.isfinite(out).all():
             raise _BadKey(key, "must be finite (holds NaN or Inf)")
+        if finite and out.size and np.abs(out).max() > MAX_MAGNITUDE:
+            raise _BadKey(key, f"holds {np.abs(out).max():.3g}, beyond any plausible value ({MAX_MAGNITUDE:g})")
         if non_negative and (out < 0).any():
             raise _BadKey(key, "must not be negative")
         return out
@@ -291,6 +296,8 @@ def _finite(key: str, value, positive: bool = False) -> float:
     value = float(value)
     if not math.isfinite(value) or (positive and value <= 0):
         raise _BadKey(key, f"must be a {'positive ' if positive else ''}finite number, got {value!r}")
+    if abs(value) > MAX_MAGNITUDE:
+        raise _BadKey(key, f"is {value:.3g}, beyond any plausible value ({MAX_MAGNITUDE:g})")
     return value
 
 

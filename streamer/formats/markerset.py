@@ -13,12 +13,8 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from streamer.errors import InputError
+from streamer.errors import MarkerSetError
 
-
-class MarkerSetError(InputError):
-    def __init__(self, path, problem: str):
-        super().__init__(f"{path}: {problem}")
 
 
 def read_marker_set(path) -> dict[str, str]:
@@ -30,6 +26,8 @@ def read_marker_set(path) -> dict[str, str]:
         raise MarkerSetError(path, "no such file") from exc
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
         raise MarkerSetError(path, f"not a marker-set file (not readable JSON: {exc})") from exc
+    except RecursionError:
+        raise MarkerSetError(path, "not a marker-set file (JSON nested too deeply)") from None
     markers = data.get("markers") if isinstance(data, dict) else None
     if not isinstance(markers, list) or not markers:
         raise MarkerSetError(path, "a marker-set file needs a non-empty 'markers' list")

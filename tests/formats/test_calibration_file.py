@@ -503,3 +503,9 @@ def test_a_failed_write_leaves_the_old_calibration_readable(calibrations, tmp_pa
     assert path.read_bytes() == old
     assert sorted(p.name for p in tmp_path.iterdir()) == ["cal.npz"]
     assert load_calibration(path).method == "paper"
+
+
+def test_an_absurd_but_finite_neutral_is_refused(calibrations, tmp_path):
+    neutral = saved_arrays(calibrations["paper"], tmp_path)["neutral"].copy()
+    neutral[3, 1] = 1e308        # finite, and the pipeline's squares overflow to Inf on it
+    expect_error(crafted(calibrations["paper"], tmp_path, neutral=neutral), "'neutral'", "plausible")
