@@ -27,7 +27,7 @@ import numpy as np
 
 from streamer.core import metrics
 from streamer.core.lips import LipMarkers, guess_lip_markers, lips_from_regions, parse_lips  # noqa: F401
-from streamer.core.stabilise import neutral_pose, stabilise_frames
+from streamer.core.stabilise import capture_to_head, neutral_pose, pose_parts, stabilise_frames
 from streamer.core.take import Take
 from streamer.errors import UsageError
 
@@ -114,13 +114,6 @@ class Evaluation:
         return metrics.max_distances(self.runs[rate].head, self.neutral)
 
 
-def _to_head(frames: np.ndarray, poses: np.ndarray) -> np.ndarray:
-    """(T, K, 3) capture-space frames into the head frame of each frame's pose (T, 4, 4), head -> capture."""
-    r = poses[:, :3, :3]
-    t = poses[:, :3, 3]
-    return np.einsum("tkc,tcd->tkd", frames - t[:, None, :], r)
-
-
 def evaluate(take: Take, calibration, rates=PAPER_RATES, *, label: str | None = None, take_name: str = "take",
              calibrated_on: str = "", neutral_window: tuple[int, int] | None = None, lips: LipMarkers | None = None,
              calibration_seconds: float | None = None, n_movers: int = 8, lip_guard: bool = True) -> Evaluation:
@@ -168,7 +161,7 @@ def evaluate(take: Take, calibration, rates=PAPER_RATES, *, label: str | None = 
         seconds = time.perf_counter() - began
         guard_frames[rate] = counters.get("lip_guard_frames", 0)
         output = output.reorder(calibration.markers).in_units(calibration.units)
-        runs[rate] = RateRun(rate=rate, output=output, head=_to_head(output.frames, poses), seconds=seconds)
+        runs[rate] = RateRun(rate=rate, output=output, head=capture_to_head(output.frames, *pose_parts(poses)), seconds=seconds)
 
     figures = {
         rate: metrics.quality_figures(head, run.head, neutral, rate, stable, n_movers=n_movers, units=take.units)

@@ -34,14 +34,14 @@ sys.path.insert(0, str(REPO))
 DATA = REPO / "tests" / "data" / "animface"
 
 from streamer.core.solve import ContractionSolver  # noqa: E402
+from streamer.core.stabilise import capture_to_head, pose_parts  # noqa: E402
 from streamer.core.synth import SynthConfig, synthesize  # noqa: E402
 from streamer.rigs import load_rig  # noqa: E402
 
 
 def synth_frames(rig, n):
     take = synthesize(rig, SynthConfig(seconds=max(2.0, n / 60.0), seed=0))
-    pose = take.head_pose
-    head = np.einsum("tji,tkj->tki", pose[:, :3, :3], take.frames - pose[:, None, :3, 3])
+    head = capture_to_head(take.frames, *pose_parts(take.head_pose))
     return take.markers, take.clean[0], head[:n]
 
 

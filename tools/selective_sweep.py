@@ -23,7 +23,7 @@ import numpy as np  # noqa: E402
 from streamer.core import metrics  # noqa: E402
 from streamer.core.calibration import calibrate  # noqa: E402
 from streamer.core.pipeline import exaggerate_take  # noqa: E402
-from streamer.core.stabilise import neutral_pose, stabilise_frames  # noqa: E402
+from streamer.core.stabilise import capture_to_head, neutral_pose, pose_parts, stabilise_frames  # noqa: E402
 from streamer.formats.takes import read_take  # noqa: E402
 
 SKULL = "ForeHead_M,ForeHead_L,ForeHead_R,NoseTop"
@@ -39,7 +39,7 @@ def head_frames(take, cal, window):
 def figures(take, cal, params, neutral_window):
     head, poses, neutral = head_frames(take, cal, neutral_window)
     out = exaggerate_take(take, cal, 1.5, neutral=neutral_window, params=params)
-    out_head = np.einsum("tji,tkj->tki", poses[:, :3, :3], out.frames - poses[:, None, :3, 3])
+    out_head = capture_to_head(out.frames, *pose_parts(poses))
     return metrics.quality_figures(head, out_head, neutral, 1.5, cal.stable)
 
 

@@ -2,16 +2,14 @@
 
 from __future__ import annotations
 
-import io
 import json
-from pathlib import Path
 
 import numpy as np
 
 from streamer.core.synth import SynthConfig, synthesize
-from streamer.core.take import Take
-from streamer.errors import TakeFormatError, UsageError
+from streamer.errors import UsageError
 from streamer.formats.takes import write_take
+from streamer.formats.truth import write_truth
 from streamer.rigs import DEFAULT_RIG, load_rig
 
 NAME = "synth"
@@ -35,17 +33,6 @@ def add_arguments(p):
     p.add_argument("--truth", help="NPZ to write the truth to (contractions, channels, ranges, head_pose)")
 
 
-def truth_arrays(synth) -> dict:
-    """The truth NPZ's arrays: contractions (T, C) in channel order, channels, ranges (C, 2), head_pose (T, 4, 4),
-    plus the marker names, frame rate and the expression segments (name, first frame, end frame)."""
-    names = [s[0] for s in synth.segments]
-    return {
-        "contractions": synth.contractions, "channels": np.array(synth.channels), "ranges": synth.ranges,
-        "head_pose": synth.head_pose, "markers": np.array(synth.markers), "rate": np.array(synth.rate),
-        "segment_names": np.array(names), "segment_frames": np.array([s[1:] for s in synth.segments]).reshape(-1, 2),
-    }
-
-
 def run(args) -> int:
     rig = load_rig(args.rig)
     if args.head_motion < 0:
@@ -55,17 +42,10 @@ def run(args) -> int:
                          head_rotation_deg=SynthConfig.head_rotation_deg * args.head_motion,
                          head_translation_mm=SynthConfig.head_translation_mm * args.head_motion)
     synth = synthesize(rig, config, marker_set=args.marker_set)
-    take = Take(markers=synth.markers, frames=synth.frames, rate=synth.rate, units=rig.units if rig.units in
-                ("mm", "cm", "m", "in") else "mm",
-                meta={"source": f"streamer synth --rig {rig.name} --seed {args.seed}"})
+    take = synth.take(rig.units, f"streamer synth --rig {rig.name} --seed {args.seed}")
     write_take(take, args.output)
     if args.truth:
-        buf = io.BytesIO()
-        np.savez_compressed(buf, **truth_arrays(synth))
-        try:
-            Path(args.truth).write_bytes(buf.getvalue())
-        except OSError as exc:
-            raise TakeFormatError(args.truth, f"cannot write the truth file: {exc.strerror or exc}") from exc
+        write_truth(synth, args.truth)
     print(json.dumps({
         "output": str(args.output), "truth": args.truth, "rig": rig.name, "frames": int(take.n_frames),
         "markers": int(take.n_markers), "rate": take.rate, "channels": len(synth.channels),

@@ -20,7 +20,7 @@ from streamer.core.calibration import Calibration
 from streamer.core.frames import FrameResult, MarkerFrame
 from streamer.core.lips import LipGuard
 from streamer.core.methods import get_method
-from streamer.core.stabilise import HeadStabiliser, neutral_pose, stabilise_frames
+from streamer.core.stabilise import HeadStabiliser, head_to_capture, neutral_pose, pose_parts, stabilise_frames
 from streamer.core.take import Take, unit_scale
 from streamer.errors import InputError, OfflineOnlyError, UsageError
 
@@ -315,50 +315,83 @@ def exaggerate_take(
         lip_guard: keep the lips from crossing where the input does not (see :class:`Pipeline`).
         counters: if given, filled with ``lip_guard_frames`` (frames the guard corrected).
     """
-    calibration.check_markers(take.markers)
-    work = take.reorder(calibration.markers).in_units(calibration.units)
-    neutral_positions = None
-    if neutral is not None:
-        start, end = int(neutral[0]), int(neutral[1])
-        if not (0 <= start < end <= work.n_frames):
-            raise UsageError(f"neutral range {start}:{end} is outside the take's {work.n_frames} frames")
-        neutral_positions, _ = neutral_pose(work.frames, calibration.stable, (start, end), work.markers)
-    method = get_method(calibration.method)
-    if not method.causal:
+    work = working_take(take, calibration)
+    neutral_positions = recaptured_neutral(work, calibration, neutral)
+    counters = {} if counters is None else counters
+    if not get_method(calibration.method).causal:
         # (``results`` stay empty and ``solver`` unused: callers solve the finished take themselves.)
-        ignored = [name for name, used in (("running statistics", stats != "frozen"), ("gap filling", fill_gaps),
-                                           ("parameters", bool(params))) if used]
-        if ignored:
-            raise UsageError(f"method {calibration.method!r} works on the whole take offline and takes no"
-                             f" {', '.join(ignored)}")
-        # Offline-only methods see the whole take at once (in the head frame); head motion is put back after.
-        neutral_used = calibration.neutral if neutral_positions is None else neutral_positions
-        head, poses = stabilise_frames(work.frames, calibration.stabiliser(neutral_used))
-        rates = marker_rates(calibration, check_rate(rate), region_rates or {})
-        out_head = method.exaggerate_offline(head, neutral_used, calibration.model, rates)
-        guard = (LipGuard.for_markers(work.markers, calibration.regions, neutral_used, calibration.stable)
-                 if lip_guard else None)
-        fixed = sum(bool(guard.apply(h, o)) for h, o in zip(head, out_head)) if guard is not None else 0
-        if counters is not None:
-            counters["lip_guard_frames"] = fixed
-        out = np.einsum("tij,tkj->tki", poses[:, :3, :3], out_head) + poses[:, None, :3, 3]
-        out[~np.isfinite(work.frames[..., 0])] = np.nan
+        refuse_offline_options(calibration, stats=stats, fill_gaps=fill_gaps, params=params)
+        out = _exaggerate_whole_take(work, calibration, rate, region_rates, neutral_positions, lip_guard, counters)
     else:
         pipeline = Pipeline(
             calibration, rate=rate, region_rates=region_rates, stats=stats, solver=solver,
             neutral=neutral_positions, fill_gaps=fill_gaps, params=params, live=False, lip_guard=lip_guard,
         )
-        out = np.empty_like(work.frames)
-        numbers = work.frame_numbers
-        times = work.times
-        for i in range(work.n_frames):
-            res = pipeline.push(MarkerFrame(int(numbers[i]), float(times[i]), work.frames[i]))
-            out[i] = res.exaggerated
-            if results is not None:
-                results.append(res)
-        if counters is not None:
-            counters["lip_guard_frames"] = pipeline.lip_guard_frames
-    # Back into the input's units and marker order (markers the calibration lacks pass through).
+        out = _exaggerate_frame_by_frame(work, pipeline, results, counters)
+    return _back_into(take, calibration, out)
+
+
+def working_take(take: Take, calibration: Calibration) -> Take:
+    """``take`` in the calibration's marker order and units (a :class:`MarkerMismatchError` if it lacks one)."""
+    calibration.check_markers(take.markers)
+    return take.reorder(calibration.markers).in_units(calibration.units)
+
+
+def recaptured_neutral(work: Take, calibration: Calibration, window: tuple[int, int] | None) -> np.ndarray | None:
+    """(K, 3) the neutral pose re-captured from frames ``window`` (start, end) of ``work`` (a
+    :func:`working_take`), or None without a window."""
+    if window is None:
+        return None
+    start, end = int(window[0]), int(window[1])
+    if not (0 <= start < end <= work.n_frames):
+        raise UsageError(f"neutral range {start}:{end} is outside the take's {work.n_frames} frames")
+    positions, _ = neutral_pose(work.frames, calibration.stable, (start, end), work.markers)
+    return positions
+
+
+def refuse_offline_options(calibration: Calibration, *, stats: str, fill_gaps: bool, params) -> None:
+    """A method that works on the whole take at once has no running statistics, gap filling or parameters."""
+    ignored = [name for name, used in (("running statistics", stats != "frozen"), ("gap filling", fill_gaps),
+                                       ("parameters", bool(params))) if used]
+    if ignored:
+        raise UsageError(f"method {calibration.method!r} works on the whole take offline and takes no"
+                         f" {', '.join(ignored)}")
+
+
+def _exaggerate_whole_take(work: Take, calibration: Calibration, rate, region_rates, neutral_positions,
+                           lip_guard: bool, counters: dict) -> np.ndarray:
+    """(T, K, 3) an offline-only method's output: the whole take in the head frame at once, head motion put
+    back after, the lip guard applied frame by frame as the pipeline does."""
+    method = get_method(calibration.method)
+    neutral_used = calibration.neutral if neutral_positions is None else neutral_positions
+    head, poses = stabilise_frames(work.frames, calibration.stabiliser(neutral_used))
+    rates = marker_rates(calibration, check_rate(rate), region_rates or {})
+    out_head = method.exaggerate_offline(head, neutral_used, calibration.model, rates)
+    guard = (LipGuard.for_markers(work.markers, calibration.regions, neutral_used, calibration.stable)
+             if lip_guard else None)
+    counters["lip_guard_frames"] = sum(bool(guard.apply(h, o)) for h, o in zip(head, out_head)) if guard else 0
+    out = head_to_capture(out_head, *pose_parts(poses))
+    out[~np.isfinite(work.frames[..., 0])] = np.nan
+    return out
+
+
+def _exaggerate_frame_by_frame(work: Take, pipeline: Pipeline, results: list | None, counters: dict) -> np.ndarray:
+    """(T, K, 3) the pipeline's output for each frame of ``work`` in order (each result kept in ``results``)."""
+    out = np.empty_like(work.frames)
+    numbers = work.frame_numbers
+    times = work.times
+    for i in range(work.n_frames):
+        res = pipeline.push(MarkerFrame(int(numbers[i]), float(times[i]), work.frames[i]))
+        out[i] = res.exaggerated
+        if results is not None:
+            results.append(res)
+    counters["lip_guard_frames"] = pipeline.lip_guard_frames
+    return out
+
+
+def _back_into(take: Take, calibration: Calibration, out: np.ndarray) -> Take:
+    """``take`` with the calibration's markers replaced by ``out`` (calibration order and units), back in the
+    input's units and marker order; markers the calibration lacks pass through."""
     frames = take.frames.copy()
     frames[:, take.marker_indices(calibration.markers)] = out * unit_scale(calibration.units, take.units)
     return take.replace(frames=frames)

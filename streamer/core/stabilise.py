@@ -120,12 +120,31 @@ class HeadStabiliser:
 
     def to_head(self, positions: np.ndarray, r: np.ndarray, t: np.ndarray) -> np.ndarray:
         """(K, 3) capture-space positions into the head frame."""
-        return (positions - t) @ r
+        return capture_to_head(positions, r, t)
 
     @staticmethod
     def to_capture(head_positions: np.ndarray, r: np.ndarray, t: np.ndarray) -> np.ndarray:
         """(K, 3) head-frame positions back into capture space."""
-        return head_positions @ r.T + t
+        return head_to_capture(head_positions, r, t)
+
+
+# The one definition of the head frame: a pose (R, t) maps head -> capture as x_capture = R x_head + t. Each takes
+# one frame ((K, 3) points, R (3, 3), t (3,)) or a take ((T, K, 3), (T, 3, 3), (T, 3)).
+
+
+def capture_to_head(points: np.ndarray, rotation: np.ndarray, translation: np.ndarray) -> np.ndarray:
+    """Capture-space points into the head frame of the pose (``rotation``, ``translation``)."""
+    return (points - translation[..., None, :]) @ rotation
+
+
+def head_to_capture(points: np.ndarray, rotation: np.ndarray, translation: np.ndarray) -> np.ndarray:
+    """Head-frame points into capture space by the pose (``rotation``, ``translation``)."""
+    return points @ np.swapaxes(rotation, -1, -2) + translation[..., None, :]
+
+
+def pose_parts(poses: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(rotation (..., 3, 3), translation (..., 3)) of (..., 4, 4) head -> capture poses."""
+    return poses[..., :3, :3], poses[..., :3, 3]
 
 
 def stabilise_frames(frames: np.ndarray, stabiliser: HeadStabiliser) -> tuple[np.ndarray, np.ndarray]:

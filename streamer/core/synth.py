@@ -18,6 +18,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from streamer.core.muscles import Rig
+from streamer.core.stabilise import head_to_capture, pose_parts
+from streamer.core.take import UNIT_TO_MM, Take
 from streamer.errors import UsageError
 
 #: The six universal expressions, in the order the issue lists them.
@@ -87,6 +89,12 @@ class SynthTake:
     head_pose: np.ndarray
     segments: tuple = ()
     clean: np.ndarray | None = field(default=None, repr=False)
+
+    def take(self, units: str, source: str) -> Take:
+        """The performance as a marker take, in ``units`` (a rig's own unit that is not a length unit, such as
+        Waters' face units, is taken as mm), its provenance ``source``."""
+        return Take(markers=self.markers, frames=self.frames, rate=self.rate,
+                    units=units if units in UNIT_TO_MM else "mm", meta={"source": source})
 
 
 def _envelope(n: int, attack: int, sustain: int, release: int) -> np.ndarray:
@@ -250,7 +258,7 @@ def synthesize(rig: Rig, config: SynthConfig = SynthConfig(), marker_set: str = 
     for i in range(n):
         clean[i] = np.einsum("kj,kjd->kd", points.weights, field.deform(q[i])[blend])
     pose = head_motion(config, n, rng)
-    frames = np.einsum("tij,tkj->tki", pose[:, :3, :3], clean) + pose[:, None, :3, 3]
+    frames = head_to_capture(clean, *pose_parts(pose))
     if config.noise_mm > 0:
         frames = frames + rng.normal(scale=config.noise_mm, size=frames.shape)
     frames[occlusion_mask(config, n, len(points.names), rng)] = np.nan
