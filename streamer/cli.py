@@ -13,7 +13,7 @@ import logging
 import sys
 
 from streamer import __version__
-from streamer.errors import InputError, StreamerError, UsageError
+from streamer.commands._common import invoke
 
 #: Command modules, in the order ``streamer --help`` lists them.
 COMMAND_MODULES = (
@@ -58,13 +58,4 @@ def main(argv=None) -> int:
     if not getattr(args, "_run", None):
         parser.print_help()
         return 2
-    try:
-        return int(args._run(args) or 0)
-    except UsageError as exc:
-        print(f"streamer {args.command}: error: {exc}", file=sys.stderr)
-        return 2
-    except (InputError, StreamerError) as exc:
-        print(f"streamer {args.command}: error: {exc}", file=sys.stderr)
-        return 1
-    except KeyboardInterrupt:
-        return 130
+    return invoke(args.command, lambda: args._run(args))

@@ -26,7 +26,8 @@ from pathlib import Path
 import numpy as np
 
 from streamer.core import metrics
-from streamer.core.lips import LipMarkers, guess_lip_markers, lips_from_regions, parse_lips  # noqa: F401
+from streamer.core.lips import (  # noqa: F401 - the report's lip helpers, re-exported for the commands
+    LipMarkers, face_vertical, guess_lip_markers, lips_from_regions, pair_lip_markers, parse_lips)
 from streamer.core.stabilise import capture_to_head, neutral_pose, pose_parts, stabilise_frames
 from streamer.core.take import Take
 from streamer.errors import UsageError
@@ -176,8 +177,8 @@ def evaluate(take: Take, calibration, rates=PAPER_RATES, *, label: str | None = 
         upper = take.marker_indices(lips.upper)
         lower = take.marker_indices(lips.lower)
         top = stable if stable.size else upper
-        vertical = metrics.face_vertical(neutral, top, lower)
-        pairs = metrics.pair_lip_markers(neutral, upper, lower, vertical)
+        vertical = face_vertical(neutral, top, lower)
+        pairs = pair_lip_markers(neutral, upper, lower, vertical)
         crossings = {rate: metrics.lip_crossings(head, run.head, pairs, vertical) for rate, run in runs.items()}
 
     return Evaluation(

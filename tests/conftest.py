@@ -357,3 +357,13 @@ def markdown_table(text, after):
             break
         rows.append(dict(zip(header, (c.strip() for c in line.strip("|").split("|")))))
     return rows
+
+
+def mouth_neutral() -> np.ndarray:
+    """Neutral mouth: upper lip markers (0 centre, 1 left, 2 right) above lower (3 right, 4 centre, 5 left), y up,
+    and a forehead marker (6)."""
+    return np.array([
+        [0.0, 10, 5], [20, 9, 3], [-20, 9, 3],
+        [-19, -8, 2], [1, -10, 4], [21, -8, 2],
+        [0, 60, -20],
+    ])

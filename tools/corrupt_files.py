@@ -32,7 +32,6 @@ import tempfile
 import time
 import traceback
 import warnings
-import zipfile
 from pathlib import Path
 
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
@@ -314,7 +313,7 @@ def run(variants: int, seed: int, only=None, show: int = 3, out=sys.stdout) -> d
                     counts["accepted"] += 1
             counts["seconds"] = round(time.perf_counter() - started, 1)
             results[name] = counts
-    print(f"| format | file | variants | clean error | unnamed error | traceback | accepted | seconds |", file=out)
+    print("| format | file | variants | clean error | unnamed error | traceback | accepted | seconds |", file=out)
     print("|---|---|---|---|---|---|---|---|", file=out)
     for name, c in results.items():
         print(f"| {name} | {files[name].name} | {variants} | {c['clean']} | {c['unnamed']} | {c['traceback']} | "

@@ -30,8 +30,8 @@ sys.path.insert(0, str(REPO))
 
 from streamer.core.calibration import calibrate  # noqa: E402
 from streamer.core.muscles import LinearMuscle  # noqa: E402
-from streamer.core.pipeline import exaggerate_take  # noqa: E402
 from streamer.core.solve import ContractionSolver  # noqa: E402
+from streamer.core.solved import solve_take  # noqa: E402
 from streamer.formats.takes import read_take  # noqa: E402
 from streamer.rigs import DEFAULT_RIG, load_rig  # noqa: E402
 
@@ -76,11 +76,10 @@ def main(argv=None):
     for name in ("JawMoCap", "CheeksMoCap"):
         take = read_take(Path(args.data) / f"{name}.c3d")
         cal = calibrate(take, stable=SKULL, neutral=(0, 30))
-        results = []
         solver = ContractionSolver(rig, cal.markers, cal.neutral)
-        exaggerate_take(take, cal, args.rate, solver=solver, results=results)
-        head = np.array([r.exaggerated_head for r in results])
-        model = np.array([solver.forward(r.contractions) for r in results])
+        solved = solve_take(take, cal, solver, args.rate)
+        head = solved.exaggerated_head
+        model = np.array([solver.forward(q) for q in solved.contractions])
         seen = solver.used
         bounded = ratio_of((model - head)[:, seen], (head - cal.neutral)[:, seen])
         # The channels' span, in the rig's frame (the solve's targets minus the rig's rest marker points).

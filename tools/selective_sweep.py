@@ -18,8 +18,6 @@ from pathlib import Path
 
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
-import numpy as np  # noqa: E402
-
 from streamer.core import metrics  # noqa: E402
 from streamer.core.calibration import calibrate  # noqa: E402
 from streamer.core.pipeline import exaggerate_take  # noqa: E402

@@ -8,9 +8,24 @@ import sys
 import time
 from pathlib import Path
 
-from streamer.errors import StreamerError, UsageError
+from streamer.errors import InputError, StreamerError, UsageError
 
 log = logging.getLogger(__name__)
+
+
+def invoke(command: str, run) -> int:
+    """``run()``'s exit status, with the package's own errors printed as one line: status 2 for bad usage, 1 for
+    bad input. Anything else is a bug and keeps its traceback."""
+    try:
+        return int(run() or 0)
+    except UsageError as exc:
+        print(f"streamer {command}: error: {exc}", file=sys.stderr)
+        return 2
+    except (InputError, StreamerError) as exc:
+        print(f"streamer {command}: error: {exc}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        return 130
 
 
 def frame_range(text: str) -> tuple[int, int]:

@@ -7,10 +7,17 @@ own takes.
 
 from __future__ import annotations
 
+import argparse
 import shlex
 import sys
 import time
 from pathlib import Path
+
+from streamer.commands import calibrate, exaggerate, render, report, solve, synth
+from streamer.commands._common import invoke
+
+#: The commands the demo runs, by name.
+STEP_COMMANDS = {module.NAME: module for module in (synth, calibrate, exaggerate, solve, report, render)}
 
 NAME = "demo"
 HELP = "run the whole job on the built-in demo take and rig: synth, calibrate, exaggerate, solve, report, render"
@@ -43,14 +50,20 @@ def steps(args) -> list[list[str]]:
     return plan
 
 
-def run(args) -> int:
-    from streamer.cli import main as cli_main
+def run_step(argv: list[str]) -> int:
+    """One step, ``streamer ARGV`` as the command line runs it (its own parser, errors as one line)."""
+    module = STEP_COMMANDS[argv[0]]
+    parser = argparse.ArgumentParser(prog=f"streamer {module.NAME}", description=module.HELP)
+    module.add_arguments(parser)
+    return invoke(module.NAME, lambda: module.run(parser.parse_args(argv[1:])))
 
+
+def run(args) -> int:
     Path(args.output).mkdir(parents=True, exist_ok=True)
     started = time.monotonic()
     for argv in steps(args):
         print(f"\n$ streamer {shlex.join(argv)}", flush=True)
-        status = cli_main(argv)
+        status = run_step(argv)
         sys.stdout.flush()
         if status:
             print(f"streamer demo: step `streamer {argv[0]}` failed (exit {status})", file=sys.stderr)

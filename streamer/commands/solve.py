@@ -15,22 +15,17 @@ says which (``adapted``, ``as built``, or why the adaptation did not apply).
 
 from __future__ import annotations
 
-import io
 import json
 import sys
 import time
-from pathlib import Path
-
-import numpy as np
 
 from streamer.commands._common import existing_file, frame_range
 from streamer.core.adaptation import performer_rig
-from streamer.core.pipeline import exaggerate_take
 from streamer.core.solve import ContractionSolver
-from streamer.core.stabilise import neutral_pose, stabilise_frames
+from streamer.core.solved import fit_figures, solve_take
 from streamer.core.take import unit_scale
-from streamer.errors import TakeFormatError
 from streamer.formats.calibration import load_calibration
+from streamer.formats.contractions import write_contractions
 from streamer.formats.takes import read_take
 from streamer.rigs import DEFAULT_RIG, load_rig
 
@@ -48,15 +43,6 @@ def add_arguments(p):
     p.add_argument("-o", "--output", required=True, help="contractions CSV to write")
 
 
-def contractions_csv(frame_numbers, times, channels, contractions) -> bytes:
-    """The CSV: header ``frame,time,<channels>``, one row per frame."""
-    out = io.StringIO()
-    out.write(",".join(["frame", "time", *channels]) + "\n")
-    for number, t, row in zip(frame_numbers, times, contractions):
-        out.write(f"{int(number)},{t:.6f}," + ",".join(f"{v:.6g}" for v in row) + "\n")
-    return out.getvalue().encode("ascii")
-
-
 def run(args) -> int:
     take = read_take(args.take)
     cal = load_calibration(args.calibration)
@@ -64,41 +50,20 @@ def run(args) -> int:
     if rig_fit not in ("adapted", "as built"):
         print(f"note: {rig_fit}", file=sys.stderr)
     solver = ContractionSolver(rig, cal.markers, cal.neutral, marker_set=args.marker_set)
-    work = take.reorder(cal.markers).in_units(cal.units)
-    neutral = cal.neutral
-    if args.neutral is not None:
-        neutral, _ = neutral_pose(work.frames, cal.stable, tuple(args.neutral))
-    results = []
     started = time.perf_counter()
-    out = exaggerate_take(take, cal, args.rate, solver=solver, results=results, neutral=args.neutral)
-    if results:
-        head = np.array([r.exaggerated_head for r in results])
-        contractions = np.array([r.contractions for r in results])
-    else:
-        # An offline-only method exaggerates the whole take at once: solve its output in the head frame.
-        exaggerated = out.reorder(cal.markers).in_units(cal.units).frames
-        head, _ = stabilise_frames(exaggerated, cal.stabiliser(neutral))
-        solver.set_neutral(neutral)
-        contractions = solver.solve_take(head)
+    solved = solve_take(take, cal, solver, args.rate, neutral=args.neutral)
     elapsed = time.perf_counter() - started
-
-    model = np.array([solver.forward(q) for q in contractions])
-    seen = np.isfinite(head[..., 0]) & solver.used[None, :]
+    figures = fit_figures(solved, solver)
+    write_contractions(args.output, take.frame_numbers, take.times, solver.channels, solved.contractions)
     scale = unit_scale(cal.units, take.units)
-    fit = np.sqrt(np.mean(np.sum((model - head) ** 2, axis=-1)[seen])) * scale if seen.any() else float("nan")
-    disp = np.sqrt(np.mean(np.sum((head - neutral) ** 2, axis=-1)[seen])) * scale if seen.any() else float("nan")
-    try:
-        Path(args.output).write_bytes(contractions_csv(take.frame_numbers, take.times, solver.channels, contractions))
-    except OSError as exc:
-        raise TakeFormatError(args.output, f"cannot write the contractions: {exc.strerror or exc}") from exc
-    lo, hi = solver.ranges[:, 0], solver.ranges[:, 1]
-    at_bound = np.isclose(contractions, hi[None, :], rtol=0, atol=1e-9 * (hi - lo)).mean(axis=0)
+    fit, disp = figures.fit_rms * scale, figures.displacement_rms * scale
     print(json.dumps({
-        "output": str(args.output), "rig": rig.name, "rig_fit": rig_fit, "rate": args.rate, "frames": int(len(contractions)),
-        "channels": len(solver.channels), "markers_used": int(solver.used.sum()), "units": take.units,
+        "output": str(args.output), "rig": rig.name, "rig_fit": rig_fit, "rate": args.rate,
+        "frames": int(len(solved.contractions)), "channels": len(solver.channels),
+        "markers_used": int(solver.used.sum()), "units": take.units,
         "fit_rms_mm": round(float(fit), 4), "displacement_rms_mm": round(float(disp), 4),
         "fit_ratio": round(float(fit / disp), 4) if disp > 0 else None,
-        "at_upper_bound": {c: round(float(f), 3) for c, f in zip(solver.channels, at_bound) if f > 0.01},
+        "at_upper_bound": {c: round(float(f), 3) for c, f in zip(solver.channels, figures.at_upper_bound) if f > 0.01},
         "seconds": round(elapsed, 3),
     }))
     return 0

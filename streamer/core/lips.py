@@ -2,7 +2,7 @@
 
 Upper and lower lip markers come from region names (``upper_lip`` / ``lower_lip``), from names the user gives, or
 are recognised by their names (AnimFace's Mouth_Up* / Mouth_Down*). Each upper marker is paired with the lower one
-below it on the neutral pose (:func:`streamer.core.metrics.pair_lip_markers`), along the face's vertical.
+below it on the neutral pose (:func:`pair_lip_markers`), along the face's vertical (:func:`face_vertical`).
 """
 
 from __future__ import annotations
@@ -12,8 +12,46 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from streamer.core.metrics import face_vertical, pair_lip_markers
 from streamer.errors import UsageError
+
+def face_vertical(neutral: np.ndarray, top_idx, bottom_idx) -> np.ndarray:
+    """(3,) unit vector "up the face": from the centroid of ``bottom_idx`` to that of ``top_idx`` in the neutral
+    pose (for example from the lower-lip markers to the skull-rigid forehead markers)."""
+    neutral = np.asarray(neutral, dtype=np.float64)
+    top = np.nanmean(neutral[np.asarray(top_idx, dtype=int)], axis=0)
+    bottom = np.nanmean(neutral[np.asarray(bottom_idx, dtype=int)], axis=0)
+    v = top - bottom
+    norm = float(np.linalg.norm(v))
+    if not np.isfinite(norm) or norm == 0:
+        raise UsageError("cannot find the face's vertical: the top and bottom markers coincide or are missing")
+    return v / norm
+
+
+def pair_lip_markers(neutral: np.ndarray, upper_idx, lower_idx, vertical: np.ndarray) -> np.ndarray:
+    """(P, 2) pairs (upper index, lower index): each upper-lip marker with the lower-lip marker below it.
+
+    "Below it" is decided on the neutral pose, in the plane across the face's ``vertical``: the pairing that
+    makes the summed across-face distance least (an optimal assignment), so Mouth_Up pairs with Mouth_Down and the
+    side markers with their own side. With unequal counts, P = the smaller count and the farthest ones stay
+    unpaired.
+    """
+    from scipy.optimize import linear_sum_assignment
+
+    neutral = np.asarray(neutral, dtype=np.float64)
+    upper = np.asarray(upper_idx, dtype=int).reshape(-1)
+    lower = np.asarray(lower_idx, dtype=int).reshape(-1)
+    if upper.size == 0 or lower.size == 0:
+        return np.zeros((0, 2), dtype=int)
+    v = np.asarray(vertical, dtype=np.float64)
+    v = v / np.linalg.norm(v)
+    diff = neutral[upper][:, None, :] - neutral[lower][None, :, :]
+    across = diff - (diff @ v)[..., None] * v
+    cost = np.linalg.norm(across, axis=2)
+    if not np.isfinite(cost).all():
+        raise UsageError("lip markers must be present in the neutral pose to be paired")
+    rows, cols = linear_sum_assignment(cost)
+    return np.stack([upper[rows], lower[cols]], axis=1)
+
 
 @dataclass(frozen=True)
 class LipMarkers:

@@ -1,4 +1,4 @@
-"""Quality figures of an exaggeration (DESIGN.md section 2) and the paper's validation curves (Fig. 2, Table 1).
+"""Quality figures of an exaggeration and the paper's validation curves (Fig. 2, Table 1).
 
 Everything here is pure and works on head-frame arrays: ``(T, K, 3)`` marker positions after head stabilisation,
 with NaN rows for missing markers, and the neutral pose ``(K, 3)`` in the same frame and units. "Distance" is the
@@ -270,45 +270,6 @@ def identity_error(original: np.ndarray, output: np.ndarray) -> IdentityCheck:
     )
 
 
-def face_vertical(neutral: np.ndarray, top_idx, bottom_idx) -> np.ndarray:
-    """(3,) unit vector "up the face": from the centroid of ``bottom_idx`` to that of ``top_idx`` in the neutral
-    pose (for example from the lower-lip markers to the skull-rigid forehead markers)."""
-    neutral = np.asarray(neutral, dtype=np.float64)
-    top = np.nanmean(neutral[np.asarray(top_idx, dtype=int)], axis=0)
-    bottom = np.nanmean(neutral[np.asarray(bottom_idx, dtype=int)], axis=0)
-    v = top - bottom
-    norm = float(np.linalg.norm(v))
-    if not np.isfinite(norm) or norm == 0:
-        raise UsageError("cannot find the face's vertical: the top and bottom markers coincide or are missing")
-    return v / norm
-
-
-def pair_lip_markers(neutral: np.ndarray, upper_idx, lower_idx, vertical: np.ndarray) -> np.ndarray:
-    """(P, 2) pairs (upper index, lower index): each upper-lip marker with the lower-lip marker below it.
-
-    "Below it" is decided on the neutral pose, in the plane across the face's ``vertical``: the pairing that
-    makes the summed across-face distance least (an optimal assignment), so Mouth_Up pairs with Mouth_Down and the
-    side markers with their own side. With unequal counts, P = the smaller count and the farthest ones stay
-    unpaired.
-    """
-    from scipy.optimize import linear_sum_assignment
-
-    neutral = np.asarray(neutral, dtype=np.float64)
-    upper = np.asarray(upper_idx, dtype=int).reshape(-1)
-    lower = np.asarray(lower_idx, dtype=int).reshape(-1)
-    if upper.size == 0 or lower.size == 0:
-        return np.zeros((0, 2), dtype=int)
-    v = np.asarray(vertical, dtype=np.float64)
-    v = v / np.linalg.norm(v)
-    diff = neutral[upper][:, None, :] - neutral[lower][None, :, :]
-    across = diff - (diff @ v)[..., None] * v
-    cost = np.linalg.norm(across, axis=2)
-    if not np.isfinite(cost).all():
-        raise UsageError("lip markers must be present in the neutral pose to be paired")
-    rows, cols = linear_sum_assignment(cost)
-    return np.stack([upper[rows], lower[cols]], axis=1)
-
-
 def lip_crossing_frames(original: np.ndarray, exaggerated: np.ndarray, pairs: np.ndarray,
                         vertical: np.ndarray) -> np.ndarray:
     """(T,) bool: frames where some upper-lip marker is below its paired lower-lip marker along ``vertical`` in
@@ -316,7 +277,7 @@ def lip_crossing_frames(original: np.ndarray, exaggerated: np.ndarray, pairs: np
 
     Args:
         original, exaggerated: (T, K, 3) head-frame positions.
-        pairs: (P, 2) from :func:`pair_lip_markers`.
+        pairs: (P, 2) from :func:`streamer.core.lips.pair_lip_markers`.
         vertical: (3,) unit vector up the face in the head frame.
     """
     original, exaggerated, _ = _check_pair(original, exaggerated)

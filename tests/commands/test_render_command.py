@@ -10,9 +10,10 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from streamer import cli, render
+from streamer import cli, faces, render
 from streamer.commands import render as render_cmd
-from streamer.errors import UsageError
+from streamer.errors import ContractionsFileError, UsageError
+from streamer.formats.contractions import read_contractions
 
 REPO = Path(__file__).resolve().parents[2]
 WATERS = REPO / "tests" / "data" / "waters-simpleface"
@@ -100,7 +101,7 @@ def test_channel_map_matches_names_loosely():
         name = "r"
         channels = ("Left_Zygomatic_Major", "Right_Labii_Nasi", "jaw", "Left_Lateral_Corrugator")
 
-    cmap = render_cmd.channel_map(["left zygomatic major", "Right_Labi_Nasi", "Left_Lateral_Corigator", "x"],
+    cmap = faces.channel_map(["left zygomatic major", "Right_Labi_Nasi", "Left_Lateral_Corigator", "x"],
                                   FakeRig())
     assert cmap.index.tolist() == [0, 1, -1, 2]
     assert cmap.dropped == ("x",) and cmap.missing == ("jaw",)
@@ -110,14 +111,14 @@ def test_channel_map_matches_names_loosely():
 def test_contractions_file_errors_name_the_file(tmp_path):
     bad = tmp_path / "bad.csv"
     bad.write_text("frame,time,a\n0,0,zz\n")
-    with pytest.raises(render_cmd.ContractionsFileError, match="bad.csv: a value is not a number"):
-        render_cmd.read_contractions_csv(bad)
+    with pytest.raises(ContractionsFileError, match="bad.csv: a value is not a number"):
+        read_contractions(bad)
     bad.write_text("f,t,a\n0,0,1\n")
-    with pytest.raises(render_cmd.ContractionsFileError, match="header"):
-        render_cmd.read_contractions_csv(bad)
+    with pytest.raises(ContractionsFileError, match="header"):
+        read_contractions(bad)
     bad.write_text("frame,time,a\n0,0,1\n1,0.1\n")
-    with pytest.raises(render_cmd.ContractionsFileError, match="line 3"):
-        render_cmd.read_contractions_csv(bad)
+    with pytest.raises(ContractionsFileError, match="line 3"):
+        read_contractions(bad)
     assert cli.main(["render", "--contractions", str(bad), "--rig", str(WATERS), "-o",
                      str(tmp_path / "x.png")]) == 1
 
@@ -245,7 +246,7 @@ def test_synth_grid_rows_are_the_expressions_at_their_peaks(tmp_path, capsys):
     truth = synthesize(load_rig(), SynthConfig(seconds=9, seed=3))
     played = [name for name, _, _ in truth.segments if name != "neutral"]
     rows = list(report["expression_frames"])
-    assert rows and rows == [e for e in render_cmd.EXPRESSIONS if e in played]
+    assert rows and rows == [e for e in faces.EXPRESSIONS if e in played]
     span = np.ptp(truth.ranges, axis=1)
     strength = np.linalg.norm((truth.contractions - truth.ranges[:, 0]) / span, axis=1)
     for name, frame in report["expression_frames"].items():
@@ -274,7 +275,7 @@ def test_take_with_synth_truth_uses_the_truth_peaks(tmp_path, capsys):
             segments.setdefault(str(n), (int(a), int(b)))  # an expression's first appearance
         span = np.ptp(t["ranges"], axis=1)
         strength = np.linalg.norm((t["contractions"] - t["ranges"][:, 0]) / span, axis=1)
-    played = [n for n in render_cmd.EXPRESSIONS if n in segments]
+    played = [n for n in faces.EXPRESSIONS if n in segments]
     assert list(report["expression_frames"]) == played and "expression_match" not in report  # not guessed
     for name, frame in report["expression_frames"].items():
         first, end = segments[name]

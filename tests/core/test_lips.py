@@ -2,7 +2,8 @@
 
 import numpy as np
 
-from streamer.core.lips import LipGuard, guess_lip_markers
+from conftest import mouth_neutral
+from streamer.core.lips import LipGuard, face_vertical, guess_lip_markers, pair_lip_markers
 
 MARKERS = ("ForeHead_M", "ForeHead_L", "ForeHead_R", "Mouth_Up", "Mouth_Down", "Mouth_Lend")
 NEUTRAL = np.array([[0, 100, 0], [30, 95, -5], [-30, 95, -5], [0, 2, 10], [0, -2, 10], [25, 0, 5]], dtype=float)
@@ -54,3 +55,11 @@ def test_lips_crossed_in_the_input_or_missing_are_left_alone():
 
 def test_no_guard_without_lip_markers():
     assert LipGuard.for_markers(("A", "B", "C"), (), np.eye(3)) is None
+
+
+def test_lips_pair_by_position_across_the_face():
+    neutral = mouth_neutral()
+    vertical = face_vertical(neutral, [6], [3, 4, 5])
+    assert vertical[1] > 0.9
+    pairs = pair_lip_markers(neutral, [0, 1, 2], [3, 4, 5], vertical)
+    assert sorted(map(tuple, pairs)) == [(0, 4), (1, 5), (2, 3)]

@@ -3,7 +3,9 @@
 import numpy as np
 import pytest
 
+from conftest import mouth_neutral
 from streamer.core import metrics
+from streamer.core.lips import pair_lip_markers
 from streamer.errors import UsageError
 
 
@@ -188,26 +190,8 @@ def test_curve_peaks_finds_bumps_and_the_maximum_at_the_end():
     assert list(peaks) == [60, 170, 299]
 
 
-def _mouth():
-    """Neutral mouth: upper lip markers (0 centre, 1 left, 2 right) above lower (3 right, 4 centre, 5 left), y up."""
-    neutral = np.array([
-        [0.0, 10, 5], [20, 9, 3], [-20, 9, 3],
-        [-19, -8, 2], [1, -10, 4], [21, -8, 2],
-        [0, 60, -20],  # forehead
-    ])
-    return neutral
-
-
-def test_lips_pair_by_position_across_the_face():
-    neutral = _mouth()
-    vertical = metrics.face_vertical(neutral, [6], [3, 4, 5])
-    assert vertical[1] > 0.9
-    pairs = metrics.pair_lip_markers(neutral, [0, 1, 2], [3, 4, 5], vertical)
-    assert sorted(map(tuple, pairs)) == [(0, 4), (1, 5), (2, 3)]
-
-
 def test_lip_crossings_count_only_frames_the_input_does_not_cross():
-    neutral = _mouth()
+    neutral = mouth_neutral()
     n = 12
     frames = np.repeat(neutral[None], n, axis=0).copy()
     frames[8, 0, 1] = -11.0          # the input itself crosses at frame 8 (centre pair)
@@ -216,7 +200,7 @@ def test_lip_crossings_count_only_frames_the_input_does_not_cross():
     out[8, 0, 1] = -12.0             # and at 8, where the input does too: not counted
     out[10, 1, 1] = -7.9             # the left upper marker goes just below its partner (-8)
     out[10, 5] = np.nan              # ... but that partner is missing there: not counted
-    pairs = metrics.pair_lip_markers(neutral, [0, 1, 2], [3, 4, 5], [0.0, 1.0, 0.0])
+    pairs = pair_lip_markers(neutral, [0, 1, 2], [3, 4, 5], [0.0, 1.0, 0.0])
     crossed = metrics.lip_crossing_frames(frames, out, pairs, [0.0, 1.0, 0.0])
     assert list(np.flatnonzero(crossed)) == [5, 6, 7]
     assert metrics.lip_crossings(frames, out, pairs, [0.0, 1.0, 0.0]) == 3

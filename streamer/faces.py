@@ -1,0 +1,317 @@
+"""What ``streamer render`` draws, as library pieces: rigs deformed by contractions, contractions carried from one
+rig to another by channel name, the eyes' colours, scenes framed and rendered, and the frames that show each
+expression.
+
+A take's faces (:func:`solve_faces`) are the take exaggerated at each rate and solved on each rig that has a
+marker set for it (:func:`streamer.core.solved.solve_take`); a rig without one is driven by the first rig's
+contractions, by channel name, as the same fraction of each channel's declared range.
+"""
+
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass
+
+import numpy as np
+
+from streamer import render
+from streamer.core.solve import ContractionSolver
+from streamer.core.solved import SolvedTake, solve_take
+from streamer.errors import UsageError
+
+#: The six universal expressions, the grid's rows, in the seed paper's order of discussion.
+EXPRESSIONS = ("surprise", "fear", "disgust", "anger", "happiness", "sadness")
+#: Exaggerated markers are drawn smaller than the captured ones and a little nearer the camera: where they coincide
+#: (Θ = 1, or a marker the method leaves alone) an orange dot sits inside a blue ring instead of the two fighting
+#: for the same pixels.
+EXAGGERATED_MARKER_SCALE = 0.7
+
+
+# ------------------------------------------------------------------------------------------------ rigs
+
+
+def _norm(name: str) -> str:
+    """Channel names compared loosely: case, spaces, underscores and the book's "Labi"/"Labii" spelling aside."""
+    return re.sub(r"[^a-z0-9]", "", name.lower()).replace("labii", "labi").replace("corrugator", "corigator")
+
+
+@dataclass(frozen=True, eq=False)
+class ChannelMap:
+    """How contractions in ``source`` channel order become one rig's: ``target[i] = source[index[i]]`` where
+    ``index[i] >= 0``, else the rig's low end (the rig has a channel the source lacks). With ``source_ranges``
+    (C_source, 2) a value moves as the same fraction of each rig's declared range (face models differ in how much
+    contraction makes how much motion; their declared ranges are each one's useful span). ``dropped`` are source
+    channels the rig does not have, ``missing`` the rig's channels the source lacks."""
+
+    index: np.ndarray
+    dropped: tuple[str, ...]
+    missing: tuple[str, ...]
+    target_ranges: np.ndarray | None = None
+    source_ranges: np.ndarray | None = None
+
+    def apply(self, contractions: np.ndarray) -> np.ndarray:
+        """(..., C_source) -> (..., C_target)."""
+        q = np.asarray(contractions, dtype=np.float64)
+        have = self.index >= 0
+        if self.source_ranges is not None and self.target_ranges is not None:
+            low, span = self.source_ranges[:, 0], np.ptp(self.source_ranges, axis=1)
+            fraction = (q - low) / np.where(span > 0, span, 1.0)
+            t_low, t_span = self.target_ranges[:, 0], np.ptp(self.target_ranges, axis=1)
+            out = np.broadcast_to(t_low, q.shape[:-1] + (len(self.index),)).copy()
+            out[..., have] = t_low[have] + fraction[..., self.index[have]] * t_span[have]
+            return out
+        out = np.zeros(q.shape[:-1] + (len(self.index),))
+        out[..., have] = q[..., self.index[have]]
+        return out
+
+
+def channel_map(source_channels, rig, source_ranges=None) -> ChannelMap:
+    """Match channels by name (loosely, see :func:`_norm`); with ``source_ranges`` map range fractions."""
+    source = {_norm(c): i for i, c in enumerate(source_channels)}
+    index = np.array([source.get(_norm(c), -1) for c in rig.channels], dtype=np.int64)
+    used = set(index[index >= 0].tolist())
+    dropped = tuple(c for i, c in enumerate(source_channels) if i not in used)
+    missing = tuple(c for c, i in zip(rig.channels, index) if i < 0)
+    if not used:
+        raise UsageError(f"rig {rig.name} shares no contraction channel with the source "
+                         f"({', '.join(source_channels[:4])}, ...)")
+    if source_ranges is not None:
+        return ChannelMap(index=index, dropped=dropped, missing=missing, target_ranges=np.asarray(rig.ranges),
+                          source_ranges=np.asarray(source_ranges, dtype=np.float64))
+    return ChannelMap(index=index, dropped=dropped, missing=missing)
+
+
+def deform(rig, contractions) -> np.ndarray:
+    """(V, 3) the rig's mesh at ``contractions`` (C,), clipped to the declared ranges. Rigs marked sequential
+    (Waters' book face) deform as the book does, muscle after muscle; others by their summed model, the one the
+    solve inverts."""
+    q = np.clip(np.asarray(contractions, dtype=np.float64), rig.ranges[:, 0], rig.ranges[:, 1])
+    if rig.meta.get("sequential"):
+        return rig.deform_sequential(q)
+    return rig.deform(q)
+
+
+def preset_contractions(rig, name: str) -> np.ndarray:
+    if name.lower() in ("rest", "neutral"):
+        return np.zeros(len(rig.channels))
+    for preset, values in rig.expressions.items():
+        if preset.lower() == name.lower():
+            return rig.contraction_vector(values)
+    known = ", ".join(["rest", *rig.expressions]) or "rest"
+    raise UsageError(f"rig {rig.name} has no expression preset {name!r} (has: {known})")
+
+
+# ------------------------------------------------------------------------------------------------ drawing
+
+
+SKIN = render.RenderStyle().skin
+SCLERA, IRIS, PUPIL = (0.93, 0.92, 0.88), (0.30, 0.20, 0.12), (0.05, 0.04, 0.04)
+
+
+def rig_colors(rig) -> np.ndarray | None:
+    """(V, 3) colours: skin, and eyes where the rig has them (its non-deformable parts are its eyeballs, as the
+    rig format says): white with an iris and a pupil on the front of each. None when the rig has no eyes."""
+    eyes = ~rig.deformable
+    if not eyes.any():
+        return None
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    colors = np.tile(np.asarray(SKIN[:3], dtype=np.float64), (len(rig.vertices), 1))
+    idx = np.flatnonzero(eyes)
+    local = -np.ones(len(rig.vertices), dtype=np.int64)
+    local[idx] = np.arange(len(idx))
+    tris = rig.triangles[eyes[rig.triangles].all(axis=1)]
+    edges = np.concatenate([tris[:, [0, 1]], tris[:, [1, 2]], tris[:, [2, 0]]])
+    graph = coo_matrix((np.ones(len(edges)), (local[edges[:, 0]], local[edges[:, 1]])), shape=(len(idx),) * 2)
+    _, label = connected_components(graph, directed=False)
+    for part in np.unique(label):
+        members = idx[label == part]
+        pts = rig.vertices[members]
+        lo, hi = pts.min(axis=0), pts.max(axis=0)
+        centre, radius = (lo + hi) / 2.0, max((hi[0] - lo[0]) / 2.0, 1e-9)
+        across = np.linalg.norm(pts[:, :2] - centre[:2], axis=1) / radius
+        front = pts[:, 2] > centre[2]
+        colors[members] = SCLERA
+        colors[members[front & (across < 0.45)]] = IRIS
+        colors[members[front & (across < 0.2)]] = PUPIL
+    return colors
+
+
+@dataclass
+class Scene:
+    """One picture's content for one rig: mesh vertices and marker layers."""
+
+    vertices: np.ndarray
+    markers: tuple = ()
+
+
+def rig_marker_layer(rig, vertices) -> tuple:
+    if not rig.marker_sets:
+        return ()
+    points = next(iter(rig.marker_sets.values())).positions(vertices)
+    return (render.MarkerLayer(points, render.EXAGGERATED_MARKER_COLOR),)
+
+
+def rig_scene(rig, contractions, markers: bool = False) -> Scene:
+    """``rig`` deformed by ``contractions`` (C,); with ``markers`` its first marker set drawn on the face."""
+    vertices = deform(rig, contractions)
+    return Scene(vertices, rig_marker_layer(rig, vertices) if markers else ())
+
+
+def render_scenes(renderer, rig, scenes, view) -> list[np.ndarray]:
+    """Images of ``scenes`` of one rig, all framed alike (on every scene's vertices and markers)."""
+    points = [s.vertices for s in scenes] + [layer.points for s in scenes for layer in s.markers]
+    camera = render.frame_camera(np.concatenate([p.reshape(-1, 3) for p in points]), view, renderer.aspect)
+    triangles, colors = rig.triangles, rig_colors(rig)
+    return [renderer.render(s.vertices, triangles, markers=s.markers, camera=camera, vertex_colors=colors)
+            for s in scenes]
+
+
+def side_by_side(images_per_rig, rigs) -> list[np.ndarray]:
+    """Frame i of each rig next to each other, labelled with the rigs' names (one rig: the images as they are)."""
+    if len(rigs) == 1:
+        return list(images_per_rig[0])
+    layout = render.GridLayout(row_label_width=0, title_height=0)
+    return [render.compose_grid([[[imgs[i]]] for imgs in images_per_rig], [""], [""],
+                                group_labels=[r.name for r in rigs], layout=layout)
+            for i in range(len(images_per_rig[0]))]
+
+
+# ------------------------------------------------------------------------------------------------ expressions
+
+
+def can_solve(rig, markers) -> bool:
+    """Whether ``rig`` has a marker set naming at least 6 of ``markers`` (what the solve needs)."""
+    names = set(markers)
+    return any(len(names & set(points.names)) >= 6 for points in rig.marker_sets.values())
+
+
+def pick_expression_frames(rig, contractions: np.ndarray, names=EXPRESSIONS) -> dict[str, tuple[int, float]]:
+    """For each expression the rig has a preset for: the frame whose contractions (T, C) point most nearly the
+    preset's way (cosine of the range-normalised vectors), and that cosine. A guess for takes that do not say."""
+    span = np.ptp(rig.ranges, axis=1)
+    span = np.where(span > 0, span, 1.0)
+    q = (contractions - rig.ranges[:, 0]) / span
+    q_norm = np.linalg.norm(q, axis=1)
+    out = {}
+    for name in names:
+        preset = next((v for k, v in rig.expressions.items() if k.lower() == name), None)
+        if preset is None:
+            continue
+        p = (rig.contraction_vector(preset) - rig.ranges[:, 0]) / span
+        with np.errstate(invalid="ignore", divide="ignore"):
+            cos = (q @ p) / (q_norm * np.linalg.norm(p))
+        cos = np.where(np.isfinite(cos), cos, -1.0)
+        best = int(np.argmax(cos))
+        out[name] = (best, float(cos[best]))
+    return out
+
+
+def expression_peaks(segments, contractions, ranges, names=EXPRESSIONS) -> dict[str, int]:
+    """For each expression a synthetic take plays (``segments``: (name, first frame, end frame)): the frame of its
+    first appearance where the true contractions (T, C), normalised by ``ranges`` (C, 2), are strongest."""
+    contractions, ranges = np.asarray(contractions, dtype=np.float64), np.asarray(ranges, dtype=np.float64)
+    span = np.ptp(ranges, axis=1)
+    strength = np.linalg.norm((contractions - ranges[:, 0]) / np.where(span > 0, span, 1.0), axis=1)
+    frames = {}
+    for name, first, end in segments:
+        first, end = int(first), min(int(end), len(strength))
+        if name in names and name not in frames and end > first:
+            frames[str(name)] = int(first + np.argmax(strength[first:end]))
+    return frames
+
+
+def truth_expression_frames(truth) -> dict[str, int]:
+    """Expression peak frames of a synthetic take from its :class:`~streamer.formats.truth.Truth`."""
+    return expression_peaks(truth.segments, truth.contractions, truth.ranges)
+
+
+def choose_expression_frames(given: dict[str, int], known: dict[str, int] | None, rig, contractions
+                             ) -> tuple[dict[str, int], dict[str, float] | None]:
+    """The frame of each expression for the grid: ``given`` (the user's), else ``known`` (a synthetic take's
+    peaks), else a guess from ``rig``'s presets on the solved ``contractions`` (T, C). Returns (frames, the
+    guess's cosine per expression, or None when not guessed)."""
+    if given:
+        return given, None
+    if known is not None:
+        return known, None
+    guess = pick_expression_frames(rig, contractions)
+    return {name: f for name, (f, _) in guess.items()}, {name: round(c, 3) for name, (_, c) in guess.items()}
+
+
+# ------------------------------------------------------------------------------------------------ a take's faces
+
+
+@dataclass(frozen=True, eq=False)
+class RigFaces:
+    """One rig's faces of a take at one rate: solved on it (``solved``, and the original and exaggerated markers
+    carried into the rig's frame, (T, K, 3)), or carried over from the first rig (``channel_map``)."""
+
+    solved: SolvedTake | None = None
+    original: np.ndarray | None = None
+    exaggerated: np.ndarray | None = None
+    channel_map: ChannelMap | None = None
+
+
+@dataclass(frozen=True, eq=False)
+class TakeFaces:
+    """A take's faces: ``faces[rate][i]`` for rig ``rigs[i]``."""
+
+    rigs: tuple
+    faces: dict
+
+    def scene(self, rate: float, i: int, frame: int, markers: bool = False) -> Scene:
+        """Rig ``i``'s face at ``frame`` of the take at ``rate``; with ``markers`` the original (blue) and
+        exaggerated (orange) markers where the rig was solved."""
+        face = self.faces[rate][i]
+        if face.solved is None:
+            return Scene(deform(self.rigs[i], face.channel_map.apply(self.faces[rate][0].solved.contractions[frame])))
+        layers = ()
+        if markers:
+            layers = (render.MarkerLayer(face.original[frame], render.ORIGINAL_MARKER_COLOR),
+                      render.MarkerLayer(face.exaggerated[frame], render.EXAGGERATED_MARKER_COLOR,
+                                         scale=EXAGGERATED_MARKER_SCALE, toward_camera=1.0))
+        return Scene(deform(self.rigs[i], face.solved.contractions[frame]), layers)
+
+
+def solve_faces(take, calibration, rigs, rates, neutral: tuple[int, int] | None = None) -> TakeFaces:
+    """``take`` exaggerated at each of ``rates`` with ``calibration`` and solved on each of ``rigs`` that has a
+    marker set for it; the first rig must have one (``neutral``: frames to re-capture the neutral pose from)."""
+    solvable = [can_solve(rig, calibration.markers) for rig in rigs]
+    if not solvable[0]:
+        raise UsageError(f"rig {rigs[0].name} has no marker set for this take's markers "
+                         f"({', '.join(calibration.markers[:4])}, ...); name a rig that has one first")
+    faces = {}
+    for rate in rates:
+        row = []
+        for rig, ok in zip(rigs, solvable):
+            if not ok:
+                row.append(RigFaces(channel_map=channel_map(rigs[0].channels, rig, rigs[0].ranges)))
+                continue
+            solver = ContractionSolver(rig, calibration.markers, calibration.neutral)
+            solved = solve_take(take, calibration, solver, rate, neutral)
+            row.append(RigFaces(solved=solved,
+                                original=np.array([solver.targets(f) for f in solved.original_head]),
+                                exaggerated=np.array([solver.targets(f) for f in solved.exaggerated_head])))
+        faces[rate] = row
+    return TakeFaces(rigs=tuple(rigs), faces=faces)
+
+
+def grid_blocks(renderer, faces: TakeFaces, frames: list[int], rates, view, markers: bool = False) -> list:
+    """The grid's images, ``blocks[rig][row][column]``: each of ``frames`` (a row each) at each of ``rates`` (a
+    column each), one block per rig, every image of a rig framed alike."""
+    blocks = []
+    for i, rig in enumerate(faces.rigs):
+        scenes = [faces.scene(rate, i, frame, markers) for frame in frames for rate in rates]
+        images = render_scenes(renderer, rig, scenes, view)
+        blocks.append([images[r * len(rates):(r + 1) * len(rates)] for r in range(len(frames))])
+    return blocks
+
+
+def sequence_images(renderer, faces: TakeFaces, rate: float, span: tuple[int, int], view, markers: bool = False
+                    ) -> list[np.ndarray]:
+    """Frames ``span`` (start, end) of the take at ``rate``, every rig side by side in each image."""
+    per_rig = [render_scenes(renderer, rig, [faces.scene(rate, i, f, markers) for f in range(*span)], view)
+               for i, rig in enumerate(faces.rigs)]
+    return side_by_side(per_rig, faces.rigs)
