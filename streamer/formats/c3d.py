@@ -33,6 +33,7 @@ from __future__ import annotations
 
 import math
 import struct
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -229,6 +230,40 @@ def decode_c3d(data: bytes, source: str = "<bytes>") -> Take:
 
 
 def _decode(data: bytes) -> Take:
+    """The steps of reading a C3D: header, parameters, the points' layout, the frame span, the point block."""
+    header, numbers, params = _header_and_parameters(data)
+    n_points, scale, rate = _point_layout(header, params)
+    units = _units(params)
+    markers = _labels(params, n_points)
+    first_frame, n_frames, start_time = _frame_span(header, params, rate)
+    frames = _read_points(data, header, numbers, n_points, n_frames, scale, first_frame)
+    meta = {
+        "source_format": "c3d",
+        "dtype": "float32" if scale < 0 else "int16",
+        "c3d_scale": scale,
+        "c3d_processor": numbers.processor,
+        "c3d_analog_per_frame": header.analog_per_frame,
+    }
+    return Take(markers=markers, frames=frames, rate=rate, units=units, start_time=start_time,
+                first_frame=first_frame, meta=meta)
+
+
+@dataclass(frozen=True)
+class _Header:
+    """The fields of the 512-byte header the reader uses (``param_start``: byte offset of the parameters)."""
+
+    param_start: int
+    points: int
+    analog_per_frame: int
+    first: int
+    last: int
+    scale: float
+    data_block: int
+    rate: float
+
+
+def _header_and_parameters(data: bytes) -> tuple[_Header, _Numbers, dict]:
+    """The header, the number format its processor type names, and the parsed parameter groups."""
     if not data:
         raise _Malformed("empty file")
     if len(data) < BLOCK:
@@ -245,66 +280,63 @@ def _decode(data: bytes) -> Take:
     numbers = _Numbers(PROCESSORS[processor_code])
     param_end = min(len(data), param_start + max(n_param_blocks, 1) * BLOCK)
     params = _parse_parameters(data, numbers, param_start + 4, param_end)
+    header = _Header(param_start=param_start, points=numbers.word(data, 2), analog_per_frame=numbers.word(data, 4),
+                     first=numbers.word(data, 6), last=numbers.word(data, 8), scale=numbers.float(data, 12),
+                     data_block=numbers.word(data, 16), rate=numbers.float(data, 20))
+    return header, numbers, params
 
-    header_points = numbers.word(data, 2)
-    analog_per_frame = numbers.word(data, 4)
-    header_first = numbers.word(data, 6)
-    header_last = numbers.word(data, 8)
-    header_scale = numbers.float(data, 12)
-    data_block = numbers.word(data, 16)
-    header_rate = numbers.float(data, 20)
 
+def _point_layout(header: _Header, params) -> tuple[int, float, float]:
+    """(point count, scale (negative: float data), frame rate): the parameters', else the header's."""
     used = _first_number(params, "POINT", "USED")
-    n_points = header_points if used is None else _as_uint16(used)
-    if used is not None and n_points != header_points:
-        raise _Malformed(f"inconsistent point count: header says {header_points}, POINT:USED says {n_points}")
+    n_points = header.points if used is None else _as_uint16(used)
+    if used is not None and n_points != header.points:
+        raise _Malformed(f"inconsistent point count: header says {header.points}, POINT:USED says {n_points}")
     scale = _first_number(params, "POINT", "SCALE")
-    scale = header_scale if scale is None else float(scale)
+    scale = header.scale if scale is None else float(scale)
     if not math.isfinite(scale) or scale == 0:
         raise _Malformed(f"point scale is {scale}; it must be non-zero (negative: float data)")
     rate = _first_number(params, "POINT", "RATE")
-    rate = header_rate if rate is None else float(rate)
+    rate = header.rate if rate is None else float(rate)
     if not (math.isfinite(rate) and rate > 0):
         raise _Malformed(f"frame rate is {rate}; it must be positive")
-    units = _units(params)
-    markers = _labels(params, n_points)
+    return n_points, scale, rate
 
-    first_frame, n_frames = _frame_range(params, header_first, header_last)
+
+def _frame_span(header: _Header, params, rate: float) -> tuple[int, int, float]:
+    """(first frame number, frame count, start time): our own exact record when it still fits the header."""
+    first_frame, n_frames = _frame_range(params, header.first, header.last)
     start_time = (first_frame - 1) / rate
-    exact = _exact_range(params, header_first, header_last)
+    exact = _exact_range(params, header.first, header.last)
     if exact is not None:
         first_frame, n_frames, exact_start = exact
         start_time = (first_frame - 1) / rate if exact_start is None else exact_start
+    return first_frame, n_frames, start_time
 
+
+def _read_points(data: bytes, header: _Header, numbers: _Numbers, n_points: int, n_frames: int, scale: float,
+                 first_frame: int) -> np.ndarray:
+    """(T, K, 3) the point block's coordinates, NaN where a point is missing (negative residual or NaN)."""
     is_float = scale < 0
     word_size = 4 if is_float else 2
-    frame_words = 4 * n_points + analog_per_frame
+    frame_words = 4 * n_points + header.analog_per_frame
     frame_bytes = frame_words * word_size
-    data_start = (data_block - 1) * BLOCK
-    if data_block < 1 or data_start > len(data):
-        raise _Malformed(f"data section (block {data_block}) is beyond the end of the file ({len(data)} bytes)")
-    if data_start < param_start + 4:
-        raise _Malformed(f"data section (block {data_block}) overlaps the header or the parameters")
+    data_start = (header.data_block - 1) * BLOCK
+    if header.data_block < 1 or data_start > len(data):
+        raise _Malformed(f"data section (block {header.data_block}) is beyond the end of the file "
+                         f"({len(data)} bytes)")
+    if data_start < header.param_start + 4:
+        raise _Malformed(f"data section (block {header.data_block}) overlaps the header or the parameters")
     available = (len(data) - data_start) // frame_bytes if frame_bytes else n_frames
     if available < n_frames:
         raise _Malformed(
             f"truncated data: header says {n_frames} frames ({first_frame}..{first_frame + n_frames - 1}) of "
             f"{frame_bytes} bytes, the file holds {available} complete frames")
-
     points = numbers.point_block(data, data_start, n_frames, frame_words, 4 * n_points, is_float)
     points = points.reshape(n_frames, n_points, 4)
     xyz = points[..., :3] if is_float else points[..., :3] * scale
     missing = (points[..., 3] < 0) | np.isnan(xyz).any(axis=2)
-    frames = np.where(missing[..., None], np.nan, xyz)
-    meta = {
-        "source_format": "c3d",
-        "dtype": "float32" if is_float else "int16",
-        "c3d_scale": scale,
-        "c3d_processor": numbers.processor,
-        "c3d_analog_per_frame": analog_per_frame,
-    }
-    return Take(markers=markers, frames=frames, rate=rate, units=units, start_time=start_time,
-                first_frame=first_frame, meta=meta)
+    return np.where(missing[..., None], np.nan, xyz)
 
 
 def _units(params) -> str:
@@ -382,10 +414,29 @@ def _header_range(first: int, n_frames: int) -> tuple[int, int]:
 def encode_c3d(take: Take, dtype=np.float32, source: str = "<bytes>") -> bytes:
     """The C3D bytes of ``take`` (Intel; ``dtype`` float32 or int16 points). Raises TakeFormatError when the take
     does not fit C3D (labels over 255 bytes, more than 65535 markers, coordinates beyond float32)."""
-    dtype = np.dtype(dtype)
+    if take.n_markers > 0xFFFF:
+        raise TakeFormatError(source, f"C3D holds at most 65535 markers, the take has {take.n_markers}")
+    block, scale = _point_block(take, np.dtype(dtype), source)
+    labels = _label_bytes(take.markers, source)
+    groups = _parameter_groups(take, scale, labels)
+    section = _parameter_section(groups, data_start_block=0)
+    n_blocks = -(-(4 + len(section)) // BLOCK)
+    if n_blocks > 255:
+        raise TakeFormatError(source, f"the C3D parameter section would need {n_blocks} blocks (at most 255)")
+    data_block = 2 + n_blocks
+    # Written again now that DATA_START is known (its length does not change).
+    section = _parameter_section(groups, data_start_block=data_block)
+    param_bytes = bytes([1, C3D_KEY, n_blocks, 84]) + section
+    param_bytes += bytes(n_blocks * BLOCK - len(param_bytes))
+    body = block.tobytes()
+    body += bytes(-len(body) % BLOCK)
+    return _header_bytes(take, scale, data_block) + param_bytes + body
+
+
+def _point_block(take: Take, dtype: np.dtype, source: str) -> tuple[np.ndarray, float]:
+    """((T, K, 4) the point records, the scale): float32 (scale -1) or int16 scaled to the largest coordinate,
+    the fourth word -1 for a missing point."""
     n_frames, n_points = take.n_frames, take.n_markers
-    if n_points > 0xFFFF:
-        raise TakeFormatError(source, f"C3D holds at most 65535 markers, the take has {n_points}")
     present = take.present
     frames = np.where(present[..., None], take.frames, 0.0)
     if dtype == np.float32:
@@ -405,22 +456,32 @@ def encode_c3d(take: Take, dtype=np.float32, source: str = "<bytes>") -> bytes:
         block[..., 3] = np.where(present, 0, -1)
     else:
         raise TakeFormatError(source, f"C3D points are float32 or int16, not {dtype}")
+    return block, scale
 
-    unreadable = [m for m in take.markers if not m or m != m.strip() or "\x00" in m]
+
+def _label_bytes(markers, source: str) -> list[bytes]:
+    """The markers' names as C3D labels (UTF-8, at most 255 bytes, that a reader gives back as they are)."""
+    unreadable = [m for m in markers if not m or m != m.strip() or "\x00" in m]
     if unreadable:
         # A reader strips label padding, so these names would not come back as they are.
         raise TakeFormatError(source, f"marker name {unreadable[0]!r} cannot be a C3D label "
                                       "(empty, padded with spaces, or holding NUL)")
-    labels = [m.encode("utf-8") for m in take.markers]
-    too_long = [m for m, b in zip(take.markers, labels) if len(b) > 255]
+    labels = [m.encode("utf-8") for m in markers]
+    too_long = [m for m, b in zip(markers, labels) if len(b) > 255]
     if too_long:
         raise TakeFormatError(source, f"C3D labels are at most 255 bytes; too long: {too_long[0][:40]!r}...")
+    return labels
 
+
+def _parameter_groups(take: Take, scale: float, labels: list[bytes]) -> list:
+    """POINT (with the labels split over LABELS, LABELS2, ... as the standard allows), ANALOG, TRIAL (32-bit
+    frame range) and our private STREAMER group (the exact first frame, count and start time)."""
+    n_frames, n_points = take.n_frames, take.n_markers
     first, last = take.first_frame, take.first_frame + n_frames - 1
     point = [
         _int_param("USED", [n_points]),
         _int_param("FRAMES", [min(n_frames, 0xFFFF)]),
-        _int_param("DATA_START", [0]),  # patched below once the section's length is known
+        _int_param("DATA_START", [0]),  # patched by _parameter_section once the section's length is known
         _float_param("SCALE", [scale]),
         _float_param("RATE", [take.rate]),
         _char_param("UNITS", [take.units.encode("ascii")]),
@@ -437,30 +498,22 @@ def encode_c3d(take: Take, dtype=np.float32, source: str = "<bytes>") -> bytes:
                  _int_param("ACTUAL_END_FIELD", [max(last, 0) & 0xFFFF, max(last, 0) >> 16])]
     private = [_char_param(name, [repr(value).encode("ascii")]) for name, value in
                (("FIRST_FRAME", first), ("FRAMES", n_frames), ("START_TIME", float(take.start_time)))]
-    groups = [("POINT", point), ("ANALOG", analog), ("TRIAL", trial), ("STREAMER", private)]
+    return [("POINT", point), ("ANALOG", analog), ("TRIAL", trial), ("STREAMER", private)]
 
-    section = _parameter_section(groups, data_start_block=0)
-    n_blocks = -(-(4 + len(section)) // BLOCK)
-    if n_blocks > 255:
-        raise TakeFormatError(source, f"the C3D parameter section would need {n_blocks} blocks (at most 255)")
-    data_block = 2 + n_blocks
-    section = _parameter_section(groups, data_start_block=data_block)
 
+def _header_bytes(take: Take, scale: float, data_block: int) -> bytes:
+    """The 512-byte header (Intel words)."""
     header = np.zeros(BLOCK // 2, "<u2")
     header[0] = 2 | (C3D_KEY << 8)
-    header[1] = n_points
+    header[1] = take.n_markers
     header[2] = 0  # no analog samples
-    header[3], header[4] = _header_range(first, n_frames)
+    header[3], header[4] = _header_range(take.first_frame, take.n_frames)
     header[5] = 0  # max interpolation gap
     header[6:8] = np.frombuffer(struct.pack("<f", scale), "<u2")
     header[8] = data_block
     header[9] = 0  # analog samples per channel per frame
     header[10:12] = np.frombuffer(struct.pack("<f", take.rate), "<u2")
-    param_bytes = bytes([1, C3D_KEY, n_blocks, 84]) + section
-    param_bytes += bytes(n_blocks * BLOCK - len(param_bytes))
-    body = block.tobytes()
-    body += bytes(-len(body) % BLOCK)
-    return header.tobytes() + param_bytes + body
+    return header.tobytes()
 
 
 def _int_param(name: str, values) -> tuple:
