@@ -30,7 +30,7 @@ from streamer.core.muscles import (
     TissueRegion,
 )
 from streamer.errors import RigError, UsageError
-from streamer.formats._files import NpzTooLarge, check_npz_sizes, load_npz
+from streamer.formats._files import load_bounded_npz
 
 #: The project's own rig, used when no rig is named.
 DEFAULT_RIG = "streamer-face"
@@ -157,14 +157,8 @@ def _read_mesh(folder, mesh_name: str):
     checked for type, shape and finiteness; every problem is a RigError naming the mesh file."""
     where = folder.joinpath(mesh_name)
     data = _read_bytes(folder, mesh_name)
-    try:
-        check_npz_sizes(data, MAX_MESH_BYTES, MAX_MESH_BYTES)
-        arrays = load_npz(data)
-    except NpzTooLarge as exc:
-        raise _rig_error(where, f"not a rig mesh: {exc}") from None
-    # Damage shows as almost anything from zipfile, zlib and numpy's header parser: all mean "not readable".
-    except Exception as exc:  # noqa: BLE001 - a decoder's failure, reported with the file's name
-        raise _rig_error(where, f"not a rig mesh (not a readable NPZ: {exc})") from exc
+    arrays = load_bounded_npz(data, "rig mesh", lambda problem: _rig_error(where, problem),
+                              MAX_MESH_BYTES, MAX_MESH_BYTES)
     for key in ("vertices", "triangles"):
         if key not in arrays:
             raise _rig_error(where, f"not a rig mesh (no {key!r})")

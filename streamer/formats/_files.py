@@ -74,3 +74,19 @@ def load_npz(data: bytes) -> dict[str, np.ndarray]:
     """Every array of the NPZ ``data``, without pickles. Raises what :func:`numpy.load` raises on damage."""
     with np.load(io.BytesIO(data), allow_pickle=False) as archive:
         return {key: archive[key] for key in archive.files}
+
+
+def load_bounded_npz(data: bytes, what: str, error, max_member_bytes: int, max_total_bytes: int
+                     ) -> dict[str, np.ndarray]:
+    """Every array of the NPZ ``data`` after :func:`check_npz_sizes`; a failure raises ``error(problem)`` (the
+    caller's file error, naming its file): "refused: ..." when too large, "not a ``what`` ..." when unreadable."""
+    try:
+        check_npz_sizes(data, max_member_bytes, max_total_bytes)
+        return load_npz(data)
+    except NpzTooLarge as exc:
+        raise error(f"refused: {exc}") from None
+    # Damage shows as almost anything from inside zipfile, zlib and numpy's header parser (zlib.error,
+    # NotImplementedError for a header claiming encryption or an unknown zip version, SyntaxError for a damaged
+    # .npy header, ...): every one of them means the file is not readable.
+    except Exception as exc:  # noqa: BLE001 - a decoder's failure, reported with the file's name
+        raise error(f"not a {what} (not a readable NPZ: {exc})") from exc

@@ -54,7 +54,7 @@ from streamer.core.calibration import Calibration
 from streamer.core.methods import METHODS, FittedModel, NMFOptions
 from streamer.core.take import UNIT_TO_MM
 from streamer.errors import CalibrationFileError, StreamerError
-from streamer.formats._files import NpzTooLarge, check_npz_sizes, load_npz, write_atomically
+from streamer.formats._files import load_bounded_npz, write_atomically
 
 FORMAT = "streamer-calibration"
 VERSION = 1
@@ -145,16 +145,8 @@ def load_calibration(path) -> Calibration:
 
 def decode_calibration(data: bytes, source="<bytes>") -> Calibration:
     """The calibration in the NPZ ``data``; every problem is a :class:`CalibrationFileError` naming ``source``."""
-    try:
-        check_npz_sizes(data, MAX_MEMBER_BYTES, MAX_FILE_BYTES)
-        arrays = load_npz(data)
-    except NpzTooLarge as exc:
-        raise CalibrationFileError(source, f"refused: {exc}") from None
-    # Damage shows as almost anything from inside zipfile, zlib and numpy's header parser (zlib.error,
-    # NotImplementedError for a header claiming encryption or an unknown zip version, SyntaxError for a damaged
-    # .npy header, ...): every one of them means the file is not a readable calibration.
-    except Exception as exc:  # noqa: BLE001 - a decoder's failure, reported with the file's name
-        raise CalibrationFileError(source, f"not a calibration file (not a readable NPZ: {exc})") from exc
+    arrays = load_bounded_npz(data, "calibration file", lambda problem: CalibrationFileError(source, problem),
+                              MAX_MEMBER_BYTES, MAX_FILE_BYTES)
     keys = _Keys(arrays)
     try:
         if "format" not in arrays or keys.text("format") != FORMAT:

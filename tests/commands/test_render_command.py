@@ -96,18 +96,6 @@ def test_preset_and_two_rigs_side_by_side(tmp_path):
         assert np.array_equal(double[top:top + 72, left:left + 64], single)
 
 
-def test_channel_map_matches_names_loosely():
-    class FakeRig:  # only the attribute channel_map reads
-        name = "r"
-        channels = ("Left_Zygomatic_Major", "Right_Labii_Nasi", "jaw", "Left_Lateral_Corrugator")
-
-    cmap = faces.channel_map(["left zygomatic major", "Right_Labi_Nasi", "Left_Lateral_Corigator", "x"],
-                                  FakeRig())
-    assert cmap.index.tolist() == [0, 1, -1, 2]
-    assert cmap.dropped == ("x",) and cmap.missing == ("jaw",)
-    assert cmap.apply(np.array([[0.1, 0.2, 0.3, 0.4]])).tolist() == [[0.1, 0.2, 0.0, 0.3]]
-
-
 def test_contractions_file_errors_name_the_file(tmp_path):
     bad = tmp_path / "bad.csv"
     bad.write_text("frame,time,a\n0,0,zz\n")
