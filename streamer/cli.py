@@ -13,7 +13,7 @@ import logging
 import sys
 
 from streamer import __version__
-from streamer.errors import InputError, StreamerError, UsageError
+from streamer.commands._common import invoke
 
 #: Command modules, in the order ``streamer --help`` lists them.
 COMMAND_MODULES = (
@@ -33,14 +33,9 @@ COMMAND_MODULES = (
 
 
 def _load_commands():
-    commands = []
-    for name in COMMAND_MODULES:
-        try:
-            commands.append(importlib.import_module(f"streamer.commands.{name}"))
-        except ModuleNotFoundError as exc:
-            if exc.name != f"streamer.commands.{name}":
-                raise
-    return commands
+    # Every command listed ships with the package: one that does not import is a broken install, and says so
+    # with its traceback rather than vanishing from --help.
+    return [importlib.import_module(f"streamer.commands.{name}") for name in COMMAND_MODULES]
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -64,13 +59,4 @@ def main(argv=None) -> int:
     if not getattr(args, "_run", None):
         parser.print_help()
         return 2
-    try:
-        return int(args._run(args) or 0)
-    except UsageError as exc:
-        print(f"streamer {args.command}: error: {exc}", file=sys.stderr)
-        return 2
-    except (InputError, StreamerError) as exc:
-        print(f"streamer {args.command}: error: {exc}", file=sys.stderr)
-        return 1
-    except KeyboardInterrupt:
-        return 130
+    return invoke(args.command, lambda: args._run(args))

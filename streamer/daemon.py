@@ -25,12 +25,12 @@ from urllib.parse import parse_qs, urlsplit
 
 import numpy as np
 
-from streamer.errors import UsageError
+from streamer.errors import ClientRefused, UsageError
 from streamer.formats import wire
 from streamer.live import access
 from streamer.live.config import DaemonConfig, format_hostport, parse_destination, parse_hostport
 from streamer.live.outputs import OscOutput, OutputKind, RecorderOutput, VmcOutput
-from streamer.live.session import ClientRefused, LiveSession, PerformerSetup
+from streamer.live.session import LiveSession, PerformerSetup
 from streamer.sinks import BlendMap, Recorder, UdpTransport, load_vmc_map
 from streamer.sources import drain, open_udp
 

@@ -3,11 +3,29 @@
 from __future__ import annotations
 
 import argparse
+import logging
 import sys
 import time
 from pathlib import Path
 
-from streamer.errors import UsageError
+from streamer.errors import InputError, StreamerError, UsageError
+
+log = logging.getLogger(__name__)
+
+
+def invoke(command: str, run) -> int:
+    """``run()``'s exit status, with the package's own errors printed as one line: status 2 for bad usage, 1 for
+    bad input. Anything else is a bug and keeps its traceback."""
+    try:
+        return int(run() or 0)
+    except UsageError as exc:
+        print(f"streamer {command}: error: {exc}", file=sys.stderr)
+        return 2
+    except (InputError, StreamerError) as exc:
+        print(f"streamer {command}: error: {exc}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        return 130
 
 
 def frame_range(text: str) -> tuple[int, int]:
@@ -56,8 +74,6 @@ def regions_for(markers, rig_name=None, marker_set: str | None = None) -> dict[s
 
     Returns an empty mapping when no rig is available or no marker set fits (regions are then unavailable).
     """
-    from pathlib import Path
-
     from streamer.formats.markerset import read_marker_set
     from streamer.rigs import load_rig
 
@@ -71,9 +87,11 @@ def regions_for(markers, rig_name=None, marker_set: str | None = None) -> dict[s
 
     try:
         rig = load_rig(rig_name)
-    except Exception:
+    except StreamerError as exc:
         if rig_name is not None or marker_set is not None:
             raise
+        # Regions are optional when nobody asked for a rig; a damaged built-in rig is still worth a warning.
+        log.warning("no regions from the built-in rig: %s", exc)
         return {}
     sets = getattr(rig, "marker_sets", {}) or {}
     if marker_set is not None:

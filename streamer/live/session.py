@@ -37,7 +37,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from streamer.core.frames import MarkerFrame
-from streamer.errors import InputError, OscRejected, UsageError, WireRejected
+from streamer.errors import ClientRefused, InputError, OscRejected, UsageError, WireRejected
 from streamer.formats import osc, wire
 from streamer.live import controls
 from streamer.live.access import Role, SenderFilter, parse_networks, token_matches
@@ -215,15 +215,6 @@ class Send:
 
     output: object
     payload: object
-
-
-class ClientRefused(Exception):
-    """A WebSocket client cannot be served (``reason`` is one of :data:`REASONS`); the pump answers with
-    ``status`` (an HTTP status code)."""
-
-    def __init__(self, reason: str, problem: str, status: int):
-        self.reason, self.problem, self.status = reason, problem, status
-        super().__init__(problem)
 
 
 class _Sender:

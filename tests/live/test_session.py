@@ -13,7 +13,7 @@ from session_kit import OTHER, SENDER, SessionRig
 from streamer.formats.osc import encode_bundle, encode_message
 from streamer.live import controls
 from streamer.live.access import Role
-from streamer.live.session import ClientRefused
+from streamer.errors import ClientRefused
 
 
 def assert_equal_to_reference(rig, numbers, **kw):
