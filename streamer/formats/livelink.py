@@ -1,0 +1,143 @@
+"""Unreal Live Link output: the UDP packet the Live Link Face iPhone app sends (Unreal's Live Link source for it
+listens on UDP 11111), so Unreal shows a subject and an ARKit-shaped face (a MetaHuman) moves with no plugin of
+ours. Pure: a frame in, one datagram out.
+
+The packet, byte by byte (network byte order, big-endian, except where said):
+
+====== ============ ==========================================================================================
+offset size         field
+====== ============ ==========================================================================================
+0      1            packet version, uint8 = 6
+1      4            device id length N, int32
+5      N            device id, UTF-8, no terminator (the app sends a UUID string: N = 36)
+5+N    4            subject name length M, int32
+9+N    M            subject name, UTF-8, no terminator
+9+N+M  4            frame number, int32 (the frame time's whole frames at the frame rate below)
+13+N+M 4            sub-frame, float32 in [0, 1) (the fraction of a frame)
+17+N+M 4            frame rate numerator, int32
+21+N+M 4            frame rate denominator, int32 (frames per second = numerator / denominator)
+25+N+M 1            value count, uint8 = 61
+26+N+M 61 x 4       float32 values: the 52 ARKit blend shapes (0 to 1) in :data:`~streamer.formats.blendmap.ARKIT_52`
+                    order, then head yaw, pitch, roll, left eye yaw, pitch, roll, right eye yaw, pitch, roll
+====== ============ ==========================================================================================
+
+Total 270 + N + M bytes (314 for a 36-character id and the subject "streamer").
+
+The strings are what Unreal's network serialisation writes for an ``FString``/``FName`` (a length, then the
+characters); the frame time is an ``FQualifiedFrameTime`` (``FFrameTime`` frame and sub-frame, ``FFrameRate``
+numerator and denominator).
+
+**Head and eyes.** Head yaw, pitch and roll are the head's rotation relative to the calibration's neutral head pose
+(the rotation part R of the pipeline's head pose, see :mod:`streamer.formats.vmc`), in radians, as the intrinsic
+rotations R = Ry(yaw) Rx(pitch) Rz(roll) about the calibration's axes (x to the subject's left, y up, z forward):
+yaw > 0 turns the face toward the subject's left, pitch > 0 nods it down, roll > 0 tilts it toward the subject's
+right shoulder. Markers on the face do not see the eyeballs: the six eye angles are 0.
+
+**Frame time.** From the frame's time stamp in seconds: frame = floor(time x fps), sub-frame = the remainder; the
+frame rate is ``fps`` as a fraction (60 -> 60/1, 59.94 -> 60000/1001). A non-finite time falls back to the frame
+number with sub-frame 0.
+
+A non-finite value is sent as 0 (the packet has no "missing"); values are clipped to ARKit's 0 to 1.
+
+The ``pylivelinkface`` package (PyPI 0.1) reads this packet differently in places; where it does, this module
+follows the layout above (see docs/engines/unreal.md and tests/formats/test_livelink.py for the differences).
+"""
+
+from __future__ import annotations
+
+import math
+import struct
+from fractions import Fraction
+
+import numpy as np
+
+from streamer.errors import UsageError
+from streamer.formats.blendmap import ARKIT_52
+
+PACKET_VERSION = 6
+#: Values after the frame time: the 52 blend shapes, head yaw/pitch/roll, each eye's yaw/pitch/roll.
+N_VALUES = 61
+#: Unreal's Live Link Face source listens here by default.
+DEFAULT_PORT = 11111
+
+HEAD_ANGLES = ("headYaw", "headPitch", "headRoll", "leftEyeYaw", "leftEyePitch", "leftEyeRoll",
+               "rightEyeYaw", "rightEyePitch", "rightEyeRoll")
+
+
+def frame_rate_fraction(fps: float) -> tuple[int, int]:
+    """(numerator, denominator) of a frame rate: 60 -> (60, 1), 59.94 -> (60000, 1001)."""
+    if isinstance(fps, bool) or not isinstance(fps, (int, float)) or not math.isfinite(fps) or fps <= 0:
+        raise UsageError(f"Live Link fps must be a positive number, got {fps!r}")
+    if float(fps).is_integer():
+        return int(fps), 1
+    ntsc = round(fps * 1.001)
+    if abs(fps - ntsc / 1.001) < 0.005:  # 23.976, 29.97, 59.94: the NTSC rates n * 1000 / 1001
+        return ntsc * 1000, 1001
+    exact = Fraction(fps).limit_denominator(1000)
+    if abs(float(exact) - fps) > 1e-6 * fps:
+        raise UsageError(f"Live Link fps {fps} is not a ratio of integers with a denominator up to 1000")
+    return exact.numerator, exact.denominator
+
+
+def yaw_pitch_roll(rotation: np.ndarray) -> tuple[float, float, float]:
+    """(yaw, pitch, roll) radians with R = Ry(yaw) Rx(pitch) Rz(roll) (module docstring)."""
+    r = np.asarray(rotation, dtype=np.float64)
+    pitch = math.asin(max(-1.0, min(1.0, -r[1, 2])))
+    yaw = math.atan2(r[0, 2], r[2, 2])
+    roll = math.atan2(r[1, 0], r[1, 1])
+    return yaw, pitch, roll
+
+
+def _string(text: str, what: str) -> bytes:
+    raw = str(text).encode("utf-8")
+    if not raw:
+        raise UsageError(f"Live Link {what} must not be empty")
+    if len(raw) > 255:
+        raise UsageError(f"Live Link {what} is {len(raw)} bytes; keep it under 256")
+    return struct.pack(">i", len(raw)) + raw
+
+
+class LiveLinkEncoder:
+    """One Live Link Face packet per frame (see the module docstring).
+
+    Args:
+        subject: the subject name Unreal lists (one per performer).
+        device_id: the sender's id (the app uses a UUID string; Unreal tells sources apart by it).
+        fps: the frame rate the frame time counts in.
+    """
+
+    def __init__(self, subject: str, device_id: str, fps: float = 60.0):
+        self.subject = str(subject)
+        self.device_id = str(device_id)
+        self.fps = float(fps)
+        self.numerator, self.denominator = frame_rate_fraction(fps)
+        self._head = (struct.pack(">B", PACKET_VERSION) + _string(self.device_id, "device id")
+                      + _string(self.subject, "subject name"))
+        self._rate = struct.pack(">iiB", self.numerator, self.denominator, N_VALUES)
+        self._values = struct.Struct(f">{N_VALUES}f")
+
+    def frame_time(self, number: int, time: float) -> tuple[int, float]:
+        """(frame, sub-frame) of a frame at ``time`` seconds (``number`` when the time is not finite)."""
+        if not math.isfinite(time):
+            return int(number), 0.0
+        frames = time * self.numerator / self.denominator
+        whole = math.floor(frames)
+        if not -2**31 <= whole < 2**31:
+            return int(number) & 0x7FFFFFFF, 0.0
+        return int(whole), float(frames - whole)
+
+    def frame(self, number: int, time: float, arkit_values, head_pose=None) -> bytes:
+        """The packet for one frame. ``arkit_values``: (52,) in :data:`ARKIT_52` order; ``head_pose``: (4, 4) (the
+        head frame to capture space) or None (head angles 0)."""
+        values = np.asarray(arkit_values, dtype=np.float64).reshape(-1)
+        if values.size != len(ARKIT_52):
+            raise UsageError(f"Live Link: expected {len(ARKIT_52)} ARKit values, got {values.size}")
+        values = np.clip(np.where(np.isfinite(values), values, 0.0), 0.0, 1.0)
+        angles = [0.0] * 9
+        if head_pose is not None:
+            pose = np.asarray(head_pose, dtype=np.float64)
+            if pose.shape == (4, 4) and np.isfinite(pose[:3, :3]).all():
+                angles[:3] = yaw_pitch_roll(pose[:3, :3])
+        whole, sub = self.frame_time(number, time)
+        return (self._head + struct.pack(">if", whole, sub) + self._rate
+                + self._values.pack(*values, *angles))

@@ -1,0 +1,208 @@
+"""VMC protocol output (the performer side of the VMC protocol, as VTuber renderers and their Unity/Unreal/Blender
+receivers read it): blend shape values and the head's motion. Pure: a frame in, datagrams out.
+
+Per frame, in this order, packed into as few bundles (timetag 1, "immediately") of at most ``max_bundle`` bytes
+(default 1200, what the protocol's reference sender keeps to) as they fit in:
+
+1. ``/VMC/Ext/OK`` ``i 1`` (loaded and tracking);
+2. ``/VMC/Ext/T`` ``f`` time in seconds (once per frame: EVMC4U drops packets when more than 30 arrive in one
+   engine frame, so cap the rate of a 240 Hz stream, :class:`streamer.formats.osc_layouts.RateCap`);
+3. with a head pose: ``/VMC/Ext/Root/Pos`` ``s "root"``, ``f px py pz``, ``f qx qy qz qw``, then
+   ``/VMC/Ext/Bone/Pos`` ``s "Neck"`` (only when ``neck_share`` > 0) and ``s "Head"``, each ``f px py pz qx qy qz
+   qw``;
+4. ``/VMC/Ext/Blend/Val`` ``s name``, ``f value`` per blend shape (a non-finite value is not sent: the receiver
+   keeps the last one);
+5. ``/VMC/Ext/Blend/Apply`` (no arguments), the last message of the last bundle, so a receiver applies a frame once,
+   after all its values.
+
+**The head.** ``head_pose`` is the pipeline's (4, 4) rigid transform from the head frame to capture space. The head
+frame is the calibration's neutral pose, so the rotation part R is the head's rotation relative to the neutral head
+pose (identity when the performer holds the pose the calibration took as neutral), and the motion of a point P of
+the head (the *pivot*, in head-frame coordinates) is d = R P + t - P. We send:
+
+* ``Root/Pos``: position d (the head's displacement from its neutral place, the avatar moved with it), rotation
+  identity (0, 0, 0, 1);
+* ``Bone/Pos Head``: rotation R relative to the neutral (the bone's local rotation: an avatar whose Head bone rests
+  at identity under its parent turns as the performer's head does), position ``head_offset`` (the Head bone's local
+  position under its parent, in metres: a receiver that applies bone positions, like EVMC4U with its position sync
+  on, needs the avatar's own neck-to-head offset here; default 0, 0.09, 0);
+* with ``neck_share`` = a in (0, 1]: ``Bone/Pos Neck`` carries R^a and Head R^(1-a) (the same axis, a share of
+  the angle each; their product is R), ``neck_offset`` its local position.
+
+The pivot should be where the avatar's head turns about (the top of the neck): :func:`head_pivot` puts it
+behind and below the markers' centroid; with the pivot elsewhere the head's rotation is unchanged but part of it
+shows up as root displacement.
+
+**Conversion to VMC's convention.** VMC uses Unity's frame: left-handed, Y up, the avatar facing +Z, +X the
+avatar's right, metres, quaternions (x, y, z, w). The calibration's axes (AnimFace-like data and the built-in rig)
+are right-handed with x to the subject's left, y up, z forward (out of the face). So a vector v in calibration axes
+is S v with S = diag(-1, 1, 1) in Unity (x flips: the subject's left is the avatar's left), times the unit's
+metres; a rotation R is S R S, and a quaternion (x, y, z, w) becomes (x, -y, -z, w). Not mirrored: the avatar
+turns to its own left when the performer turns to theirs (receivers have a mirror option for a mirror view).
+"""
+
+from __future__ import annotations
+
+import math
+import struct
+
+import numpy as np
+
+from streamer.errors import UsageError
+from streamer.formats.osc import encode_bundle, encode_message, message_header
+
+VMC_OK = "/VMC/Ext/OK"
+VMC_TIME = "/VMC/Ext/T"
+VMC_ROOT = "/VMC/Ext/Root/Pos"
+VMC_BONE = "/VMC/Ext/Bone/Pos"
+VMC_BLEND_VAL = "/VMC/Ext/Blend/Val"
+VMC_BLEND_APPLY = "/VMC/Ext/Blend/Apply"
+
+#: The VMC reference sender's bundle size limit.
+MAX_BUNDLE = 1200
+
+#: Metres per calibration unit.
+UNIT_METRES = {"mm": 0.001, "cm": 0.01, "m": 1.0, "in": 0.0254}
+
+#: Calibration axes (x subject's left, y up, z forward; right-handed) to Unity's (x avatar's right, y up, z forward).
+TO_UNITY = np.diag([-1.0, 1.0, 1.0])
+
+_BUNDLE_OVERHEAD = 16  # "#bundle\0" and the timetag
+
+
+def unit_metres(units: str) -> float:
+    """Metres per ``units`` (mm, cm, m, in); :class:`UsageError` for another unit."""
+    try:
+        return UNIT_METRES[units]
+    except (KeyError, TypeError):
+        raise UsageError(f"cannot convert {units!r} to metres; known units: {', '.join(UNIT_METRES)}") from None
+
+
+def quaternion_xyzw(rotation: np.ndarray) -> np.ndarray:
+    """(4,) unit quaternion (x, y, z, w), w >= 0, of a (3, 3) rotation matrix (Shepperd's method)."""
+    m = np.asarray(rotation, dtype=np.float64)
+    trace = m[0, 0] + m[1, 1] + m[2, 2]
+    if trace > 0:
+        s = 2.0 * math.sqrt(1.0 + trace)
+        q = ((m[2, 1] - m[1, 2]) / s, (m[0, 2] - m[2, 0]) / s, (m[1, 0] - m[0, 1]) / s, 0.25 * s)
+    elif m[0, 0] > m[1, 1] and m[0, 0] > m[2, 2]:
+        s = 2.0 * math.sqrt(1.0 + m[0, 0] - m[1, 1] - m[2, 2])
+        q = (0.25 * s, (m[0, 1] + m[1, 0]) / s, (m[0, 2] + m[2, 0]) / s, (m[2, 1] - m[1, 2]) / s)
+    elif m[1, 1] > m[2, 2]:
+        s = 2.0 * math.sqrt(1.0 + m[1, 1] - m[0, 0] - m[2, 2])
+        q = ((m[0, 1] + m[1, 0]) / s, 0.25 * s, (m[1, 2] + m[2, 1]) / s, (m[0, 2] - m[2, 0]) / s)
+    else:
+        s = 2.0 * math.sqrt(1.0 + m[2, 2] - m[0, 0] - m[1, 1])
+        q = ((m[0, 2] + m[2, 0]) / s, (m[1, 2] + m[2, 1]) / s, 0.25 * s, (m[1, 0] - m[0, 1]) / s)
+    q = np.array(q)
+    q /= np.linalg.norm(q)
+    return -q if q[3] < 0 else q
+
+
+def quaternion_power(q: np.ndarray, share: float) -> np.ndarray:
+    """q^share for a unit quaternion (x, y, z, w) with w >= 0: the same axis, ``share`` of the angle."""
+    half = math.acos(min(1.0, float(q[3])))
+    s = math.sin(half)
+    if s < 1e-12:
+        return np.array([0.0, 0.0, 0.0, 1.0])
+    axis = q[:3] / s
+    return np.concatenate([axis * math.sin(share * half), [math.cos(share * half)]])
+
+
+def head_pivot(neutral: np.ndarray, units: str) -> np.ndarray:
+    """(3,) a pivot for the head's rotation in head-frame coordinates (calibration axes and units): the neutral
+    markers' centroid moved 90 mm back (-z) and 60 mm down (-y), about where the skull sits on the neck for
+    markers on the face. ``neutral``: (K, 3), NaN rows ignored."""
+    centre = np.nanmean(np.asarray(neutral, dtype=np.float64), axis=0)
+    return centre + np.array([0.0, -0.060, -0.090]) / unit_metres(units)
+
+
+def head_to_unity(head_pose: np.ndarray, pivot, metres: float) -> tuple[np.ndarray, np.ndarray]:
+    """The head's displacement from its neutral place (3,) in metres and its rotation relative to the neutral as
+    a quaternion (x, y, z, w), both in Unity's frame (module docstring). ``pivot``: (3,) head-frame point."""
+    pose = np.asarray(head_pose, dtype=np.float64)
+    rotation, translation = pose[:3, :3], pose[:3, 3]
+    pivot = np.asarray(pivot, dtype=np.float64)
+    displacement = rotation @ pivot + translation - pivot
+    return (TO_UNITY @ displacement) * metres, quaternion_xyzw(TO_UNITY @ rotation @ TO_UNITY)
+
+
+class VmcEncoder:
+    """One frame of blend shape values and the head as VMC bundles (see the module docstring).
+
+    Args:
+        blend_names: the B blend shape names, in the order of the values given to :meth:`frame`.
+        units: the calibration's length unit (mm, cm, m, in): head positions are sent in metres.
+        max_bundle: the largest bundle (datagram) to produce, bytes.
+        head: send the head's Root and Bone messages when a frame has a head pose.
+        pivot: (3,) the head-frame point whose motion is the head's (see :func:`head_pivot`); default the origin.
+        neck_share: the share of the head's rotation the Neck bone takes (0: Head only, no Neck message).
+        head_offset, neck_offset: (3,) the bones' local positions under their parents, metres, Unity frame.
+    """
+
+    def __init__(self, blend_names, units: str = "mm", max_bundle: int = MAX_BUNDLE, head: bool = True, *,
+                 pivot=None, neck_share: float = 0.0, head_offset=(0.0, 0.09, 0.0), neck_offset=(0.0, 0.1, 0.0)):
+        self.blend_names = tuple(blend_names)
+        self.metres = unit_metres(units)
+        if isinstance(max_bundle, bool) or not isinstance(max_bundle, int) or max_bundle < 128:
+            raise UsageError(f"max_bundle must be an integer of at least 128 bytes, got {max_bundle!r}")
+        if not (isinstance(neck_share, (int, float)) and 0.0 <= neck_share <= 1.0):
+            raise UsageError(f"neck_share must be between 0 and 1, got {neck_share!r}")
+        self.max_bundle = max_bundle
+        self.head = bool(head)
+        self.pivot = np.zeros(3) if pivot is None else np.asarray(pivot, dtype=np.float64).reshape(3)
+        self.neck_share = float(neck_share)
+        self.head_offset = np.asarray(head_offset, dtype=np.float64).reshape(3)
+        self.neck_offset = np.asarray(neck_offset, dtype=np.float64).reshape(3)
+        self._ok = encode_message(VMC_OK, "i", [1])
+        self._apply = encode_message(VMC_BLEND_APPLY, "", [])
+        self._time_head = message_header(VMC_TIME, "f")
+        self._root_head = message_header(VMC_ROOT, "sfffffff") + b"root\x00\x00\x00\x00"
+        self._bone_heads = {name: message_header(VMC_BONE, "sfffffff") + _pad(name) for name in ("Head", "Neck")}
+        self._val_heads = [message_header(VMC_BLEND_VAL, "sf") + _pad(name) for name in self.blend_names]
+        for name, head_bytes in zip(self.blend_names, self._val_heads):
+            if _BUNDLE_OVERHEAD + 4 + len(head_bytes) + 4 + 4 + len(self._apply) > max_bundle:
+                raise UsageError(f"VMC blend name {name!r} is too long for a {max_bundle}-byte bundle")
+
+    def head_messages(self, head_pose) -> list[bytes]:
+        """The Root and Bone messages for one head pose (none if it is None or not finite)."""
+        if not self.head or head_pose is None:
+            return []
+        pose = np.asarray(head_pose, dtype=np.float64)
+        if pose.shape != (4, 4) or not np.isfinite(pose).all():
+            return []
+        position, rotation = head_to_unity(pose, self.pivot, self.metres)
+        out = [self._root_head + struct.pack(">7f", *position, 0.0, 0.0, 0.0, 1.0)]
+        if self.neck_share > 0.0:
+            neck = quaternion_power(rotation, self.neck_share)
+            rotation = quaternion_power(rotation, 1.0 - self.neck_share)
+            out.append(self._bone_heads["Neck"] + struct.pack(">7f", *self.neck_offset, *neck))
+        out.append(self._bone_heads["Head"] + struct.pack(">7f", *self.head_offset, *rotation))
+        return out
+
+    def frame(self, time: float, blend_values, head_pose=None) -> list[bytes]:
+        """Datagrams (bundles) for one frame. ``blend_values``: (B,); ``head_pose``: (4, 4) or None."""
+        values = np.asarray(blend_values, dtype=np.float64).reshape(-1)
+        if values.size != len(self.blend_names):
+            raise UsageError(f"VMC: expected {len(self.blend_names)} blend values, got {values.size}")
+        messages = [self._ok, self._time_head + struct.pack(">f", time if math.isfinite(time) else 0.0)]
+        messages.extend(self.head_messages(head_pose))
+        raw = values.astype(">f4").tobytes()
+        finite = np.isfinite(values)
+        messages.extend(head + raw[4 * i:4 * i + 4] for i, head in enumerate(self._val_heads) if finite[i])
+        messages.append(self._apply)
+        bundles, current, size = [], [], _BUNDLE_OVERHEAD
+        for message in messages:
+            need = 4 + len(message)
+            if current and size + need > self.max_bundle:
+                bundles.append(encode_bundle(current))
+                current, size = [], _BUNDLE_OVERHEAD
+            current.append(message)
+            size += need
+        bundles.append(encode_bundle(current))
+        return bundles
+
+
+def _pad(text: str) -> bytes:
+    raw = text.encode("utf-8") + b"\x00"
+    return raw + b"\x00" * (-len(raw) % 4)
