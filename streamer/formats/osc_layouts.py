@@ -330,19 +330,20 @@ class RateCap:
 
     Ask :meth:`admit` with each new frame as it is about to be sent: True means send this frame, False means drop
     it. A dropped frame is never sent later, so what goes out is always the newest frame: a cap never adds latency
-    or sends a stale frame. Admitted frames keep to a grid of ``1 / max_rate`` steps (not "at least one period
+    or sends a stale frame. Admitted frames keep to a grid of ``1 / max_rate`` slots (not "at least one period
     since the last one", which on a 240 Hz stream capped at 60 would wait for the 5th frame when the 4th arrives a
-    hair early and send at 48 Hz); a frame up to a fifth of a period before its slot is taken (it absorbs arrival
-    jitter: 60 Hz capped at 60 passes every frame despite 3 ms of it), so 240 Hz capped at 60 sends every 4th
-    frame, steadily. After a pause longer than a period the grid restarts at the next frame;
-    time running backwards (a restarted replay) restarts it too.
+    hair early and send at 48 Hz): each slot takes the frame nearest to it, i.e. a frame may be taken early by up to
+    half the stream's own frame interval (a running mean of it), and by at most 0.4 of a slot. So 240 Hz capped at
+    60 sends every 4th frame, steadily, and 60 Hz capped at 60 passes every frame despite a few ms of arrival
+    jitter. After a pause longer than a slot the grid restarts at the next frame; time running backwards (a
+    restarted replay) restarts it too.
 
     Args:
         max_rate: frames per second, > 0; None or 0 for no cap (every frame admitted).
     """
 
     def __init__(self, max_rate: float | None):
-        if max_rate is None or max_rate == 0:
+        if max_rate is None or (max_rate == 0 and not isinstance(max_rate, bool)):
             self.period = 0.0
         else:
             if isinstance(max_rate, bool) or not isinstance(max_rate, (int, float)) or not math.isfinite(max_rate) \
@@ -350,8 +351,9 @@ class RateCap:
                 raise UsageError(f"max_rate must be a positive number of frames per second, got {max_rate!r}")
             self.period = 1.0 / float(max_rate)
         self.max_rate = None if self.period == 0.0 else float(max_rate)
-        self._slack = self.period / 5.0
         self._due: float | None = None
+        self._last: float | None = None
+        self._interval: float | None = None  # running mean of the stream's frame interval
         self.admitted = 0
         self.dropped = 0
 
@@ -360,12 +362,19 @@ class RateCap:
         if self.period == 0.0:
             self.admitted += 1
             return True
+        last, self._last = self._last, now_s
+        if last is not None and 0.0 < now_s - last < 4.0 * self.period:
+            step = now_s - last
+            self._interval = step if self._interval is None else self._interval + 0.1 * (step - self._interval)
+        slack = 0.4 * self.period
+        if self._interval is not None:
+            slack = min(slack, 0.5 * self._interval)
         due = self._due
-        if due is not None and now_s < due - self._slack:
-            if now_s >= due - 2.0 * self.period:  # a frame too early for its slot: drop it
+        if due is not None and now_s < due - slack:
+            if now_s >= due - 2.0 * self.period:  # too early for its slot: a later frame is nearer to it
                 self.dropped += 1
                 return False
-            due = None  # time went backwards by more than a period: start again
+            due = None  # time went backwards by more than a slot: start again
         if due is None or now_s >= due + self.period:
             self._due = now_s + self.period  # first frame, or after a pause: a new grid from here
         else:
