@@ -84,16 +84,30 @@ class BlendMap:
     negative: np.ndarray | None = None
     unreached: tuple[str, ...] = ()
 
+    def __post_init__(self):
+        # One product per frame: c = max(c, 0) - max(-c, 0), so the signed weights fold into the two parts'.
+        if self.positive is None and self.negative is None:
+            folded = None
+        else:
+            pos = self.matrix + (0.0 if self.positive is None else self.positive)
+            neg = (0.0 if self.negative is None else self.negative) - self.matrix
+            folded = np.hstack([pos, neg])
+        object.__setattr__(self, "_folded", folded)
+
     def apply(self, contractions) -> np.ndarray:
         """(B,) values for (C,) contractions."""
         c = np.asarray(contractions, dtype=np.float64)
-        values = self.matrix @ c
-        if self.positive is not None:
-            values += self.positive @ np.maximum(c, 0.0)
-        if self.negative is not None:
-            values += self.negative @ np.maximum(-c, 0.0)
-        if self.low is not None or self.high is not None:
-            np.clip(values, self.low, self.high, out=values)
+        if self._folded is None:
+            values = self.matrix @ c
+        else:
+            parts = np.empty(2 * c.size)
+            np.maximum(c, 0.0, out=parts[:c.size])
+            np.maximum(-c, 0.0, out=parts[c.size:])
+            values = self._folded @ parts
+        if self.low is not None:
+            np.maximum(values, self.low, out=values)
+        if self.high is not None:
+            np.minimum(values, self.high, out=values)
         return values
 
     def select(self, names) -> "BlendMap":

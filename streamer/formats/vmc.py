@@ -49,7 +49,7 @@ import struct
 import numpy as np
 
 from streamer.errors import UsageError
-from streamer.formats.osc import encode_bundle, encode_message, message_header
+from streamer.formats.osc import encode_message, message_header
 
 VMC_OK = "/VMC/Ext/OK"
 VMC_TIME = "/VMC/Ext/T"
@@ -78,25 +78,25 @@ def unit_metres(units: str) -> float:
         raise UsageError(f"cannot convert {units!r} to metres; known units: {', '.join(UNIT_METRES)}") from None
 
 
-def quaternion_xyzw(rotation: np.ndarray) -> np.ndarray:
+def quaternion_xyzw(rotation) -> np.ndarray:
     """(4,) unit quaternion (x, y, z, w), w >= 0, of a (3, 3) rotation matrix (Shepperd's method)."""
-    m = np.asarray(rotation, dtype=np.float64)
-    trace = m[0, 0] + m[1, 1] + m[2, 2]
+    (m00, m01, m02), (m10, m11, m12), (m20, m21, m22) = np.asarray(rotation, dtype=np.float64).tolist()
+    trace = m00 + m11 + m22  # plain floats: this runs per frame and numpy scalars cost more than the arithmetic
     if trace > 0:
         s = 2.0 * math.sqrt(1.0 + trace)
-        q = ((m[2, 1] - m[1, 2]) / s, (m[0, 2] - m[2, 0]) / s, (m[1, 0] - m[0, 1]) / s, 0.25 * s)
-    elif m[0, 0] > m[1, 1] and m[0, 0] > m[2, 2]:
-        s = 2.0 * math.sqrt(1.0 + m[0, 0] - m[1, 1] - m[2, 2])
-        q = (0.25 * s, (m[0, 1] + m[1, 0]) / s, (m[0, 2] + m[2, 0]) / s, (m[2, 1] - m[1, 2]) / s)
-    elif m[1, 1] > m[2, 2]:
-        s = 2.0 * math.sqrt(1.0 + m[1, 1] - m[0, 0] - m[2, 2])
-        q = ((m[0, 1] + m[1, 0]) / s, 0.25 * s, (m[1, 2] + m[2, 1]) / s, (m[0, 2] - m[2, 0]) / s)
+        q = ((m21 - m12) / s, (m02 - m20) / s, (m10 - m01) / s, 0.25 * s)
+    elif m00 > m11 and m00 > m22:
+        s = 2.0 * math.sqrt(1.0 + m00 - m11 - m22)
+        q = (0.25 * s, (m01 + m10) / s, (m02 + m20) / s, (m21 - m12) / s)
+    elif m11 > m22:
+        s = 2.0 * math.sqrt(1.0 + m11 - m00 - m22)
+        q = ((m01 + m10) / s, 0.25 * s, (m12 + m21) / s, (m02 - m20) / s)
     else:
-        s = 2.0 * math.sqrt(1.0 + m[2, 2] - m[0, 0] - m[1, 1])
-        q = ((m[0, 2] + m[2, 0]) / s, (m[1, 2] + m[2, 1]) / s, 0.25 * s, (m[1, 0] - m[0, 1]) / s)
-    q = np.array(q)
-    q /= np.linalg.norm(q)
-    return -q if q[3] < 0 else q
+        s = 2.0 * math.sqrt(1.0 + m22 - m00 - m11)
+        q = ((m02 + m20) / s, (m12 + m21) / s, 0.25 * s, (m10 - m01) / s)
+    norm = math.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3])
+    sign = -1.0 if q[3] < 0 else 1.0
+    return np.array(q) * (sign / norm)
 
 
 def quaternion_power(q: np.ndarray, share: float) -> np.ndarray:
@@ -121,10 +121,16 @@ def head_to_unity(head_pose: np.ndarray, pivot, metres: float) -> tuple[np.ndarr
     """The head's displacement from its neutral place (3,) in metres and its rotation relative to the neutral as
     a quaternion (x, y, z, w), both in Unity's frame (module docstring). ``pivot``: (3,) head-frame point."""
     pose = np.asarray(head_pose, dtype=np.float64)
-    rotation, translation = pose[:3, :3], pose[:3, 3]
+    rotation = pose[:3, :3]
     pivot = np.asarray(pivot, dtype=np.float64)
-    displacement = rotation @ pivot + translation - pivot
-    return (TO_UNITY @ displacement) * metres, quaternion_xyzw(TO_UNITY @ rotation @ TO_UNITY)
+    displacement = rotation @ pivot + pose[:3, 3] - pivot
+    # S R S with S = diag(-1, 1, 1): the entries that mix x with y or z change sign.
+    unity_rotation = rotation * _MIRROR_X
+    return (displacement * _FLIP_X) * metres, quaternion_xyzw(unity_rotation)
+
+
+_FLIP_X = np.array([-1.0, 1.0, 1.0])
+_MIRROR_X = np.outer(_FLIP_X, _FLIP_X)
 
 
 class VmcEncoder:
@@ -154,15 +160,25 @@ class VmcEncoder:
         self.neck_share = float(neck_share)
         self.head_offset = np.asarray(head_offset, dtype=np.float64).reshape(3)
         self.neck_offset = np.asarray(neck_offset, dtype=np.float64).reshape(3)
+        self._head_offset, self._neck_offset = self.head_offset.tolist(), self.neck_offset.tolist()
         self._ok = encode_message(VMC_OK, "i", [1])
         self._apply = encode_message(VMC_BLEND_APPLY, "", [])
         self._time_head = message_header(VMC_TIME, "f")
         self._root_head = message_header(VMC_ROOT, "sfffffff") + b"root\x00\x00\x00\x00"
         self._bone_heads = {name: message_header(VMC_BONE, "sfffffff") + _pad(name) for name in ("Head", "Neck")}
-        self._val_heads = [message_header(VMC_BLEND_VAL, "sf") + _pad(name) for name in self.blend_names]
-        for name, head_bytes in zip(self.blend_names, self._val_heads):
-            if _BUNDLE_OVERHEAD + 4 + len(head_bytes) + 4 + 4 + len(self._apply) > max_bundle:
+        # Each message with its bundle element size in front, so a frame only appends the values.
+        self._ok = _sized(self._ok)
+        self._apply = _sized(self._apply)
+        self._time_head = struct.pack(">i", len(self._time_head) + 4) + self._time_head
+        self._root_head = struct.pack(">i", len(self._root_head) + 28) + self._root_head
+        self._bone_heads = {k: struct.pack(">i", len(v) + 28) + v for k, v in self._bone_heads.items()}
+        self._val_heads = []
+        for name in self.blend_names:
+            head_bytes = message_header(VMC_BLEND_VAL, "sf") + _pad(name)
+            if _BUNDLE_OVERHEAD + 4 + len(head_bytes) + 4 + len(self._apply) > max_bundle:
                 raise UsageError(f"VMC blend name {name!r} is too long for a {max_bundle}-byte bundle")
+            self._val_heads.append(struct.pack(">i", len(head_bytes) + 4) + head_bytes)
+        self._splits: dict = {}  # (head messages, which values are finite) -> bundle boundaries
 
     def head_messages(self, head_pose) -> list[bytes]:
         """The Root and Bone messages for one head pose (none if it is None or not finite)."""
@@ -172,12 +188,12 @@ class VmcEncoder:
         if pose.shape != (4, 4) or not np.isfinite(pose).all():
             return []
         position, rotation = head_to_unity(pose, self.pivot, self.metres)
-        out = [self._root_head + struct.pack(">7f", *position, 0.0, 0.0, 0.0, 1.0)]
+        out = [self._root_head + struct.pack(">7f", *position.tolist(), 0.0, 0.0, 0.0, 1.0)]
         if self.neck_share > 0.0:
             neck = quaternion_power(rotation, self.neck_share)
             rotation = quaternion_power(rotation, 1.0 - self.neck_share)
-            out.append(self._bone_heads["Neck"] + struct.pack(">7f", *self.neck_offset, *neck))
-        out.append(self._bone_heads["Head"] + struct.pack(">7f", *self.head_offset, *rotation))
+            out.append(self._bone_heads["Neck"] + struct.pack(">7f", *self._neck_offset, *neck.tolist()))
+        out.append(self._bone_heads["Head"] + struct.pack(">7f", *self._head_offset, *rotation.tolist()))
         return out
 
     def frame(self, time: float, blend_values, head_pose=None) -> list[bytes]:
@@ -187,20 +203,34 @@ class VmcEncoder:
             raise UsageError(f"VMC: expected {len(self.blend_names)} blend values, got {values.size}")
         messages = [self._ok, self._time_head + struct.pack(">f", time if math.isfinite(time) else 0.0)]
         messages.extend(self.head_messages(head_pose))
+        n_head = len(messages) - 2
         raw = values.astype(">f4").tobytes()
         finite = np.isfinite(values)
-        messages.extend(head + raw[4 * i:4 * i + 4] for i, head in enumerate(self._val_heads) if finite[i])
+        if finite.all():
+            messages.extend([head + raw[4 * i:4 * i + 4] for i, head in enumerate(self._val_heads)])
+        else:
+            messages.extend(head + raw[4 * i:4 * i + 4] for i, head in enumerate(self._val_heads) if finite[i])
         messages.append(self._apply)
-        bundles, current, size = [], [], _BUNDLE_OVERHEAD
-        for message in messages:
-            need = 4 + len(message)
-            if current and size + need > self.max_bundle:
-                bundles.append(encode_bundle(current))
-                current, size = [], _BUNDLE_OVERHEAD
-            current.append(message)
-            size += need
-        bundles.append(encode_bundle(current))
-        return bundles
+        key = (n_head, finite.tobytes())
+        splits = self._splits.get(key)
+        if splits is None:  # message sizes are fixed per key: pack them into bundles once
+            splits, start, size = [], 0, _BUNDLE_OVERHEAD
+            for index, message in enumerate(messages):
+                if index > start and size + len(message) > self.max_bundle:
+                    splits.append((start, index))
+                    start, size = index, _BUNDLE_OVERHEAD
+                size += len(message)
+            splits.append((start, len(messages)))
+            if len(self._splits) < 64:
+                self._splits[key] = splits
+        return [_BUNDLE_HEAD + b"".join(messages[a:b]) for a, b in splits]
+
+
+def _sized(message: bytes) -> bytes:
+    return struct.pack(">i", len(message)) + message
+
+
+_BUNDLE_HEAD = b"#bundle\x00" + struct.pack(">Q", 1)
 
 
 def _pad(text: str) -> bytes:
