@@ -54,7 +54,8 @@ channel per value; the messages of a frame are packed in order into as few bundl
   (``/streamer/muscles/jaw``, NUL, 2 padding), ``2c 66 00 00`` (``,f``), ``3e 80 00 00`` (0.25).
 
   A name is used in an address as it is, except the characters OSC reserves in addresses (space ``# * , / ? [ ]
-  { }``), which become ``_``; two names that would then clash are refused. :meth:`names` sends the names
+  { }``), which become ``_``; two names that would then clash are refused, and so are the names ``names`` and
+  ``chunk`` (those addresses carry the name announcements). :meth:`names` sends the names
   as the typed layout does.
 
 The rate cap (:class:`RateCap`) decides per destination which frames go out; it is independent of the layout.
@@ -264,6 +265,9 @@ def _unique_parts(names, what: str) -> list[str]:
     parts = [address_part(n) for n in names]
     seen: dict[str, str] = {}
     for name, part in zip(names, parts):
+        if part in ("names", "chunk"):
+            raise UsageError(f"{what}: {name!r} cannot be sent on the channels layout: PREFIX/{what}/{part} is "
+                             f"the address of the {part} messages")
         if part in seen:
             raise UsageError(f"{what} {seen[part]!r} and {name!r} would both be sent on the address part {part!r}")
         seen[part] = name

@@ -9,6 +9,7 @@ import sys
 
 import numpy as np
 import pytest
+from osc_peers import oscdump  # noqa: F401  (the fixture)
 from pythonosc.osc_bundle import OscBundle
 from scipy.spatial.transform import Rotation
 
