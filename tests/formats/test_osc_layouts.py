@@ -270,3 +270,10 @@ def test_no_cap_admits_everything_and_bad_caps_are_refused():
     for bad in (-1, float("nan"), float("inf"), "60", True):
         with pytest.raises(UsageError, match="max_rate"):
             RateCap(bad)
+
+
+@pytest.mark.parametrize("reserved", ["names", "chunk"])
+def test_channels_layout_refuses_names_that_are_its_own_addresses(reserved):
+    with pytest.raises(UsageError, match=f"{reserved!r} cannot be sent on the channels layout"):
+        ChannelsLayout(("A", reserved), ())
+    assert TypedLayout(("A", reserved), ()).markers(1, 0.0, np.zeros((2, 3)))   # the other layouts do not mind
