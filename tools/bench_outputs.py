@@ -15,7 +15,9 @@ pipeline's own processing of the same frames, measured in the same run.
    - all of them together.
    "encode" times the encoding alone; "encode + send" adds ``sendto`` of every datagram to a UDP socket on
    127.0.0.1 (drained between frames, outside the timing).
-Times are per frame, p50 and p99 in microseconds, over every frame after the first 10.
+Times are per frame, p50 and p99 in microseconds, over every frame after the first 10; each measurement is made
+``--repeat`` times (default 3) and the pass with the lowest p50 is shown (the machine is shared: other work only
+ever adds time).
 """
 
 from __future__ import annotations
@@ -41,16 +43,24 @@ def percentiles(values_us):
     return float(np.percentile(values, 50)), float(np.percentile(values, 99))
 
 
-def process(take, n_frames):
+def prepare(take):
+    """The calibration (JawMoCap frames 0:400, rank 8, the rig adapted as ``streamer calibrate`` does) and the
+    adapted rig."""
     from streamer.core.adaptation import performer_rig
     from streamer.core.calibration import calibrate
-    from streamer.core.frames import MarkerFrame
-    from streamer.core.pipeline import Pipeline
-    from streamer.core.solve import ContractionSolver
     from streamer.rigs import load_rig
 
     calibration = calibrate(take.slice(0, 400), components=8, max_iter=200, neutral=(0, 30), rig=load_rig())
     rig, _ = performer_rig(load_rig(), calibration.rig_adaptation)
+    return calibration, rig
+
+
+def process(take, calibration, rig, n_frames):
+    """One pass of ``Pipeline.push`` over the take's first frames: (results, per-frame times in us)."""
+    from streamer.core.frames import MarkerFrame
+    from streamer.core.pipeline import Pipeline
+    from streamer.core.solve import ContractionSolver
+
     solver = ContractionSolver(rig, calibration.markers, calibration.neutral)
     pipeline = Pipeline(calibration, rate=1.5, stats="running", solver=solver)
     frames = take.frames[:n_frames]
@@ -62,7 +72,7 @@ def process(take, n_frames):
         result = pipeline.push(MarkerFrame(i, i / take.rate, f))
         times[i] = (clock() - start) / 1e3
         results.append(result)
-    return calibration, rig, results, times
+    return results, times
 
 
 def outputs(calibration, rig):
@@ -132,11 +142,15 @@ def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--data", default=str(DEFAULT_DATA), help="folder with JawMoCap.c3d")
     parser.add_argument("--frames", type=int, default=600, help="frames of the take to run (default 600)")
+    parser.add_argument("--repeat", type=int, default=3, help="passes per measurement, best shown (default 3)")
     args = parser.parse_args(argv)
     from streamer.formats.takes import read_take
 
     take = read_take(Path(args.data) / "JawMoCap.c3d")
-    calibration, rig, results, push_times = process(take, args.frames)
+    calibration, rig = prepare(take)
+    passes = [process(take, calibration, rig, args.frames) for _ in range(args.repeat)]
+    results = passes[0][0]
+    p50, p99 = min(percentiles(times) for _, times in passes)
     receiver = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     receiver.bind(("127.0.0.1", 0))
     receiver.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 20)
@@ -146,15 +160,13 @@ def main(argv=None):
 
     print(f"# Outputs per frame: {len(calibration.markers)} markers, {len(rig.channels)} channels, "
           f"{len(results)} frames of JawMoCap (Python {sys.version.split()[0]}, load {os.getloadavg()[0]:.2f})\n")
-    p50, p99 = percentiles(push_times)
     print("| what | datagrams | bytes | encode p50 us | encode p99 us | encode + send p50 us | encode + send p99 us |")
     print("|---|---|---|---|---|---|---|")
     print(f"| Pipeline.push (with the muscle solve) | | | {p50:.1f} | {p99:.1f} | | |")
     for name, encode in outputs(calibration, rig).items():
-        encode_times, (count, size) = bench(results, encode)
-        send_times, _ = bench(results, encode, sock, receiver)
-        e50, e99 = percentiles(encode_times)
-        s50, s99 = percentiles(send_times)
+        e50, e99 = min(percentiles(bench(results, encode)[0]) for _ in range(args.repeat))
+        s50, s99 = min(percentiles(bench(results, encode, sock, receiver)[0]) for _ in range(args.repeat))
+        count, size = bench(results[:1], encode)[1]
         print(f"| {name} | {count} | {size} | {e50:.1f} | {e99:.1f} | {s50:.1f} | {s99:.1f} |")
     sock.close()
     receiver.close()

@@ -81,11 +81,8 @@ def frame_rate_fraction(fps: float) -> tuple[int, int]:
 
 def yaw_pitch_roll(rotation: np.ndarray) -> tuple[float, float, float]:
     """(yaw, pitch, roll) radians with R = Ry(yaw) Rx(pitch) Rz(roll) (module docstring)."""
-    r = np.asarray(rotation, dtype=np.float64)
-    pitch = math.asin(max(-1.0, min(1.0, -r[1, 2])))
-    yaw = math.atan2(r[0, 2], r[2, 2])
-    roll = math.atan2(r[1, 0], r[1, 1])
-    return yaw, pitch, roll
+    (_, _, r02), (r10, r11, r12), (_, _, r22) = np.asarray(rotation, dtype=np.float64).tolist()
+    return math.atan2(r02, r22), math.asin(max(-1.0, min(1.0, -r12))), math.atan2(r10, r11)
 
 
 def _string(text: str, what: str) -> bytes:
@@ -132,7 +129,9 @@ class LiveLinkEncoder:
         values = np.asarray(arkit_values, dtype=np.float64).reshape(-1)
         if values.size != len(ARKIT_52):
             raise UsageError(f"Live Link: expected {len(ARKIT_52)} ARKit values, got {values.size}")
-        values = np.clip(np.where(np.isfinite(values), values, 0.0), 0.0, 1.0)
+        if not np.isfinite(values).all():
+            values = np.where(np.isfinite(values), values, 0.0)
+        values = np.minimum(np.maximum(values, 0.0), 1.0).tolist()
         angles = [0.0] * 9
         if head_pose is not None:
             pose = np.asarray(head_pose, dtype=np.float64)
