@@ -64,9 +64,6 @@ MAX_BUNDLE = 1200
 #: Metres per calibration unit.
 UNIT_METRES = {"mm": 0.001, "cm": 0.01, "m": 1.0, "in": 0.0254}
 
-#: Calibration axes (x subject's left, y up, z forward; right-handed) to Unity's (x avatar's right, y up, z forward).
-TO_UNITY = np.diag([-1.0, 1.0, 1.0])
-
 _BUNDLE_OVERHEAD = 16  # "#bundle\0" and the timetag
 
 
@@ -80,8 +77,12 @@ def unit_metres(units: str) -> float:
 
 def quaternion_xyzw(rotation) -> np.ndarray:
     """(4,) unit quaternion (x, y, z, w), w >= 0, of a (3, 3) rotation matrix (Shepperd's method)."""
-    (m00, m01, m02), (m10, m11, m12), (m20, m21, m22) = np.asarray(rotation, dtype=np.float64).tolist()
-    trace = m00 + m11 + m22  # plain floats: this runs per frame and numpy scalars cost more than the arithmetic
+    return np.array(_quaternion(*np.asarray(rotation, dtype=np.float64).reshape(9).tolist()))
+
+
+def _quaternion(m00, m01, m02, m10, m11, m12, m20, m21, m22) -> tuple:
+    # Plain floats: this runs per frame, and numpy's per-call overhead on 3 x 3 is many times the arithmetic.
+    trace = m00 + m11 + m22
     if trace > 0:
         s = 2.0 * math.sqrt(1.0 + trace)
         q = ((m21 - m12) / s, (m02 - m20) / s, (m10 - m01) / s, 0.25 * s)
@@ -94,9 +95,8 @@ def quaternion_xyzw(rotation) -> np.ndarray:
     else:
         s = 2.0 * math.sqrt(1.0 + m22 - m00 - m11)
         q = ((m02 + m20) / s, (m12 + m21) / s, 0.25 * s, (m10 - m01) / s)
-    norm = math.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3])
-    sign = -1.0 if q[3] < 0 else 1.0
-    return np.array(q) * (sign / norm)
+    scale = (-1.0 if q[3] < 0 else 1.0) / math.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3])
+    return (q[0] * scale, q[1] * scale, q[2] * scale, q[3] * scale)
 
 
 def quaternion_power(q: np.ndarray, share: float) -> np.ndarray:
@@ -120,17 +120,20 @@ def head_pivot(neutral: np.ndarray, units: str) -> np.ndarray:
 def head_to_unity(head_pose: np.ndarray, pivot, metres: float) -> tuple[np.ndarray, np.ndarray]:
     """The head's displacement from its neutral place (3,) in metres and its rotation relative to the neutral as
     a quaternion (x, y, z, w), both in Unity's frame (module docstring). ``pivot``: (3,) head-frame point."""
-    pose = np.asarray(head_pose, dtype=np.float64)
-    rotation = pose[:3, :3]
-    pivot = np.asarray(pivot, dtype=np.float64)
-    displacement = rotation @ pivot + pose[:3, 3] - pivot
-    # S R S with S = diag(-1, 1, 1): the entries that mix x with y or z change sign.
-    unity_rotation = rotation * _MIRROR_X
-    return (displacement * _FLIP_X) * metres, quaternion_xyzw(unity_rotation)
+    position, rotation = _head_to_unity(np.asarray(head_pose, dtype=np.float64)[:3].reshape(12).tolist(),
+                                        np.asarray(pivot, dtype=np.float64).reshape(3).tolist(), metres)
+    return np.array(position), np.array(rotation)
 
 
-_FLIP_X = np.array([-1.0, 1.0, 1.0])
-_MIRROR_X = np.outer(_FLIP_X, _FLIP_X)
+def _head_to_unity(pose12: list, pivot: list, metres: float) -> tuple[tuple, tuple]:
+    r00, r01, r02, t0, r10, r11, r12, t1, r20, r21, r22, t2 = pose12
+    px, py, pz = pivot
+    d0 = r00 * px + r01 * py + r02 * pz + t0 - px      # d = R P + t - P
+    d1 = r10 * px + r11 * py + r12 * pz + t1 - py
+    d2 = r20 * px + r21 * py + r22 * pz + t2 - pz
+    # S d and S R S with S = diag(-1, 1, 1): x flips; the rotation's entries that mix x with y or z change sign.
+    return ((-d0 * metres, d1 * metres, d2 * metres),
+            _quaternion(r00, -r01, -r02, -r10, r11, r12, -r20, r21, r22))
 
 
 class VmcEncoder:
@@ -161,6 +164,7 @@ class VmcEncoder:
         self.head_offset = np.asarray(head_offset, dtype=np.float64).reshape(3)
         self.neck_offset = np.asarray(neck_offset, dtype=np.float64).reshape(3)
         self._head_offset, self._neck_offset = self.head_offset.tolist(), self.neck_offset.tolist()
+        self._pivot = self.pivot.tolist()
         self._ok = encode_message(VMC_OK, "i", [1])
         self._apply = encode_message(VMC_BLEND_APPLY, "", [])
         self._time_head = message_header(VMC_TIME, "f")
@@ -178,52 +182,100 @@ class VmcEncoder:
             if _BUNDLE_OVERHEAD + 4 + len(head_bytes) + 4 + len(self._apply) > max_bundle:
                 raise UsageError(f"VMC blend name {name!r} is too long for a {max_bundle}-byte bundle")
             self._val_heads.append(struct.pack(">i", len(head_bytes) + 4) + head_bytes)
-        self._splits: dict = {}  # (head messages, which values are finite) -> bundle boundaries
+        self._templates: dict = {}  # head floats -> bundle templates (see _template)
 
-    def head_messages(self, head_pose) -> list[bytes]:
-        """The Root and Bone messages for one head pose (none if it is None or not finite)."""
+    def _head_floats(self, head_pose) -> list[float]:
+        """The Root message's 7 floats, the Neck's 7 (with a neck share), the Head's 7; none without a usable pose."""
         if not self.head or head_pose is None:
             return []
         pose = np.asarray(head_pose, dtype=np.float64)
-        if pose.shape != (4, 4) or not np.isfinite(pose).all():
+        if pose.shape != (4, 4):
             return []
-        position, rotation = head_to_unity(pose, self.pivot, self.metres)
-        out = [self._root_head + struct.pack(">7f", *position.tolist(), 0.0, 0.0, 0.0, 1.0)]
+        pose12 = pose[:3].reshape(12).tolist()
+        if not math.isfinite(math.fsum(pose12)):
+            return []
+        position, rotation = _head_to_unity(pose12, self._pivot, self.metres)
+        out = [*position, 0.0, 0.0, 0.0, 1.0]
         if self.neck_share > 0.0:
-            neck = quaternion_power(rotation, self.neck_share)
-            rotation = quaternion_power(rotation, 1.0 - self.neck_share)
-            out.append(self._bone_heads["Neck"] + struct.pack(">7f", *self._neck_offset, *neck.tolist()))
-        out.append(self._bone_heads["Head"] + struct.pack(">7f", *self._head_offset, *rotation.tolist()))
+            out += self._neck_offset + quaternion_power(np.array(rotation), self.neck_share).tolist()
+            rotation = quaternion_power(np.array(rotation), 1.0 - self.neck_share).tolist()
+        return out + self._head_offset + list(rotation)
+
+    def _messages(self, time: float, head_floats: list, values: np.ndarray, finite: np.ndarray):
+        """[(message with its element size in front, floats at its end)] of one frame, in order."""
+        out = [(self._ok, 0), (self._time_head + struct.pack(">f", time), 1)]
+        if head_floats:
+            out.append((self._root_head + struct.pack(">7f", *head_floats[:7]), 7))
+            bones = ("Neck", "Head") if len(head_floats) > 14 else ("Head",)
+            for i, bone in enumerate(bones):
+                out.append((self._bone_heads[bone] + struct.pack(">7f", *head_floats[7 + 7 * i:14 + 7 * i]), 7))
+        raw = values.astype(">f4").tobytes()
+        out.extend((head + raw[4 * i:4 * i + 4], 1) for i, head in enumerate(self._val_heads) if finite[i])
+        out.append((self._apply, 0))
         return out
+
+    def _pack(self, messages) -> list[list[int]]:
+        """Message indices of each bundle: as many messages per bundle as fit in ``max_bundle``, in order."""
+        bundles, current, size = [], [], _BUNDLE_OVERHEAD
+        for index, (message, _) in enumerate(messages):
+            if current and size + len(message) > self.max_bundle:
+                bundles.append(current)
+                current, size = [], _BUNDLE_OVERHEAD
+            current.append(index)
+            size += len(message)
+        bundles.append(current)
+        return bundles
+
+    def _template(self, n_head: int):
+        """For frames whose values are all finite (the usual case) with ``n_head`` head floats: each bundle's bytes
+        as float32 words, the word slots its floats go in, and their range in the frame's float vector (time, head
+        floats, values: the messages' order)."""
+        template = self._templates.get(n_head)
+        if template is not None:
+            return template
+        values = np.zeros(len(self.blend_names))
+        messages = self._messages(0.0, [0.0] * n_head, values, np.ones(len(values), bool))
+        template, first = [], 0
+        for indices in self._pack(messages):
+            data = _BUNDLE_HEAD + b"".join(messages[i][0] for i in indices)
+            slots, offset = [], len(_BUNDLE_HEAD)
+            for i in indices:
+                message, n_floats = messages[i]
+                offset += len(message)
+                slots.extend(range(offset // 4 - n_floats, offset // 4))
+            template.append((np.frombuffer(data, dtype=">f4").copy(), np.array(slots, dtype=np.intp),
+                             first, first + len(slots)))
+            first += len(slots)
+        self._templates[n_head] = template
+        return template
+
+    def head_messages(self, head_pose) -> list[bytes]:
+        """The Root and Bone messages for one head pose (none if it is None or not finite), each without the
+        bundle element size."""
+        head_floats = self._head_floats(head_pose)
+        return [m[4:] for m, _ in self._messages(0.0, head_floats, np.zeros(0), np.zeros(0, bool))[2:-1]]
 
     def frame(self, time: float, blend_values, head_pose=None) -> list[bytes]:
         """Datagrams (bundles) for one frame. ``blend_values``: (B,); ``head_pose``: (4, 4) or None."""
         values = np.asarray(blend_values, dtype=np.float64).reshape(-1)
         if values.size != len(self.blend_names):
             raise UsageError(f"VMC: expected {len(self.blend_names)} blend values, got {values.size}")
-        messages = [self._ok, self._time_head + struct.pack(">f", time if math.isfinite(time) else 0.0)]
-        messages.extend(self.head_messages(head_pose))
-        n_head = len(messages) - 2
-        raw = values.astype(">f4").tobytes()
+        time = time if math.isfinite(time) else 0.0
+        head_floats = self._head_floats(head_pose)
         finite = np.isfinite(values)
-        if finite.all():
-            messages.extend([head + raw[4 * i:4 * i + 4] for i, head in enumerate(self._val_heads)])
-        else:
-            messages.extend(head + raw[4 * i:4 * i + 4] for i, head in enumerate(self._val_heads) if finite[i])
-        messages.append(self._apply)
-        key = (n_head, finite.tobytes())
-        splits = self._splits.get(key)
-        if splits is None:  # message sizes are fixed per key: pack them into bundles once
-            splits, start, size = [], 0, _BUNDLE_OVERHEAD
-            for index, message in enumerate(messages):
-                if index > start and size + len(message) > self.max_bundle:
-                    splits.append((start, index))
-                    start, size = index, _BUNDLE_OVERHEAD
-                size += len(message)
-            splits.append((start, len(messages)))
-            if len(self._splits) < 64:
-                self._splits[key] = splits
-        return [_BUNDLE_HEAD + b"".join(messages[a:b]) for a, b in splits]
+        if not finite.all():  # rare: some values left out, bundles packed for this frame
+            messages = self._messages(time, head_floats, values, finite)
+            return [_BUNDLE_HEAD + b"".join(messages[i][0] for i in indices) for indices in self._pack(messages)]
+        vector = np.empty(1 + len(head_floats) + len(values))
+        vector[0] = time
+        vector[1:1 + len(head_floats)] = head_floats
+        vector[1 + len(head_floats):] = values
+        out = []
+        for words, slots, first, stop in self._template(len(head_floats)):
+            bundle = words.copy()
+            bundle[slots] = vector[first:stop]
+            out.append(bundle.tobytes())
+        return out
 
 
 def _sized(message: bytes) -> bytes:

@@ -176,3 +176,9 @@ def test_head_motion_of_a_synthetic_take_arrives_within_half_a_degree_and_a_mill
     print("VMC head errors: max angle %.4f deg, max position %.4f mm" % (max(angle_errors), 1000 * max(position_errors)))
     assert max(angle_errors) < 0.5
     assert max(position_errors) < 0.001
+
+
+def test_head_pivot_sits_behind_and_below_the_markers_in_their_units():
+    neutral = np.array([[0.0, 0.0, 0.0], [2.0, 4.0, 6.0], [np.nan, np.nan, np.nan]])
+    np.testing.assert_allclose(head_pivot(neutral, "cm"), [1.0, 2.0 - 6.0, 3.0 - 9.0])
+    np.testing.assert_allclose(head_pivot(neutral * 10, "mm"), [10.0, 20.0 - 60.0, 30.0 - 90.0])
