@@ -35,7 +35,7 @@ right shoulder. Markers on the face do not see the eyeballs: the six eye angles 
 
 **Frame time.** From the frame's time stamp in seconds: frame = floor(time x fps), sub-frame = the remainder; the
 frame rate is ``fps`` as a fraction (60 -> 60/1, 59.94 -> 60000/1001). A non-finite time falls back to the frame
-number with sub-frame 0.
+number (wrapped into int32) with sub-frame 0, and so does a time too far out for an int32 frame count.
 
 A non-finite value is sent as 0 (the packet has no "missing"); values are clipped to ARKit's 0 to 1.
 
@@ -53,6 +53,7 @@ import numpy as np
 
 from streamer.errors import UsageError
 from streamer.formats.blendmap import ARKIT_52
+from streamer.formats.osc_layouts import int32
 
 PACKET_VERSION = 6
 #: Values after the frame time: the 52 blend shapes, head yaw/pitch/roll, each eye's yaw/pitch/roll.
@@ -116,11 +117,11 @@ class LiveLinkEncoder:
     def frame_time(self, number: int, time: float) -> tuple[int, float]:
         """(frame, sub-frame) of a frame at ``time`` seconds (``number`` when the time is not finite)."""
         if not math.isfinite(time):
-            return int(number), 0.0
+            return int32(number), 0.0
         frames = time * self.numerator / self.denominator
+        if not math.isfinite(frames) or not -2**31 <= frames < 2**31:
+            return int32(number), 0.0
         whole = math.floor(frames)
-        if not -2**31 <= whole < 2**31:
-            return int(number) & 0x7FFFFFFF, 0.0
         return int(whole), float(frames - whole)
 
     def frame(self, number: int, time: float, arkit_values, head_pose=None) -> bytes:

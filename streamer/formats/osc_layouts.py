@@ -112,6 +112,23 @@ def address_part(name: str) -> str:
     return part
 
 
+def int32(number) -> int:
+    """A frame number as OSC's ``i`` carries it: wrapped into int32 (a source counting past 2^31 wraps, as it
+    would on the wire, rather than failing the frame)."""
+    return (int(number) + 2**31) % 2**32 - 2**31
+
+
+_FLOAT32_MAX = 3.4028234663852886e38
+
+
+def float32(value: float) -> float:
+    """A time for an ``f`` argument: beyond float32's range it becomes +-inf (``struct`` would refuse it)."""
+    value = float(value)
+    if abs(value) > _FLOAT32_MAX and math.isfinite(value):
+        return math.copysign(math.inf, value)
+    return value
+
+
 def _check_max_datagram(max_datagram: int) -> int:
     if isinstance(max_datagram, bool) or not isinstance(max_datagram, int) or max_datagram < 64:
         raise UsageError(f"max_datagram must be an integer of at least 64 bytes, got {max_datagram!r}")
@@ -160,6 +177,9 @@ class _FrameMessages:
         flat = np.asarray(values, dtype=">f4").reshape(-1)
         if flat.size != self.n_elements * self.width:
             raise UsageError(f"{self.address}: expected {self.n_elements * self.width} values, got {flat.size}")
+        number = int32(number)
+        if self._time_format[2] == "f":
+            time = float32(time)
         if self.chunks is None:
             return [self._head + struct.pack(self._time_format, number, time) + flat.tobytes()]
         w, fmt, total = self.width, self._time_format, self.n_elements
@@ -254,8 +274,8 @@ class _BundleTemplate:
         for template, number_slot, time_slot, slots in self.bundles:
             buffer = template.copy()
             buffer[slots] = values[start:start + len(slots)]
-            buffer[time_slot] = time
-            buffer.view(">i4")[number_slot] = number
+            buffer[time_slot] = float32(time)
+            buffer.view(">i4")[number_slot] = int32(number)
             out.append(buffer.tobytes())
             start += len(slots)
         return out

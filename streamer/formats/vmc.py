@@ -50,6 +50,7 @@ import numpy as np
 
 from streamer.errors import UsageError
 from streamer.formats.osc import encode_message, message_header
+from streamer.formats.osc_layouts import float32
 
 VMC_OK = "/VMC/Ext/OK"
 VMC_TIME = "/VMC/Ext/T"
@@ -260,7 +261,7 @@ class VmcEncoder:
         values = np.asarray(blend_values, dtype=np.float64).reshape(-1)
         if values.size != len(self.blend_names):
             raise UsageError(f"VMC: expected {len(self.blend_names)} blend values, got {values.size}")
-        time = time if math.isfinite(time) else 0.0
+        time = float32(time) if math.isfinite(time) else 0.0
         head_floats = self._head_floats(head_pose)
         finite = np.isfinite(values)
         if not finite.all():  # rare: some values left out, bundles packed for this frame

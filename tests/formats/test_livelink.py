@@ -103,6 +103,7 @@ def test_frame_time_values_and_fps():
     encoder = LiveLinkEncoder("s", DEVICE, 59.94)
     assert encoder.frame_time(5, 1001 / 60000 * 10.5) == (10, pytest.approx(0.5))
     assert encoder.frame_time(5, float("nan")) == (5, 0.0)
+    assert encoder.frame_time(2**32 + 9, 1e30) == (9, 0.0)          # too far out: the number, wrapped
     values = np.full(52, 0.5)
     values[[0, 1, 2]] = [np.nan, 2.0, -1.0]
     ok, face = pylivelinkface.PyLiveLinkFace.decode(encoder.frame(0, 0.0, values, np.full((4, 4), np.nan)))

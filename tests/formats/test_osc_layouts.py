@@ -277,3 +277,14 @@ def test_channels_layout_refuses_names_that_are_its_own_addresses(reserved):
     with pytest.raises(UsageError, match=f"{reserved!r} cannot be sent on the channels layout"):
         ChannelsLayout(("A", reserved), ())
     assert TypedLayout(("A", reserved), ()).markers(1, 0.0, np.zeros((2, 3)))   # the other layouts do not mind
+
+
+@pytest.mark.parametrize("name", list(LAYOUTS))
+def test_frame_numbers_and_times_beyond_their_types_do_not_fail_the_frame(name):
+    layout = make_layout(name, ("A",), ("jaw",))
+    for number, time in ((2**31 + 5, 1e39), (-2**40, -1e300), (7, float("nan"))):
+        for datagram in layout.markers(number, time, np.zeros((1, 3))) + layout.muscles(number, time, [0.0]):
+            message = messages_of(datagram)[0]
+            assert message[1][0] == ((number + 2**31) % 2**32) - 2**31      # wrapped into int32
+            if name != "typed":
+                assert np.isinf(message[1][1]) or np.isnan(message[1][1])    # float32: +-inf beyond its range
