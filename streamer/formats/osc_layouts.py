@@ -210,8 +210,9 @@ class TypedLayout:
         return self._markers.encode(number, time, exaggerated)
 
     def muscles(self, number: int, time: float, contractions) -> list[bytes]:
-        """Datagrams of one frame's contractions (C,); none when the layout has no channels."""
-        if self._muscles is None:
+        """Datagrams of one frame's contractions (C,); none when the layout has no channels or ``contractions`` is
+        None (no rig attached)."""
+        if self._muscles is None or contractions is None:
             return []
         return self._muscles.encode(number, time, contractions)
 
@@ -324,7 +325,7 @@ class ChannelsLayout:
         return self._markers.encode(number, time, values)
 
     def muscles(self, number: int, time: float, contractions) -> list[bytes]:
-        if self._muscles is None:
+        if self._muscles is None or contractions is None:
             return []
         values = np.asarray(contractions, dtype=np.float64).reshape(-1)
         if values.size != len(self.channel_names):

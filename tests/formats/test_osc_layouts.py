@@ -197,6 +197,7 @@ def test_unknown_layout_and_wrong_sizes_are_clear_errors():
             layout.markers(1, 0.0, np.zeros((40, 3)))
         with pytest.raises(UsageError, match="expected"):
             layout.muscles(1, 0.0, np.zeros(3))
+        assert layout.muscles(1, 0.0, None) == []          # no rig attached: no muscle messages
 
 
 def test_oscdump_reads_one_datagram_of_each_layout(oscdump):
