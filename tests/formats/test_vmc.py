@@ -173,7 +173,7 @@ def test_head_motion_of_a_synthetic_take_arrives_within_half_a_degree_and_a_mill
         got = Rotation.from_quat(messages["Head"][3:])
         angle_errors.append(np.degrees((got.inv() * expected_rotation).magnitude()))
         position_errors.append(np.linalg.norm(np.array(messages["root"][:3]) - expected_position))
-    print("VMC head errors: max angle %.4f deg, max position %.4f mm" % (max(angle_errors), 1000 * max(position_errors)))
+    print("VMC head errors: max %.4f deg, %.4f mm" % (max(angle_errors), 1000 * max(position_errors)))
     assert max(angle_errors) < 0.5
     assert max(position_errors) < 0.001
 
