@@ -160,10 +160,10 @@ class VmcEncoder:
             raise UsageError(f"neck_share must be between 0 and 1, got {neck_share!r}")
         self.max_bundle = max_bundle
         self.head = bool(head)
-        self.pivot = np.zeros(3) if pivot is None else np.asarray(pivot, dtype=np.float64).reshape(3)
+        self.pivot = np.zeros(3) if pivot is None else _point(pivot, "pivot")
         self.neck_share = float(neck_share)
-        self.head_offset = np.asarray(head_offset, dtype=np.float64).reshape(3)
-        self.neck_offset = np.asarray(neck_offset, dtype=np.float64).reshape(3)
+        self.head_offset = _point(head_offset, "head_offset")
+        self.neck_offset = _point(neck_offset, "neck_offset")
         self._head_offset, self._neck_offset = self.head_offset.tolist(), self.neck_offset.tolist()
         self._pivot = self.pivot.tolist()
         self._ok = encode_message(VMC_OK, "i", [1])
@@ -277,6 +277,16 @@ class VmcEncoder:
             bundle[slots] = vector[first:stop]
             out.append(bundle.tobytes())
         return out
+
+
+def _point(value, what: str) -> np.ndarray:
+    try:
+        point = np.asarray(value, dtype=np.float64).reshape(3)
+    except (TypeError, ValueError):
+        raise UsageError(f"VMC {what} must be three numbers, got {value!r}") from None
+    if not np.isfinite(point).all():
+        raise UsageError(f"VMC {what} must be finite, got {value!r}")
+    return point
 
 
 def _sized(message: bytes) -> bytes:

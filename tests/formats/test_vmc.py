@@ -110,6 +110,10 @@ def test_bad_arguments_are_clear_errors():
         VmcEncoder(["x" * 300], "mm", max_bundle=200)
     with pytest.raises(UsageError, match="neck_share"):
         VmcEncoder(["a"], "mm", neck_share=2)
+    with pytest.raises(UsageError, match="pivot must be three numbers"):
+        VmcEncoder(["a"], "mm", pivot=(1, 2))
+    with pytest.raises(UsageError, match="head_offset must be finite"):
+        VmcEncoder(["a"], "mm", head_offset=(0, float("nan"), 0))
     with pytest.raises(UsageError, match="expected 1 blend values"):
         VmcEncoder(["a"], "mm").frame(0.0, [1, 2], None)
 
