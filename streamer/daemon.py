@@ -19,6 +19,7 @@ import json
 import logging
 import signal
 import socket
+import uuid
 from importlib import resources
 from pathlib import Path
 from urllib.parse import parse_qs, urlsplit
@@ -29,9 +30,10 @@ from streamer.errors import ClientRefused, UsageError
 from streamer.formats import wire
 from streamer.live import access
 from streamer.live.config import DaemonConfig, format_hostport, parse_destination, parse_hostport
-from streamer.live.outputs import OscOutput, OutputKind, RecorderOutput, VmcOutput
+from streamer.live.outputs import LiveLinkOutput, OscOutput, OutputKind, RecorderOutput, VmcOutput
 from streamer.live.session import LiveSession, PerformerSetup
-from streamer.sinks import BlendMap, Recorder, UdpTransport, load_vmc_map
+from streamer.formats.blendmap import ARKIT_52, BlendMap, load_vmc_map
+from streamer.sinks import Recorder, UdpTransport
 from streamer.sources import drain, open_udp
 
 log = logging.getLogger("streamer.daemon")
@@ -95,7 +97,7 @@ class Daemon:
         config = self.config
         loop = asyncio.get_running_loop()
         for output in self.session.outputs:
-            if output.kind in (OutputKind.OSC, OutputKind.VMC):
+            if output.kind is not OutputKind.RECORDER:
                 self._transports[output] = UdpTransport(*output.destination)
         host, port = parse_hostport(config.osc_in, "osc_in")
         self._sock = open_udp(host, port)
@@ -347,25 +349,28 @@ def build_session(config: DaemonConfig) -> tuple[LiveSession, dict]:
     ({RecorderOutput: Recorder}) the pump writes."""
     setups = [build_performer(config, p) for p in config.performer_configs()]
     several = len(setups) > 1
-    by_name = {s.name: s for s in setups}
     outputs = []
     for text in config.osc_out:
         destination = parse_destination(text, "osc_out")
         performers = None if destination.performer is None else (destination.performer,)
         outputs.append(OscOutput(f"osc {destination.address}", (destination.host, destination.port), setups,
-                                 several, performers, destination.max_rate))
-    for text in config.vmc_out:
-        destination = parse_destination(text, "vmc_out")
-        if destination.performer is None and several:
-            raise UsageError(f"vmc_out {text}: with several performers, say whose face it drives "
-                             f"(?performer=NAME; one of {', '.join(by_name)})")
-        setup = by_name[destination.performer] if destination.performer else setups[0]
-        if not setup.channels:
-            raise UsageError(f"vmc_out {text}: VMC needs muscle channels, and {setup.name} has no rig (give --rig)")
-        blend_map = (load_vmc_map(config.vmc_map, setup.channels) if config.vmc_map
-                     else BlendMap.identity(setup.channels))
-        outputs.append(VmcOutput(f"vmc {destination.address}", (destination.host, destination.port), blend_map,
-                                 setup.name, destination.max_rate))
+                                 several, performers, destination.max_rate, destination.layout, destination.prefix))
+    for kind, texts in (("vmc_out", config.vmc_out), ("livelink_out", config.livelink_out)):
+        for text in texts:
+            destination = parse_destination(text, kind)
+            setup = _one_performer(destination, setups, text, kind)
+            if kind == "vmc_out":
+                blend_map = (load_vmc_map(config.vmc_map, setup.channels) if config.vmc_map
+                             else BlendMap.identity(setup.channels))
+                outputs.append(VmcOutput(f"vmc {destination.address}", (destination.host, destination.port),
+                                         blend_map, setup.name, setup.units, setup.pipeline.neutral,
+                                         destination.max_rate, destination.max_bundle))
+            else:
+                arkit = load_vmc_map(config.vmc_map or "arkit52", setup.channels).select(ARKIT_52)
+                device = str(uuid.uuid5(uuid.NAMESPACE_URL, f"streamer:{setup.name}"))  # stable across restarts
+                outputs.append(LiveLinkOutput(f"livelink {destination.address}", (destination.host, destination.port),
+                                              arkit, setup.name, destination.subject or setup.name, device,
+                                              destination.fps, destination.max_rate))
     recorders = {}
     if config.record is not None:
         for setup in setups:
@@ -377,6 +382,19 @@ def build_session(config: DaemonConfig) -> tuple[LiveSession, dict]:
                           client_queue=config.client_queue, max_clients=config.max_clients,
                           log_interval=config.log_interval)
     return session, recorders
+
+
+def _one_performer(destination, setups, text: str, kind: str) -> PerformerSetup:
+    """The performer a one-face output (VMC, Live Link) drives; it needs the rig's channels."""
+    by_name = {s.name: s for s in setups}
+    if destination.performer is None and len(setups) > 1:
+        raise UsageError(f"{kind} {text}: with several performers, say whose face it drives "
+                         f"(?performer=NAME; one of {', '.join(by_name)})")
+    setup = by_name[destination.performer] if destination.performer else setups[0]
+    if not setup.channels:
+        raise UsageError(f"{kind} {text}: {kind.split('_')[0].upper()} needs muscle channels, and {setup.name} "
+                         f"has no rig (give --rig)")
+    return setup
 
 
 def build_performer(config: DaemonConfig, performer) -> PerformerSetup:

@@ -1,4 +1,4 @@
-"""The daemon's output ends that touch the system: UDP transports, the recorder's spool, the VMC map file.
+"""The daemon's output ends that touch the system: UDP transports and the recorder's spool.
 
 What goes out is decided and encoded by the live session (:mod:`streamer.live.outputs`); these only carry it.
 UDP sends are non-blocking (a full buffer or a vanished receiver raises, and the daemon counts it), and the
@@ -11,9 +11,6 @@ import logging
 import os
 import socket
 import tempfile
-import tomllib
-from dataclasses import dataclass
-from importlib import resources
 from pathlib import Path
 
 import numpy as np
@@ -22,10 +19,6 @@ from streamer.core.take import Take
 from streamer.errors import UsageError
 
 log = logging.getLogger("streamer.sinks")
-
-#: The example VMC mapping shipped with the package (ARKit-style blend shape names).
-EXAMPLE_VMC_MAP = "vmc-arkit.toml"
-
 
 def _resolve(host: str, port: int):
     try:
@@ -58,97 +51,6 @@ class UdpTransport:
 
     def close(self) -> None:
         self.sock.close()
-
-
-@dataclass(frozen=True, eq=False)
-class BlendMap:
-    """Contractions to VMC blend shape values: ``values = clip(matrix @ contractions, low, high)``.
-
-    Attributes:
-        names: B blend shape names.
-        matrix: (B, C) weights.
-        low, high: clamp bounds (None: no clamp).
-        source: where it came from (for messages).
-    """
-
-    names: tuple[str, ...]
-    matrix: np.ndarray
-    low: float | None = None
-    high: float | None = None
-    source: str = "<channels>"
-
-    def apply(self, contractions: np.ndarray) -> np.ndarray:
-        values = self.matrix @ contractions
-        if self.low is not None or self.high is not None:
-            np.clip(values, self.low, self.high, out=values)
-        return values
-
-    @classmethod
-    def identity(cls, channels) -> "BlendMap":
-        channels = tuple(channels)
-        return cls(channels, np.eye(len(channels)))
-
-
-def parse_vmc_map(text: str, channels, source: str = "<text>") -> BlendMap:
-    """Read a VMC mapping (TOML).
-
-    Layout::
-
-        clamp = [0.0, 1.0]          # optional: bounds of every value sent
-        [blend]
-        jawOpen = "jaw"             # one channel, weight 1
-        browInnerUp = { Left_Frontalis_Inner = 0.5, Right_Frontalis_Inner = 0.5 }   # weighted sum
-
-    Blend shapes are sent in the file's order. Every channel named must be one of ``channels``.
-    """
-    channels = tuple(channels)
-    index = {c: i for i, c in enumerate(channels)}
-    try:
-        doc = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as exc:
-        raise UsageError(f"{source}: not valid TOML: {exc}") from exc
-    blend = doc.get("blend")
-    if not isinstance(blend, dict) or not blend:
-        raise UsageError(f"{source}: needs a non-empty [blend] table")
-    unknown_keys = set(doc) - {"blend", "clamp"}
-    if unknown_keys:
-        raise UsageError(f"{source}: unknown keys {', '.join(sorted(unknown_keys))}; known: blend, clamp")
-    names, rows = [], []
-    for name, spec in blend.items():
-        weights = {spec: 1.0} if isinstance(spec, str) else spec
-        if not isinstance(weights, dict) or not weights:
-            raise UsageError(f"{source}: blend {name!r} must be a channel name or a table of channel = weight")
-        row = np.zeros(len(channels))
-        for channel, weight in weights.items():
-            if channel not in index:
-                raise UsageError(f"{source}: blend {name!r} uses channel {channel!r}, which the rig does not have "
-                                 f"(it has {', '.join(channels)})")
-            if isinstance(weight, bool) or not isinstance(weight, (int, float)):
-                raise UsageError(f"{source}: blend {name!r}: weight of {channel!r} must be a number")
-            row[index[channel]] = float(weight)
-        names.append(str(name))
-        rows.append(row)
-    low = high = None
-    if "clamp" in doc:
-        clamp = doc["clamp"]
-        if (not isinstance(clamp, list) or len(clamp) != 2
-                or not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in clamp)
-                or clamp[0] > clamp[1]):
-            raise UsageError(f"{source}: clamp must be [low, high] with low <= high")
-        low, high = float(clamp[0]), float(clamp[1])
-    return BlendMap(tuple(names), np.array(rows).reshape(len(rows), len(channels)), low, high, source)
-
-
-def load_vmc_map(path, channels) -> BlendMap:
-    """A mapping file, or ``"example"`` for the one shipped with the package."""
-    if str(path) == "example":
-        text = resources.files("streamer.data").joinpath(EXAMPLE_VMC_MAP).read_text(encoding="utf-8")
-        return parse_vmc_map(text, channels, f"<package>/{EXAMPLE_VMC_MAP}")
-    try:
-        text = Path(path).read_text(encoding="utf-8")
-    except OSError as exc:
-        raise UsageError(f"{path}: cannot read the VMC mapping: {exc.strerror}") from exc
-    return parse_vmc_map(text, channels, str(path))
 
 
 class Recorder:

@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 from pythonosc.dispatcher import Dispatcher
 from pythonosc.osc_bundle import OscBundle
+from pythonosc.osc_message import OscMessage as PyOscMessage
 from pythonosc.osc_server import BlockingOSCUDPServer
 
 from live_helpers import (DaemonProcess, UdpCollector, child_env, expected_output, live_files, streamer_command,
@@ -95,8 +96,10 @@ def replay(take, to, *extra, speed=3.0):
 def test_replay_through_the_daemon_equals_exaggerate(tmp_path):
     from streamer.core.adaptation import performer_rig
     from streamer.core.solve import ContractionSolver
+    import pylivelinkface
+
+    from streamer.formats.blendmap import ARKIT_52, load_vmc_map
     from streamer.rigs import load_rig
-    from streamer.sinks import load_vmc_map
 
     files = live_files()
     take, calibration = files["excerpt"], files["calibration_obj"]
@@ -107,23 +110,26 @@ def test_replay_through_the_daemon_equals_exaggerate(tmp_path):
                                solver=ContractionSolver(rig, calibration.markers, calibration.neutral))
     expected_contractions = np.array([r.contractions for r in results])
     numbers = take.frame_numbers
-    pyosc, dump, vmc = PythonOscReceiver(), OscDump(tmp_path), UdpCollector()
-    daemon = DaemonProcess("-c", files["calibration"], "--rig", "streamer-face", "--stats", "frozen", "--rate", "1.5",
+    pyosc, dump, vmc, livelink, flat = (PythonOscReceiver(), OscDump(tmp_path), UdpCollector(), UdpCollector(),
+                                        UdpCollector())
+    # (no --rig: the daemon takes the rig the calibration was adapted for)
+    daemon = DaemonProcess("-c", files["calibration"], "--stats", "frozen", "--rate", "1.5",
                            "--osc-in", "127.0.0.1:0", "--ws", "127.0.0.1:0", "--osc-out", pyosc.address,
-                           "--osc-out", dump.address, "--vmc-out", vmc.address, "--vmc-map", "example",
-                           "--input-backlog", "256")
+                           "--osc-out", dump.address, "--osc-out", flat.address + "?layout=flat",
+                           "--vmc-out", vmc.address, "--vmc-map", "arkit52",
+                           "--livelink-out", livelink.address + "?subject=Jaw", "--input-backlog", "256")
     try:
         replay(files["take"], daemon.osc_in)
         wait_for(lambda: len(pyosc.markers()) >= take.n_frames and len(dump.markers()) >= take.n_frames, 20,
                  what="every frame at both receivers")
         wait_for(lambda: sum(d.endswith(b"/VMC/Ext/Blend/Apply\x00\x00\x00\x00,\x00\x00\x00")
                              for d in vmc.snapshot()) >= take.n_frames, 10, what="every VMC frame")
+        wait_for(lambda: len(livelink.snapshot()) >= take.n_frames, 10, what="every Live Link frame")
         status = daemon.status()
     finally:
         code, _ = daemon.stop()
-        pyosc.close()
-        dump.close()
-        vmc.close()
+        for receiver in (pyosc, dump, vmc, livelink, flat):
+            receiver.close()
         daemon.close()
     assert code == 0
     # muscles: one message per frame, the same contractions as the offline solve of the same frames
@@ -133,11 +139,12 @@ def test_replay_through_the_daemon_equals_exaggerate(tmp_path):
     channel_names = [args for address, args in pyosc.messages if address == "/streamer/muscles/names"]
     assert list(channel_names[0]) == list(rig.channels)
     assert np.ptp(expected_contractions[:, rig.channels.index("jaw")]) > 0.05  # the jaw opens in this excerpt
-    # VMC: per frame OK, T, one Val per blend shape, then exactly one Apply, each datagram a bundle <= 1472 bytes
-    blend = load_vmc_map("example", rig.channels)
+    # VMC: per frame OK, T, the head (Root and Head bone), one Val per blend shape, then exactly one Apply, each
+    # datagram a bundle of at most 1200 bytes (the reference sender's size)
+    blend = load_vmc_map("arkit52", rig.channels)
     vmc_messages = []
     for datagram in vmc.snapshot():
-        assert len(datagram) <= 1472
+        assert len(datagram) <= 1200
         vmc_messages.extend((m.address, m.params) for m in OscBundle(datagram))
     applies = [i for i, (address, _) in enumerate(vmc_messages) if address == "/VMC/Ext/Blend/Apply"]
     assert len(applies) == take.n_frames
@@ -146,8 +153,10 @@ def test_replay_through_the_daemon_equals_exaggerate(tmp_path):
         frame = vmc_messages[start:end]
         assert frame[0] == ("/VMC/Ext/OK", [1]) and frame[1][0] == "/VMC/Ext/T"
         assert frame[1][1][0] == pytest.approx(take.times[i], abs=1e-4)
-        values = dict(params for address, params in frame[2:])
-        assert list(values) == list(blend.names)
+        assert "/VMC/Ext/Root/Pos" in [a for a, _ in frame] and ["Head"] in [p[:1] for a, p in frame
+                                                                               if a == "/VMC/Ext/Bone/Pos"]
+        values = dict(params for address, params in frame if address == "/VMC/Ext/Blend/Val")
+        assert list(values) == list(blend.names) and len(values) == 52
         np.testing.assert_allclose([values[b] for b in blend.names], blend.apply(expected_contractions[i]), atol=1e-5)
         start = end + 1
     assert status["frames_in"] == status["frames_out"] == take.n_frames and status["rejected"] == {}
@@ -161,6 +170,20 @@ def test_replay_through_the_daemon_equals_exaggerate(tmp_path):
                                        err_msg=f"{name}, frame {n}")
     names = [args for address, args in pyosc.messages if address == "/streamer/markers/names"]
     assert names and list(names[0]) == list(calibration.markers)
+    # the flat layout (time as f, only i and f arguments): the same markers, decoded by python-osc
+    flat_frames = {}
+    for datagram in flat.snapshot():
+        message = PyOscMessage(datagram)
+        if message.address == "/streamer/markers":
+            flat_frames[message.params[0]] = np.array(message.params[2:]).reshape(-1, 3)
+    assert sorted(flat_frames) == list(numbers)
+    np.testing.assert_allclose(np.array([flat_frames[n] for n in numbers]), expected, atol=1e-4)
+    # Live Link, decoded by pylivelinkface: one packet per frame, the subject, the 52 values of the same map
+    arkit = blend.select(ARKIT_52)
+    faces = [pylivelinkface.PyLiveLinkFace.decode(d) for d in livelink.snapshot()]
+    assert len(faces) == take.n_frames and all(ok and face.name == "Jaw" for ok, face in faces)
+    for i, (_, face) in enumerate(faces):
+        np.testing.assert_allclose(face._blend_shapes[:52], arkit.apply(expected_contractions[i]), atol=1e-5)
     # and the exaggeration did something: at Θ = 1.5 the output is not the input
     assert np.nanmax(np.abs(expected - take.reorder(calibration.markers).frames)) > 1.0
 

@@ -1,4 +1,4 @@
-"""The daemon's output ends: UDP transports on real loopback sockets, VMC blend maps, the recorder."""
+"""The daemon's output ends: UDP transports on real loopback sockets, the recorder."""
 
 import socket
 from pathlib import Path
@@ -8,8 +8,7 @@ import pytest
 
 from streamer.errors import TakeFormatError, UsageError
 from streamer.formats.takes import read_take
-from streamer.sinks import (BlendMap, Recorder, UdpTransport, assemble_take, load_vmc_map, parse_vmc_map,
-                            read_spool)
+from streamer.sinks import Recorder, UdpTransport, assemble_take, read_spool
 
 
 @pytest.fixture
@@ -62,35 +61,6 @@ def test_udp_transport_reports_a_vanished_receiver_and_reaches_it_when_back():
         back.close()
     finally:
         transport.close()
-
-
-def test_vmc_map_parsing():
-    channels = ("Left_Zygomatic_Major", "Right_Zygomatic_Major", "jaw")
-    blend = parse_vmc_map('clamp = [0, 1]\n[blend]\njawOpen = "jaw"\n'
-                          'mouthSmile = { Left_Zygomatic_Major = 0.5, Right_Zygomatic_Major = 0.5 }\n', channels)
-    assert blend.names == ("jawOpen", "mouthSmile")
-    np.testing.assert_array_equal(blend.matrix, [[0, 0, 1], [0.5, 0.5, 0]])
-    np.testing.assert_allclose(blend.apply(np.array([0.4, 0.8, 2.0])), [1.0, 0.6])
-    identity = BlendMap.identity(channels)
-    np.testing.assert_array_equal(identity.apply(np.array([-1.0, 2.0, 3.0])), [-1, 2, 3])  # no clamp
-
-
-@pytest.mark.parametrize("text, problem", [
-    ("[blend]\nx = 'nope'\n", "does not have"),
-    ("[blend]\n", "non-empty"),
-    ("clamp = [1, 0]\n[blend]\nx = 'a'\n", "clamp"),
-    ("[blend]\nx = { a = 'heavy' }\n", "must be a number"),
-    ("scale = 2\n[blend]\nx = 'a'\n", "unknown keys"),
-    ("[blend\n", "not valid TOML"),
-])
-def test_vmc_map_errors(text, problem):
-    with pytest.raises(UsageError, match=problem):
-        parse_vmc_map(text, ("a",), "map.toml")
-
-
-def test_vmc_map_file_not_found(tmp_path):
-    with pytest.raises(UsageError, match="cannot read"):
-        load_vmc_map(tmp_path / "absent.toml", ("a",))
 
 
 def test_recorder_writes_a_take_with_gaps_missing(tmp_path):
@@ -152,21 +122,3 @@ def test_assemble_take_keeps_arrival_order_across_a_new_run():
     take = assemble_take([5, 6, 1, 2], [0.5, 0.6, 0.1, 0.2], np.arange(12.0).reshape(4, 1, 3), ("a",), "mm", 30.0)
     assert take.n_frames == 4 and take.rate == pytest.approx(10.0)
     np.testing.assert_array_equal(take.frames[2, 0], [6, 7, 8])
-
-
-def test_shipped_example_vmc_map_fits_the_default_rig():
-    from streamer.rigs import load_rig
-
-    rig = load_rig()
-    blend = load_vmc_map("example", rig.channels)
-    assert "jawOpen" in blend.names and blend.low == 0.0 and blend.high == 1.0
-    top = rig.ranges[:, 1]
-    # a fully contracted channel drives its blend shapes to at most 1, the jaw's to exactly 1
-    assert blend.apply(top).max() <= 1.0
-    assert blend.apply(top)[blend.names.index("jawOpen")] == pytest.approx(1.0)
-    puffed = blend.apply(rig.contraction_vector({"Left_Cheek_Puff": 12.0, "Right_Cheek_Puff": 12.0}))
-    assert puffed[blend.names.index("cheekPuff")] == pytest.approx(1.0, abs=0.01)
-    assert blend.apply(rig.contraction_vector({"Left_Cheek_Puff": -5.0}))[blend.names.index("cheekPuff")] == 0.0
-    values = blend.apply(rig.contraction_vector({"Left_Zygomatic_Major": 1.9}))
-    assert values[blend.names.index("mouthSmileLeft")] == pytest.approx(1.0, abs=0.01)
-    assert values[blend.names.index("mouthSmileRight")] == 0.0

@@ -43,7 +43,7 @@ from streamer.errors import StreamerError  # noqa: E402
 REPO = Path(__file__).resolve().parents[1]
 DATA = REPO / "tests" / "data" / "animface"
 RIG_FOLDER = REPO / "rigs" / "streamer-face"
-VMC_MAP = REPO / "streamer" / "data" / "vmc-arkit.toml"
+VMC_MAP = REPO / "streamer" / "data" / "arkit52.toml"
 SKULL = "ForeHead_M,ForeHead_L,ForeHead_R,NoseTop"
 
 #: Values a field edit puts in place of a number.

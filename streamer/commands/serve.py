@@ -47,13 +47,17 @@ def add_arguments(parser) -> None:
                         help="the token control requests must carry (default: generated and printed when listening "
                              "beyond loopback; 'off' for none)")
     parser.add_argument("--osc-out", action="append", metavar="HOST:PORT[?OPTIONS]",
-                        help="send /streamer/markers and /streamer/muscles here (repeatable; options: "
-                             "max_rate=HZ, performer=NAME)")
+                        help="send markers and contractions here (repeatable; options: layout=typed|flat|channels, "
+                             "prefix=/ADDR, max_rate=HZ, performer=NAME)")
     parser.add_argument("--vmc-out", action="append", metavar="HOST:PORT[?OPTIONS]",
-                        help="send the VMC protocol here (repeatable; needs a rig; options: max_rate=HZ, "
-                             "performer=NAME)")
+                        help="send the VMC protocol (blend shapes and the head) here (repeatable; needs a rig; "
+                             "options: max_rate=HZ, max_bundle=BYTES, performer=NAME)")
+    parser.add_argument("--livelink-out", action="append", metavar="HOST:PORT[?OPTIONS]",
+                        help="send what Unreal's Live Link Face source reads here (repeatable; usually port 11111; "
+                             "needs a rig; options: subject=NAME, fps=HZ, max_rate=HZ, performer=NAME)")
     parser.add_argument("--vmc-map", metavar="FILE.toml",
-                        help="channel -> blend shape mapping for VMC ('example' for the shipped ARKit-style one)")
+                        help="channel -> blend shape map for VMC and Live Link: 'arkit52' (the shipped map of all "
+                             "52 ARKit shapes, Live Link's default) or a file")
     parser.add_argument("--ws", metavar="HOST:PORT",
                         help="preview page, /stream and /status (default 127.0.0.1:8765; 'off' for none)")
     parser.add_argument("--allow-origin", action="append", metavar="ORIGIN",
@@ -94,6 +98,7 @@ def config_from_args(args):
         "stats": args.stats, "stats_time_constant": args.stats_time_constant, "osc_in": args.osc_in,
         "osc_out": tuple(args.osc_out) if args.osc_out else None,
         "vmc_out": tuple(args.vmc_out) if args.vmc_out else None,
+        "livelink_out": tuple(args.livelink_out) if args.livelink_out else None,
         "vmc_map": args.vmc_map, "allowed_origins": tuple(args.allow_origin) if args.allow_origin else None,
         "record": args.record, "client_queue": args.client_queue, "input_backlog": args.input_backlog,
         "status_interval": args.status_interval,

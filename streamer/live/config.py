@@ -23,8 +23,9 @@ from streamer.live.access import LOOPBACK_NETWORKS, parse_networks
 
 #: Options each kind of output destination takes after ``?``.
 OUTPUT_OPTIONS = {
-    "osc_out": ("max_rate", "performer"),
-    "vmc_out": ("max_rate", "performer"),
+    "osc_out": ("layout", "prefix", "max_rate", "performer"),
+    "vmc_out": ("max_rate", "max_bundle", "performer"),
+    "livelink_out": ("subject", "fps", "max_rate", "performer"),
 }
 
 #: Performer names are OSC address segments and page labels: keep them plain.
@@ -54,39 +55,82 @@ def format_hostport(host: str, port: int) -> str:
 
 @dataclass(frozen=True)
 class Destination:
-    """An output destination: host, port and its options (see :data:`OUTPUT_OPTIONS`)."""
+    """An output destination: host, port and its options (see :data:`OUTPUT_OPTIONS`).
+
+    Attributes:
+        max_rate: frames a second at most (the newest frame is sent, never a stale one); None: every frame.
+        performer: the only performer it gets (default: every performer for OSC, the only one for the others).
+        layout, prefix: OSC only: ``typed`` (default), ``flat`` or ``channels``; the address prefix.
+        max_bundle: VMC only: the largest bundle in bytes (the reference sender keeps to 1200).
+        subject, fps: Live Link only: the subject name Unreal shows (default: the performer's), the frame rate.
+    """
 
     host: str
     port: int
     max_rate: float | None = None
     performer: str | None = None
+    layout: str = "typed"
+    prefix: str = "/streamer"
+    max_bundle: int = 1200
+    subject: str | None = None
+    fps: float = 60.0
 
     @property
     def address(self) -> str:
         return format_hostport(self.host, self.port)
 
 
+def _option_number(options, key, text, what, low, high, integer=False):
+    if key not in options:
+        return None
+    try:
+        value = float(options[key])
+    except ValueError:
+        value = math.nan
+    if not (math.isfinite(value) and low < value <= high) or (integer and not value.is_integer()):
+        raise UsageError(f"{what} {text!r}: {key} must be a{'' if integer else ' number'} "
+                         f"{'whole number ' if integer else ''}above {low:g} and at most {high:g}")
+    return int(value) if integer else value
+
+
 def parse_destination(text: str, what: str) -> Destination:
+    """``HOST:PORT[?key=value&...]`` for the output ``what`` (a config key: ``osc_out``, ``vmc_out``,
+    ``livelink_out``)."""
     address, _, query = str(text).partition("?")
     host, port = parse_hostport(address, what)
     options = {}
     allowed = OUTPUT_OPTIONS.get(what, ())
-    for key, value in parse_qsl(query, keep_blank_values=True, strict_parsing=bool(query)) if query else ():
+    try:
+        pairs = parse_qsl(query, keep_blank_values=True, strict_parsing=True) if query else []
+    except ValueError:
+        raise UsageError(f"{what} {text!r}: options are key=value pairs joined by '&'") from None
+    for key, value in pairs:
         if key not in allowed:
             raise UsageError(f"{what} {text!r}: unknown option {key!r}; known: {', '.join(allowed) or 'none'}")
         options[key] = value
-    max_rate = None
-    if "max_rate" in options:
-        try:
-            max_rate = float(options["max_rate"])
-        except ValueError:
-            max_rate = math.nan
-        if not (math.isfinite(max_rate) and 0 < max_rate <= 10_000):
-            raise UsageError(f"{what} {text!r}: max_rate must be a number of frames a second, 0 to 10000")
     performer = options.get("performer")
     if performer is not None:
         check_performer_name(performer, f"{what} {text!r}: performer")
-    return Destination(host, port, max_rate, performer)
+    values = {"max_rate": _option_number(options, "max_rate", text, what, 0, 10_000), "performer": performer}
+    if "layout" in options:
+        from streamer.formats.osc_layouts import LAYOUTS
+
+        if options["layout"] not in LAYOUTS:
+            raise UsageError(f"{what} {text!r}: layout must be one of {', '.join(LAYOUTS)}")
+        values["layout"] = options["layout"]
+    if "prefix" in options:
+        from streamer.formats.osc_layouts import check_prefix
+
+        values["prefix"] = check_prefix(options["prefix"])
+    if "max_bundle" in options:
+        values["max_bundle"] = _option_number(options, "max_bundle", text, what, 63, 65000, integer=True)
+    if "fps" in options:
+        values["fps"] = _option_number(options, "fps", text, what, 0, 1000)
+    if "subject" in options:
+        if not options["subject"]:
+            raise UsageError(f"{what} {text!r}: subject must not be empty")
+        values["subject"] = options["subject"]
+    return Destination(host, port, **values)
 
 
 def check_performer_name(name, what: str = "performer name") -> str:
@@ -165,10 +209,14 @@ class DaemonConfig:
         allow_from: networks (``ADDRESS[/BITS]``) that may send frames and control over OSC (default loopback).
         control_token: the token control requests must carry; None: one is generated when the daemon listens
             beyond loopback (and none is needed on loopback only); ``"off"``: never needed.
-        osc_out: destinations of ``/streamer/markers`` and ``/streamer/muscles``.
-        vmc_out: destinations of the VMC stream.
-        vmc_map: VMC mapping file (TOML, see :func:`streamer.sinks.parse_vmc_map`), ``"example"`` for the shipped
-            ARKit-style one, or None for the channel names as they are.
+        osc_out: destinations of ``/streamer/markers`` and ``/streamer/muscles`` (options: layout, prefix,
+            max_rate, performer).
+        vmc_out: destinations of the VMC stream (options: max_rate, max_bundle, performer).
+        livelink_out: destinations of the Live Link Face stream for Unreal (options: subject, fps, max_rate,
+            performer).
+        vmc_map: channel -> blend shape map (TOML, see :func:`streamer.formats.blendmap.parse_vmc_map`):
+            ``"arkit52"`` for the shipped map of all 52 ARKit shapes (``"example"`` names it too), or None (VMC: the
+            channel names as they are; Live Link: ``arkit52``).
         ws: where the preview page, ``/stream`` and ``/status`` are served (None: no WebSocket/HTTP).
         allowed_origins: web origins besides the daemon's own page allowed to control it over the WebSocket.
         allowed_hosts: HTTP Host names the page may be reached by (besides 127.0.0.1, localhost, ::1 and the bind
@@ -198,6 +246,7 @@ class DaemonConfig:
     control_token: str | None = None
     osc_out: tuple[str, ...] = ()
     vmc_out: tuple[str, ...] = ()
+    livelink_out: tuple[str, ...] = ()
     vmc_map: str | None = None
     ws: str | None = "127.0.0.1:8765"
     allowed_origins: tuple[str, ...] = ()
@@ -241,6 +290,8 @@ class DaemonConfig:
             self._check_performer(parse_destination(text, "osc_out"))
         for text in self.vmc_out:
             self._check_performer(parse_destination(text, "vmc_out"))
+        for text in self.livelink_out:
+            self._check_performer(parse_destination(text, "livelink_out"))
         if self.ws is not None:
             parse_hostport(self.ws, "ws")
         if self.record is not None:
@@ -277,7 +328,7 @@ def single_performer_name(calibration) -> str:
     return name if name not in COMMANDS else f"{name}_"
 
 
-_LIST_KEYS = {"osc_out", "vmc_out", "allowed_origins", "allowed_hosts", "allow_from"}
+_LIST_KEYS = {"osc_out", "vmc_out", "livelink_out", "allowed_origins", "allowed_hosts", "allow_from"}
 _PATH_KEYS = {"calibration", "record"}
 
 

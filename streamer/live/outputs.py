@@ -2,7 +2,8 @@
 
 An output turns a processed frame into payloads (datagrams for the UDP outputs, a record for the recorder); the
 session hands them to the pump, which owns the sockets and files. Each output keeps one encoder per performer it
-serves (their markers and channels differ), and counts what it produced and what failed.
+serves (their markers and channels differ), and counts what it produced and what failed. The byte layouts are the
+codecs' (:mod:`streamer.formats.osc_layouts`, :mod:`streamer.formats.vmc`, :mod:`streamer.formats.livelink`).
 """
 
 from __future__ import annotations
@@ -10,37 +11,16 @@ from __future__ import annotations
 import enum
 
 from streamer.formats import osc
+from streamer.formats.livelink import LiveLinkEncoder
+from streamer.formats.osc_layouts import DEFAULT_PREFIX, RateCap, make_layout, performer_prefix
+from streamer.formats.vmc import MAX_BUNDLE, VmcEncoder, head_pivot
 
 
 class OutputKind(enum.Enum):
     OSC = "osc"
     VMC = "vmc"
+    LIVELINK = "livelink"
     RECORDER = "recorder"
-
-
-class RateCap:
-    """At most ``max_rate`` frames a second, by arrival time: a frame is sent when at least ``1 / max_rate`` has
-    passed since the last one sent (less a quarter of the stream's own interval, so a 60 Hz cap on a 240 Hz stream
-    sends every 4th frame steadily instead of every 5th). The frame sent is always the newest; none is held back."""
-
-    def __init__(self, max_rate: float | None):
-        self.interval = None if max_rate is None else 1.0 / float(max_rate)
-        self._last_sent: float | None = None
-        self._last_seen: float | None = None
-        self._stream_interval = 0.0
-
-    def admit(self, now_s: float) -> bool:
-        if self.interval is None:
-            return True
-        if self._last_seen is not None:
-            step = now_s - self._last_seen
-            if step > 0:  # a running estimate of the stream's own interval
-                self._stream_interval += 0.1 * (step - self._stream_interval) if self._stream_interval else step
-        self._last_seen = now_s
-        if self._last_sent is not None and now_s - self._last_sent < self.interval - 0.25 * self._stream_interval:
-            return False
-        self._last_sent = now_s
-        return True
 
 
 class Output:
@@ -98,62 +78,73 @@ class Output:
                 "failed": self.failed, "max_rate": self.max_rate}
 
 
-def performer_prefix(view, several: bool) -> str:
-    """The OSC address prefix of a performer's messages: ``/streamer`` alone, ``/streamer/NAME`` among several."""
-    return f"/streamer/{view.name}" if several else "/streamer"
-
-
 class OscOutput(Output):
-    """``/streamer/markers`` and ``/streamer/muscles`` per frame and the names (see :mod:`streamer.formats.osc`);
-    among several performers each one's under ``/streamer/NAME/...``."""
+    """Markers and contractions per frame and the names, in the destination's layout (``typed``: today's
+    ``/streamer/markers i d f...``; ``flat``; ``channels``); among several performers each one's under
+    ``PREFIX/NAME/...``."""
 
     kind = OutputKind.OSC
 
     def __init__(self, name, destination, views, several: bool, performers=None, max_rate=None,
-                 max_datagram: int = osc.MAX_DATAGRAM):
+                 layout: str = "typed", prefix: str = DEFAULT_PREFIX, max_datagram: int = osc.MAX_DATAGRAM):
         super().__init__(name, destination, performers, max_rate)
-        self._markers, self._muscles, self._names = {}, {}, {}
+        self.layout = layout
+        self._layouts = {}
         for view in views:
-            if not self.serves(view.name):
-                continue
-            prefix = performer_prefix(view, several)
-            self._markers[view.name] = osc.FrameEncoder(prefix + "/markers", len(view.markers), 3, max_datagram)
-            self._muscles[view.name] = (osc.FrameEncoder(prefix + "/muscles", len(view.channels), 1, max_datagram)
-                                        if view.channels else None)
-            names = osc.encode_names(prefix + "/markers/names", view.markers, max_datagram)
-            if view.channels:
-                names += osc.encode_names(prefix + "/muscles/names", view.channels, max_datagram)
-            self._names[view.name] = names
+            if self.serves(view.name):
+                self._layouts[view.name] = make_layout(layout, view.markers, view.channels,
+                                                       performer_prefix(view.name if several else None, prefix),
+                                                       max_datagram)
 
     def markers(self, view, result):
-        return self._markers[view.name].encode(result.number, result.time, result.exaggerated)
+        return self._layouts[view.name].markers(result.number, result.time, result.exaggerated)
 
     def muscles(self, view, result):
-        encoder = self._muscles[view.name]
-        if encoder is None or result.contractions is None:
-            return []
-        return encoder.encode(result.number, result.time, result.contractions)
+        return self._layouts[view.name].muscles(result.number, result.time, result.contractions)
 
     def names(self, view):
-        return self._names[view.name]
+        return self._layouts[view.name].names()
+
+    def describe(self) -> dict:
+        return {**super().describe(), "layout": self.layout}
 
 
 class VmcOutput(Output):
-    """The VMC protocol's blend shapes, one Apply per frame (see :mod:`streamer.formats.osc`). Serves one
-    performer: an avatar is one face."""
+    """The VMC protocol: the blend shapes (one Apply per frame) and the head (``Root/Pos`` and the ``Head`` bone,
+    in Unity's frame). Serves one performer: an avatar is one face."""
 
     kind = OutputKind.VMC
 
-    def __init__(self, name, destination, blend_map, performer: str, max_rate=None,
-                 max_datagram: int = osc.MAX_DATAGRAM):
+    def __init__(self, name, destination, blend_map, performer: str, units: str, neutral, max_rate=None,
+                 max_bundle: int = MAX_BUNDLE):
         super().__init__(name, destination, (performer,), max_rate)
         self.blend_map = blend_map
-        self._encoder = osc.VmcEncoder(blend_map.names, max_datagram)
+        self._encoder = VmcEncoder(blend_map.names, units, max_bundle, pivot=head_pivot(neutral, units))
 
     def muscles(self, view, result):
         if result.contractions is None:
             return []
-        return self._encoder.encode(result.time, self.blend_map.apply(result.contractions))
+        return self._encoder.frame(result.time, self.blend_map.apply(result.contractions), result.head_pose)
+
+
+class LiveLinkOutput(Output):
+    """What Unreal's Live Link Face source reads: the 52 ARKit values, the head's yaw, pitch and roll, one datagram
+    per frame. Serves one performer (the subject Unreal shows)."""
+
+    kind = OutputKind.LIVELINK
+
+    def __init__(self, name, destination, arkit_map, performer: str, subject: str, device_id: str,
+                 fps: float = 60.0, max_rate=None):
+        super().__init__(name, destination, (performer,), max_rate)
+        self.arkit_map = arkit_map
+        self.subject = subject
+        self._encoder = LiveLinkEncoder(subject, device_id, fps)
+
+    def muscles(self, view, result):
+        if result.contractions is None:
+            return []
+        return [self._encoder.frame(result.number, result.time, self.arkit_map.apply(result.contractions),
+                                    result.head_pose)]
 
 
 class RecorderOutput(Output):

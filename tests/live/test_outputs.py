@@ -1,5 +1,5 @@
 """The session's outputs: OSC and VMC payloads decoded by python-osc (an independent parser), performer prefixes,
-and the rate cap."""
+layouts, and the rate cap per performer (the cap itself: tests/formats/test_osc_layouts.py)."""
 
 from types import SimpleNamespace
 
@@ -8,8 +8,8 @@ import pytest
 from pythonosc.osc_bundle import OscBundle
 from pythonosc.osc_message import OscMessage as PyOscMessage
 
-from streamer.live.outputs import OscOutput, RateCap, VmcOutput
-from streamer.sinks import BlendMap
+from streamer.formats.blendmap import BlendMap
+from streamer.live.outputs import OscOutput, VmcOutput
 
 
 def view(name, markers=("a", "b"), channels=("jaw", "smile")):
@@ -18,7 +18,8 @@ def view(name, markers=("a", "b"), channels=("jaw", "smile")):
 
 def result(number, t, exaggerated, contractions=None):
     return SimpleNamespace(number=number, time=t, exaggerated=np.asarray(exaggerated, dtype=float),
-                           contractions=None if contractions is None else np.asarray(contractions, dtype=float))
+                           contractions=None if contractions is None else np.asarray(contractions, dtype=float),
+                           head_pose=np.eye(4))
 
 
 def test_osc_output_frames_and_names():
@@ -50,30 +51,40 @@ def test_osc_output_prefixes_each_performer_among_several_and_serves_the_ones_na
 def test_vmc_output_one_apply_per_frame():
     blend = BlendMap(("jawOpen", "mouthSmileLeft"), np.array([[2.0, 0.0], [0.0, 1.0]]), 0.0, 1.0)
     performer = view("jaw")
-    output = VmcOutput("vmc x", ("127.0.0.1", 9), blend, "jaw")
+    output = VmcOutput("vmc x", ("127.0.0.1", 9), blend, "jaw", "mm", np.zeros((2, 3)))
     first = output.muscles(performer, result(1, 0.5, np.zeros((2, 3)), [0.2, 1.7]))
     assert output.muscles(performer, result(2, 0.6, np.zeros((2, 3)))) == []  # no contractions: nothing
     third = output.muscles(performer, result(3, 0.7, np.zeros((2, 3)), [0.7, -0.1]))
-    frames = [[(m.address, m.params) for m in OscBundle(d[0])] for d in (first, third)]
-    assert frames[0] == [("/VMC/Ext/OK", [1]), ("/VMC/Ext/T", [0.5]),
-                         ("/VMC/Ext/Blend/Val", ["jawOpen", pytest.approx(0.4)]),
-                         ("/VMC/Ext/Blend/Val", ["mouthSmileLeft", 1.0]), ("/VMC/Ext/Blend/Apply", [])]
-    assert frames[1][2:4] == [("/VMC/Ext/Blend/Val", ["jawOpen", 1.0]), ("/VMC/Ext/Blend/Val", ["mouthSmileLeft", 0.0])]
+    frames = [[(m.address, m.params) for d in sends for m in OscBundle(d)] for sends in (first, third)]
+    for frame in frames:
+        assert frame[0] == ("/VMC/Ext/OK", [1]) and frame[-1] == ("/VMC/Ext/Blend/Apply", [])
+        assert [a for a, _ in frame].count("/VMC/Ext/Root/Pos") == 1   # the head, at rest here
+    assert frames[0][1] == ("/VMC/Ext/T", [0.5])
+    values = [[p for a, p in frame if a == "/VMC/Ext/Blend/Val"] for frame in frames]
+    assert values[0] == [["jawOpen", pytest.approx(0.4)], ["mouthSmileLeft", 1.0]]
+    assert values[1] == [["jawOpen", 1.0], ["mouthSmileLeft", 0.0]]
     assert output.markers(performer, result(1, 0.5, np.zeros((2, 3)))) == []
 
 
-@pytest.mark.parametrize("stream_hz, cap_hz, every", [(240, 60, 4), (120, 60, 2), (240, 30, 8), (60, 60, 1),
-                                                     (100, 60, 2)])
-def test_rate_cap_sends_the_newest_frame_steadily(stream_hz, cap_hz, every):
-    cap = RateCap(cap_hz)
-    jitter = np.random.default_rng(1).uniform(-0.1, 0.1, 2400) / stream_hz  # arrivals +-10% of an interval
-    sent = [k for k in range(2400) if cap.admit(k / stream_hz + jitter[k])]
-    gaps = np.diff(sent)
-    assert np.median(gaps) == every
-    assert len(sent) <= 2400 / stream_hz * cap_hz * 1.02 + 1      # never above the cap
-    assert gaps.max() <= every + 1                                 # no long holes
+def test_outputs_cap_each_performer_on_its_own():
+    alice, bob = view("alice"), view("bob")
+    output = OscOutput("osc x", ("127.0.0.1", 9), [alice, bob], several=True, max_rate=60)
+    sent = {"alice": 0, "bob": 0}
+    for k in range(240):        # one second of a 240 Hz stream each
+        for name in sent:
+            sent[name] += output.admit(name, k / 240)
+    assert sent == {"alice": 60, "bob": 60}
+    assert all(OscOutput("osc y", ("127.0.0.1", 9), [alice], several=False).admit("alice", k / 240)
+               for k in range(240))
 
 
-def test_no_cap_admits_everything():
-    cap = RateCap(None)
-    assert all(cap.admit(k * 1e-6) for k in range(100))
+def test_osc_output_layouts_and_prefix():
+    performer = view("jaw")
+    flat = OscOutput("osc x", ("127.0.0.1", 9), [performer], several=False, layout="flat")
+    message = PyOscMessage(flat.markers(performer, result(3, 0.25, np.zeros((2, 3))))[0])
+    assert message.address == "/streamer/markers" and [type(p) for p in message.params[:2]] == [int, float]
+    channels = OscOutput("osc y", ("127.0.0.1", 9), [performer], several=False, layout="channels", prefix="/face")
+    addresses = [m.address for d in channels.markers(performer, result(3, 0.25, np.zeros((2, 3))))
+                 for m in OscBundle(d)]
+    assert addresses == ["/face/frame", "/face/markers/a", "/face/markers/b"]
+    assert flat.describe()["layout"] == "flat"
