@@ -368,3 +368,13 @@ def test_the_daemon_solves_and_shows_the_rig_adapted_to_the_performer():
                                 dataclasses.replace(cal, rig_adaptation=dataclasses.replace(adaptation, rig="other")))
     assert solver.rig.corrections is None
     np.testing.assert_array_equal(mesh["basis"], rig.mesh_field.directions)
+
+
+def test_a_config_nested_too_deeply_is_a_usage_error(tmp_path):
+    from streamer.errors import UsageError
+    from streamer.live.config import load_config
+
+    config = tmp_path / "deep.toml"
+    config.write_text("rate = " + "[" * 5000 + "]" * 5000 + "\n")
+    with pytest.raises(UsageError, match="nested too deeply"):
+        load_config(config)

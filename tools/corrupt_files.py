@@ -94,7 +94,7 @@ def loaders(files: dict[str, Path], folder: Path):
     from streamer.formats.markerset import read_marker_set
     from streamer.formats.takes import read_take
     from streamer.rigs import load_rig
-    from streamer.sinks import load_vmc_map
+    from streamer.formats.blendmap import load_vmc_map
 
     take = read_take(files["csv"])
     channels = load_rig(RIG_FOLDER).channels

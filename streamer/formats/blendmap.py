@@ -153,6 +153,8 @@ def parse_vmc_map(text: str, channels, source: str = "<text>") -> BlendMap:
         doc = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise UsageError(f"{source}: not valid TOML: {exc}") from exc
+    except RecursionError:  # arrays nested thousands deep: the parser's own limit
+        raise UsageError(f"{source}: not valid TOML: nested too deeply") from None
     blend = doc.get("blend")
     if not isinstance(blend, dict) or not blend:
         raise UsageError(f"{source}: needs a non-empty [blend] table")

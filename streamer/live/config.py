@@ -375,6 +375,8 @@ def load_config(path) -> dict:
         raise UsageError(f"{path}: not a text file: {exc}") from exc
     except tomllib.TOMLDecodeError as exc:
         raise UsageError(f"{path}: not valid TOML: {exc}") from exc
+    except RecursionError:  # arrays nested thousands deep: the parser's own limit
+        raise UsageError(f"{path}: not valid TOML: nested too deeply") from None
     known = {f.name for f in dataclasses.fields(DaemonConfig)}
     unknown = sorted(set(doc) - known)
     if unknown:

@@ -38,8 +38,6 @@ def test_no_damaged_file_gives_a_traceback_or_an_unnamed_error(results, name):
     assert counts[name]["clean"] >= 5, counts[name]
 
 
-@pytest.mark.xfail(strict=True, reason="streamer/sinks.py load_vmc_map (the live daemon's, not this branch's) lets "
-                                       "UnicodeDecodeError and tomllib's RecursionError through")
 def test_no_damaged_vmc_map_gives_a_traceback(results):
     counts, printed = results
     assert counts["vmc map"]["traceback"] == 0, printed
