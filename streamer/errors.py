@@ -49,3 +49,20 @@ class UsageError(StreamerError, ValueError):
 
 class OfflineOnlyError(UsageError):
     """A method that needs future frames was asked to run live."""
+
+
+class CapturePacketError(InputError):
+    """A packet from a capture system (NatNet, QTM RT) is truncated, oversized, of an unknown kind or inconsistent.
+
+    Attributes:
+        protocol: ``"natnet"`` or ``"qtm"``.
+        reason: a short counter key: ``"truncated"``, ``"oversized"``, ``"unknown_id"``, ``"bad_value"``,
+            ``"unsupported_version"``.
+        problem: what is wrong, for the log.
+    """
+
+    def __init__(self, protocol: str, reason: str, problem: str):
+        self.protocol = protocol
+        self.reason = reason
+        self.problem = problem
+        super().__init__(f"{protocol} packet: {problem}")
