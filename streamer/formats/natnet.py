@@ -511,8 +511,12 @@ def decode_frame(payload, version) -> MocapFrame:
     params; and an int32 end-of-data tag (0) that Motive appends.
     """
     version = check_version(version)
+    with np.errstate(invalid="ignore"):  # a signalling-NaN float32 from the wire is just missing, not a warning
+        return _decode_frame(bytes(payload), version)
+
+
+def _decode_frame(data: bytes, version) -> MocapFrame:
     sized = version >= (4, 1)
-    data = bytes(payload)
     reader = _Reader(data, 0, len(data), "frame")
     number = reader.i32("frame number")
     reader.what = f"frame {number}"
