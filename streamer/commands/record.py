@@ -1,4 +1,6 @@
-"""``streamer record``: write what a daemon streams on OSC (``/streamer/markers``) to a take file."""
+"""``streamer record``: write a take file from what a daemon streams on OSC (``/streamer/markers``), or from a
+capture system's raw input (``--from natnet://...`` or ``qtm://...``) through the same source the live session
+uses, converted by ``--input-units`` / ``--input-axes`` into the calibration's frame; one take per subject."""
 
 from __future__ import annotations
 
@@ -8,22 +10,146 @@ import signal
 import time
 
 NAME = "record"
-HELP = "record a daemon's /streamer/markers OSC stream to a take file (point its --osc-out here)"
+HELP = ("record a take: a daemon's /streamer/markers OSC (--from HOST:PORT, its --osc-out) or a capture system's "
+        "input (--from natnet://... | qtm://...)")
 
 log = logging.getLogger("streamer.record")
 
 
 def add_arguments(parser) -> None:
-    parser.add_argument("--from", dest="source", required=True, metavar="HOST:PORT",
-                        help="where to listen (the daemon's --osc-out)")
-    parser.add_argument("-o", "--output", required=True, metavar="TAKE", help="take file (.c3d .trc .csv .npz)")
+    parser.add_argument("--from", dest="source", required=True, metavar="SOURCE",
+                        help="HOST:PORT or osc://HOST:PORT to listen for a daemon's --osc-out; natnet://HOST[:PORT] "
+                             "or qtm://HOST[:PORT] to record a capture system's input")
+    parser.add_argument("-o", "--output", required=True, metavar="TAKE",
+                        help="take file (.c3d .trc .csv .npz); for several subjects a folder ending in / or a "
+                             "name with {subject}")
+    parser.add_argument("--input-units", metavar="UNITS", help="natnet/qtm: units the source sends (default: natnet "
+                        "m, qtm mm)")
+    parser.add_argument("--input-axes", metavar="AXES", help="natnet/qtm: which source axis feeds each calibration "
+                        "axis, e.g. x,-z,y (default: natnet x,y,z, qtm y,z,x)")
+    parser.add_argument("--subject", action="append", metavar="NAME",
+                        help="natnet/qtm: record only this subject (marker set, label prefix); repeatable")
+    parser.add_argument("--label-separator", metavar="SEP", help="qtm: split labels NAME<SEP>MARKER into subjects")
     parser.add_argument("--frames", type=int, metavar="N", help="stop after N frames")
     parser.add_argument("--seconds", type=float, metavar="S", help="stop S seconds after the first frame")
     parser.add_argument("--idle", type=float, metavar="S", help="stop after S seconds without frames, once started")
-    parser.add_argument("--units", default="mm", help="units of the stream (the calibration's; default mm)")
+    parser.add_argument("--units", default="mm", help="units of the take (the calibration's; default mm)")
 
 
 def run(args) -> int:
+    text = str(args.source)
+    if text.startswith(("natnet://", "qtm://")):
+        import asyncio
+
+        return asyncio.run(_record_capture(args))
+    if text.startswith("osc://"):
+        args.source = text[len("osc://"):]
+    return _record_osc(args)
+
+
+def output_path(pattern: str, subject: str, several: bool):
+    """The take file for ``subject``: ``pattern`` with ``{subject}`` filled in, a folder (ending in ``/``) holding
+    ``SUBJECT.c3d``, or the file itself for a single subject."""
+    from pathlib import Path
+
+    from streamer.errors import UsageError
+
+    safe = "".join(c if c.isalnum() or c in "-_." else "_" for c in subject) or "subject"
+    if "{subject}" in pattern:
+        return Path(pattern.replace("{subject}", safe))
+    if pattern.endswith(("/", "\\")) or Path(pattern).is_dir():
+        return Path(pattern) / f"{safe}.c3d"
+    if several:
+        raise UsageError(f"-o {pattern}: several subjects need a folder (DIR/) or a {{subject}} pattern")
+    return Path(pattern)
+
+
+async def _record_capture(args) -> int:
+    import asyncio
+    from pathlib import Path
+
+    from streamer.capture.convert import convert, default_conversion
+    from streamer.capture.sources import NatNetSource, QtmSource
+    from streamer.capture.spec import parse_input
+    from streamer.errors import UsageError
+    from streamer.sinks import Recorder, check_record_path
+
+    spec = parse_input(args.source)
+    conversion = default_conversion(spec.kind, args.units, args.input_units, args.input_axes)
+    pattern = str(args.output)
+    several_allowed = "{subject}" in pattern or pattern.endswith("/") or Path(pattern).is_dir()
+    if not several_allowed:
+        check_record_path(pattern)
+    else:
+        check_record_path(output_path(pattern, "subject", True))
+    wanted = set(args.subject or ())
+    recorders: dict = {}
+    refused: dict = {}
+    state = {"first": None, "last": None, "frames": 0}
+    done = asyncio.Event()
+    loop = asyncio.get_running_loop()
+
+    def on_frame(frame, arrival_ns):
+        for name, subject in frame.subjects.items():
+            if wanted and name not in wanted:
+                continue
+            recorder = recorders.get(name)
+            if recorder is None:
+                if recorders and not several_allowed:
+                    if name not in refused:
+                        log.warning("subject %r not recorded: -o names one file (use DIR/ or {subject})", name)
+                    refused[name] = refused.get(name, 0) + 1
+                    continue
+                recorder = recorders[name] = Recorder(output_path(pattern, name, several_allowed), subject.names,
+                                                      args.units)
+                log.info("recording %s (%d markers) to %s", name, len(subject.names), recorder.path)
+            if subject.names != recorder.markers:
+                refused[name] = refused.get(name, 0) + 1  # its definition changed: a take keeps one marker list
+                continue
+            recorder.send_markers(frame.number, frame.time, convert(subject.positions, conversion))
+        state["frames"] += 1
+        state["last"] = loop.time()
+        if state["first"] is None:
+            state["first"] = state["last"]
+        if args.frames is not None and state["frames"] >= args.frames:
+            done.set()
+
+    if spec.kind == "natnet":
+        source = NatNetSource(spec, on_frame)
+    else:
+        source = QtmSource(spec, on_frame, separator=args.label_separator)
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        loop.add_signal_handler(sig, done.set)
+    print(f"recording from {spec.url}", flush=True)
+    task = asyncio.create_task(source.run())
+    try:
+        while not done.is_set() and not task.done():
+            await asyncio.sleep(0.05)
+            now = loop.time()
+            if args.seconds is not None and state["first"] is not None and now - state["first"] >= args.seconds:
+                break
+            if args.idle is not None and state["last"] is not None and now - state["last"] >= args.idle:
+                break
+    finally:
+        source.stop()
+        await task
+        for name, recorder in recorders.items():
+            take = recorder.close()
+            log.info("wrote %s: %d frames to %s", name, take.n_frames if take else 0, recorder.path)
+    if not recorders:
+        log.warning("no frames arrived from %s; nothing written", spec.url)
+    if refused:
+        log.warning("frames not recorded: %s", ", ".join(f"{n}: {c}" for n, c in refused.items()))
+    if source.rejected:
+        log.warning("refused from the source: %s", dict(source.rejected))
+    if not recorders and not wanted:
+        return 0
+    if wanted - set(recorders):
+        raise UsageError(f"no frames of {', '.join(sorted(wanted - set(recorders)))} came from {spec.url}")
+    return 0
+
+
+def _record_osc(args) -> int:
     from streamer.errors import InputError
     from streamer.sinks import Recorder, check_record_path
     from streamer.sources import OutputAssembler, drain, format_hostport, open_udp, parse_hostport
