@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import ipaddress
 from dataclasses import dataclass
-from urllib.parse import parse_qs, urlsplit
+from urllib.parse import unquote, urlsplit
 
 from streamer.errors import UsageError
 from streamer.formats import natnet, qtm
@@ -80,10 +80,10 @@ def parse_input(text: str) -> InputSpec:
         raise UsageError(f"--input {text!r}: no host")
     if parts.path not in ("", "/") or parts.fragment:
         raise UsageError(f"--input {text!r}: unexpected path {parts.path!r}")
-    try:
-        query = parse_qs(parts.query, keep_blank_values=True, strict_parsing=bool(parts.query))
-    except ValueError:
-        raise UsageError(f"--input {text!r}: cannot read the options {parts.query!r}") from None
+    query: dict[str, list[str]] = {}
+    for item in filter(None, parts.query.split("&")):
+        key, _, value = item.partition("=")
+        query.setdefault(unquote(key), []).append(unquote(value))
     allowed = {"multicast", "interface", "data_port"} if scheme == "natnet" else set()
     unknown = sorted(set(query) - allowed)
     if unknown:
