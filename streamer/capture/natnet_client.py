@@ -57,11 +57,14 @@ class NatNetClientProtocol:
         self._last_keepalive: float | None = None
         self._last_subjects: frozenset = frozenset()
         self._names_cache: dict = {}
+        self._handshake_pending = False
 
     # -------------------------------------------------------------------------------------------- sending
     def start(self, now: float) -> None:
         """Begin the handshake, or begin it again after the server went silent: queue a connect request. What is
-        known of the server is kept until its reply says otherwise, so frames that come first still decode."""
+        known of the server is kept until its reply says otherwise, so frames that come first still decode; the
+        reply asks for the definitions again (a restarted server may stream other models)."""
+        self._handshake_pending = True
         self._queue_connect(now)
 
     def take_outgoing(self) -> list[bytes]:
@@ -128,6 +131,8 @@ class NatNetClientProtocol:
             log.info("NatNet server %s %s, NatNet %s", info.app_name, nn.version_text(info.app_version),
                      nn.version_text(info.natnet_version))
             self.definitions = None
+        if changed or self._handshake_pending:
+            self._handshake_pending = False
             self._definitions_asked_at = None
             self._ask_definitions(now)
 

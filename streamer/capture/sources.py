@@ -24,6 +24,7 @@ from streamer.capture.order import FrameGate
 from streamer.capture.qtm_client import frame_from_qrt_packet, label_layout
 from streamer.capture.spec import InputSpec
 from streamer.errors import CapturePacketError, UsageError
+from streamer.formats import natnet as nn
 from streamer.formats import qtm
 
 log = logging.getLogger(__name__)
@@ -137,11 +138,14 @@ def open_natnet_sockets(spec: InputSpec) -> tuple[socket.socket, socket.socket |
     return command, data
 
 
+_FRAME_ID = struct.pack("<H", nn.NAT_FRAMEOFDATA)
+
+
 class NatNetSource(_SourceBase):
     """Reads a NatNet server (Motive, or ``streamer replay --as natnet``).
 
-    A server that sends nothing for ``server_timeout`` seconds is taken as gone: the source says "retrying" and
-    starts the handshake again after each backoff delay until the server answers.
+    "connected" means frames are coming. A server that sends no frame for ``server_timeout`` seconds is taken as
+    gone: the source says "retrying" and repeats the handshake after each backoff delay until frames come again.
     """
 
     def __init__(self, spec: InputSpec, on_frame, *, backoff=(0.5, 5.0), server_timeout: float = 2.0,
@@ -196,8 +200,8 @@ class NatNetSource(_SourceBase):
                     continue
                 while True:
                     frame = protocol.receive(packet, arrival_ns / 1e9)
-                    if protocol.server_info is not None:
-                        last_heard = time.monotonic()
+                    if packet[:2] == _FRAME_ID and protocol.server_info is not None:
+                        last_heard = time.monotonic()  # streaming, not just answering on the command port
                         self._set_connected()
                     if frame is not None:
                         self._deliver(frame, arrival_ns)

@@ -1,0 +1,306 @@
+"""NatNetSource and QtmSource end to end on 127.0.0.1: a real AnimFace take played by the replay servers (QTM
+through qtm-rt, Qualisys' client), several performers, hostile packets, stalls and servers that go away."""
+
+import asyncio
+import socket
+import struct
+
+import numpy as np
+import pytest
+
+from streamer.capture.convert import convert, default_conversion
+from streamer.capture.servers import NatNetReplayServer, QtmReplayServer, ReplayFrames
+from streamer.capture.sources import NatNetSource, QtmSource
+from streamer.capture.spec import parse_input
+from streamer.commands.replay import source_takes
+from streamer.formats import natnet as nn
+from streamer.formats import qtm
+from streamer.formats.takes import read_take
+
+pytest.importorskip("qtm_rt")
+
+
+@pytest.fixture(scope="module")
+def jaw(animface):
+    return read_take(animface / "JawMoCap.c3d")
+
+
+@pytest.fixture(scope="module")
+def cheeks(animface):
+    return read_take(animface / "CheeksMoCap.c3d")
+
+
+class Received:
+    def __init__(self):
+        self.frames = []
+
+    def __call__(self, frame, arrival_ns):
+        assert isinstance(arrival_ns, int)
+        self.frames.append(frame)
+
+    @property
+    def numbers(self):
+        return [f.number for f in self.frames]
+
+
+async def until(condition, timeout=10.0):
+    deadline = asyncio.get_running_loop().time() + timeout
+    while not condition():
+        if asyncio.get_running_loop().time() > deadline:
+            raise AssertionError("timed out waiting")
+        await asyncio.sleep(0.02)
+
+
+def make_server(kind, performers, **options):
+    frames = ReplayFrames(source_takes(performers, kind, None, None))
+    cls = NatNetReplayServer if kind == "natnet" else QtmReplayServer
+    return cls(frames, **options)
+
+
+def make_source(kind, port, received, **options):
+    spec = parse_input(f"{kind}://127.0.0.1:{port}")
+    return (NatNetSource if kind == "natnet" else QtmSource)(spec, received, **options)
+
+
+async def play(kind, performers, speed=10.0, source_options=None, during=None, **server_options):
+    """Serve ``performers``, receive them, return (received, source, server) after the take has been sent."""
+    server = make_server(kind, performers, speed=speed, wait_client=True, **server_options)
+    await server.start()
+    received = Received()
+    source = make_source(kind, server.port, received, **(source_options or {}))
+    task = asyncio.create_task(source.run())
+    try:
+        streaming = asyncio.create_task(server.stream())
+        if during is not None:
+            await during(server, source, received)
+        await asyncio.wait_for(streaming, 60)
+        await until(lambda: not received.frames or received.numbers[-1] >= server.frames.first_frame
+                    + server.sent - 1 or True)
+        await asyncio.sleep(0.3)
+    finally:
+        source.stop()
+        await asyncio.wait_for(task, 10)
+        server.close()
+    return received, source, server
+
+
+def back_to_calibration(kind, frame, subject, units):
+    return convert(frame.subjects[subject].positions, default_conversion(kind, units))
+
+
+@pytest.mark.parametrize("kind", ["natnet", "qtm"])
+def test_a_real_take_frame_for_frame(kind, jaw):
+    received, source, server = asyncio.run(play(kind, [("JawMoCap", jaw)]))
+    subject = "JawMoCap" if kind == "natnet" else "qtm"
+    assert received.numbers == list(jaw.frame_numbers)
+    for k, frame in enumerate(received.frames):
+        assert frame.subjects[subject].names == jaw.markers
+        np.testing.assert_allclose(back_to_calibration(kind, frame, subject, "mm"), jaw.frames[k], atol=1e-3)
+        assert frame.time == pytest.approx(k / jaw.rate, abs=1e-6)
+    assert source.status == "connected" and source.reconnects == 0 and not source.rejected
+
+
+@pytest.mark.parametrize("kind", ["natnet", "qtm"])
+def test_two_performers_in_one_stream(kind, jaw, cheeks):
+    alice, bob = jaw.slice(0, 200), cheeks.slice(0, 150)
+    options = {"separator": "_", "subjects": ("Alice", "Bob")} if kind == "qtm" else {}
+    received, source, _ = asyncio.run(play(kind, [("Alice", alice), ("Bob", bob)], source_options=options))
+    assert len(received.frames) == 200
+    for k, frame in enumerate(received.frames):
+        np.testing.assert_allclose(back_to_calibration(kind, frame, "Alice", "mm"), alice.frames[k], atol=1e-3)
+        if k < 150:
+            np.testing.assert_allclose(back_to_calibration(kind, frame, "Bob", "mm"), bob.frames[k], atol=1e-3)
+        elif kind == "natnet":
+            assert "Bob" not in frame.subjects  # Bob's take ended: his marker set vanished
+        else:
+            assert np.isnan(frame.subjects["Bob"].positions).all()  # QTM keeps the labels, the markers go missing
+    if kind == "natnet":
+        assert source.protocol.events["marker_set_vanished"] == 1
+
+
+def test_natnet_hostile_packets_mid_stream_are_counted(jaw, shared_data):
+    take = jaw.slice(0, 240)
+    real_frame = (shared_data / "natnet" / "mocapframe_packet_v3.bin").read_bytes()
+    good = nn.encode_frame(10**6, [("JawMoCap", take.frames[0] / 1000)])
+
+    async def during(server, source, received):
+        await until(lambda: len(received.frames) > 40)
+        for bad in (good[:-5], good[:10], good + b"\0\0", b"\x63\x00\x04\x00abcd", b"\x07\x00",
+                    real_frame[:100] + real_frame[101:]):
+            server.send_raw(bad)
+
+    received, source, server = asyncio.run(play("natnet", [("JawMoCap", take)], during=during))
+    assert received.numbers == list(take.frame_numbers)  # every good frame, in order, once
+    assert source.rejected["truncated"] >= 3 and source.rejected["oversized"] == 1
+    assert source.rejected["unknown_id"] == 1 and source.status == "connected"
+
+
+def test_natnet_definitions_that_change_mid_stream(jaw):
+    take = jaw.slice(0, 300)
+    renamed = take.replace(markers=tuple(f"{m}_2" for m in take.markers))
+
+    async def during(server, source, received):
+        await until(lambda: len(received.frames) > 100)
+        server.frames.replace_performers(source_takes([("JawMoCap", renamed)], "natnet", None, None))
+
+    received, source, _ = asyncio.run(play("natnet", [("JawMoCap", take)], during=during))
+    names = [f.subjects["JawMoCap"].names for f in received.frames]
+    switch = names.index(renamed.markers)
+    assert all(n == take.markers for n in names[:switch]) and all(n == renamed.markers for n in names[switch:])
+    assert source.protocol.events["models_changed"] == 1 and source.protocol.events["definitions"] == 2
+    dropped = source.rejected["no_definitions"]
+    assert len(received.frames) + dropped == 300 and dropped <= 5
+    assert received.numbers == sorted(set(received.numbers))
+
+
+@pytest.mark.parametrize("kind", ["natnet", "qtm"])
+def test_a_server_that_stalls_and_comes_back(kind, jaw):
+    take = jaw.slice(0, 240)
+    statuses = []
+
+    async def during(server, source, received):
+        await until(lambda: len(received.frames) > 60)
+        server.stall(2.5)
+        await asyncio.sleep(2.0)
+        statuses.append(source.status)
+
+    options = {"server_timeout": 1.0} if kind == "natnet" else {"stall_timeout": 1.0}
+    received, source, _ = asyncio.run(play(kind, [("JawMoCap", take)], speed=4.0, source_options=options,
+                                           during=during))
+    assert received.numbers == list(take.frame_numbers)  # nothing lost, nothing twice
+    if kind == "natnet":
+        assert statuses == ["retrying"] and source.reconnects == 1
+    else:
+        assert statuses == ["connected"] and source.reconnects == 0  # TCP stays up; QTMVersion still answers
+    assert source.status == "connected"
+
+
+@pytest.mark.parametrize("kind", ["natnet", "qtm"])
+def test_a_server_that_goes_away_and_comes_back(kind, jaw):
+    take = jaw.slice(0, 120)
+
+    async def scenario():
+        first = make_server(kind, [("JawMoCap", take)], speed=10.0, wait_client=True)
+        await first.start()
+        port = first.port
+        received = Received()
+        options = {"server_timeout": 0.5, "backoff": (0.1, 0.4)} if kind == "natnet" else {"backoff": (0.1, 0.4)}
+        source = make_source(kind, port, received, **options)
+        task = asyncio.create_task(source.run())
+        await asyncio.wait_for(first.stream(), 30)
+        await until(lambda: len(received.frames) == 120)
+        first.close()
+        await asyncio.sleep(1.5)
+        gone = source.status
+        second = make_server(kind, [("JawMoCap", take)], speed=10.0, wait_client=True,
+                             port=port)
+        await second.start()
+        await asyncio.wait_for(second.stream(), 30)
+        await until(lambda: len(received.frames) >= 200, 10)
+        source.stop()
+        await task
+        second.close()
+        return received, source, gone
+
+    received, source, gone = asyncio.run(scenario())
+    assert gone == "retrying" and source.status == "connected" and source.reconnects == 1
+    # the second server starts its take again after a pause: a new run, passed; within each run no repeats
+    first_run, second_run = received.numbers[:120], received.numbers[120:]
+    assert first_run == list(take.frame_numbers)
+    assert second_run == sorted(set(second_run)) and second_run[-1] == take.frame_numbers[-1]
+    assert source.gate.runs == 2
+
+
+def test_natnet_repeated_datagrams_are_delivered_once(jaw):
+    take = jaw.slice(0, 120)
+
+    async def during(server, source, received):
+        original = server.broadcast
+
+        def twice(number, t, subjects, changed):
+            original(number, t, subjects, changed)
+            original(number, t, subjects, changed)
+        server.broadcast = twice
+
+    received, source, _ = asyncio.run(play("natnet", [("JawMoCap", take)], during=during))
+    assert received.numbers == list(take.frame_numbers)
+    assert source.rejected["repeated"] >= 100
+
+
+def test_qtm_garbage_on_the_stream_reconnects(jaw):
+    take = jaw.slice(0, 300)
+
+    async def during(server, source, received):
+        await until(lambda: len(received.frames) > 50)
+        for client in list(server.clients):
+            client.writer.write(struct.pack("<II", 12, 77) + b"junk")  # packet type 77: no such type
+
+    received, source, server = asyncio.run(play("qtm", [("JawMoCap", take)], speed=4.0,
+                                                source_options={"backoff": (0.1, 0.4)}, during=during))
+    assert source.reconnects == 1 and source.status == "connected" and server.connections == 2
+    assert received.numbers == sorted(set(received.numbers))  # never a frame twice
+    assert len(received.frames) > 250  # only the frames sent while it reconnected are missing
+
+
+def test_nothing_there_yet_is_waiting_then_connected(jaw):
+    async def scenario():
+        probe = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        probe.bind(("127.0.0.1", 0))
+        port = probe.getsockname()[1]
+        probe.close()
+        received = Received()
+        source = make_source("natnet", port, received, backoff=(0.1, 0.3))
+        task = asyncio.create_task(source.run())
+        await asyncio.sleep(1.0)
+        waiting = source.status
+        server = make_server("natnet", [("JawMoCap", jaw.slice(0, 60))], speed=10.0, wait_client=True, port=port)
+        await server.start()
+        await asyncio.wait_for(server.stream(), 30)
+        await until(lambda: len(received.frames) == 60)
+        source.stop()
+        await task
+        server.close()
+        return waiting, source
+
+    waiting, source = asyncio.run(scenario())
+    assert waiting == "waiting" and source.status == "connected" and source.reconnects == 0
+
+
+def test_natnet_multicast(jaw):
+    """Frames to a multicast group joined on 127.0.0.1; the handshake on the command port as in unicast."""
+    group = "239.255.42.99"
+    take = jaw.slice(0, 30)
+
+    async def scenario():
+        server = make_server("natnet", [("JawMoCap", take)])
+        await server.start()
+        probe = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        probe.bind(("127.0.0.1", 0))
+        data_port = probe.getsockname()[1]
+        probe.close()
+        spec = parse_input(f"natnet://127.0.0.1:{server.port}?multicast={group}&interface=127.0.0.1"
+                           f"&data_port={data_port}")
+        received = Received()
+        source = NatNetSource(spec, received)
+        task = asyncio.create_task(source.run())
+        await until(lambda: source.protocol.definitions is not None)
+        sender = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        sender.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_IF, socket.inet_aton("127.0.0.1"))
+        sender.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_LOOP, 1)
+        try:
+            for k in range(30):
+                sender.sendto(nn.encode_frame(k, [("JawMoCap", take.frames[k] / 1000)]), (group, data_port))
+                await asyncio.sleep(0.005)
+            await until(lambda: len(received.frames) == 30, 5)
+        finally:
+            sender.close()
+            source.stop()
+            await task
+            server.close()
+        return received
+
+    try:
+        received = asyncio.run(scenario())
+    except OSError as exc:  # pragma: no cover - a machine without multicast on loopback
+        pytest.skip(f"multicast on 127.0.0.1 not available here: {exc}")
+    assert received.numbers == list(range(30))
