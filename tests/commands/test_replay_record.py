@@ -1,0 +1,78 @@
+"""``streamer replay --as natnet|qtm --serve`` and ``streamer record --from natnet://|qtm://`` as processes: a real
+AnimFace take recorded back through the live source path, one take per performer."""
+
+import re
+import subprocess
+
+import numpy as np
+import pytest
+
+from streamer.formats.takes import read_take, write_take
+from tests.live_helpers import child_env, streamer_command
+
+pytest.importorskip("qtm_rt")
+
+
+def start_replay(kind, takes, *extra):
+    process = subprocess.Popen(streamer_command("replay", *takes, "--as", kind, "--serve", "127.0.0.1:0",
+                                                "--wait-client", "--speed", "6", *extra),
+                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=child_env())
+    line = process.stdout.readline()
+    match = re.match(rf"serving {kind} 127\.0\.0\.1:(\d+)", line)
+    assert match, (line, process.stderr.read() if process.poll() is not None else "")
+    return process, int(match.group(1))
+
+
+def record(url, out, *extra):
+    return subprocess.run(streamer_command("record", "--from", url, "-o", out, "--idle", "1.5", *extra),
+                          capture_output=True, text=True, env=child_env(), timeout=60)
+
+
+@pytest.fixture(scope="module")
+def takes(animface, tmp_path_factory):
+    folder = tmp_path_factory.mktemp("takes")
+    alice = read_take(animface / "JawMoCap.c3d").slice(0, 180)
+    bob = read_take(animface / "CheeksMoCap.c3d").slice(0, 180)
+    write_take(alice, folder / "Alice.npz")
+    write_take(bob, folder / "Bob.npz")
+    return {"Alice": alice, "Bob": bob, "paths": [folder / "Alice.npz", folder / "Bob.npz"]}
+
+
+@pytest.mark.parametrize("kind", ["natnet", "qtm"])
+def test_record_two_performers_from_a_replay(kind, takes, tmp_path):
+    replay, port = start_replay(kind, takes["paths"])
+    try:
+        extra = ("--label-separator", "_") if kind == "qtm" else ()
+        result = record(f"{kind}://127.0.0.1:{port}", f"{tmp_path}/{{subject}}.c3d", *extra)
+        assert result.returncode == 0, result.stderr
+        assert replay.wait(30) == 0
+    finally:
+        if replay.poll() is None:
+            replay.kill()
+        replay.wait()
+    for name in ("Alice", "Bob"):
+        recorded, original = read_take(tmp_path / f"{name}.c3d"), takes[name]
+        assert recorded.markers == original.markers and recorded.n_frames == original.n_frames
+        assert recorded.first_frame == original.first_frame
+        np.testing.assert_allclose(recorded.frames, original.frames, atol=1e-3)
+
+
+def test_record_one_file_takes_one_subject(takes, tmp_path):
+    replay, port = start_replay("natnet", takes["paths"], "--natnet-version", "4.1")
+    try:
+        result = record(f"natnet://127.0.0.1:{port}", tmp_path / "rom.trc", "--subject", "Bob")
+        assert result.returncode == 0, result.stderr
+    finally:
+        replay.wait(30)
+    recorded = read_take(tmp_path / "rom.trc")
+    np.testing.assert_allclose(recorded.frames, takes["Bob"].frames, atol=1e-3)
+
+
+def test_replay_refuses_bad_combinations(takes):
+    for args, words in [(("--as", "natnet"), "needs --serve"), (("--to", "127.0.0.1:9"), "plays one take")]:
+        result = subprocess.run(streamer_command("replay", *takes["paths"], *args), capture_output=True, text=True,
+                                env=child_env(), timeout=30)
+        assert result.returncode == 2 and words in result.stderr, result.stderr
+    result = subprocess.run(streamer_command("record", "--from", "natnet://127.0.0.1:9?group=1", "-o", "x.c3d"),
+                            capture_output=True, text=True, env=child_env(), timeout=30)
+    assert result.returncode == 2 and "unknown option" in result.stderr
