@@ -57,7 +57,7 @@ class CapturePacketError(InputError):
     Attributes:
         protocol: ``"natnet"`` or ``"qtm"``.
         reason: a short counter key: ``"truncated"``, ``"oversized"``, ``"unknown_id"``, ``"bad_value"``,
-            ``"unsupported_version"``.
+            ``"unsupported_version"``, or ``"label_mismatch"`` (a QTM frame whose marker count is not the labels').
         problem: what is wrong, for the log.
     """
 

@@ -119,12 +119,21 @@ def _fail(reason: str, problem: str):
     return CapturePacketError("natnet", reason, problem)
 
 
+_CHECKED_VERSIONS: dict = {}
+
+
 def check_version(version) -> tuple[int, int, int, int]:
     """The 4-part version as a tuple; raises ``unsupported_version`` for a bitstream this codec does not know."""
+    checked = _CHECKED_VERSIONS.get(version) if isinstance(version, tuple) else None
+    if checked is not None:
+        return checked
+    given = version
     version = tuple(int(v) for v in version) + (0,) * (4 - len(tuple(version)))
     if version[0] not in SUPPORTED_MAJORS:
         raise _fail("unsupported_version", f"NatNet {'.'.join(map(str, version))} is not supported "
                     f"(this codec reads NatNet 3.x and 4.x)")
+    if isinstance(given, tuple):
+        _CHECKED_VERSIONS[given] = version[:4]
     return version[:4]
 
 
@@ -150,12 +159,17 @@ class _Reader:
         return pos
 
     def count(self, item: str, item_size: int) -> int:
-        pos = self.need(4, f"{item} count")
+        pos = self.pos
+        end = self.end
+        if pos + 4 > end:
+            raise _fail("truncated", f"{self.what}: {item} count needs 4 bytes at offset {pos}, {end - pos} left")
         n = _I32.unpack_from(self.data, pos)[0]
-        if n < 0 or n * max(item_size, 1) > self.end - self.pos:
+        pos += 4
+        self.pos = pos
+        if n < 0 or n * (item_size or 1) > end - pos:
             raise _fail("truncated" if n >= 0 else "bad_value",
                         f"{self.what}: {n} {item} (of at least {item_size} bytes each) do not fit in the "
-                        f"{self.end - self.pos} bytes left")
+                        f"{end - pos} bytes left")
         return n
 
     def u32(self, item: str) -> int:
@@ -414,6 +428,10 @@ class LabelledMarkers:
         return len(self.ids)
 
 
+_NO_XYZ = np.zeros((0, 3))
+_NO_XYZ.flags.writeable = False
+_NO_BODIES = np.zeros(0, dtype=RIGID_BODY_DTYPE)
+_NO_BODIES.flags.writeable = False
 EMPTY_LABELLED = LabelledMarkers(np.zeros(0, np.uint32), np.zeros((0, 3)), np.zeros(0), np.zeros(0, np.uint16),
                                  np.zeros(0))
 
@@ -465,15 +483,27 @@ class MocapFrame:
 
 def _positions(raw: np.ndarray) -> np.ndarray:
     """float32 triples to (N, 3) float64 with a (0, 0, 0) or non-finite marker missing."""
-    positions = raw.reshape(-1, 3).astype(np.float64)
+    if np.count_nonzero(raw) == raw.size and np.isfinite(raw).all():  # the common case, in two cheap passes
+        return raw.astype(np.float64).reshape(-1, 3)
+    with np.errstate(invalid="ignore"):  # a signalling NaN from the wire is just a missing marker
+        positions = raw.reshape(-1, 3).astype(np.float64)
     missing = ~positions.any(axis=1) | ~np.isfinite(positions).all(axis=1)
-    if missing.any():
-        positions[missing] = np.nan
+    positions[missing] = np.nan
     return positions
+
+
+def _as_float64(values: np.ndarray) -> np.ndarray:
+    """float32 from the wire as float64, without a warning for a signalling NaN (it stays NaN)."""
+    if np.isfinite(values).all():
+        return values.astype(np.float64)
+    with np.errstate(invalid="ignore"):
+        return values.astype(np.float64)
 
 
 def _section(reader: _Reader, sized: bool, item: str, item_size: int) -> tuple[int, int | None]:
     """``(count, end offset or None)`` of a frame section; 4.1+ sections carry their byte size after the count."""
+    if not sized:
+        return reader.count(item, item_size), None
     if sized:
         pos = reader.need(8, f"{item} count and size")
         count, size = _COUNT_SIZE.unpack_from(reader.data, pos)
@@ -511,11 +541,7 @@ def decode_frame(payload, version) -> MocapFrame:
     params; and an int32 end-of-data tag (0) that Motive appends.
     """
     version = check_version(version)
-    with np.errstate(invalid="ignore"):  # a signalling-NaN float32 from the wire is just missing, not a warning
-        return _decode_frame(bytes(payload), version)
-
-
-def _decode_frame(data: bytes, version) -> MocapFrame:
+    data = payload if isinstance(payload, bytes) else bytes(payload)
     sized = version >= (4, 1)
     reader = _Reader(data, 0, len(data), "frame")
     number = reader.i32("frame number")
@@ -530,12 +556,12 @@ def _decode_frame(data: bytes, version) -> MocapFrame:
     _end_section(reader, end, "marker sets")
 
     count, end = _section(reader, sized, "unlabelled markers", 12)
-    unlabelled = reader.floats(3 * count, "unlabelled markers").reshape(-1, 3).astype(np.float64)
+    unlabelled = _as_float64(reader.floats(3 * count, "unlabelled markers")).reshape(-1, 3) if count else _NO_XYZ
     _end_section(reader, end, "unlabelled markers")
 
     count, end = _section(reader, sized, "rigid bodies", _RIGID_BODY_DATA)
     pos = reader.need(_RIGID_BODY_DATA * count, "rigid bodies")
-    rigid_bodies = np.frombuffer(data, dtype=RIGID_BODY_DTYPE, count=count, offset=pos)
+    rigid_bodies = np.frombuffer(data, dtype=RIGID_BODY_DTYPE, count=count, offset=pos) if count else _NO_BODIES
     _end_section(reader, end, "rigid bodies")
 
     skeletons, end = _section(reader, sized, "skeletons", 8)
@@ -555,9 +581,9 @@ def _decode_frame(data: bytes, version) -> MocapFrame:
     pos = reader.need(count * LABELLED_DTYPE.itemsize, "labelled markers")
     if count:
         records = np.frombuffer(data, dtype=LABELLED_DTYPE, count=count, offset=pos)
-        labelled = LabelledMarkers(records["id"].copy(), records["pos"].astype(np.float64),
-                                   records["size"].astype(np.float64), records["params"].copy(),
-                                   records["residual"].astype(np.float64))
+        labelled = LabelledMarkers(records["id"].copy(), _as_float64(records["pos"]),
+                                   _as_float64(records["size"]), records["params"].copy(),
+                                   _as_float64(records["residual"]))
     else:
         labelled = EMPTY_LABELLED
     _end_section(reader, end, "labelled markers")
