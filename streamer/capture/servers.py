@@ -132,6 +132,8 @@ class _ServerBase:
             if time.monotonic() < self._stall_until:
                 await asyncio.sleep(self._stall_until - time.monotonic())
             await pacer.wait(k)
+            if self._stop.is_set():  # closed while waiting: the sockets are gone
+                break
             number, t, subjects = self.frames.frame(k)
             changed = self.frames.models_changed
             self.frames.models_changed = False

@@ -199,7 +199,7 @@ class NatNetSource(_SourceBase):
                 except asyncio.TimeoutError:
                     continue
                 while True:
-                    frame = protocol.receive(packet, arrival_ns / 1e9)
+                    frame = protocol.receive(packet, time.monotonic())
                     if packet[:2] == _FRAME_ID and protocol.server_info is not None:
                         last_heard = time.monotonic()  # streaming, not just answering on the command port
                         self._set_connected()
@@ -239,6 +239,7 @@ class QtmSource(_SourceBase):
         self._rejected: Counter = Counter()
         self._last_packet = 0.0
         self._refresh = None
+        self._callback_error: BaseException | None = None
 
     @property
     def rejected(self) -> Counter:
@@ -263,6 +264,8 @@ class QtmSource(_SourceBase):
             finally:
                 if connection.has_transport():
                     connection.disconnect()
+            if self._callback_error is not None:
+                raise self._callback_error  # on_frame's own bug, not the source's: not retried
             if not self._stopping.is_set():
                 if self.status == "connected":
                     self._set_lost(self.last_error or "connection closed")
@@ -270,6 +273,8 @@ class QtmSource(_SourceBase):
 
     async def _fetch_layout(self, connection) -> None:
         xml = await connection.get_parameters(["3d"])
+        if not isinstance(xml, (bytes, str)):  # qtm-rt pairs replies in order: a stray data packet can land here
+            raise CapturePacketError("qtm", "bad_value", f"GetParameters 3D answered with {type(xml).__name__}")
         self.layout = label_layout(qtm.parse_3d_parameters(xml).labels, self.separator, self.subjects)
         log.info("%s: %d labels, subjects %s", self.spec.url, len(self.layout.labels),
                  ", ".join(self.layout.subjects) or "none")
@@ -279,7 +284,7 @@ class QtmSource(_SourceBase):
         self._last_packet = time.monotonic()
         await connection.stream_frames(components=self.components, on_packet=self._on_packet)
         self._set_connected()
-        while not self._stopping.is_set() and not lost.is_set():
+        while not self._stopping.is_set() and not lost.is_set() and self._callback_error is None:
             try:
                 await asyncio.wait_for(lost.wait(), 0.25)
             except asyncio.TimeoutError:
@@ -306,4 +311,7 @@ class QtmSource(_SourceBase):
             if exc.reason == "label_mismatch":
                 self._refresh = True
             return
-        self._deliver(frame, arrival_ns)
+        try:
+            self._deliver(frame, arrival_ns)
+        except Exception as exc:  # noqa: BLE001 -- handed to run(), which raises it (qtm-rt would swallow it)
+            self._callback_error = exc

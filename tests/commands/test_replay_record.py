@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from streamer.formats.takes import read_take, write_take
-from tests.live_helpers import child_env, streamer_command
+from live_helpers import child_env, streamer_command
 
 pytest.importorskip("qtm_rt")
 

@@ -304,3 +304,41 @@ def test_natnet_multicast(jaw):
     except OSError as exc:  # pragma: no cover - a machine without multicast on loopback
         pytest.skip(f"multicast on 127.0.0.1 not available here: {exc}")
     assert received.numbers == list(range(30))
+
+
+def test_qtm_labels_that_change_mid_stream(jaw):
+    take = jaw.slice(0, 300)
+    fewer = take.replace(markers=take.markers[:20], frames=take.frames[:, :20])
+
+    async def during(server, source, received):
+        await until(lambda: len(received.frames) > 80)
+        server.frames.replace_performers(source_takes([("JawMoCap", fewer)], "qtm", None, None))
+
+    received, source, _ = asyncio.run(play("qtm", [("JawMoCap", take)], speed=4.0, during=during))
+    names = [f.subjects["qtm"].names for f in received.frames]
+    switch = names.index(fewer.markers)
+    assert all(n == take.markers for n in names[:switch]) and all(n == fewer.markers for n in names[switch:])
+    assert source.rejected["label_mismatch"] >= 1 and len(received.frames) > 250
+    assert received.numbers == sorted(set(received.numbers))
+
+
+def test_an_on_frame_bug_is_raised_not_retried(jaw):
+    async def scenario(kind):
+        server = make_server(kind, [("JawMoCap", jaw.slice(0, 60))], speed=10.0, wait_client=True)
+        await server.start()
+
+        def broken(frame, arrival_ns):
+            raise ZeroDivisionError("the caller's bug")
+
+        source = make_source(kind, server.port, broken)
+        task = asyncio.create_task(source.run())
+        streaming = asyncio.create_task(server.stream())
+        try:
+            with pytest.raises(ZeroDivisionError):
+                await asyncio.wait_for(task, 20)
+        finally:
+            server.close()
+            await streaming
+
+    for kind in ("natnet", "qtm"):
+        asyncio.run(scenario(kind))
