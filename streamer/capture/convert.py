@@ -36,9 +36,15 @@ class Conversion:
     units: str | None
     target_units: str | None
 
-    @property
-    def identity(self) -> bool:
-        return bool(np.array_equal(self.matrix, np.eye(3)))
+    def __post_init__(self):
+        # The per-frame path picks columns and scales them; worked out once here, not per frame.
+        columns = tuple(int(np.flatnonzero(row)[0]) for row in self.matrix)
+        factors = np.array([self.matrix[i, c] for i, c in enumerate(columns)])
+        object.__setattr__(self, "columns", np.array(columns, dtype=np.intp))
+        object.__setattr__(self, "factors", factors)
+        object.__setattr__(self, "identity", columns == (0, 1, 2) and bool(np.all(factors == 1.0)))
+        object.__setattr__(self, "uniform_scale", float(factors[0]) if columns == (0, 1, 2)
+                           and bool(np.all(factors == factors[0])) else None)
 
 
 def parse_axes(text: str) -> tuple[tuple[int, int, int], tuple[float, float, float]]:
@@ -86,4 +92,6 @@ def convert(positions: np.ndarray, conversion: Conversion) -> np.ndarray:
     positions = np.asarray(positions, dtype=np.float64)
     if conversion.identity:
         return positions
-    return positions @ conversion.matrix.T
+    if conversion.uniform_scale is not None:
+        return positions * conversion.uniform_scale
+    return positions.take(conversion.columns, axis=1) * conversion.factors
