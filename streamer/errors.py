@@ -105,3 +105,20 @@ class ClientRefused(InputError):
     def __init__(self, reason: str, problem: str, status: int):
         self.reason, self.problem, self.status = reason, problem, status
         super().__init__(problem)
+
+
+class CapturePacketError(InputError):
+    """A packet from a capture system (NatNet, QTM RT) is truncated, oversized, of an unknown kind or inconsistent.
+
+    Attributes:
+        protocol: ``"natnet"`` or ``"qtm"``.
+        reason: a short counter key: ``"truncated"``, ``"oversized"``, ``"unknown_id"``, ``"bad_value"``,
+            ``"unsupported_version"``, or ``"label_mismatch"`` (a QTM frame whose marker count is not the labels').
+        problem: what is wrong, for the log.
+    """
+
+    def __init__(self, protocol: str, reason: str, problem: str):
+        self.protocol = protocol
+        self.reason = reason
+        self.problem = problem
+        super().__init__(f"{protocol} packet: {problem}")
