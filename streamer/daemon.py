@@ -87,6 +87,7 @@ class Daemon:
         self._web_files: dict = {}
         self._web_access: access.WebAccess | None = None
         self._bulk_gate: asyncio.Semaphore | None = None
+        self.source = None          # a capture-system source (NatNet, QTM), if the input is one
         self._stopped = asyncio.Event()
         self._stopping = False
 
@@ -110,6 +111,8 @@ class Daemon:
         if config.ws is not None:
             await self._start_ws()
         loop.add_reader(self._sock.fileno(), self._on_readable)
+        if config.input is not None:
+            self._start_source()
         self._send_all(self.session.names())
         self._tasks.append(asyncio.create_task(self._every(config.names_interval, self._send_names)))
         self._tasks.append(asyncio.create_task(self._every(config.status_interval, self.session.log_status)))
@@ -128,6 +131,42 @@ class Daemon:
         gc.collect()
         gc.freeze()
         return dict(self.listening)
+
+    def _start_source(self) -> None:
+        """The capture-system source: its frames go through the session as the OSC datagrams do."""
+        from streamer.capture.convert import convert, default_conversion
+        from streamer.capture.sources import NatNetSource, QtmSource
+        from streamer.capture.spec import parse_input
+
+        spec = parse_input(self.config.input)
+        units = {p.units for p in self.session.performers.values()}
+        if len(units) > 1:
+            raise UsageError(f"the performers' calibrations are in different units ({', '.join(sorted(units))}); "
+                             f"one capture source needs them in one")
+        conversion = default_conversion(spec.kind, units.pop(), self.config.input_units, self.config.input_axes)
+        name = spec.url
+        session, send = self.session, self._send
+
+        def on_frame(frame, arrival_ns: int) -> None:
+            try:
+                for item in session.receive_capture(frame, arrival_ns, name, lambda p: convert(p, conversion)):
+                    send(item)
+            except Exception as exc:  # a bug: never let it end the source (it would stop reading)
+                session.rejected["internal_error"] += 1
+                session.kind_log("internal_error", f"{name}: frame {frame.number}: {exc!r}", logging.ERROR,
+                                 exc_info=True)
+
+        if spec.kind == "natnet":
+            self.source = NatNetSource(spec, on_frame)
+        else:
+            logging.getLogger("qtm_rt").setLevel(logging.CRITICAL)  # it logs every refused connection while we retry
+            subjects = [p.subject for p in self.session.performers.values() if p.subject]
+            separator = self.config.label_separator or ("_" if len(self.session.performers) > 1 else None)
+            self.source = QtmSource(spec, on_frame, separator=separator, subjects=subjects or None)
+        self.listening["input"] = name
+        self._tasks.append(asyncio.create_task(self.source.run()))
+        log.info("input %s: %s, axes %s, to %s (connecting; retried until it answers)", name, conversion.units,
+                 conversion.axes, conversion.target_units)
 
     def _token(self, hosts) -> str | None:
         token = self.config.control_token
@@ -177,6 +216,8 @@ class Daemon:
         if self._sock is not None:
             loop.remove_reader(self._sock.fileno())
             self._sock.close()
+        if self.source is not None:
+            self.source.stop()
         for task in self._tasks:
             task.cancel()
         for client in list(self.session.clients):
@@ -208,6 +249,8 @@ class Daemon:
                 log.exception("periodic task failed")
 
     def status(self) -> dict:
+        if self.source is not None:
+            self.session.sources[self.source.spec.url] = self.source.describe()
         return self.session.status(self.listening)
 
     # ---------------------------------------------------------------------------------------- sending

@@ -188,7 +188,8 @@ def test_page_controls_parameters_and_outputs():
     page = Reader(f"ws://{daemon.ws}/stream", origin=f"http://{daemon.ws}")
     try:
         [hello] = wait_for(lambda: page.of_type("hello"), 10, what="the hello")
-        assert hello["outputs"] == [{"name": f"osc {collector.address}", "kind": "osc", "enabled": True}]
+        assert hello["outputs"] == [{"name": f"osc {collector.address}", "kind": "osc", "enabled": True,
+                                     "layout": "typed"}]
         name, value = next(iter(hello["state"]["params"].items()))
         page.connection.send(json.dumps({"type": "set_param", "name": name, "value": value * 1.1}))
         page.connection.send(json.dumps({"type": "set_param", "name": "no_such_parameter", "value": 1.0}))

@@ -1,33 +1,36 @@
-"""No frame twice: a gate over frame numbers that lives across reconnects (pure: arrival times are passed in)."""
+"""No frame twice: a gate over frame numbers that lives across reconnects (pure: arrival times are passed in).
+
+The live session checks every sender's frame order in full (``streamer.live.session.FrameOrder``: late, repeated,
+absurd numbers and times); this gate is the source's own, narrower promise, for every consumer of a source
+(``streamer record --from`` has no session): a frame the source delivered once is never delivered again.
+"""
 
 from __future__ import annotations
 
 from collections import Counter
 
-from streamer.sources import NEW_RUN_PAUSE_S, FrameOrder
+#: A source silent this long may start again from any number (a restarted take or server): the session's rule.
+NEW_RUN_PAUSE_S = 1.0
 
 
 class FrameGate:
     """Passes each frame number once. A number not above the last one passed is refused as ``repeated`` (equal)
     or ``late`` (below), unless the source was silent for ``new_run_pause`` seconds or more: then it is a new run
-    (a restarted take or server) and passes. Refusals are counted in ``rejected``."""
+    and passes. Refusals are counted in ``rejected``."""
 
     def __init__(self, new_run_pause: float = NEW_RUN_PAUSE_S):
-        self._order = FrameOrder(new_run_pause)
+        self.new_run_pause = new_run_pause
         self.rejected: Counter = Counter()
-
-    @property
-    def runs(self) -> int:
-        return self._order.runs
-
-    @property
-    def last_number(self) -> int | None:
-        return self._order.last_number
+        self.runs = 0
+        self.last_number: int | None = None
+        self._last_arrival = 0.0
 
     def admit(self, number: int, arrival_s: float) -> bool:
-        kind = self._order.classify(number, arrival_s)
-        if kind in ("repeated", "late"):
-            self.rejected[kind] += 1
+        last = self.last_number
+        if last is not None and number <= last and arrival_s - self._last_arrival < self.new_run_pause:
+            self.rejected["repeated" if number == last else "late"] += 1
             return False
-        self._order.accept(number, arrival_s, kind)
+        if last is None or number <= last:
+            self.runs += 1
+        self.last_number, self._last_arrival = number, arrival_s
         return True

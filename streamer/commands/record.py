@@ -106,7 +106,7 @@ async def _record_capture(args) -> int:
             if subject.names != recorder.markers:
                 refused[name] = refused.get(name, 0) + 1  # its definition changed: a take keeps one marker list
                 continue
-            recorder.send_markers(frame.number, frame.time, convert(subject.positions, conversion))
+            recorder.write(frame.number, frame.time, convert(subject.positions, conversion))
         state["frames"] += 1
         state["last"] = loop.time()
         if state["first"] is None:

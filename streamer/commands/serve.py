@@ -40,7 +40,20 @@ def add_arguments(parser) -> None:
                              "calibration's (frozen: output equals `streamer exaggerate`)")
     parser.add_argument("--stats-time-constant", type=float, metavar="S",
                         help="seconds over which running statistics forget (default 30)")
-    parser.add_argument("--osc-in", metavar="HOST:PORT", help="where /mocap/frame arrives (default 127.0.0.1:9000)")
+    parser.add_argument("--input", metavar="URL",
+                        help="where frames come from: osc://HOST:PORT (default, the same as --osc-in), "
+                             "natnet://HOST[:PORT][?multicast=GROUP&interface=ADDR] (OptiTrack Motive; PORT is its "
+                             "command port, 1510), qtm://HOST[:PORT] (Qualisys QTM, 22223)")
+    parser.add_argument("--input-units", choices=("m", "cm", "mm"),
+                        help="units the source sends (default: Motive m, QTM mm)")
+    parser.add_argument("--input-axes", metavar="AXES",
+                        help="which source axis feeds each calibration axis, e.g. x,-z,y (default: Motive x,y,z; "
+                             "QTM y,z,x)")
+    parser.add_argument("--label-separator", metavar="CHAR",
+                        help="QTM: between a performer's label prefix and the marker name (default: _ with several "
+                             "performers; with one, labels are taken whole)")
+    parser.add_argument("--osc-in", metavar="HOST:PORT",
+                        help="where OSC frames and control arrive (default 127.0.0.1:9000)")
     parser.add_argument("--allow-from", action="append", metavar="ADDRESS[/BITS]",
                         help="a network that may send frames and control over OSC (repeatable; default loopback only)")
     parser.add_argument("--control-token", metavar="TOKEN",
@@ -93,6 +106,7 @@ def config_from_args(args):
     overrides = {
         "calibration": args.calibration, "performers": _performers(args.performer), "rig": args.rig,
         "rate": args.rate, "allow_from": tuple(args.allow_from) if args.allow_from else None,
+        "input_units": args.input_units, "input_axes": args.input_axes, "label_separator": args.label_separator,
         "control_token": args.control_token, "max_clients": args.max_clients,
         "region_rates": _pairs(args.region_rate, "--region-rate"), "params": _pairs(args.param, "--param"),
         "stats": args.stats, "stats_time_constant": args.stats_time_constant, "osc_in": args.osc_in,
@@ -103,6 +117,16 @@ def config_from_args(args):
         "record": args.record, "client_queue": args.client_queue, "input_backlog": args.input_backlog,
         "status_interval": args.status_interval,
     }
+    if args.input is not None:
+        from streamer.capture.spec import parse_input
+
+        spec = parse_input(args.input)
+        if spec.kind == "osc":  # --input osc://HOST:PORT is --osc-in HOST:PORT
+            from streamer.live.config import format_hostport
+
+            overrides["osc_in"] = format_hostport(spec.host, spec.port)
+        else:
+            overrides["input"] = args.input
     config = make_config(file_values, overrides)
     if ws is not None:
         import dataclasses

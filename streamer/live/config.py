@@ -205,6 +205,13 @@ class DaemonConfig:
             (the calibration's, so the output equals ``streamer exaggerate`` of the same take).
         stats_time_constant: seconds over which running statistics forget (an exponential window).
         params: {name: value} method parameters set at start (``Pipeline.set_param``).
+        input: where frames come from: ``osc://HOST:PORT`` (the OSC input, ``osc_in``), ``natnet://HOST[:PORT]``
+            (OptiTrack Motive; options ``multicast=GROUP``, ``interface=ADDR``) or ``qtm://HOST[:PORT]`` (Qualisys
+            QTM). None: ``osc://`` on ``osc_in``. OSC control is read on ``osc_in`` whatever the input.
+        input_units, input_axes: what the source sends, converted to the calibration's units and axes (default:
+            the source's own conventions; see docs/capture-systems.md).
+        label_separator: QTM: the characters between a performer's prefix and a marker's name in QTM's labels
+            (default: ``_`` with several performers; with one, labels are taken whole).
         osc_in: where ``/mocap/frame`` and control messages arrive.
         allow_from: networks (``ADDRESS[/BITS]``) that may send frames and control over OSC (default loopback).
         control_token: the token control requests must carry; None: one is generated when the daemon listens
@@ -241,6 +248,10 @@ class DaemonConfig:
     stats: str = "running"
     stats_time_constant: float = 30.0
     params: dict = field(default_factory=dict)
+    input: str | None = None
+    input_units: str | None = None
+    input_axes: str | None = None
+    label_separator: str | None = None
     osc_in: str = "127.0.0.1:9000"
     allow_from: tuple[str, ...] = LOOPBACK_NETWORKS
     control_token: str | None = None
@@ -283,6 +294,14 @@ class DaemonConfig:
         if len(set(subjects)) != len(subjects):
             raise UsageError("two performers are bound to the same subject")
         parse_hostport(self.osc_in, "osc_in")
+        if self.input is not None:
+            from streamer.capture.convert import make_conversion
+            from streamer.capture.spec import parse_input
+
+            spec = parse_input(self.input)
+            make_conversion(self.input_units or "mm", self.input_axes or "x,y,z", "mm")  # checks both, at start
+            if spec.kind == "osc" and (self.input_units or self.input_axes):
+                raise UsageError("input_units and input_axes apply to natnet:// and qtm:// inputs")
         parse_networks(self.allow_from)
         if self.control_token is not None and (not isinstance(self.control_token, str) or not self.control_token):
             raise UsageError("control_token must be a non-empty string ('off' for none)")

@@ -30,7 +30,7 @@ def test_replay_frames_side_by_side(jaw_m):
 
 
 def test_natnet_package_client_reads_the_replay_server(jaw_m):
-    natnet = pytest.importorskip("natnet")
+    import natnet
     got, definitions = [], []
 
     async def scenario():
@@ -64,7 +64,7 @@ def test_natnet_package_client_reads_the_replay_server(jaw_m):
 
 
 def test_qtm_rt_talks_to_the_fake_qtm(jaw_m):
-    qtm_rt = pytest.importorskip("qtm_rt")
+    import qtm_rt
     take = jaw_m.in_units("mm")
 
     async def scenario():

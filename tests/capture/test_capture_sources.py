@@ -14,10 +14,8 @@ from streamer.capture.sources import NatNetSource, QtmSource
 from streamer.capture.spec import parse_input
 from streamer.commands.replay import source_takes
 from streamer.formats import natnet as nn
-from streamer.formats import qtm
 from streamer.formats.takes import read_take
 
-pytest.importorskip("qtm_rt")
 
 
 @pytest.fixture(scope="module")
@@ -118,9 +116,9 @@ def test_two_performers_in_one_stream(kind, jaw, cheeks):
         assert source.protocol.events["marker_set_vanished"] == 1
 
 
-def test_natnet_hostile_packets_mid_stream_are_counted(jaw, shared_data):
+def test_natnet_hostile_packets_mid_stream_are_counted(jaw, reference_data):
     take = jaw.slice(0, 240)
-    real_frame = (shared_data / "natnet" / "mocapframe_packet_v3.bin").read_bytes()
+    real_frame = (reference_data / "natnet" / "mocapframe_packet_v3.bin").read_bytes()
     good = nn.encode_frame(10**6, [("JawMoCap", take.frames[0] / 1000)])
 
     async def during(server, source, received):

@@ -30,8 +30,8 @@ def connected():
     return client
 
 
-def test_handshake_with_the_real_motive_packets(shared_data):
-    folder = shared_data / "natnet"
+def test_handshake_with_the_real_motive_packets(reference_data):
+    folder = reference_data / "natnet"
     client = NatNetClientProtocol()
     client.start(0.0)
     client.take_outgoing()

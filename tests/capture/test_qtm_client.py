@@ -7,7 +7,7 @@ from streamer.capture.qtm_client import SINGLE_SUBJECT, capture_frame, frame_fro
 from streamer.errors import CapturePacketError
 from streamer.formats import qtm
 
-qtm_packet = pytest.importorskip("qtm_rt.packet")
+import qtm_rt.packet as qtm_packet
 
 LABELS = ("Alice_ForeHead_M", "Alice_Chin", "Bob_ForeHead_M", "Bob_Chin", "Stick")
 

@@ -10,7 +10,6 @@ import pytest
 from streamer.formats.takes import read_take, write_take
 from live_helpers import child_env, streamer_command
 
-pytest.importorskip("qtm_rt")
 
 
 def start_replay(kind, takes, *extra):

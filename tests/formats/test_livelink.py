@@ -14,7 +14,7 @@ from streamer.errors import UsageError
 from streamer.formats.blendmap import ARKIT_52
 from streamer.formats.livelink import LiveLinkEncoder, frame_rate_fraction, yaw_pitch_roll
 
-pylivelinkface = pytest.importorskip("pylivelinkface")
+import pylivelinkface
 
 DEVICE = "0f8fad5b-d9cb-469f-a165-70867728950e"       # a UUID string, as the app sends (36 characters)
 

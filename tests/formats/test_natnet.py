@@ -6,7 +6,7 @@ import struct
 import numpy as np
 import pytest
 
-natnet_pkg = pytest.importorskip("natnet")
+import natnet as natnet_pkg
 from natnet.packet_buffer import PacketBuffer  # noqa: E402
 from natnet.version import Version  # noqa: E402
 
@@ -22,8 +22,8 @@ PACKETS = ["serverinfo_packet_v3.bin", "modeldef_packet_v3.bin", "mocapframe_pac
 
 
 @pytest.fixture(scope="module")
-def packets(shared_data):
-    folder = shared_data / "natnet"
+def packets(reference_data):
+    folder = reference_data / "natnet"
     return {name: (folder / name).read_bytes() for name in PACKETS}
 
 

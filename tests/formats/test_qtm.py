@@ -6,7 +6,7 @@ import struct
 import numpy as np
 import pytest
 
-qtm_packet = pytest.importorskip("qtm_rt.packet")
+import qtm_rt.packet as qtm_packet
 
 from streamer.errors import CapturePacketError  # noqa: E402
 from streamer.formats import qtm  # noqa: E402
