@@ -490,8 +490,9 @@ class FaceRenderer:
         self._openings_cache: dict = {}
         try:
             self._executor.submit(self._open).result()
-        except Exception as exc:
+        except Exception as exc:  # noqa: BLE001 - any GL failure means "no renderer"; the traceback is logged
             self._executor.shutdown(wait=True)
+            log.debug("opening the offscreen renderer failed", exc_info=True)
             raise RenderUnavailableError(
                 f"cannot make an offscreen {self.platform} renderer of {self.width} x {self.height}: {exc}") from exc
 
