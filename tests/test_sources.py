@@ -9,6 +9,7 @@ from pythonosc.osc_message import OscMessage as PyOscMessage
 from streamer.core.take import Take
 from streamer.errors import UsageError
 from streamer.formats import osc
+from streamer.formats.osc_layouts import TypedLayout
 from streamer.sources import (OutputAssembler, Replayer, ReplaySchedule, UdpSender, drain,
                               format_hostport, open_udp, parse_hostport)
 
@@ -156,14 +157,14 @@ def test_replay_over_a_real_socket_decodes_as_the_take():
 def test_output_assembler_whole_and_chunked():
     assembler = OutputAssembler()
     values = np.arange(200 * 3, dtype=float).reshape(200, 3)
-    datagrams = osc.FrameEncoder(osc.OUT_MARKERS, 200, 3).encode(7, 0.5, values)
+    datagrams = TypedLayout([f"m{i}" for i in range(200)]).markers(7, 0.5, values)
     got = []
     for datagram in datagrams[::-1]:  # chunks may come in any order
         got += assembler.feed(datagram)
     [(kind, number, time, frame)] = got
     assert (kind, number, time) == ("markers", 7, 0.5)
     np.testing.assert_array_equal(frame, values)
-    [muscle_datagram] = osc.FrameEncoder(osc.OUT_MUSCLES, 3, 1).encode(8, 0.6, [1, 2, 3])
+    [muscle_datagram] = TypedLayout((), ("a", "b", "c")).muscles(8, 0.6, [1, 2, 3])
     [(kind, number, _, muscles)] = assembler.feed(muscle_datagram)
     assert kind == "muscles" and number == 8 and list(muscles) == [1, 2, 3]
     names = [f"marker_{i:04d}" for i in range(200)]
@@ -178,7 +179,7 @@ def test_output_assembler_counts_a_repeated_chunk_once():
     """A duplicated datagram must not complete a frame early (with NaN holes where the lost chunk belonged)."""
     assembler = OutputAssembler()
     values = np.arange(300 * 3, dtype=float).reshape(300, 3)
-    chunks = osc.FrameEncoder(osc.OUT_MARKERS, 300, 3).encode(7, 0.5, values)
+    chunks = TypedLayout([f"m{i}" for i in range(300)]).markers(7, 0.5, values)
     assert len(chunks) == 4  # 94 + 94 + 94 + 18 markers
     for datagram in (chunks[0], chunks[0], chunks[0], chunks[1], chunks[3]):  # chunk 2 not yet: 3x94+94+18 >= 300
         assert assembler.feed(datagram) == []

@@ -145,7 +145,9 @@ def bench_codec(take):
         builder.add_arg(float(v), "f")
     datagram = builder.build().dgram
     decoder = osc.FrameDecoder(take.markers)
-    encoder = osc.FrameEncoder(osc.OUT_MARKERS, take.n_markers, 3)
+    from streamer.formats.osc_layouts import TypedLayout
+
+    encoder = TypedLayout(take.markers)
 
     def ours_decode():
         decoder.decode(osc.parse_datagram(datagram)[0])
@@ -155,7 +157,7 @@ def bench_codec(take):
         np.array(message.params[2:], dtype=np.float64).reshape(-1, 3)
 
     def ours_encode():
-        encoder.encode(100, 1.5, frame)
+        encoder.markers(100, 1.5, frame)
 
     def theirs_encode():
         b = OscMessageBuilder("/streamer/markers")

@@ -8,7 +8,6 @@ pipeline's own processing of the same frames, measured in the same run.
    "running", the daemon's default) on the JawMoCap take's frames, 41 markers.
 2. Outputs, each fed the pipeline's own results for the same frames (exaggerated markers, the rig's channels, the
    head pose):
-   - today's OSC output (``streamer.formats.osc.FrameEncoder``, markers and muscles: what ``--osc-out`` sends now);
    - the ``typed``, ``flat`` and ``channels`` layouts (``streamer.formats.osc_layouts``), markers and muscles;
    - VMC with the head (the ARKit 52 map applied to the contractions, ``streamer.formats.vmc.VmcEncoder``);
    - Live Link (the same map, reordered, ``streamer.formats.livelink.LiveLinkEncoder``);
@@ -77,23 +76,16 @@ def process(take, calibration, rig, n_frames):
 
 def outputs(calibration, rig):
     """{name: encode(result) -> list[bytes]}."""
-    from streamer.formats import osc
     from streamer.formats.blendmap import ARKIT_52, load_vmc_map
     from streamer.formats.livelink import LiveLinkEncoder
     from streamer.formats.osc_layouts import make_layout
     from streamer.formats.vmc import VmcEncoder, head_pivot
 
     markers, channels = calibration.markers, rig.channels
-    today_markers = osc.FrameEncoder(osc.OUT_MARKERS, len(markers), 3)
-    today_muscles = osc.FrameEncoder(osc.OUT_MUSCLES, len(channels), 1)
     layouts = {name: make_layout(name, markers, channels) for name in ("typed", "flat", "channels")}
     arkit = load_vmc_map("arkit52", channels).select(ARKIT_52)
     vmc = VmcEncoder(arkit.names, calibration.units, pivot=head_pivot(calibration.neutral, calibration.units))
     livelink = LiveLinkEncoder("streamer", "0f8fad5b-d9cb-469f-a165-70867728950e", 60)
-
-    def today(r):
-        return (today_markers.encode(r.number, r.time, r.exaggerated)
-                + today_muscles.encode(r.number, r.time, r.contractions))
 
     def layout_of(layout):
         return lambda r: layout.markers(r.number, r.time, r.exaggerated) + layout.muscles(r.number, r.time,
@@ -105,8 +97,8 @@ def outputs(calibration, rig):
     def livelink_frame(r):
         return [livelink.frame(r.number, r.time, arkit.apply(r.contractions), r.head_pose)]
 
-    table = {"today's OSC (FrameEncoder)": today}
-    table.update({f"OSC layout {name}": layout_of(layout) for name, layout in layouts.items()})
+    table = {f"OSC layout {name}{' (the default)' if name == 'typed' else ''}": layout_of(layout)
+             for name, layout in layouts.items()}
     table["VMC with head (ARKit 52)"] = vmc_frame
     table["Live Link (ARKit 52)"] = livelink_frame
     every = list(table.values())

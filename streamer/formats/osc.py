@@ -14,26 +14,12 @@ Bundles (nested too) are unpacked in order and their timetags are ignored: a fra
 A datagram may carry at most :data:`MAX_MESSAGES` messages (bundles nested at most :data:`MAX_BUNDLE_DEPTH` deep);
 one with more is refused as a whole (reason ``too_many``).
 
-Output (what the daemon sends to each ``--osc-out``), one message per datagram, never a bundle:
-
-* ``/streamer/markers``: ``i`` frame, ``d`` time, ``3 x K`` ``f`` exaggerated positions in the calibration's
-  marker order (NaN where the input marker was missing).
-* ``/streamer/muscles``: ``i`` frame, ``d`` time, one ``f`` per contraction channel.
-* ``/streamer/markers/names`` and ``/streamer/muscles/names``: the names, ``s`` each.
-
-No datagram is larger than :data:`MAX_DATAGRAM` (1472 bytes, the UDP payload of one Ethernet frame). A message that
-would be larger is sent instead as consecutive *chunk* messages on ``ADDRESS/chunk``, each a datagram of its own:
-
-* frames: ``/streamer/markers/chunk`` and ``/streamer/muscles/chunk``: ``i`` frame, ``d`` time, ``i`` index of the
-  first element (marker or channel) in this chunk, ``i`` total element count, then the chunk's values (3 ``f`` per
-  marker, 1 ``f`` per channel). A receiver has the whole frame when it has ``total`` elements for one frame number.
-* names: ``/streamer/markers/names/chunk`` and ``/streamer/muscles/names/chunk``: ``i`` first index, ``i`` total,
-  then the chunk's names.
-
-VMC (``--vmc-out``, the VMC protocol's receiver side): per frame ``/VMC/Ext/OK i 1``, ``/VMC/Ext/T f time``, one
-``/VMC/Ext/Blend/Val s name f value`` per blend shape, then ``/VMC/Ext/Blend/Apply``, packed in order into as few
-bundles (timetag 1, "immediately") of at most :data:`MAX_DATAGRAM` bytes as they fit in; ``Apply`` is always the
-last message of the last bundle, so a receiver applies a frame once, after all its values.
+Output: the layouts each ``--osc-out`` can take (``typed``, the default: ``/streamer/markers i d f...``; ``flat``;
+``channels``) are written out byte by byte in :mod:`streamer.formats.osc_layouts`; VMC in
+:mod:`streamer.formats.vmc`. This module holds what they share: message and bundle encoding, the names messages
+(``/streamer/markers/names``, chunked as ``ADDRESS/chunk``: ``i`` first index, ``i`` total, then the chunk's
+names), and the limits: no datagram is larger than :data:`MAX_DATAGRAM` (1472 bytes, the UDP payload of one
+Ethernet frame).
 
 Every rejection is an :class:`OscRejected` carrying one of the :data:`REJECT_REASONS`, so the daemon can count and
 log by kind.
@@ -76,10 +62,6 @@ OUT_MARKER_NAMES = "/streamer/markers/names"
 OUT_MUSCLE_NAMES = "/streamer/muscles/names"
 CHUNK_SUFFIX = "/chunk"
 
-VMC_OK = "/VMC/Ext/OK"
-VMC_TIME = "/VMC/Ext/T"
-VMC_BLEND_VAL = "/VMC/Ext/Blend/Val"
-VMC_BLEND_APPLY = "/VMC/Ext/Blend/Apply"
 
 #: Why an incoming message was refused.
 REJECT_REASONS = (
@@ -260,58 +242,11 @@ def message_header(address: str, types: str) -> bytes:
     return _pad_string(address) + _pad_string("," + types)
 
 
-_header = message_header
 
 
 def _header_size(address: str, n_tags: int) -> int:
     """Bytes of an address and a type tag string of ``n_tags`` tags (plus the comma)."""
     return len(_pad_string(address)) + ((n_tags + 1 + 4) & ~3)
-
-
-class FrameEncoder:
-    """Encodes one per-frame output message (``i`` frame, ``d`` time, ``width`` floats per element).
-
-    Precomputes the headers once, so a frame costs one ``struct.pack`` and one ``tobytes``.
-
-    Args:
-        address: the whole-frame address, e.g. ``/streamer/markers``.
-        n_elements: markers (K) or channels (C).
-        width: floats per element (3 for markers, 1 for channels).
-        max_datagram: the largest datagram to produce.
-    """
-
-    def __init__(self, address: str, n_elements: int, width: int, max_datagram: int = MAX_DATAGRAM):
-        self.address = address
-        self.n_elements = n_elements
-        self.width = width
-        n_floats = n_elements * width
-        whole = _header_size(address, 2 + n_floats) + 12 + 4 * n_floats
-        if whole <= max_datagram:
-            self.chunks = None
-            self._head = _header(address, "id" + "f" * n_floats)
-            return
-        chunk_address = address + CHUNK_SUFFIX
-        # Largest n with header(4 + n*width tags) + 20 fixed bytes + 4*n*width payload <= max_datagram.
-        per_chunk = 0
-        while _header_size(chunk_address, 4 + (per_chunk + 1) * width) + 20 + 4 * (per_chunk + 1) * width \
-                <= max_datagram:
-            per_chunk += 1
-        if per_chunk == 0:
-            raise ValueError(f"{address}: one element does not fit in {max_datagram} bytes")
-        self.chunks = []
-        for first in range(0, n_elements, per_chunk):
-            count = min(per_chunk, n_elements - first)
-            self.chunks.append((first, count, _header(chunk_address, "idii" + "f" * (count * width))))
-
-    def encode(self, number: int, time: float, values: np.ndarray) -> list[bytes]:
-        """Datagrams for one frame. ``values``: (n_elements, width) or (n_elements * width,) floats."""
-        flat = np.asarray(values, dtype=">f4").reshape(-1)
-        if self.chunks is None:
-            return [self._head + struct.pack(">id", number, time) + flat.tobytes()]
-        w = self.width
-        return [head + struct.pack(">idii", number, time, first, self.n_elements)
-                + flat[first * w:(first + count) * w].tobytes()
-                for first, count, head in self.chunks]
 
 
 def encode_names(address: str, names, max_datagram: int = MAX_DATAGRAM) -> list[bytes]:
@@ -336,43 +271,6 @@ def encode_names(address: str, names, max_datagram: int = MAX_DATAGRAM) -> list[
         out.append(datagram)
         first += count
     return out
-
-
-class VmcEncoder:
-    """Encodes one frame of blend shape values as VMC bundles (see the module docstring).
-
-    Args:
-        blend_names: the B blend shape names, in the order of the values passed to :meth:`encode`.
-    """
-
-    def __init__(self, blend_names, max_datagram: int = MAX_DATAGRAM):
-        self.blend_names = tuple(blend_names)
-        self.max_datagram = max_datagram
-        self._ok = encode_message(VMC_OK, "i", [1])
-        self._apply = encode_message(VMC_BLEND_APPLY, "", [])
-        self._val_heads = [_header(VMC_BLEND_VAL, "sf") + _pad_string(name) for name in self.blend_names]
-        self._time_head = _header(VMC_TIME, "f")
-        for head in self._val_heads:
-            if 16 + 4 + len(head) + 4 + 4 + len(self._apply) > max_datagram:
-                raise ValueError("a VMC blend name is too long for one datagram")
-
-    def encode(self, time: float, values) -> list[bytes]:
-        """Datagrams (bundles) for one frame; ``values``: (B,) floats."""
-        values = np.asarray(values, dtype=">f4").reshape(-1)
-        messages = [self._ok, self._time_head + struct.pack(">f", time)]
-        raw = values.tobytes()
-        messages.extend(head + raw[4 * i:4 * i + 4] for i, head in enumerate(self._val_heads))
-        messages.append(self._apply)
-        bundles, current, size = [], [], 16
-        for message in messages:
-            need = 4 + len(message)
-            if current and size + need > self.max_datagram:
-                bundles.append(encode_bundle(current))
-                current, size = [], 16
-            current.append(message)
-            size += need
-        bundles.append(encode_bundle(current))
-        return bundles
 
 
 # ------------------------------------------------------------------------------------- input frames, control

@@ -27,7 +27,7 @@ OSC carries IEEE 754 floats, NaN included, so a receiver sees "no value" rather 
   chunk's values (3 ``f`` per marker, 1 per channel). A frame is whole when ``total`` elements have come.
 * :meth:`names`: ``PREFIX/markers/names`` ``s`` x K and ``PREFIX/muscles/names`` ``s`` x C (as
   ``.../names/chunk``: ``i`` first, ``i`` total, then the chunk's names, when too big). With the default prefix
-  these are exactly the bytes of :class:`streamer.formats.osc.FrameEncoder` and ``encode_names``.
+  this is the daemon's output as it has always been.
 
 ``flat`` (:class:`FlatLayout`): the typed layout with the time as ``f`` (float32 seconds), so every frame message
 holds only ``i`` and ``f`` arguments, which is all Unity's OscJack, extOSC, TouchDesigner and Max read (OscJack stops

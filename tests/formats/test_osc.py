@@ -3,14 +3,11 @@
 import math
 import shutil
 import socket
-import struct
 import subprocess
 
 import numpy as np
 import pytest
-from pythonosc.osc_bundle import OscBundle
 from pythonosc.osc_bundle_builder import IMMEDIATELY, OscBundleBuilder
-from pythonosc.osc_message import OscMessage as PyOscMessage
 from pythonosc.osc_message_builder import OscMessageBuilder
 
 from streamer.formats import osc
@@ -156,89 +153,6 @@ def test_at_most_max_messages_per_datagram():
         with pytest.raises(osc.OscRejected) as info:
             osc.parse_datagram(datagram)
         assert info.value.reason == "too_many"
-
-
-# ------------------------------------------------------------------------------------------ output layouts
-
-
-def test_markers_message_literal_layout():
-    encoder = osc.FrameEncoder(osc.OUT_MARKERS, 1, 3)
-    [datagram] = encoder.encode(5, 0.25, np.array([[1.0, -2.0, np.nan]]))
-    assert datagram == (
-        b"/streamer/markers\x00\x00\x00"         # 17 chars + NUL padded to 20
-        b",idfff\x00\x00"
-        b"\x00\x00\x00\x05"
-        b"\x3f\xd0\x00\x00\x00\x00\x00\x00"      # 0.25
-        b"\x3f\x80\x00\x00\xc0\x00\x00\x00\x7f\xc0\x00\x00")
-
-
-def test_41_markers_fit_one_datagram_and_python_osc_reads_it():
-    values = np.random.default_rng(1).normal(size=(41, 3)) * 100
-    [datagram] = osc.FrameEncoder(osc.OUT_MARKERS, 41, 3).encode(123456, 2057.125, values)
-    assert len(datagram) <= osc.MAX_DATAGRAM
-    message = PyOscMessage(datagram)
-    assert message.address == "/streamer/markers"
-    assert message.params[0] == 123456 and message.params[1] == 2057.125
-    np.testing.assert_array_equal(np.array(message.params[2:]), values.reshape(-1).astype(np.float32))
-
-
-@pytest.mark.parametrize("n_elements, width", [(200, 3), (1000, 1), (95, 3), (94, 3), (367, 1), (366, 1)])
-def test_large_frames_split_into_chunks_that_reassemble(n_elements, width):
-    values = np.arange(n_elements * width, dtype=np.float64).reshape(n_elements, width) + 0.5
-    encoder = osc.FrameEncoder(osc.OUT_MUSCLES, n_elements, width)
-    datagrams = encoder.encode(9, 1.5, values)
-    assert all(len(d) <= osc.MAX_DATAGRAM for d in datagrams)
-    got = np.full(n_elements * width, np.nan)
-    whole_size = 20 + ((n_elements * width + 2 + 1 + 4) & ~3) + 12 + 4 * n_elements * width
-    if whole_size <= osc.MAX_DATAGRAM:  # fits: one plain message, no chunks
-        assert len(datagrams) == 1
-        message = PyOscMessage(datagrams[0])
-        assert message.address == osc.OUT_MUSCLES
-        got[:] = message.params[2:]
-    else:
-        assert len(datagrams) >= 2
-        for datagram in datagrams:  # read with python-osc, by the documented chunk layout
-            message = PyOscMessage(datagram)
-            assert message.address == osc.OUT_MUSCLES + "/chunk"
-            number, time, first, total, *chunk = message.params
-            assert (number, time, total) == (9, 1.5, n_elements)
-            got[first * width:first * width + len(chunk)] = chunk
-    np.testing.assert_array_equal(got, values.reshape(-1))
-
-
-def test_names_split_and_reassemble():
-    names = [f"marker_number_{i:03d}" for i in range(150)]
-    datagrams = osc.encode_names(osc.OUT_MARKER_NAMES, names)
-    assert len(datagrams) > 1 and all(len(d) <= osc.MAX_DATAGRAM for d in datagrams)
-    got = [None] * len(names)
-    for datagram in datagrams:
-        message = PyOscMessage(datagram)
-        assert message.address == osc.OUT_MARKER_NAMES + "/chunk"
-        first, total, *chunk = message.params
-        assert total == len(names)
-        got[first:first + len(chunk)] = chunk
-    assert got == names
-    [single] = osc.encode_names(osc.OUT_MARKER_NAMES, names[:5])
-    assert PyOscMessage(single).params == names[:5]
-
-
-def test_vmc_frame_layout_one_apply_last():
-    names = [f"blendShape{i:02d}" for i in range(60)]
-    values = np.linspace(0, 1, 60)
-    bundles = osc.VmcEncoder(names).encode(12.5, values)
-    assert len(bundles) >= 2 and all(len(b) <= osc.MAX_DATAGRAM for b in bundles)
-    messages = []
-    for datagram in bundles:
-        bundle = OscBundle(datagram)
-        assert struct.unpack(">Q", datagram[8:16])[0] == 1  # "immediately"
-        messages.extend(bundle)
-    addresses = [m.address for m in messages]
-    assert addresses[:2] == ["/VMC/Ext/OK", "/VMC/Ext/T"]
-    assert addresses[-1] == "/VMC/Ext/Blend/Apply" and addresses.count("/VMC/Ext/Blend/Apply") == 1
-    assert messages[0].params == [1] and messages[1].params == [12.5]
-    vals = [m.params for m in messages if m.address == "/VMC/Ext/Blend/Val"]
-    assert [v[0] for v in vals] == names
-    np.testing.assert_allclose([v[1] for v in vals], values, atol=1e-7)
 
 
 # ------------------------------------------------------------------------------------------ input decoding

@@ -71,15 +71,67 @@ def test_channels_frame_bytes_written_out():
     assert layout.muscles(7, 0.25, [0.25]) == [expected]
 
 
-def test_typed_layout_with_the_default_prefix_is_todays_output():
-    markers, contractions = frame_values()
-    layout = TypedLayout(MARKERS, CHANNELS)
-    assert layout.markers(12, 0.2, markers) == osc.FrameEncoder(osc.OUT_MARKERS, len(MARKERS), 3).encode(
-        12, 0.2, markers)
-    assert layout.muscles(12, 0.2, contractions) == osc.FrameEncoder(osc.OUT_MUSCLES, len(CHANNELS), 1).encode(
-        12, 0.2, contractions)
-    assert layout.names() == (osc.encode_names(osc.OUT_MARKER_NAMES, MARKERS)
-                              + osc.encode_names(osc.OUT_MUSCLE_NAMES, CHANNELS))
+def test_typed_markers_literal_layout():
+    [datagram] = TypedLayout(["a"]).markers(5, 0.25, np.array([[1.0, -2.0, np.nan]]))
+    assert datagram == (
+        b"/streamer/markers\x00\x00\x00"         # 17 chars + NUL padded to 20
+        b",idfff\x00\x00"
+        b"\x00\x00\x00\x05"
+        b"\x3f\xd0\x00\x00\x00\x00\x00\x00"      # 0.25
+        b"\x3f\x80\x00\x00\xc0\x00\x00\x00\x7f\xc0\x00\x00")
+
+
+def test_typed_41_markers_fit_one_datagram_and_python_osc_reads_it():
+    values = np.random.default_rng(1).normal(size=(41, 3)) * 100
+    [datagram] = TypedLayout([f"m{i}" for i in range(41)]).markers(123456, 2057.125, values)
+    assert len(datagram) <= osc.MAX_DATAGRAM
+    message = OscMessage(datagram)
+    assert message.address == "/streamer/markers"
+    assert message.params[0] == 123456 and message.params[1] == 2057.125
+    np.testing.assert_array_equal(np.array(message.params[2:]), values.reshape(-1).astype(np.float32))
+
+
+@pytest.mark.parametrize("n_elements, width", [(200, 3), (1000, 1), (95, 3), (94, 3), (367, 1), (366, 1)])
+def test_typed_large_frames_split_into_chunks_that_reassemble(n_elements, width):
+    values = np.arange(n_elements * width, dtype=np.float64).reshape(n_elements, width) + 0.5
+    names = [f"e{i}" for i in range(n_elements)]
+    if width == 3:
+        address, datagrams = osc.OUT_MARKERS, TypedLayout(names).markers(9, 1.5, values)
+    else:
+        address, datagrams = osc.OUT_MUSCLES, TypedLayout((), names).muscles(9, 1.5, values.reshape(-1))
+    assert all(len(d) <= osc.MAX_DATAGRAM for d in datagrams)
+    got = np.full(n_elements * width, np.nan)
+    whole_size = (len(address) // 4 + 1) * 4 + ((n_elements * width + 2 + 1 + 4) & ~3) + 12 + 4 * n_elements * width
+    if whole_size <= osc.MAX_DATAGRAM:  # fits: one plain message, no chunks
+        assert len(datagrams) == 1
+        message = OscMessage(datagrams[0])
+        assert message.address == address
+        got[:] = message.params[2:]
+    else:
+        assert len(datagrams) >= 2
+        for datagram in datagrams:  # read with python-osc, by the documented chunk layout
+            message = OscMessage(datagram)
+            assert message.address == address + "/chunk"
+            number, time, first, total, *chunk = message.params
+            assert (number, time, total) == (9, 1.5, n_elements)
+            got[first * width:first * width + len(chunk)] = chunk
+    np.testing.assert_array_equal(got, values.reshape(-1))
+
+
+def test_names_split_and_reassemble():
+    names = [f"marker_number_{i:03d}" for i in range(150)]
+    datagrams = osc.encode_names(osc.OUT_MARKER_NAMES, names)
+    assert len(datagrams) > 1 and all(len(d) <= osc.MAX_DATAGRAM for d in datagrams)
+    got = [None] * len(names)
+    for datagram in datagrams:
+        message = OscMessage(datagram)
+        assert message.address == osc.OUT_MARKER_NAMES + "/chunk"
+        first, total, *chunk = message.params
+        assert total == len(names)
+        got[first:first + len(chunk)] = chunk
+    assert got == names
+    [single] = osc.encode_names(osc.OUT_MARKER_NAMES, names[:5])
+    assert OscMessage(single).params == names[:5]
 
 
 @pytest.mark.parametrize("name", list(LAYOUTS))
