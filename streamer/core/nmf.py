@@ -18,6 +18,7 @@ from dataclasses import dataclass, field
 from typing import Callable
 
 import numpy as np
+from numba import njit
 from scipy.linalg.lapack import dposv as _dposv
 
 from streamer.errors import UsageError
@@ -285,11 +286,252 @@ def _solve(h: np.ndarray, g: np.ndarray, diag: np.ndarray) -> np.ndarray:
     """h^-1 g for a small symmetric positive (semi)definite h; a diagonal step if h is not positive definite.
 
     LAPACK's Cholesky solve directly: for r <= 16 numpy's generic solve costs five times as much in overhead.
+    (The projector itself runs :func:`_kl_project`, compiled, with its own Cholesky; this is for Python callers.)
     """
     _, x, info = _dposv(h, g, lower=0, overwrite_a=0, overwrite_b=0)
     if info != 0:
         return g / diag
     return x
+
+
+@njit(cache=True)
+def _cholesky_solve(h, g, diag, out):
+    """out <- h^-1 g by Cholesky (h is overwritten by its factor); out <- g / diag if h is not positive definite.
+
+    The same answer as LAPACK's dposv to round-off, without a Python call: at r <= 16 a textbook loop is faster
+    than any library's entry overhead."""
+    n = h.shape[0]
+    for j in range(n):
+        d = h[j, j]
+        for k in range(j):
+            d -= h[j, k] * h[j, k]
+        if not d > 0.0:
+            for i in range(n):
+                out[i] = g[i] / diag[i]
+            return
+        d = np.sqrt(d)
+        h[j, j] = d
+        for i in range(j + 1, n):
+            v = h[i, j]
+            for k in range(j):
+                v -= h[i, k] * h[j, k]
+            h[i, j] = v / d
+    for i in range(n):                       # L z = g
+        v = g[i]
+        for k in range(i):
+            v -= h[i, k] * out[k]
+        out[i] = v / h[i, i]
+    for i in range(n - 1, -1, -1):           # L^T x = z
+        v = out[i]
+        for k in range(i + 1, n):
+            v -= h[k, i] * out[k]
+        out[i] = v / h[i, i]
+
+
+@njit(cache=True)
+def _objective(bp, xp, npos, col_sums, e, y_out):
+    """y <- B+ e over the positive rows, and phi = sum(B e) - x+ . log(y) (the KL divergence up to a constant);
+    phi is NaN when a fitted value is not positive."""
+    r = e.shape[0]
+    phi = 0.0
+    for j in range(r):
+        phi += col_sums[j] * e[j]
+    for i in range(npos):
+        v = 0.0
+        for j in range(r):
+            v += bp[i, j] * e[j]
+        y_out[i] = v
+    for i in range(npos):
+        phi -= xp[i] * np.log(y_out[i])
+    return phi
+
+
+@njit(cache=True)
+def _line_search(bp, xp, npos, col_sums, e, step, grad, phi, y, trial, y_trial):
+    """Armijo search along the projection arc e(a) = max(e - a step, 0); fills trial, y_trial.
+    Returns (accepted, alpha, phi_trial)."""
+    r = e.shape[0]
+    alpha = 1.0
+    for _ in range(40):
+        for j in range(r):
+            trial[j] = max(e[j] - alpha * step[j], 0.0)
+        # Refuse steps that collapse a fitted value (more than 1000-fold at once): they land next to the log
+        # barrier, where Newton crawls.
+        ok = True
+        for i in range(npos):
+            v = 0.0
+            for j in range(r):
+                v += bp[i, j] * trial[j]
+            y_trial[i] = v
+            if not v >= 1e-3 * y[i]:
+                ok = False
+        if ok:
+            phi_trial = 0.0
+            decrease = 0.0
+            for j in range(r):
+                phi_trial += col_sums[j] * trial[j]
+                decrease += grad[j] * (e[j] - trial[j])
+            for i in range(npos):
+                phi_trial -= xp[i] * np.log(y_trial[i])
+            # Below phi's rounding (|phi| x 1e-16) a decrease cannot be seen: take the step on the model's word,
+            # else the last Newton step near the optimum is refused and precision stalls at ~1e-8.
+            if phi_trial <= phi - 1e-4 * decrease or 0.0 <= decrease <= 1e-13 * (abs(phi) + 1.0):
+                return True, alpha, phi_trial
+        alpha *= 0.5
+    return False, 0.0, phi
+
+
+@njit(cache=True)
+def _kl_project(basis, f, present, start, has_start, tol, max_iter, newton_stop, e):
+    """The projected Newton iteration of :meth:`KLProjector.project`, compiled: e <- argmin D(f || B e), e >= 0,
+    over the rows ``present``. Returns (iterations, converged). Same steps and tests as the description there."""
+    n, r = basis.shape
+    col_sums = np.zeros(r)
+    bp = np.empty((n, r))
+    xp = np.empty(n)
+    npos = 0
+    total = 0.0
+    for i in range(n):
+        if present[i]:
+            x = f[i]
+            total += x
+            for j in range(r):
+                col_sums[j] += basis[i, j]
+            # Rows with f = 0 add only sum(B e) to the objective: they enter through col_sums, not the log terms.
+            if x > 0:
+                for j in range(r):
+                    bp[npos, j] = basis[i, j]
+                xp[npos] = x
+                npos += 1
+    col_total = 0.0
+    for j in range(r):
+        col_total += col_sums[j]
+    cold = total / max(col_total, _TINY)
+    if has_start:
+        # Lift the previous frame's weights a little off zero (a weight that was exactly 0 may be needed now), then
+        # scale them to the frame's mass (the KL optimum along their ray: sum(B e) = sum f).
+        any_nonzero = False
+        mean = 0.0
+        for j in range(r):
+            e[j] = max(start[j], 0.0)
+            mean += e[j]
+            any_nonzero = any_nonzero or e[j] != 0.0
+        mean /= r
+        for j in range(r):
+            e[j] += 1e-6 * max(mean, _TINY) if any_nonzero else cold
+        mass = 0.0
+        for j in range(r):
+            mass += col_sums[j] * e[j]
+        if mass > 0:
+            for j in range(r):
+                e[j] *= total / mass
+    else:
+        for j in range(r):
+            e[j] = cold
+    y = np.empty(n)
+    phi = _objective(bp, xp, npos, col_sums, e, y)
+    y_min = np.inf
+    for i in range(npos):
+        y_min = min(y_min, y[i])
+    if npos and y_min <= 0:
+        for j in range(r):
+            e[j] = cold
+        phi = _objective(bp, xp, npos, col_sums, e, y)
+    grad = np.empty(r)
+    hess = np.empty((r, r))
+    diag = np.empty(r)
+    newton_diag = np.empty(r)
+    step = np.empty(r)
+    trial = np.empty(r)
+    y_trial = np.empty(n)
+    w = np.empty(n)
+    free = np.empty(r, dtype=np.int64)
+    h = np.empty((r, r))
+    g_free = np.empty(r)
+    d_free = np.empty(r)
+    s_free = np.empty(r)
+    converged = False
+    it = 0
+    for it in range(1, max_iter + 1):
+        for j in range(r):
+            grad[j] = col_sums[j]
+            for k in range(r):
+                hess[j, k] = 0.0
+        for i in range(npos):
+            q = xp[i] / y[i]
+            w[i] = q / y[i]
+            for j in range(r):
+                grad[j] -= q * bp[i, j]
+        for i in range(npos):
+            wi = w[i]
+            for j in range(r):
+                bij = bp[i, j] * wi
+                for k in range(j, r):
+                    hess[j, k] += bij * bp[i, k]
+        for j in range(r):
+            for k in range(j):
+                hess[j, k] = hess[k, j]
+        scale = 1.0
+        for j in range(r):
+            scale = max(scale, e[j])
+        kkt = 0.0
+        for j in range(r):
+            d = hess[j, j]
+            diag[j] = d if d >= _TINY else _TINY
+            newton_diag[j] = grad[j] / diag[j]
+            kkt = max(kkt, abs(min(e[j], newton_diag[j])))
+        # KKT residual |min(e, g / h)| (in weight units): also the projected diagonal step.
+        if kkt <= tol * scale:
+            converged = True
+            break
+        # Bound-constrained Newton (Bertsekas 1982): variables within eps of the bound whose gradient pushes them
+        # onto it are held by a diagonal step; Newton acts on the rest.
+        eps = min(1e-2 * scale, kkt)
+        n_free = 0
+        for j in range(r):
+            if not (e[j] <= eps and grad[j] > 0):
+                free[n_free] = j
+                n_free += 1
+        for j in range(r):
+            step[j] = newton_diag[j]
+        if n_free:
+            trace = 0.0
+            for a in range(n_free):
+                trace += hess[free[a], free[a]]
+            for a in range(n_free):
+                for b in range(n_free):
+                    h[a, b] = hess[free[a], free[b]]
+                h[a, a] += 1e-12 * trace + _TINY
+                g_free[a] = grad[free[a]]
+                d_free[a] = diag[free[a]]
+            _cholesky_solve(h[:n_free, :n_free], g_free[:n_free], d_free[:n_free], s_free[:n_free])
+            for a in range(n_free):
+                step[free[a]] = s_free[a]
+        # Armijo search; if the Newton direction fails (it need not descend once the projection bends it), fall
+        # back to the diagonal (scaled gradient) step.
+        accepted, alpha, phi_trial = _line_search(bp, xp, npos, col_sums, e, step, grad, phi, y, trial, y_trial)
+        if not accepted:
+            accepted, alpha, phi_trial = _line_search(bp, xp, npos, col_sums, e, newton_diag, grad, phi, y, trial,
+                                                      y_trial)
+            alpha = 0.0  # never treat a fallback step as a converged Newton step
+        if not accepted:
+            converged = True  # no descent left at float precision: at the optimum
+            break
+        moved = 0.0
+        same_face = True
+        for j in range(r):
+            moved = max(moved, abs(trial[j] - e[j]))
+            same_face = same_face and ((trial[j] > 0) == (e[j] > 0))
+            e[j] = trial[j]
+        for i in range(npos):
+            y[i] = y_trial[i]
+        phi = phi_trial
+        # A full Newton step this small, on an unchanged active set, leaves an error of order its square
+        # (quadratic convergence), far below tol.
+        if alpha == 1.0 and same_face and moved <= newton_stop * scale:
+            converged = True
+            break
+    return it, converged
 
 
 class KLProjector:
@@ -302,6 +544,9 @@ class KLProjector:
     (measured against L-BFGS-B at tight tolerance on every 10th frame of the Jaw take): far below what could move a
     weight across a 2σ threshold. A warm start from the previous frame usually converges in 3 to 5 iterations.
 
+    The iteration (:func:`_kl_project`) is compiled with numba: at r <= 16 and a few hundred rows each step is a
+    few hundred flops, and as numpy calls it cost ~0.7 ms a frame in call overhead alone.
+
     Args:
         basis: (n, r) non-negative.
     """
@@ -310,135 +555,38 @@ class KLProjector:
         basis = np.asarray(basis, dtype=np.float64)
         if basis.ndim != 2 or (basis < 0).any() or not np.isfinite(basis).all():
             raise UsageError("basis must be a finite non-negative (n, r) matrix")
-        self.basis = basis
+        self.basis = np.ascontiguousarray(basis)
         self.col_sums = basis.sum(axis=0)
         self.tol = tol
         self.max_iter = max_iter
         self.newton_stop = newton_stop
         self.last_iterations = 0
         self.last_converged = True
+        self._all_rows = np.ones(basis.shape[0], dtype=bool)
+        self._no_start = np.zeros(basis.shape[1])
 
     @property
     def rank(self) -> int:
         return self.basis.shape[1]
 
-    def start(self, f: np.ndarray, b: np.ndarray, col_sums: np.ndarray) -> np.ndarray:
-        """A cold start: equal weights that match the frame's total mass (the KL optimum along that ray)."""
-        total = float(f.sum())
-        return np.full(b.shape[1], total / max(float(col_sums.sum()), _TINY))
-
-    def project(self, f: np.ndarray, present: np.ndarray | None = None, start: np.ndarray | None = None) -> np.ndarray:
+    def project(self, f: np.ndarray, present: np.ndarray | None = None, start: np.ndarray | None = None,
+                out: np.ndarray | None = None) -> np.ndarray:
         """Weights (r,) of one frame.
 
         Args:
             f: (n,) non-negative data (entries not ``present`` are ignored, they may be NaN).
             present: (n,) bool rows to use; None = all.
             start: warm start (r,), e.g. the previous frame's weights.
+            out: (r,) float64 array to write the weights into (and return); a new one when None.
         """
-        if present is None:
-            b, col_sums, x = self.basis, self.col_sums, f
-        else:
-            b = self.basis[present]
-            col_sums = b.sum(axis=0)
-            x = f[present]
-        # Rows with f = 0 add only sum(B e) to the objective: they enter through col_sums, not the log terms.
-        positive = x > 0
-        if positive.all():
-            bp, xp = b, x
-        else:
-            bp, xp = b[positive], x[positive]
-        if start is None:
-            e = self.start(x, b, col_sums)
-        else:
-            # Lift the previous frame's weights a little off zero: a weight that was exactly 0 may be needed now,
-            # and starting at 0 would put the log barrier of its rows in Newton's way.
-            e = np.maximum(np.asarray(start, dtype=np.float64), 0.0)
-            e += 1e-6 * max(float(e.mean()), _TINY) if e.any() else self.start(x, b, col_sums)
-            # Scale the start to the frame's mass (the KL optimum along its ray: sum(B e) = sum f). The weights of
-            # a frame at rest are all near 0; from there every step is tiny in absolute terms and passes the
-            # absolute stopping rules while the weights are still far from the optimum.
-            mass = float(col_sums @ e)
-            if mass > 0:
-                e *= float(x.sum()) / mass
-        y = bp @ e
-        if y.size and y.min() <= 0:
-            e = self.start(x, b, col_sums)
-            y = bp @ e
-        phi = float(col_sums @ e - xp @ np.log(y))
-        tol = self.tol
-        converged = False
-        it = 0
-        for it in range(1, self.max_iter + 1):
-            q = xp / y
-            grad = col_sums - q @ bp
-            hess = (bp.T * (q / y)) @ bp
-            diag = hess.diagonal().copy()
-            diag[diag < _TINY] = _TINY
-            newton_diag = grad / diag
-            scale = max(1.0, float(e.max()))
-            # KKT residual |min(e, g / h)| (in weight units); it is also e - max(e - g / h, 0), the projected
-            # diagonal step, whose size sets the active set's margin below.
-            kkt = float(np.abs(np.minimum(e, newton_diag)).max())
-            if kkt <= tol * scale:
-                converged = True
-                break
-            # Bound-constrained Newton (Bertsekas 1982): variables within eps of the bound whose gradient pushes
-            # them onto it are held by a diagonal step; Newton acts on the rest. eps shrinks with the projected
-            # gradient, so near the optimum the set is exactly the active one (and convergence is quadratic).
-            eps = min(1e-2 * scale, kkt)
-            bound = (e <= eps) & (grad > 0)
-            if bound.any():
-                step = newton_diag.copy()
-                free = ~bound
-                if free.any():
-                    h = hess[free][:, free]  # (np.ix_ costs more than the solve at this size)
-                    h.flat[:: h.shape[0] + 1] += 1e-12 * float(h.trace()) + _TINY
-                    step[free] = _solve(h, grad[free], diag[free])
-            else:
-                hess.flat[:: hess.shape[0] + 1] += 1e-12 * float(hess.trace()) + _TINY
-                step = _solve(hess, grad, diag)
-            # Armijo search along the projection arc e(a) = max(e - a step, 0); if the Newton direction fails
-            # (it need not descend once the projection bends it), fall back to the diagonal (scaled gradient) step.
-            accepted, alpha, trial, y_trial, phi_trial = self._line_search(bp, xp, col_sums, e, step, grad, phi, y)
-            if not accepted:
-                accepted, alpha, trial, y_trial, phi_trial = self._line_search(bp, xp, col_sums, e, newton_diag, grad,
-                                                                               phi, y)
-                alpha = 0.0  # never treat a fallback step as a converged Newton step
-            if not accepted:
-                converged = True  # no descent left at float precision: at the optimum
-                break
-            moved = float(np.abs(trial - e).max())
-            # Same active set before and after the step: no weight reached or left zero, so the step was a pure
-            # Newton step on a fixed face of the bounds.
-            same_face = bool(((trial > 0) == (e > 0)).all())
-            e, y, phi = trial, y_trial, phi_trial
-            # A full Newton step this small, on an unchanged active set, leaves an error of order its square
-            # (quadratic convergence), far below tol: stop without paying for one more gradient and Hessian.
-            if alpha == 1.0 and same_face and moved <= self.newton_stop * scale:
-                converged = True
-                break
-        self.last_iterations = it
-        self.last_converged = converged
+        e = np.empty(self.basis.shape[1]) if out is None else out
+        f = np.asarray(f, dtype=np.float64)
+        rows = self._all_rows if present is None else np.asarray(present, dtype=bool)
+        has_start = start is not None
+        start = self._no_start if start is None else np.asarray(start, dtype=np.float64)
+        self.last_iterations, self.last_converged = _kl_project(
+            self.basis, f, rows, start, has_start, float(self.tol), int(self.max_iter), float(self.newton_stop), e)
         return e
-
-    @staticmethod
-    def _line_search(bp, xp, col_sums, e, step, grad, phi, y):
-        alpha = 1.0
-        floor = 1e-3 * y
-        for _ in range(40):
-            trial = np.maximum(e - alpha * step, 0.0)
-            y_trial = bp @ trial
-            # Refuse steps that collapse a fitted value (more than 1000-fold at once): they land next to the
-            # log barrier, where Newton crawls.
-            if y_trial.size == 0 or (y_trial >= floor).all():
-                phi_trial = float(col_sums @ trial - xp @ np.log(y_trial))
-                decrease = float(grad @ (e - trial))
-                # Below phi's rounding (|phi| x 1e-16) a decrease cannot be seen: take the step on the model's
-                # word, else the last Newton step near the optimum is refused and precision stalls at ~1e-8.
-                if phi_trial <= phi - 1e-4 * decrease or 0.0 <= decrease <= 1e-13 * (abs(phi) + 1.0):
-                    return True, alpha, trial, y_trial, phi_trial
-            alpha *= 0.5
-        return False, 0.0, e, None, phi
 
     def project_many(self, data: np.ndarray, present: np.ndarray | None = None) -> np.ndarray:
         """Weights (r, m) of columns of ``data`` (n, m), each warm-started from the previous column."""
