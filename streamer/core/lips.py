@@ -11,6 +11,7 @@ import re
 from dataclasses import dataclass
 
 import numpy as np
+from numba import njit
 
 from streamer.core.metrics import face_vertical, pair_lip_markers
 from streamer.errors import UsageError
@@ -123,16 +124,45 @@ class LipGuard:
 
     def apply(self, original: np.ndarray, exaggerated: np.ndarray) -> int:
         """Fix ``exaggerated`` (K, 3, head frame) in place against ``original``; returns the pairs moved."""
-        u, l = self.pairs[:, 0], self.pairs[:, 1]
-        v = self.vertical
-        gap_in = (original[u] - original[l]) @ v
-        gap_out = (exaggerated[u] - exaggerated[l]) @ v
-        crossed = (gap_out < 0) & (gap_in >= 0)  # NaN compares False: a missing marker is left alone
-        if not crossed.any():
-            return 0
-        # Open them to a hundredth of the input's gap rather than exactly 0, so that rounding in the trip back to
-        # capture space cannot put them a hair past each other.
-        half = (0.5 * (0.01 * gap_in[crossed] - gap_out[crossed]))[:, None] * v
-        exaggerated[u[crossed]] += half
-        exaggerated[l[crossed]] -= half
-        return int(crossed.sum())
+        return _guard_lips(self._upper, self._lower, self._vertical, original, exaggerated)
+
+    def __post_init__(self):
+        # Contiguous copies in the types the compiled guard takes.
+        object.__setattr__(self, "_upper", np.ascontiguousarray(self.pairs[:, 0], dtype=np.int64))
+        object.__setattr__(self, "_lower", np.ascontiguousarray(self.pairs[:, 1], dtype=np.int64))
+        object.__setattr__(self, "_vertical", np.ascontiguousarray(self.vertical, dtype=np.float64))
+
+
+@njit(cache=True)
+def _guard_lips(upper, lower, v, original, exaggerated):
+    """:meth:`LipGuard.apply`, compiled (it runs on every frame): where a pair's exaggerated gap along ``v`` is below
+    zero and the input's is not, both markers move apart along ``v``, half each, to a hundredth of the input's gap
+    (rather than exactly 0, so that rounding in the trip back to capture space cannot put them a hair past each
+    other). NaN compares False: a missing marker is left alone. Every gap is measured before any marker moves, and a
+    marker in two crossed pairs takes the last pair's move, as numpy's fancy-indexed ``+=`` did."""
+    n = upper.size
+    half = np.empty(n)
+    moved = 0
+    for p in range(n):
+        u, l = upper[p], lower[p]
+        gap_in = ((original[u, 0] - original[l, 0]) * v[0] + (original[u, 1] - original[l, 1]) * v[1]
+                  + (original[u, 2] - original[l, 2]) * v[2])
+        gap_out = ((exaggerated[u, 0] - exaggerated[l, 0]) * v[0] + (exaggerated[u, 1] - exaggerated[l, 1]) * v[1]
+                   + (exaggerated[u, 2] - exaggerated[l, 2]) * v[2])
+        if gap_out < 0 and gap_in >= 0:
+            half[p] = 0.5 * (0.01 * gap_in - gap_out)
+            moved += 1
+        else:
+            half[p] = np.nan
+    if moved == 0:
+        return 0
+    before = exaggerated.copy()
+    for p in range(n):
+        if half[p] == half[p]:
+            for c in range(3):
+                exaggerated[upper[p], c] = before[upper[p], c] + half[p] * v[c]
+    for p in range(n):
+        if half[p] == half[p]:
+            for c in range(3):
+                exaggerated[lower[p], c] = before[lower[p], c] - half[p] * v[c]
+    return moved

@@ -21,6 +21,7 @@ from dataclasses import dataclass
 from typing import ClassVar
 
 import numpy as np
+from numba import njit
 
 from streamer.core.nanstats import nan_median
 from streamer.core.cartoon import CausalCartoonFilter, cartoon_exaggerate, dominant_frequency, sigma_for_frequency
@@ -355,21 +356,14 @@ class SelectiveExaggerator(Exaggerator):
         self._settling: np.ndarray | None = None
         self._control = None
         self._recent_step: np.ndarray | None = None
-        self._curve_key = None
-        self._curve_value = None
+        n_rows = self.n_rows
+        self._split = np.empty(2 * n_rows)
+        self._present2 = np.empty(2 * n_rows, dtype=bool)
+        self._no_times = np.zeros(self.calibrated_scale.size)
 
     @property
     def weights(self):
         return np.zeros(self.basis.shape[1]) if self._weights is None else self._weights
-
-    def _curve(self, scale, rates):
-        # The curve changes only with the rates, the parameters (set live) or running statistics.
-        key = (rates.tobytes(), scale.tobytes(), self.full_at, self.slope_margin, self.knee_ratio)
-        if self._curve_key != key:
-            self._curve_key = key
-            self._curve_value = expander_curve(scale, rates, self.full_at, self.slope_margin, self.knee_floor,
-                                               self.knee_ratio)
-        return self._curve_value
 
     def set_neutral(self, neutral):
         # The output keeps its place (positions, not displacements, are remembered) and settles onto the targets
@@ -388,11 +382,8 @@ class SelectiveExaggerator(Exaggerator):
         return np.maximum(running, RUNNING_SCALE_FLOOR * self.calibrated_scale)
 
     def _project(self, delta: np.ndarray) -> np.ndarray:
-        rows = delta.reshape(-1)
-        present = np.isfinite(rows)
-        split = split_signs(np.where(present, rows, 0.0))
-        present2 = np.concatenate([present, present])
-        e = self.projector.project(split, None if present.all() else present2, self._weights)
+        all_present = _split_displacement(delta, self._split, self._present2)
+        e = self.projector.project(self._split, None if all_present else self._present2, self._weights)
         self._weights = e
         return e
 
@@ -400,26 +391,20 @@ class SelectiveExaggerator(Exaggerator):
         delta = head - self.neutral
         e = self._project(delta)
         self.stats.update(e, time)
-        magnitude = np.sqrt(np.einsum("kc,kc->k", delta, delta))
         scale = self.marker_scale()
-        gain = apply_expander(magnitude, rates, self._curve(scale, rates))
-        gain[self.rigid] = 1.0
-        target = self.neutral + gain[:, None] * delta
-        return self._slew_limit(head, target, rates, scale, time)
-
-    def _slew_limit(self, head, target, rates, scale, time):
-        """Move each marker's output (head frame) toward ``target`` by at most s = Θ (1 + slope_margin) times the
-        input's step, or, while the input rests, by ``catch_up`` calibrated ranges per second, capped by s times the
-        marker's recent speed. The cap keeps every output step within s times the largest input step (the pop
-        bound) however slow the take. After a control change (rate, parameters, neutral) the cap is lifted until
-        the output has reached its new target, so a still face settles onto the new Θ within a few frames."""
+        rates = np.asarray(rates, dtype=np.float64)
+        # After a control change (rate, parameters, neutral) the slew limit's cap is lifted until the output has
+        # reached its new target, so a still face settles onto the new Θ within a few frames.
         control = (rates.tobytes(), self.full_at, self.slope_margin, self.knee_ratio, self.catch_up)
         if self._settling is None or control != self._control:
             self._settling = np.ones(head.shape[0], dtype=bool)
             self._control = control
+        out = np.empty_like(head)
         if self.knee_ratio is None:
-            return target
-        seen = np.isfinite(head[:, 0])
+            _selective_output(head, delta, self.neutral, rates, scale, self.full_at, self.slope_margin,
+                              self.knee_floor, 0.0, self.rigid, False, self.catch_up, float(time),
+                              self._settling, head, head, self._no_times, self._no_times, RECENT_SPEED_SECONDS, out)
+            return out
         if self._last_head is None:
             # Per marker: where it was last seen, what was output then, and when (a marker that drops out keeps
             # these, so on its return it is limited by how far it moved meanwhile instead of jumping to its target).
@@ -427,29 +412,10 @@ class SelectiveExaggerator(Exaggerator):
             self._last_out = np.full_like(head, np.nan)
             self._last_time = np.full(head.shape[0], float(time))
             self._recent_step = np.zeros(head.shape[0])
-        last_head, last_out = self._last_head, self._last_out
-        theta = np.asarray(rates, dtype=np.float64)
-        s = np.where(theta >= 1.0, theta * (1.0 + self.slope_margin), 1.0 + self.slope_margin)
-        dt = np.maximum(0.0, time - self._last_time)
-        step_in = np.sqrt(((head - last_head) ** 2).sum(axis=1))  # NaN: missing now or never seen
-        # Recent speed: each marker's largest input step, decaying with a time constant of RECENT_SPEED_SECONDS.
-        recent = np.fmax(step_in, self._recent_step * np.exp(-dt / RECENT_SPEED_SECONDS))
-        catch_up = self.catch_up * scale * dt
-        limit = np.maximum(s * step_in, np.where(self._settling, catch_up, np.minimum(catch_up, s * recent)))
-        want = target - last_out
-        length = np.sqrt((want**2).sum(axis=1))
-        with np.errstate(invalid="ignore", divide="ignore"):
-            factor = np.where(length > limit, limit / length, 1.0)
-        out = last_out + factor[:, None] * want
-        # A marker seen for the first time starts on its target: there is no earlier output to follow.
-        first = seen & ~np.isfinite(last_out[:, 0])
-        out[first] = target[first]
-        out[~seen] = np.nan
-        self._settling[seen] &= (factor[seen] < 1.0) & ~first[seen]
-        last_head[seen] = head[seen]
-        last_out[seen] = out[seen]
-        self._last_time[seen] = time
-        self._recent_step[seen] = recent[seen]
+        _selective_output(head, delta, self.neutral, rates, scale, self.full_at, self.slope_margin,
+                          self.knee_floor, self.knee_ratio, self.rigid, True, self.catch_up, float(time),
+                          self._settling, self._last_head, self._last_out, self._last_time, self._recent_step,
+                          RECENT_SPEED_SECONDS, out)
         return out
 
     def fill(self, head):
@@ -460,6 +426,130 @@ class SelectiveExaggerator(Exaggerator):
         filled = head.copy()
         filled[missing] = (self.neutral + (self.signed_basis @ e).reshape(head.shape))[missing]
         return filled
+
+
+
+@njit(cache=True)
+def _split_displacement(delta, split, present2):
+    """split <- [max(Δ, 0); max(-Δ, 0)] of the (K, 3) displacement's rows (0 where missing), present2 <- the
+    rows observed (both halves); returns whether every row is. :func:`split_signs` in one pass, in place."""
+    k = delta.shape[0]
+    n = 3 * k
+    all_present = True
+    for i in range(k):
+        for c in range(3):
+            v = delta[i, c]
+            row = 3 * i + c
+            ok = np.isfinite(v)
+            all_present = all_present and ok
+            present2[row] = ok
+            present2[n + row] = ok
+            if not ok:
+                v = 0.0
+            split[row] = max(v, 0.0)
+            split[n + row] = max(-v, 0.0)
+    return all_present
+
+
+@njit(cache=True)
+def _nan_maximum(a, b):
+    """np.maximum of two floats (NaN if either is)."""
+    if a != a or b != b:
+        return np.nan
+    return a if a >= b else b
+
+
+@njit(cache=True)
+def _nan_minimum(a, b):
+    """np.minimum of two floats (NaN if either is)."""
+    if a != a or b != b:
+        return np.nan
+    return a if a <= b else b
+
+
+@njit(cache=True, error_model="numpy")
+def _selective_output(head, delta, neutral, rates, scale, full_at, slope_margin, knee_floor, knee_ratio, rigid,
+                      slew, catch_up, time, settling, last_head, last_out, last_time, recent_step, recent_seconds,
+                      out):
+    """Steps 3 and 4 of :class:`SelectiveExaggerator` for one frame, compiled: per marker the expander's curve
+    (the formulas of :func:`expander_curve`) and gain (:func:`apply_expander`), the target, then the slew limit,
+    without a numpy call per step. ``knee_ratio`` <= 0 is the default knee; with ``slew`` False the target is the
+    output and the state arrays are not touched.
+
+    The slew limit moves each marker's output toward its target by at most s = Θ (1 + slope_margin) times the
+    input's step, or, while the input rests, by ``catch_up`` calibrated ranges per second, capped by s times the
+    marker's recent speed (its largest input step, decaying with a time constant of ``recent_seconds``). The cap
+    keeps every output step within s times the largest input step (the pop bound) however slow the take. While
+    ``settling`` (after a control change) the cap is lifted until the output has reached its target. A NaN input
+    step (missing now, or never seen) binds no limit, as in numpy's comparisons."""
+    k = head.shape[0]
+    for i in range(k):
+        theta = rates[i]
+        if theta >= 1.0:
+            s = theta * (1.0 + slope_margin)
+        else:
+            s = theta / (1.0 + slope_margin)
+        if knee_ratio <= 0.0:
+            tie = (s - theta) / (s - 1.0) if abs(s - 1.0) > 1e-12 else 1.0
+        else:
+            tie = knee_ratio
+        knee = _nan_maximum(full_at * scale[i] * tie, knee_floor[i])
+        full = knee / tie if tie > 0 else knee
+        slope = (theta * full - knee) / (full - knee) if full > knee else theta
+        d0, d1, d2 = delta[i, 0], delta[i, 1], delta[i, 2]
+        magnitude = np.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
+        if magnitude <= knee:
+            h = magnitude
+        elif magnitude >= full:
+            h = theta * magnitude
+        else:
+            h = knee + slope * (magnitude - knee)
+        gain = h / magnitude if magnitude > 0 else 1.0
+        if theta == 1.0 or rigid[i]:
+            gain = 1.0                     # exactly the input at Θ = 1; skull markers are noise after stabilising
+        t0 = neutral[i, 0] + gain * d0
+        t1 = neutral[i, 1] + gain * d1
+        t2 = neutral[i, 2] + gain * d2
+        if not slew:
+            out[i, 0], out[i, 1], out[i, 2] = t0, t1, t2
+            continue
+        s_limit = theta * (1.0 + slope_margin) if theta >= 1.0 else 1.0 + slope_margin
+        dt = max(0.0, time - last_time[i])
+        e0 = head[i, 0] - last_head[i, 0]
+        e1 = head[i, 1] - last_head[i, 1]
+        e2 = head[i, 2] - last_head[i, 2]
+        step_in = np.sqrt(e0 * e0 + e1 * e1 + e2 * e2)
+        decayed = recent_step[i] * np.exp(-dt / recent_seconds)
+        if step_in != step_in:                     # np.fmax: the other one where one is NaN
+            recent = decayed
+        elif decayed != decayed:
+            recent = step_in
+        else:
+            recent = max(step_in, decayed)
+        catch = catch_up * scale[i] * dt
+        other = catch if settling[i] else _nan_minimum(catch, s_limit * recent)
+        limit = _nan_maximum(s_limit * step_in, other)
+        w0 = t0 - last_out[i, 0]
+        w1 = t1 - last_out[i, 1]
+        w2 = t2 - last_out[i, 2]
+        length = np.sqrt(w0 * w0 + w1 * w1 + w2 * w2)
+        factor = limit / length if length > limit else 1.0
+        if not np.isfinite(head[i, 0]):
+            out[i, 0] = out[i, 1] = out[i, 2] = np.nan
+            continue
+        # A marker seen for the first time starts on its target: there is no earlier output to follow.
+        first = not np.isfinite(last_out[i, 0])
+        if first:
+            out[i, 0], out[i, 1], out[i, 2] = t0, t1, t2
+        else:
+            out[i, 0] = last_out[i, 0] + factor * w0
+            out[i, 1] = last_out[i, 1] + factor * w1
+            out[i, 2] = last_out[i, 2] + factor * w2
+        settling[i] = settling[i] and factor < 1.0 and not first
+        last_head[i, 0], last_head[i, 1], last_head[i, 2] = head[i, 0], head[i, 1], head[i, 2]
+        last_out[i, 0], last_out[i, 1], last_out[i, 2] = out[i, 0], out[i, 1], out[i, 2]
+        last_time[i] = time
+        recent_step[i] = recent
 
 
 def marker_scale_from_stats(abs_basis: np.ndarray, mean: np.ndarray, std: np.ndarray) -> np.ndarray:

@@ -21,6 +21,7 @@ import numpy as np
 from numba import njit
 from scipy.linalg.lapack import dposv as _dposv
 
+from streamer.core.dense import cholesky, cholesky_substitute
 from streamer.errors import UsageError
 
 #: Floor that keeps B E away from zero where M > 0 (log and division stay finite).
@@ -295,37 +296,14 @@ def _solve(h: np.ndarray, g: np.ndarray, diag: np.ndarray) -> np.ndarray:
 
 
 @njit(cache=True)
-def _cholesky_solve(h, g, diag, out):
-    """out <- h^-1 g by Cholesky (h is overwritten by its factor); out <- g / diag if h is not positive definite.
-
-    The same answer as LAPACK's dposv to round-off, without a Python call: at r <= 16 a textbook loop is faster
-    than any library's entry overhead."""
-    n = h.shape[0]
-    for j in range(n):
-        d = h[j, j]
-        for k in range(j):
-            d -= h[j, k] * h[j, k]
-        if not d > 0.0:
-            for i in range(n):
-                out[i] = g[i] / diag[i]
-            return
-        d = np.sqrt(d)
-        h[j, j] = d
-        for i in range(j + 1, n):
-            v = h[i, j]
-            for k in range(j):
-                v -= h[i, k] * h[j, k]
-            h[i, j] = v / d
-    for i in range(n):                       # L z = g
-        v = g[i]
-        for k in range(i):
-            v -= h[i, k] * out[k]
-        out[i] = v / h[i, i]
-    for i in range(n - 1, -1, -1):           # L^T x = z
-        v = out[i]
-        for k in range(i + 1, n):
-            v -= h[k, i] * out[k]
-        out[i] = v / h[i, i]
+def _cholesky_solve(h, g, diag, out, factor):
+    """out <- h^-1 g by Cholesky (:mod:`streamer.core.dense`), or g / diag if h is not positive definite (the
+    diagonal step, as :func:`_solve` falls back to)."""
+    if cholesky(h, factor):
+        cholesky_substitute(factor, g, out)
+    else:
+        for i in range(g.shape[0]):
+            out[i] = g[i] / diag[i]
 
 
 @njit(cache=True)
@@ -447,6 +425,7 @@ def _kl_project(basis, f, present, start, has_start, tol, max_iter, newton_stop,
     w = np.empty(n)
     free = np.empty(r, dtype=np.int64)
     h = np.empty((r, r))
+    factor = np.empty((r, r))
     g_free = np.empty(r)
     d_free = np.empty(r)
     s_free = np.empty(r)
@@ -504,7 +483,8 @@ def _kl_project(basis, f, present, start, has_start, tol, max_iter, newton_stop,
                 h[a, a] += 1e-12 * trace + _TINY
                 g_free[a] = grad[free[a]]
                 d_free[a] = diag[free[a]]
-            _cholesky_solve(h[:n_free, :n_free], g_free[:n_free], d_free[:n_free], s_free[:n_free])
+            _cholesky_solve(h[:n_free, :n_free], g_free[:n_free], d_free[:n_free], s_free[:n_free],
+                            factor[:n_free, :n_free])
             for a in range(n_free):
                 step[free[a]] = s_free[a]
         # Armijo search; if the Newton direction fails (it need not descend once the projection bends it), fall

@@ -243,9 +243,10 @@ class Pipeline:
         if bad.any():
             positions = positions.copy()
             positions[bad] = np.nan
-        r, t, _ = self._stabiliser.pose(positions, self._pose)
+        r, t = np.empty((3, 3)), np.empty(3)
+        head = np.empty_like(positions)
+        self._stabiliser.pose_into(positions, self._pose, r, t, head)
         self._pose = (r, t)
-        head = self._stabiliser.to_head(positions, r, t)
         source = self._exaggerator.fill(head) if (self.fill_gaps and bad.any()) else head
         out_head = self._exaggerator.step(source, self._marker_rates, time)
         if not self.fill_gaps:

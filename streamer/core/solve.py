@@ -27,8 +27,10 @@ scaling to [0, 1].
 from __future__ import annotations
 
 import numpy as np
+from numba import njit
 from scipy.linalg.lapack import dposv as _dposv
 
+from streamer.core.dense import cholesky, cholesky_substitute
 from streamer.core.muscles import GUARD_FLOOR, Rig
 from streamer.core.registration import DEFAULT_STIFFNESS, register
 from streamer.errors import MarkerMismatchError, UsageError
@@ -89,6 +91,195 @@ def box_qp(hessian, gradient0, lower, upper, x0, working=None, max_steps=50, tol
     return x, held, steps
 
 
+@njit(cache=True)
+def _spd_solve_into(matrix, rhs, out, factor):
+    """out <- matrix^-1 rhs for a small symmetric positive definite matrix, by Cholesky
+    (:mod:`streamer.core.dense`); least squares if it is not positive definite, as :func:`_spd_solve`."""
+    if cholesky(matrix, factor):
+        cholesky_substitute(factor, rhs, out)
+    else:
+        out[:] = np.linalg.lstsq(np.ascontiguousarray(matrix), np.ascontiguousarray(rhs))[0]
+
+
+@njit(cache=True)
+def _quadratic(hessian, gradient0, x):
+    """1/2 x^T H x + g^T x."""
+    n = x.size
+    value = 0.0
+    for i in range(n):
+        row = 0.0
+        for j in range(n):
+            row += hessian[i, j] * x[j]
+        value += 0.5 * x[i] * row + gradient0[i] * x[i]
+    return value
+
+
+@njit(cache=True)
+def _box_qp_kernel(hessian, gradient0, lower, upper, x, max_steps, tol):
+    """:func:`box_qp` compiled, in place on ``x`` (already inside the box); returns the steps taken."""
+    n = x.size
+    g_max = 0.0
+    h_max = 0.0
+    for i in range(n):
+        g_max = max(g_max, abs(gradient0[i]))
+        for j in range(n):
+            h_max = max(h_max, abs(hessian[i, j]))
+    scale = tol * (1.0 + g_max + h_max)
+    for i in range(n):
+        x[i] = min(max(x[i], lower[i]), upper[i])
+    grad = hessian @ x + gradient0
+    direction = np.empty(n)
+    trial = np.empty(n)
+    free = np.empty(n, dtype=np.int64)
+    steps = 0
+    while steps < max_steps:
+        steps += 1
+        gap = 0.0
+        for i in range(n):
+            gap = max(gap, abs(x[i] - min(max(x[i] - grad[i], lower[i]), upper[i])))
+        if gap <= scale:
+            break
+        eps = min(1e-3, gap)
+        n_free = 0
+        for i in range(n):
+            held = (x[i] <= lower[i] + eps and grad[i] > 0) or (x[i] >= upper[i] - eps and grad[i] < 0)
+            if held:
+                direction[i] = -grad[i]        # held variables move (and are clipped) along the gradient
+            else:
+                free[n_free] = i
+                n_free += 1
+        if n_free:
+            sub = np.empty((n_free, n_free))
+            rhs = np.empty(n_free)
+            for a in range(n_free):
+                rhs[a] = grad[free[a]]
+                for b in range(n_free):
+                    sub[a, b] = hessian[free[a], free[b]]
+            solved = np.empty(n_free)
+            _spd_solve_into(sub, rhs, solved, np.empty((n_free, n_free)))
+            for a in range(n_free):
+                direction[free[a]] = -solved[a]
+        value = _quadratic(hessian, gradient0, x)
+        alpha = 1.0
+        for _ in range(30):
+            descent = 0.0
+            for i in range(n):
+                trial[i] = min(max(x[i] + alpha * direction[i], lower[i]), upper[i])
+                descent += grad[i] * (trial[i] - x[i])
+            if _quadratic(hessian, gradient0, trial) <= value + 1e-4 * descent + 1e-15 * abs(value):
+                break
+            alpha *= 0.5
+        x[:] = trial
+        grad = hessian @ x + gradient0
+    return steps
+
+
+@njit(cache=True)
+def _evaluate_model(x, m, jawed, still_pos, still_jac, blend_ptr, blend_vertex, blend_weight, base_moving,
+                    dir_moving, weights_moving, jaw_low, jaw_span, pos, jac):
+    """:meth:`_MarkerModel.evaluate` compiled: pos (K, 3), jac (K, 3, C) in the hinge frame at x (C,). The blend of
+    the jaw's vertices into markers is sparse (a marker sits on one triangle: three vertices), so it is held as rows
+    ``blend_ptr`` of (vertex, weight) pairs instead of a dense (K, nJ) matrix."""
+    k = pos.shape[0]
+    for i in range(k):
+        for d in range(3):
+            v = still_pos[i, d]
+            for j in range(m):
+                v += still_jac[i, d, j] * x[j]
+                jac[i, d, j] = still_jac[i, d, j]
+            pos[i, d] = v
+    if not jawed:
+        return
+    n_moving = base_moving.shape[0]
+    jaw_angle = jaw_low + jaw_span * x[m]
+    turned = np.empty((n_moving, 3))
+    cos_sin = np.empty((n_moving, 2))
+    moved = np.empty(3)
+    for v in range(n_moving):
+        for d in range(3):
+            value = base_moving[v, d]
+            for j in range(m):
+                value += dir_moving[v, d, j] * x[j]
+            moved[d] = value
+        angle = weights_moving[v] * jaw_angle
+        cos, sin = np.cos(angle), np.sin(angle)
+        cos_sin[v, 0], cos_sin[v, 1] = cos, sin
+        # Rotation about the first axis: (u, v, w) -> (u, v cos - w sin, v sin + w cos), for points and columns.
+        turned[v, 0] = moved[0]
+        turned[v, 1] = cos * moved[1] - sin * moved[2]
+        turned[v, 2] = sin * moved[1] + cos * moved[2]
+    for i in range(k):
+        jaw0 = jaw1 = jaw2 = 0.0
+        for entry in range(blend_ptr[i], blend_ptr[i + 1]):
+            v = blend_vertex[entry]
+            w = blend_weight[entry]
+            cos, sin = cos_sin[v, 0], cos_sin[v, 1]
+            pos[i, 0] += w * turned[v, 0]
+            pos[i, 1] += w * turned[v, 1]
+            pos[i, 2] += w * turned[v, 2]
+            wc, ws = w * cos, w * sin
+            for j in range(m):
+                d1, d2 = dir_moving[v, 1, j], dir_moving[v, 2, j]
+                jac[i, 0, j] += w * dir_moving[v, 0, j]
+                jac[i, 1, j] += wc * d1 - ws * d2
+                jac[i, 2, j] += ws * d1 + wc * d2
+            # d/dtheta of the rotation by w theta: w * (0, -w', v') at the turned point (v', w').
+            scale = w * weights_moving[v] * jaw_span
+            jaw1 -= scale * turned[v, 2]
+            jaw2 += scale * turned[v, 1]
+        jac[i, 0, m] = jaw0
+        jac[i, 1, m] = jaw1
+        jac[i, 2, m] = jaw2
+
+
+@njit(cache=True)
+def _gauss_newton(targets, seen, x, ridge, tolerance, jaw_tolerance, max_rounds, m, has_jaw, jawed, still_pos,
+                  still_jac, blend_ptr, blend_vertex, blend_weight, base_moving, dir_moving, weights_moving, jaw_low,
+                  jaw_span):
+    """The solve's Gauss-Newton rounds on the fast model (hinge frame), compiled; x (C,) is updated in place.
+    Returns (rounds, steps). The same subproblem and stopping rule as :meth:`ContractionSolver.solve`. ``has_jaw``:
+    the last channel is the jaw; ``jawed``: it moves some of the support vertices."""
+    k = targets.shape[0]
+    c = x.size
+    rows = np.flatnonzero(seen)
+    n_rows = 3 * rows.size
+    pos = np.empty((k, 3))
+    jac = np.zeros((k, 3, c))
+    a = np.empty((n_rows, c))
+    r = np.empty(n_rows)
+    lower = np.zeros(c)
+    upper = np.ones(c)
+    z = np.empty(c)
+    steps = 0
+    rounds = 0
+    for rounds in range(1, max_rounds + 1):
+        _evaluate_model(x, m, jawed, still_pos, still_jac, blend_ptr, blend_vertex, blend_weight, base_moving,
+                        dir_moving, weights_moving, jaw_low, jaw_span, pos, jac)
+        for a_i in range(rows.size):
+            i = rows[a_i]
+            for d in range(3):
+                r[3 * a_i + d] = pos[i, d] - targets[i, d]
+                for j in range(c):
+                    a[3 * a_i + d, j] = jac[i, d, j]
+        # Subproblem in the step d: min |a d + r|^2 + ridge |x + d|^2, 0 <= x + d <= 1; solved for z = x + d.
+        hessian = a.T @ a
+        for j in range(c):
+            hessian[j, j] += ridge
+        gradient0 = a.T @ (r - a @ x)
+        z[:] = x
+        steps += _box_qp_kernel(hessian, gradient0, lower, upper, z, 50, 1e-11)
+        change = 0.0
+        for j in range(c):
+            change = max(change, abs(z[j] - x[j]))
+        jaw_change = abs(z[c - 1] - x[c - 1]) if has_jaw else 0.0
+        x[:] = z
+        # The muscles are linear where the guard is inert, so the model's Jacobian changes only with the jaw: if
+        # the jaw did not move, the linearised optimum is the optimum.
+        if change < tolerance or jaw_change < jaw_tolerance:
+            break
+    return rounds, steps
+
+
 class _MarkerModel:
     """Marker points and their Jacobian in range-normalised contractions, fast, for the solve's inner loop.
 
@@ -129,6 +320,20 @@ class _MarkerModel:
             self.weights_moving = field.jaw_weights[moving]
             self._jaw_col = np.zeros((int(moving.sum()), 3))          # first column stays zero: along the hinge
             self.jaw_low, self.jaw_span = float(low[-1]), float(span[-1])
+        # The same arrays, C-contiguous float64, in the order the compiled solve (:func:`_gauss_newton`) takes them.
+        jawed = field.jaw is not None and bool(moving.any())
+        empty = np.zeros((0, 3))
+        rows, vertices = np.nonzero(self.blend_moving) if jawed else (np.zeros(0, int), np.zeros(0, int))
+        self.kernel_args = (
+            self.m, field.jaw is not None, jawed,
+            np.ascontiguousarray(self.still_pos), np.ascontiguousarray(self.still_jac),
+            np.searchsorted(rows, np.arange(k + 1)).astype(np.int64), vertices.astype(np.int64),
+            np.ascontiguousarray(self.blend_moving[rows, vertices], dtype=np.float64),
+            np.ascontiguousarray(self.base_moving if jawed else empty),
+            np.ascontiguousarray(self.dir_moving if jawed else np.zeros((0, 3, self.m))),
+            np.ascontiguousarray(self.weights_moving if jawed else np.zeros(0), dtype=np.float64),
+            float(self.jaw_low if field.jaw is not None else 0.0), float(self.jaw_span if field.jaw is not None else 0.0),
+        )
 
     def to_frame(self, points):
         """Rig points (..., 3) in the hinge frame."""
@@ -311,6 +516,14 @@ class ContractionSolver:
             self._working = None
         if seen.sum() < 3:
             return self._low + self._span * self._x
+        if self._model is not None and not self.linearised:
+            # The usual case, compiled (:func:`_gauss_newton`): every row goes in, the kernel skips missing ones.
+            x = self._x.copy()
+            rounds, steps = _gauss_newton(self._model.to_frame(y), seen, x, self._ridge, self._tolerance,
+                                          self._jaw_tolerance, self._max_rounds, *self._model.kernel_args)
+            self._x = x
+            self.last_rounds, self.last_steps = rounds, steps
+            return self._low + self._span * x
         all_seen = bool(seen.all())
         if not all_seen:
             y = y[seen]

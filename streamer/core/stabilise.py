@@ -11,6 +11,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from numba import njit
 
 from streamer.core.nanstats import nan_mean, nan_std
 from streamer.errors import InputError, UsageError
@@ -41,10 +42,75 @@ def kabsch(source: np.ndarray, target: np.ndarray) -> tuple[np.ndarray, np.ndarr
     return r, ct - r @ cs
 
 
+@njit(cache=True)
 def _det3(m: np.ndarray) -> float:
-    return float(m[0, 0] * (m[1, 1] * m[2, 2] - m[1, 2] * m[2, 1])
+    return (m[0, 0] * (m[1, 1] * m[2, 2] - m[1, 2] * m[2, 1])
                  - m[0, 1] * (m[1, 0] * m[2, 2] - m[1, 2] * m[2, 0])
                  + m[0, 2] * (m[1, 0] * m[2, 1] - m[1, 1] * m[2, 0]))
+
+
+_IDENTITY = np.eye(3)
+_ORIGIN = np.zeros(3)
+_NO_HEAD = np.zeros((0, 3))
+
+
+@njit(cache=True)
+def _head_frame(positions, stable, reference, prev_r, prev_t, r, t, head, want_head):
+    """The head pose of one frame (:meth:`HeadStabiliser.pose`: a Kabsch fit of the seen skull markers to their
+    neutral positions, or the previous pose with fewer than ``MIN_STABLE`` seen) into r, t, and the frame in the head
+    frame, (positions - t) @ r, into ``head``. Compiled: it runs once per live frame, where numpy's small-array
+    calls cost more than the 3 x 3 SVD. Returns whether the pose was fitted."""
+    fitted = True
+    n_stable = stable.size
+    if n_stable == 0:
+        for a in range(3):
+            t[a] = 0.0
+            for b in range(3):
+                r[a, b] = 1.0 if a == b else 0.0
+    else:
+        n = 0
+        for a in range(n_stable):
+            if np.isfinite(positions[stable[a], 0]):
+                n += 1
+        if n < MIN_STABLE:
+            fitted = False
+            for a in range(3):
+                t[a] = prev_t[a]
+                for b in range(3):
+                    r[a, b] = prev_r[a, b]
+        else:
+            cs = np.zeros(3)
+            ct = np.zeros(3)
+            for a in range(n_stable):
+                if np.isfinite(positions[stable[a], 0]):
+                    for c in range(3):
+                        cs[c] += reference[a, c]
+                        ct[c] += positions[stable[a], c]
+            cs /= n
+            ct /= n
+            h = np.zeros((3, 3))
+            for a in range(n_stable):
+                if np.isfinite(positions[stable[a], 0]):
+                    for i in range(3):
+                        src = reference[a, i] - cs[i]
+                        for j in range(3):
+                            h[i, j] += src * (positions[stable[a], j] - ct[j])
+            u, _, vt = np.linalg.svd(h)
+            rot = vt.T @ u.T
+            if _det3(rot) < 0:
+                # A reflection fits better than any rotation (near-planar points): flip the axis of least variance.
+                vt[2] = -vt[2]
+                rot = vt.T @ u.T
+            for a in range(3):
+                t[a] = ct[a] - (rot[a, 0] * cs[0] + rot[a, 1] * cs[1] + rot[a, 2] * cs[2])
+                for b in range(3):
+                    r[a, b] = rot[a, b]
+    if want_head:
+        for k in range(positions.shape[0]):
+            p0, p1, p2 = positions[k, 0] - t[0], positions[k, 1] - t[1], positions[k, 2] - t[2]
+            for c in range(3):
+                head[k, c] = p0 * r[0, c] + p1 * r[1, c] + p2 * r[2, c]
+    return fitted
 
 
 def choose_stable_markers(frames: np.ndarray, count: int = 4) -> np.ndarray:
@@ -95,6 +161,11 @@ class HeadStabiliser:
     stable: np.ndarray
     reference: np.ndarray
 
+    def __post_init__(self):
+        # The compiled fit takes one array type (a list or int32 indices would compile a variant of their own).
+        object.__setattr__(self, "stable", np.ascontiguousarray(self.stable, dtype=np.int64).reshape(-1))
+        object.__setattr__(self, "reference", np.ascontiguousarray(self.reference, dtype=np.float64).reshape(-1, 3))
+
     def pose(self, positions: np.ndarray, previous: tuple[np.ndarray, np.ndarray] | None = None):
         """Head pose (R, t) of one frame: capture = R @ head + t.
 
@@ -107,16 +178,17 @@ class HeadStabiliser:
         Returns:
             (R (3, 3), t (3,), fitted: bool).
         """
-        if self.stable.size == 0:
-            return np.eye(3), np.zeros(3), True
-        seen = positions[self.stable]
-        ok = np.isfinite(seen[:, 0])
-        if ok.sum() < MIN_STABLE:
-            if previous is None:
-                return np.eye(3), np.zeros(3), False
-            return previous[0], previous[1], False
-        r, t = kabsch(self.reference[ok], seen[ok])
-        return r, t, True
+        r, t = np.empty((3, 3)), np.empty(3)
+        fitted = self.pose_into(np.asarray(positions, dtype=np.float64), previous, r, t, None)
+        return r, t, fitted
+
+    def pose_into(self, positions: np.ndarray, previous, r: np.ndarray, t: np.ndarray,
+                  head: np.ndarray | None) -> bool:
+        """:meth:`pose` into ``r`` (3, 3) and ``t`` (3,), and the frame in the head frame into ``head`` (K, 3) unless
+        it is None, in one compiled call (:func:`_head_frame`); returns whether the pose was fitted."""
+        prev_r, prev_t = (_IDENTITY, _ORIGIN) if previous is None else previous
+        return _head_frame(positions, self.stable, self.reference, prev_r, prev_t, r, t,
+                           _NO_HEAD if head is None else head, head is not None)
 
     def to_head(self, positions: np.ndarray, r: np.ndarray, t: np.ndarray) -> np.ndarray:
         """(K, 3) capture-space positions into the head frame."""
@@ -134,13 +206,14 @@ def stabilise_frames(frames: np.ndarray, stabiliser: HeadStabiliser) -> tuple[np
     Returns:
         head (T, K, 3) positions in the head frame, poses (T, 4, 4) head -> capture.
     """
+    frames = np.asarray(frames, dtype=np.float64)
     out = np.empty_like(frames)
     poses = np.tile(np.eye(4), (frames.shape[0], 1, 1))
     previous = None
     for i, positions in enumerate(frames):
-        r, t, _ = stabiliser.pose(positions, previous)
+        r, t = np.empty((3, 3)), np.empty(3)
+        stabiliser.pose_into(positions, previous, r, t, out[i])
         previous = (r, t)
-        out[i] = stabiliser.to_head(positions, r, t)
         poses[i, :3, :3] = r
         poses[i, :3, 3] = t
     return out, poses
