@@ -20,7 +20,7 @@ from streamer.core.calibration import Calibration
 from streamer.core.frames import FrameResult, MarkerFrame
 from streamer.core.lips import LipGuard
 from streamer.core.methods import get_method
-from streamer.core.stabilise import HeadStabiliser, neutral_pose, stabilise_frames
+from streamer.core.stabilise import HeadStabiliser, capture_into, neutral_pose, stabilise_frames
 from streamer.core.take import Take, unit_scale
 from streamer.errors import InputError, OfflineOnlyError, UsageError
 
@@ -239,27 +239,27 @@ class Pipeline:
         if self._solver_neutral is not None and self.solver is not None and hasattr(self.solver, "set_neutral"):
             self.solver.set_neutral(self._solver_neutral)
         self._solver_neutral = None
-        bad = ~np.isfinite(positions).all(axis=1)
-        if bad.any():
-            positions = positions.copy()
-            positions[bad] = np.nan
+        # Compiled steps (stabilise.py, methods.py, lips.py): a live frame costs a few numpy-sized calls, not
+        # hundreds of small ones (docs/performance.md).
+        clean = np.empty_like(positions)
         r, t = np.empty((3, 3)), np.empty(3)
         head = np.empty_like(positions)
-        self._stabiliser.pose_into(positions, self._pose, r, t, head)
+        any_bad = self._stabiliser.clean_pose_into(positions, self._pose, clean, r, t, head)
         self._pose = (r, t)
-        source = self._exaggerator.fill(head) if (self.fill_gaps and bad.any()) else head
+        positions = clean
+        bad = ~np.isfinite(positions[:, 0]) if any_bad else None
+        source = self._exaggerator.fill(head) if (self.fill_gaps and any_bad) else head
         out_head = self._exaggerator.step(source, self._marker_rates, time)
-        if not self.fill_gaps:
+        if any_bad and not self.fill_gaps:
             out_head[bad] = np.nan
         if self._lip_guard is not None and self._lip_guard.apply(head, out_head):
             self.lip_guard_frames += 1
-        exaggerated = HeadStabiliser.to_capture(out_head, r, t)
+        exaggerated = np.empty_like(out_head)
+        pose = np.empty((4, 4))
+        capture_into(out_head, r, t, exaggerated, pose)
         contractions = self.solver.solve(out_head) if (solve and self.solver is not None) else None
         # After this frame's output: a neutral captured over n frames applies from the frame after the n-th.
         captured = self._collect_neutral(head) if self._capture_left else False
-        pose = np.eye(4)
-        pose[:3, :3] = r
-        pose[:3, 3] = t
         return FrameResult(
             number=int(frame.number), time=time, original=positions, exaggerated=exaggerated,
             weights=np.array(self._exaggerator.weights), contractions=contractions, head_pose=pose,

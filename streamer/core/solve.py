@@ -233,39 +233,54 @@ def _evaluate_model(x, m, jawed, still_pos, still_jac, blend_ptr, blend_vertex, 
 
 
 @njit(cache=True)
-def _gauss_newton(targets, seen, x, ridge, tolerance, jaw_tolerance, max_rounds, m, has_jaw, jawed, still_pos,
-                  still_jac, blend_ptr, blend_vertex, blend_weight, base_moving, dir_moving, weights_moving, jaw_low,
-                  jaw_span):
+def _gauss_newton(targets, seen, x, ridge, tolerance, jaw_tolerance, max_rounds, static_normal, m, has_jaw, jawed,
+                  still_pos, still_jac, blend_ptr, blend_vertex, blend_weight, base_moving, dir_moving, weights_moving,
+                  jaw_low, jaw_span):
     """The solve's Gauss-Newton rounds on the fast model (hinge frame), compiled; x (C,) is updated in place.
     Returns (rounds, steps). The same subproblem and stopping rule as :meth:`ContractionSolver.solve`. ``has_jaw``:
-    the last channel is the jaw; ``jawed``: it moves some of the support vertices."""
+    the last channel is the jaw; ``jawed``: it moves some of the support vertices.
+
+    The normal matrix A^T A is a sum over markers of J_k^T J_k. A marker that no jaw-moved vertex carries has a
+    constant Jacobian, so their share (``static_normal``, for the markers seen) is formed once per set of seen
+    markers by the caller; each round adds only the jaw-carried markers' share (14 of AnimFace's 41)."""
     k = targets.shape[0]
     c = x.size
-    rows = np.flatnonzero(seen)
-    n_rows = 3 * rows.size
     pos = np.empty((k, 3))
     jac = np.zeros((k, 3, c))
-    a = np.empty((n_rows, c))
-    r = np.empty(n_rows)
     lower = np.zeros(c)
     upper = np.ones(c)
     z = np.empty(c)
+    hessian = np.empty((c, c))
+    gradient0 = np.empty(c)
     steps = 0
     rounds = 0
     for rounds in range(1, max_rounds + 1):
         _evaluate_model(x, m, jawed, still_pos, still_jac, blend_ptr, blend_vertex, blend_weight, base_moving,
                         dir_moving, weights_moving, jaw_low, jaw_span, pos, jac)
-        for a_i in range(rows.size):
-            i = rows[a_i]
+        # Subproblem in the step d: min |a d + r|^2 + ridge |x + d|^2, 0 <= x + d <= 1; solved for z = x + d:
+        # hessian = a^T a + ridge I, gradient0 = a^T (r - a x).
+        hessian[:, :] = static_normal
+        gradient0[:] = 0.0
+        for i in range(k):
+            if not seen[i]:
+                continue
+            dynamic = jawed and blend_ptr[i + 1] > blend_ptr[i]
             for d in range(3):
-                r[3 * a_i + d] = pos[i, d] - targets[i, d]
+                row = jac[i, d]
+                rest = pos[i, d] - targets[i, d]
                 for j in range(c):
-                    a[3 * a_i + d, j] = jac[i, d, j]
-        # Subproblem in the step d: min |a d + r|^2 + ridge |x + d|^2, 0 <= x + d <= 1; solved for z = x + d.
-        hessian = a.T @ a
+                    rest -= row[j] * x[j]
+                for j in range(c):
+                    gradient0[j] += row[j] * rest
+                if dynamic:
+                    for j in range(c):
+                        rj = row[j]
+                        for q in range(j, c):
+                            hessian[j, q] += rj * row[q]
         for j in range(c):
             hessian[j, j] += ridge
-        gradient0 = a.T @ (r - a @ x)
+            for q in range(j):
+                hessian[j, q] = hessian[q, j]
         z[:] = x
         steps += _box_qp_kernel(hessian, gradient0, lower, upper, z, 50, 1e-11)
         change = 0.0
@@ -278,6 +293,27 @@ def _gauss_newton(targets, seen, x, ridge, tolerance, jaw_tolerance, max_rounds,
         if change < tolerance or jaw_change < jaw_tolerance:
             break
     return rounds, steps
+
+@njit(cache=True)
+def _hinge_targets(markers, used, neutral, rig_points, jacobians, origin, frame, out, seen):
+    """out <- the used markers carried into the rig by the registration (``rig_k + J_k (m_k - neutral_k)``,
+    :meth:`Registration.to_rig`), in the hinge frame (``(p - origin) @ frame.T``); seen <- their x is finite.
+    Returns how many are seen."""
+    n_seen = 0
+    for a in range(used.size):
+        k = used[a]
+        d0 = markers[k, 0] - neutral[a, 0]
+        d1 = markers[k, 1] - neutral[a, 1]
+        d2 = markers[k, 2] - neutral[a, 2]
+        p = np.empty(3)
+        for i in range(3):
+            p[i] = rig_points[a, i] + (jacobians[a, i, 0] * d0 + jacobians[a, i, 1] * d1 + jacobians[a, i, 2] * d2)
+            p[i] -= origin[i]
+        for i in range(3):
+            out[a, i] = p[0] * frame[i, 0] + p[1] * frame[i, 1] + p[2] * frame[i, 2]
+        seen[a] = np.isfinite(out[a, 0])
+        n_seen += seen[a]
+    return n_seen
 
 
 class _MarkerModel:
@@ -324,6 +360,8 @@ class _MarkerModel:
         jawed = field.jaw is not None and bool(moving.any())
         empty = np.zeros((0, 3))
         rows, vertices = np.nonzero(self.blend_moving) if jawed else (np.zeros(0, int), np.zeros(0, int))
+        #: (K,) markers no jaw-moved vertex carries: their Jacobian is constant.
+        self.static_markers = ~np.isin(np.arange(k), rows)
         self.kernel_args = (
             self.m, field.jaw is not None, jawed,
             np.ascontiguousarray(self.still_pos), np.ascontiguousarray(self.still_jac),
@@ -460,6 +498,7 @@ class ContractionSolver:
         self._normal_each = np.einsum("kdi,kdj->kij", self._jac0, self._jac0)
         self._normal_all = self._normal_each.sum(axis=0)
         self.linearised = bool(linearised)
+        self._static_seen = self._static_value = None
         self._zero01 = np.zeros(len(self.channels))
         self._one01 = np.ones(len(self.channels))
         self.reset()
@@ -487,6 +526,37 @@ class ContractionSolver:
             raise UsageError("the new neutral pose lacks markers the solve uses")
         self.registration = register(used, self._rig_points, stiffness=self._stiffness)
 
+    def _solve_fast(self, markers) -> np.ndarray:
+        """:meth:`solve` on the fast model from the warm start: the targets in the hinge frame and the Gauss-Newton
+        rounds compiled (:func:`_hinge_targets`, :func:`_gauss_newton`)."""
+        m = np.asarray(markers, dtype=np.float64)
+        if m.shape != (len(self.marker_names), 3):
+            raise UsageError(f"a frame must be ({len(self.marker_names)}, 3), got {m.shape}")
+        reg, model = self.registration, self._model
+        y = np.empty((len(self._used_idx), 3))
+        seen = np.empty(len(self._used_idx), dtype=bool)
+        if _hinge_targets(m, self._used_idx, reg.neutral, reg.rig_points, reg.jacobians, model.origin, model.frame,
+                          y, seen) < 3:
+            return self._low + self._span * self._x
+        x = self._x.copy()
+        rounds, steps = _gauss_newton(y, seen, x, self._ridge, self._tolerance, self._jaw_tolerance,
+                                      self._max_rounds, self._static_normal(seen), *model.kernel_args)
+        self._x = x
+        self.last_rounds, self.last_steps = rounds, steps
+        return self._low + self._span * x
+
+    def _static_normal(self, seen: np.ndarray) -> np.ndarray:
+        """The upper triangle of the normal matrix's constant share, sum of J_k^T J_k over the seen markers that no
+        jaw-moved vertex carries (see :func:`_gauss_newton`), formed again only when the seen markers change."""
+        if self._static_seen is None or not np.array_equal(seen, self._static_seen):
+            model = self._model
+            rows = seen & model.static_markers
+            a = np.zeros((int(rows.sum()) * 3, len(self.channels)))
+            a[:, : model.m] = model.still_jac[rows].reshape(-1, model.m)
+            self._static_seen = seen.copy()
+            self._static_value = np.ascontiguousarray(np.triu(a.T @ a))
+        return self._static_value
+
     def reset(self):
         """Forget the warm start (the next frame starts from rest: every channel at 0, or nearest its range)."""
         self._x = self._x_rest.copy() if hasattr(self, "_x_rest") else np.zeros(len(self.channels))
@@ -509,21 +579,15 @@ class ContractionSolver:
         Starts from ``start`` (C,) if given, else from the previous frame's solution. With fewer than 3 markers
         observed, returns the warm start unchanged.
         """
-        y = self.targets(markers)
-        seen = np.isfinite(y[:, 0])
         if start is not None:
             self._x = np.clip((np.asarray(start, dtype=np.float64) - self._low) / self._span, 0.0, 1.0)
             self._working = None
+        if self._model is not None and not self.linearised:
+            return self._solve_fast(markers)
+        y = self.targets(markers)
+        seen = np.isfinite(y[:, 0])
         if seen.sum() < 3:
             return self._low + self._span * self._x
-        if self._model is not None and not self.linearised:
-            # The usual case, compiled (:func:`_gauss_newton`): every row goes in, the kernel skips missing ones.
-            x = self._x.copy()
-            rounds, steps = _gauss_newton(self._model.to_frame(y), seen, x, self._ridge, self._tolerance,
-                                          self._jaw_tolerance, self._max_rounds, *self._model.kernel_args)
-            self._x = x
-            self.last_rounds, self.last_steps = rounds, steps
-            return self._low + self._span * x
         all_seen = bool(seen.all())
         if not all_seen:
             y = y[seen]

@@ -113,6 +113,37 @@ def _head_frame(positions, stable, reference, prev_r, prev_t, r, t, head, want_h
     return fitted
 
 
+@njit(cache=True)
+def _clean_head_frame(positions, clean, stable, reference, prev_r, prev_t, r, t, head):
+    """See :meth:`HeadStabiliser.clean_pose_into`."""
+    any_bad = False
+    for k in range(positions.shape[0]):
+        ok = np.isfinite(positions[k, 0]) and np.isfinite(positions[k, 1]) and np.isfinite(positions[k, 2])
+        for c in range(3):
+            clean[k, c] = positions[k, c] if ok else np.nan
+        any_bad = any_bad or not ok
+    _head_frame(clean, stable, reference, prev_r, prev_t, r, t, head, True)
+    return any_bad
+
+
+@njit(cache=True)
+def capture_into(head, r, t, out, pose):
+    """out <- (K, 3) head-frame positions in capture space, head @ r.T + t (:meth:`HeadStabiliser.to_capture`), and
+    pose <- the (4, 4) head -> capture matrix; compiled for the live path."""
+    for k in range(head.shape[0]):
+        h0, h1, h2 = head[k, 0], head[k, 1], head[k, 2]
+        for c in range(3):
+            out[k, c] = h0 * r[c, 0] + h1 * r[c, 1] + h2 * r[c, 2] + t[c]
+    for a in range(4):
+        for b in range(4):
+            pose[a, b] = 0.0
+    for a in range(3):
+        for b in range(3):
+            pose[a, b] = r[a, b]
+        pose[a, 3] = t[a]
+    pose[3, 3] = 1.0
+
+
 def choose_stable_markers(frames: np.ndarray, count: int = 4) -> np.ndarray:
     """Indices of the ``count`` markers whose mutual distances vary least over ``frames``.
 
@@ -198,6 +229,13 @@ class HeadStabiliser:
     def to_capture(head_positions: np.ndarray, r: np.ndarray, t: np.ndarray) -> np.ndarray:
         """(K, 3) head-frame positions back into capture space."""
         return head_positions @ r.T + t
+
+    def clean_pose_into(self, positions: np.ndarray, previous, clean: np.ndarray, r: np.ndarray, t: np.ndarray,
+                        head: np.ndarray) -> bool:
+        """The live path's first step in one compiled call: ``clean`` <- ``positions`` with every marker that has a
+        non-finite coordinate set wholly NaN, then :meth:`pose_into` on it. Returns whether any marker was."""
+        prev_r, prev_t = (_IDENTITY, _ORIGIN) if previous is None else previous
+        return _clean_head_frame(positions, clean, self.stable, self.reference, prev_r, prev_t, r, t, head)
 
 
 def stabilise_frames(frames: np.ndarray, stabiliser: HeadStabiliser) -> tuple[np.ndarray, np.ndarray]:
