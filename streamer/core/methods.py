@@ -68,8 +68,14 @@ def rows_present(head: np.ndarray) -> np.ndarray:
     return np.repeat(np.isfinite(head[:, 0]), 3)
 
 
+#: Sweeps between the calibration NMF's divergence evaluations (each costs a log per entry, as much as a sweep):
+#: the convergence test asks the decrease over them to be below 10 x tol, as scikit-learn checks every 10.
+NMF_CHECK_EVERY = 10
+
+
 def _fit_weights(matrix: np.ndarray, mask: np.ndarray, options: NMFOptions, progress) -> tuple:
-    result = fit_nmf(matrix, options.rank, mask=mask, max_iter=options.max_iter, tol=options.tol, progress=progress)
+    result = fit_nmf(matrix, options.rank, mask=mask, max_iter=options.max_iter, tol=options.tol, progress=progress,
+                     check_every=NMF_CHECK_EVERY)
     projector = KLProjector(result.basis)
     weights = projector.project_many(np.where(mask, matrix, 0.0), None if mask.all() else mask)
     return result, weights

@@ -84,7 +84,8 @@ class NMFResult:
     Attributes:
         basis: (n, r) float64, columns scaled to sum 1 (weights scaled to match; B E is unchanged).
         weights: (r, m) float64.
-        divergence: (sweeps + 1,) D(M || BE) before the first sweep and after each one.
+        divergence: D(M || BE) before the first sweep and after each one evaluated (every sweep by default:
+            (sweeps + 1,); see ``check_every``).
         n_iter: sweeps run.
         converged: the relative decrease fell below ``tol`` before ``max_iter``.
     """
@@ -95,44 +96,13 @@ class NMFResult:
     n_iter: int
     converged: bool
     meta: dict = field(default_factory=dict)
+    #: The sweep each ``divergence`` entry was evaluated after (0: the start); every sweep unless ``check_every``.
+    divergence_sweeps: np.ndarray | None = None
 
 
-def fit_nmf(
-    m: np.ndarray,
-    rank: int,
-    *,
-    mask: np.ndarray | None = None,
-    init: tuple[np.ndarray, np.ndarray] | None = None,
-    max_iter: int = 500,
-    tol: float = 1e-6,
-    dtype=np.float32,
-    track_divergence: bool = True,
-    progress: Callable[[int, float], None] | None = None,
-    block_bytes: int = 1 << 19,
-) -> NMFResult:
-    """Factorise M ~ B E under the KL divergence (Lee & Seung multiplicative updates, NIPS-2000 form).
-
-    One sweep updates B then E::
-
-        B <- B * ((W*M / BE) E^T) / (W E^T)
-        E <- E * (B^T (W*M / BE)) / (B^T W)
-
-    where W is the 0/1 mask of observed entries (all ones without a mask; then the denominators are the row sums
-    of E and the column sums of B). The work is done in ``dtype`` (float32 by default: half the memory traffic,
-    and these products are memory-bound) with every n x m temporary allocated once; the reported divergence is
-    accumulated in float64.
-
-    Args:
-        m: (n, m) non-negative data; entries where ``mask`` is False may hold anything (NaN included).
-        rank: r.
-        mask: (n, m) bool, True where observed.
-        init: (B0, E0); NNDSVDa of M (missing entries set to the row mean) when None.
-        max_iter: sweep cap.
-        tol: stop when the divergence's relative decrease over one sweep is below this (0 = run all sweeps).
-        track_divergence: evaluate D after every sweep (one extra log per entry); with False only the first and
-            last are evaluated and ``tol`` is ignored.
-        progress: called as progress(sweep, divergence) after each sweep.
-    """
+def _check_data(m, rank, mask):
+    """Step 1: the data as float64, its mask (None when everything is observed) and the observed matrix (masked
+    entries 0), refusing what the factorisation cannot take."""
     m = np.asarray(m, dtype=np.float64)
     if m.ndim != 2:
         raise UsageError(f"NMF needs a matrix, got shape {m.shape}")
@@ -150,54 +120,179 @@ def fit_nmf(
         raise UsageError("NMF data has NaN or Inf in observed entries")
     if (observed < 0).any():
         raise UsageError("NMF data must be non-negative (offset or split it first)")
+    return observed, mask
+
+
+def _initial_factors(observed, mask, rank, init):
+    """Step 2: the start (B0, E0): ``init`` checked, or NNDSVDa of the data (missing entries at their row's mean)."""
+    n_rows, n_cols = observed.shape
     if init is None:
         filled = observed
         if mask is not None:
             counts = np.maximum(mask.sum(axis=1, keepdims=True), 1)
             row_mean = observed.sum(axis=1, keepdims=True) / counts
             filled = np.where(mask, observed, row_mean)
-        b0, e0 = nndsvda_init(filled, rank)
-    else:
-        b0, e0 = (np.array(x, dtype=np.float64) for x in init)
-        if b0.shape != (n_rows, rank) or e0.shape != (rank, n_cols):
-            raise UsageError(f"init shapes {b0.shape}, {e0.shape} do not fit ({n_rows}, {rank}), ({rank}, {n_cols})")
-        if (b0 < 0).any() or (e0 < 0).any():
-            raise UsageError("init must be non-negative")
+        return nndsvda_init(filled, rank)
+    b0, e0 = (np.array(x, dtype=np.float64) for x in init)
+    if b0.shape != (n_rows, rank) or e0.shape != (rank, n_cols):
+        raise UsageError(f"init shapes {b0.shape}, {e0.shape} do not fit ({n_rows}, {rank}), ({rank}, {n_cols})")
+    if (b0 < 0).any() or (e0 < 0).any():
+        raise UsageError("init must be non-negative")
+    return b0, e0
 
-    dt = np.dtype(dtype)
-    data = observed.astype(dt)
-    w = None if mask is None else mask.astype(dt)
-    b = b0.astype(dt)
-    e = e0.astype(dt)
-    # Floors on B and E (not on B E): an entry of either can underflow to zero under repeated multiplicative
-    # shrinking; kept above the floor, every product in B E stays a normal float and M / BE finite. The floors are
-    # far below any value that matters (scikit-learn's mu clips the same way).
-    floor = dt.type(1e-15 if dt == np.float32 else 1e-150)
-    np.maximum(b, floor, out=b)
-    np.maximum(e, floor, out=e)
-    m_sum = float(observed.sum(dtype=np.float64))
-    # log(ratio) is evaluated where M > 0 only: elsewhere 1 is added so the log is 0 (and M * log = 0).
-    log_pad = (data == 0).astype(dt) if (data == 0).any() else None
-    # The sweep runs over column blocks small enough that a block of M, B E and the ratio stay in the CPU's L2
-    # cache: the E update is separable by column, and the next B update's numerator (ratio E^T) is a sum over
-    # columns, so one pass per sweep after the B update does both halves. Same arithmetic as the textbook order.
-    # Each block is stored C-contiguous on its own: BLAS writes into it directly (a strided view of one big array
-    # makes matmul go through a copy, twice as slow).
-    block = max(64, int(block_bytes // (3 * dt.itemsize * n_rows)))
-    spans = [slice(j, min(j + block, n_cols)) for j in range(0, n_cols, block)]
-    blocks = [_Block(data[:, j], None if w is None else w[:, j], None if log_pad is None else log_pad[:, j],
-                     e[:, j]) for j in spans]
-    numer_b = np.zeros_like(b)
-    denom_b = np.zeros_like(b) if w is not None else None
 
-    def accumulate_b(k: _Block, want_d: bool) -> float:
+def fit_nmf(
+    m: np.ndarray,
+    rank: int,
+    *,
+    mask: np.ndarray | None = None,
+    init: tuple[np.ndarray, np.ndarray] | None = None,
+    max_iter: int = 500,
+    tol: float = 1e-6,
+    dtype=np.float32,
+    track_divergence: bool = True,
+    check_every: int = 1,
+    progress: Callable[[int, float], None] | None = None,
+    block_bytes: int = 1 << 19,
+) -> NMFResult:
+    """Factorise M ~ B E under the KL divergence (Lee & Seung multiplicative updates, NIPS-2000 form).
+
+    One sweep updates B then E::
+
+        B <- B * ((W*M / BE) E^T) / (W E^T)
+        E <- E * (B^T (W*M / BE)) / (B^T W)
+
+    where W is the 0/1 mask of observed entries (all ones without a mask; then the denominators are the row sums
+    of E and the column sums of B). In named steps, as scikit-learn splits its own: :func:`_check_data`,
+    :func:`_initial_factors`, the sweep and its divergence (:class:`_Sweep`), :func:`_finish`. The work is done in
+    ``dtype`` (float32 by default: half the memory traffic, and these products are memory-bound); the divergence
+    is accumulated in float64.
+
+    Args:
+        m: (n, m) non-negative data; entries where ``mask`` is False may hold anything (NaN included).
+        rank: r.
+        mask: (n, m) bool, True where observed.
+        init: (B0, E0); NNDSVDa of M (missing entries set to the row mean) when None.
+        max_iter: sweep cap.
+        tol: stop when the divergence's relative decrease, per sweep, is below this (0 = run all sweeps).
+        track_divergence: evaluate D every ``check_every`` sweeps; with False only the first and last are
+            evaluated and ``tol`` is ignored.
+        check_every: sweeps between evaluations of D (each costs a log per entry, as much as a sweep): the
+            convergence test then asks the decrease over those sweeps to be below ``check_every`` x ``tol``
+            (scikit-learn checks every 10). The history holds D at sweep 0, every ``check_every``-th and the last
+            (``NMFResult.divergence_sweeps``).
+        progress: called as progress(sweep, divergence) after each sweep whose divergence is evaluated.
+    """
+    observed, mask = _check_data(m, rank, mask)
+    b0, e0 = _initial_factors(observed, mask, rank, init)
+    check_every = max(1, int(check_every))
+    sweep = _Sweep(observed, mask, b0, e0, np.dtype(dtype), block_bytes)
+    history = [sweep.first_divergence()]
+    sweeps_at = [0]
+    converged = False
+    sweeps = 0
+    for sweeps in range(1, max_iter + 1):
+        # D costs a log per entry, as much as the sweep itself: evaluated only when the convergence test reads it.
+        want = (track_divergence and sweeps % check_every == 0) or sweeps == max_iter
+        d = sweep.run(want)
+        if not want:
+            continue
+        history.append(d)
+        sweeps_at.append(sweeps)
+        if progress is not None:
+            progress(sweeps, d)
+        if track_divergence and tol > 0:
+            prev = history[-2]
+            if prev - d <= tol * (sweeps_at[-1] - sweeps_at[-2]) * max(abs(prev), _TINY):
+                converged = True
+                break
+    return _finish(sweep.b, sweep.weights(), history, sweeps_at, sweeps, converged)
+
+
+def _finish(b, e, history, sweeps_at, sweeps, converged) -> NMFResult:
+    """Step 6: float64 factors with B's columns scaled to sum 1 (E scaled to match: B E unchanged)."""
+    b64 = b.astype(np.float64)
+    e64 = np.array(e, dtype=np.float64)
+    scale = b64.sum(axis=0)
+    scale[scale <= 0] = 1.0
+    b64 /= scale
+    e64 *= scale[:, None]
+    return NMFResult(basis=b64, weights=e64, divergence=np.array(history), n_iter=sweeps, converged=converged,
+                     divergence_sweeps=np.array(sweeps_at))
+
+
+class _Sweep:
+    """Steps 3 to 5: the state of the multiplicative sweep and its divergence.
+
+    The work is done in ``dtype`` with every n x m temporary allocated once. The sweep runs over column blocks
+    small enough that a block of M, B E and the ratio stay in the CPU's L2 cache: the E update is separable by
+    column, and the next B update's numerator (ratio E^T) is a sum over columns, so one pass per sweep after the B
+    update does both halves. Same arithmetic as the textbook order. Each block is stored C-contiguous on its own:
+    BLAS writes into it directly (a strided view of one big array makes matmul go through a copy, twice as slow).
+    """
+
+    def __init__(self, observed, mask, b0, e0, dt, block_bytes):
+        n_rows, n_cols = observed.shape
+        data = observed.astype(dt)
+        self.w = w = None if mask is None else mask.astype(dt)
+        self.b = b0.astype(dt)
+        e = e0.astype(dt)
+        # Floors on B and E (not on B E): an entry of either can underflow to zero under repeated multiplicative
+        # shrinking; kept above the floor, every product in B E stays a normal float and M / BE finite. The
+        # floors are far below any value that matters (scikit-learn's mu clips the same way).
+        self.floor = dt.type(1e-15 if dt == np.float32 else 1e-150)
+        np.maximum(self.b, self.floor, out=self.b)
+        np.maximum(e, self.floor, out=e)
+        self.m_sum = float(observed.sum(dtype=np.float64))
+        # log(ratio) is evaluated where M > 0 only: elsewhere 1 is added so the log is 0 (and M * log = 0).
+        log_pad = (data == 0).astype(dt) if (data == 0).any() else None
+        block = max(64, int(block_bytes // (3 * dt.itemsize * n_rows)))
+        spans = [slice(j, min(j + block, n_cols)) for j in range(0, n_cols, block)]
+        self.blocks = [_Block(data[:, j], None if w is None else w[:, j],
+                              None if log_pad is None else log_pad[:, j], e[:, j]) for j in spans]
+        self.numer_b = np.zeros_like(self.b)
+        self.denom_b = np.zeros_like(self.b) if w is not None else None
+
+    def first_divergence(self) -> float:
+        """D at the start (and the first B update's numerators)."""
+        return sum(self._accumulate_b(k, True) for k in self.blocks) - self.m_sum + self._approx_sum()
+
+    def run(self, want_d: bool) -> float:
+        """One sweep, B then E; D after it when ``want_d`` (else 0)."""
+        b, floor, w = self.b, self.floor, self.w
+        # Step 3, B: with a mask, a row (marker) or column (frame) that is never observed has a zero denominator
+        # (and a zero numerator): floored, its factor goes to the floor instead of 0 / 0 = NaN spreading.
+        e_row_sums = sum(k.e.sum(axis=1) for k in self.blocks)
+        b *= self.numer_b / (e_row_sums if w is None else np.maximum(self.denom_b, floor))
+        np.maximum(b, floor, out=b)
+        self.numer_b[:] = 0
+        if w is not None:
+            self.denom_b[:] = 0
+        b_t = np.ascontiguousarray(b.T)
+        col_sums = b.sum(axis=0)[:, None]
+        # Step 4, E, block by block, and the next B update's numerators from the new E.
+        m_log_ratio = 0.0
+        for k in self.blocks:
+            np.matmul(b, k.e, out=k.approx)
+            np.divide(k.data, k.approx, out=k.ratio)
+            if k.w is not None:
+                np.multiply(k.ratio, k.w, out=k.ratio)
+            np.matmul(b_t, k.ratio, out=k.numer_e)
+            k.numer_e /= col_sums if k.w is None else np.maximum(b_t @ k.w, floor)
+            k.e *= k.numer_e
+            np.maximum(k.e, floor, out=k.e)
+            m_log_ratio += self._accumulate_b(k, want_d)
+        # Step 5, D = sum M log(M / BE) - sum M + sum W BE.
+        return m_log_ratio - self.m_sum + self._approx_sum() if want_d else 0.0
+
+    def _accumulate_b(self, k: "_Block", want_d: bool) -> float:
         """Adds block k's share of ratio E^T (and W E^T) for the next B update; returns its part of sum M log ratio."""
-        np.matmul(b, k.e, out=k.approx)
+        np.matmul(self.b, k.e, out=k.approx)
         np.divide(k.data, k.approx, out=k.ratio)
         if k.w is not None:
             np.multiply(k.ratio, k.w, out=k.ratio)
-            denom_b.__iadd__(k.w @ k.e.T)
-        numer_b.__iadd__(k.ratio @ k.e.T)
+            self.denom_b.__iadd__(k.w @ k.e.T)
+        self.numer_b.__iadd__(k.ratio @ k.e.T)
         if not want_d:
             return 0.0
         sc = k.scratch
@@ -211,59 +306,15 @@ def fit_nmf(
         # about 1e-7 relative and four times cheaper than a float64 cast of every entry.
         return float(sc.sum(axis=0).sum(dtype=np.float64))
 
-    def approx_sum() -> float:
-        if w is None:
-            e_sums = sum(k.e.sum(axis=1, dtype=np.float64) for k in blocks)
-            return float(b.sum(axis=0, dtype=np.float64) @ e_sums)
+    def _approx_sum(self) -> float:
+        if self.w is None:
+            e_sums = sum(k.e.sum(axis=1, dtype=np.float64) for k in self.blocks)
+            return float(self.b.sum(axis=0, dtype=np.float64) @ e_sums)
         # Column sums in the working precision, their total in float64 (as for sum M log ratio).
-        return float(sum((k.w * k.approx).sum(axis=0).sum(dtype=np.float64) for k in blocks))
+        return float(sum((k.w * k.approx).sum(axis=0).sum(dtype=np.float64) for k in self.blocks))
 
-    m_log_ratio = sum(accumulate_b(k, True) for k in blocks)
-    history = [m_log_ratio - m_sum + approx_sum()]
-    converged = False
-    sweeps = 0
-    for sweeps in range(1, max_iter + 1):
-        # With a mask, a row (marker) or column (frame) that is never observed has a zero denominator (and a zero
-        # numerator): floored, its factor goes to the floor instead of 0 / 0 = NaN spreading through B and E.
-        e_row_sums = sum(k.e.sum(axis=1) for k in blocks)
-        b *= numer_b / (e_row_sums if w is None else np.maximum(denom_b, floor))
-        np.maximum(b, floor, out=b)
-        numer_b[:] = 0
-        if w is not None:
-            denom_b[:] = 0
-        b_t = np.ascontiguousarray(b.T)
-        col_sums = b.sum(axis=0)[:, None]
-        want = track_divergence or sweeps == max_iter
-        m_log_ratio = 0.0
-        for k in blocks:
-            np.matmul(b, k.e, out=k.approx)
-            np.divide(k.data, k.approx, out=k.ratio)
-            if k.w is not None:
-                np.multiply(k.ratio, k.w, out=k.ratio)
-            np.matmul(b_t, k.ratio, out=k.numer_e)
-            k.numer_e /= col_sums if k.w is None else np.maximum(b_t @ k.w, floor)
-            k.e *= k.numer_e
-            np.maximum(k.e, floor, out=k.e)
-            m_log_ratio += accumulate_b(k, want)
-        if want:
-            d = m_log_ratio - m_sum + approx_sum()
-            history.append(d)
-            if progress is not None:
-                progress(sweeps, d)
-            if track_divergence and tol > 0:
-                prev = history[-2]
-                if prev - d <= tol * max(abs(prev), _TINY):
-                    converged = True
-                    break
-
-    e = np.concatenate([k.e for k in blocks], axis=1)
-    b64 = b.astype(np.float64)
-    e64 = e.astype(np.float64)
-    scale = b64.sum(axis=0)
-    scale[scale <= 0] = 1.0
-    b64 /= scale
-    e64 *= scale[:, None]
-    return NMFResult(basis=b64, weights=e64, divergence=np.array(history), n_iter=sweeps, converged=converged)
+    def weights(self) -> np.ndarray:
+        return np.concatenate([k.e for k in self.blocks], axis=1)
 
 
 class _Block:

@@ -475,3 +475,24 @@ def test_projection_of_an_empty_frame_is_zero():
 def test_bad_basis_is_a_usage_error(basis):
     with pytest.raises(UsageError):
         KLProjector(basis)
+
+
+# ------------------------------------------------------------------------------- fit: divergence every k sweeps
+def test_divergence_every_k_sweeps_records_those_sweeps_and_the_last():
+    m = noisy_matrix()
+    result = fit_nmf(m, 4, max_iter=35, tol=0, check_every=10)
+    np.testing.assert_array_equal(result.divergence_sweeps, [0, 10, 20, 30, 35])
+    every = fit_nmf(m, 4, max_iter=35, tol=0)
+    # The same sweeps (the divergence is only read, never fed back): the same factors and the same D at those sweeps.
+    np.testing.assert_allclose(result.basis @ result.weights, every.basis @ every.weights, rtol=1e-6)
+    np.testing.assert_allclose(result.divergence, every.divergence[[0, 10, 20, 30, 35]], rtol=1e-9)
+
+
+def test_divergence_every_k_sweeps_stops_on_the_decrease_per_sweep():
+    m = noisy_matrix()
+    result = fit_nmf(m, 4, max_iter=5000, tol=1e-4, check_every=10)
+    assert result.converged and result.n_iter % 10 == 0 and result.n_iter < 5000
+    d = result.divergence
+    assert (d[-2] - d[-1]) <= 10 * 1e-4 * d[-2]
+    assert np.all((d[:-2] - d[1:-1]) > 10 * 1e-4 * d[:-2])  # not earlier than it had to
+    assert np.all(np.diff(d) <= 0)
