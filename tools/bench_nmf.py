@@ -3,7 +3,9 @@
 
 Both NMFs start from the same B and E (NNDSVDa), run the same number of sweeps at the same rank, with no early
 stop (scikit-learn: ``NMF(beta_loss='kullback-leibler', solver='mu', init='custom', tol=0)``), in one process.
-Prints wall time and the final divergence D(M || BE) (evaluated in float64 by one function for both).
+Prints wall time and the final divergence D(M || BE) (evaluated in float64 by one function for both). Then the
+fit as ``calibrate`` runs it (the selective method's rows, tol 1e-6, the divergence every 10 sweeps) beside
+scikit-learn running the same number of sweeps from the same start, and the 1-minute load average.
 
     OPENBLAS_NUM_THREADS=1 .venv/bin/python tools/bench_nmf.py [--data tests/data/animface]
 """
@@ -91,6 +93,42 @@ def main(argv=None) -> int:
         for name, t, d in rows:
             print(f"{label:36s} {name:34s} {t:8.3f} {d:14.6g} {t_peer / t:7.2f}x")
 
+    # As `calibrate` runs it: the selective method's sign-split displacement rows, tol 1e-6 with the divergence
+    # every NMF_CHECK_EVERY sweeps, at most 400 sweeps; the peer runs the same number of sweeps from the same start.
+    from streamer.core.methods import NMF_CHECK_EVERY, NMFOptions, split_signs
+
+    jaw = args.data / "JawMoCap.c3d"
+    if jaw.exists():
+        from streamer.core.calibration import calibrate
+        from streamer.core.stabilise import stabilise_frames
+        from streamer.formats.takes import read_take
+
+        take = read_take(jaw)
+        cal = calibrate(take, components=args.rank, neutral=(0, 30), max_iter=1)
+        head, _ = stabilise_frames(take.frames, cal.stabiliser())
+        delta = (head - cal.neutral).reshape(take.n_frames, -1).T
+        if np.isfinite(delta).all():
+            m = split_signs(delta)
+            b0, e0 = nndsvda_init(m, args.rank)
+            options = NMFOptions(rank=args.rank)
+            t_ours, res = time_it(lambda: fit_nmf(m, args.rank, init=(b0, e0), max_iter=options.max_iter,
+                                                  tol=options.tol, check_every=NMF_CHECK_EVERY), args.repeats)
+
+            def peer_same():
+                model = NMF(n_components=args.rank, beta_loss="kullback-leibler", solver="mu", init="custom", tol=0,
+                            max_iter=res.n_iter)
+                w = model.fit_transform(m, W=b0.copy(), H=e0.copy())
+                return w, model.components_
+
+            t_peer, (w, h) = time_it(peer_same, args.repeats)
+            label = f"Jaw selective rows {m.shape[0]} x {m.shape[1]}"
+            print(f"\nAs calibrate runs it (tol {options.tol}, D every {NMF_CHECK_EVERY} sweeps): {res.n_iter} sweeps,"
+                  f" converged={res.converged}; the peer runs as many")
+            print(f"{label:36s} {'scikit-learn mu (float64)':34s} {t_peer:8.3f} {kl_divergence(m, w @ h):14.6g} {1:7.2f}x")
+            print(f"{label:36s} {'streamer fit_nmf (as calibrate)':34s} {t_ours:8.3f}"
+                  f" {kl_divergence(m, res.basis @ res.weights):14.6g} {t_peer / t_ours:7.2f}x")
+
+    print(f"\nLoad average: {os.getloadavg()[0]:.2f}")
     # Per-frame projection: the live path's cost, warm-started frame to frame as in the daemon.
     print()
     print("Projection of one frame on a frozen basis (projected Newton, KKT tolerance 1e-9), warm-started")

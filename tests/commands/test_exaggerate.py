@@ -262,3 +262,28 @@ def test_bad_input_through_the_installed_command(streamer_process, calibrations,
                               "--rate", "1", "-o", tmp_path / "out.c3d")
     assert result.returncode == 0, result.stderr
     assert_identity(animface_excerpts["Jaw"], tmp_path / "out.c3d")
+
+
+# ---------------------------------------------------------------------------------------- several takes, --jobs
+def test_several_takes_in_parallel_equal_one_at_a_time(cli, calibrations, animface_excerpts, tmp_path):
+    from streamer.formats.takes import read_take
+
+    cal = calibrations["Jaw", "selective"]
+    takes = [animface_excerpts["Jaw"], animface_excerpts["Cheeks"]]
+    code, stdout, err = cli("exaggerate", *takes, "-c", cal, "-o", tmp_path / "out", "--jobs", "2")
+    assert code == 0, err
+    summaries = [json.loads(line) for line in stdout.strip().splitlines()]
+    assert [s["frames"] for s in summaries] == [300, 300]
+    for take in takes:
+        single = tmp_path / f"single-{take.name}"
+        assert cli("exaggerate", take, "-c", cal, "-o", single)[0] == 0
+        np.testing.assert_array_equal(read_take(tmp_path / "out" / take.name).frames, read_take(single).frames)
+
+
+def test_several_takes_one_bad_the_others_written(cli, calibrations, animface_excerpts, tmp_path):
+    bad = write_bytes(tmp_path / "bad.c3d", b"not a c3d file at all")
+    code, _, err = cli("exaggerate", animface_excerpts["Jaw"], bad, "-c", calibrations["Jaw", "selective"],
+                       "-o", tmp_path / "out", "--jobs", "2")
+    assert code == 1
+    assert "bad.c3d" in last_line(err)
+    assert (tmp_path / "out" / animface_excerpts["Jaw"].name).exists()
