@@ -3,9 +3,13 @@
 beside python-osc's, how many performers one 2-core machine sustains at 120 Hz, and how fast the daemon stops.
 
     OPENBLAS_NUM_THREADS=1 .venv/bin/python tools/bench_daemon.py [--data tests/data/animface] [--seconds 4]
+        [--baseline ../perf-baseline] [--rounds 3] [--skip codec,latency,performers,stop]
 
 1. Processing: ``Pipeline.push`` on every frame of the JawMoCap take (41 markers), calibrated at rank 8 and 16,
-   without and with the muscle solve (rig streamer-face), statistics "running" (the daemon's default); p50/p99.
+   without and with the muscle solve (rig streamer-face, adapted), statistics "running" (the daemon's default);
+   p50/p99 in a tight loop and cold (a frame every 16 ms), beside the peer checkout given by ``--baseline``
+   (today's code in a worktree of its own), each side in its own process, alternating; then both sides' outputs
+   compared.
 2. Codec: decoding a ``/mocap/frame`` and encoding ``/streamer/markers`` with ours and with python-osc.
 3. End-to-end latency: one process sends ``/mocap/frame`` at 60, 120 and 240 Hz and receives ``/streamer/markers``
    (a single-threaded select loop: no GIL hand-offs between a sender and a receiver thread); the same sender and
@@ -100,33 +104,58 @@ def calibrations(take, folder: Path):
     return out
 
 
-def bench_processing(take, cals):
-    from streamer.core.adaptation import performer_rig
-    from streamer.core.frames import MarkerFrame
-    from streamer.core.pipeline import Pipeline
-    from streamer.core.solve import ContractionSolver
-    from streamer.rigs import load_rig
+def run_side(root: Path, calibration: Path, take_path: Path, *extra) -> dict:
+    """One side of the processing comparison, in a process of its own that imports only ``root``'s streamer
+    (tools/process_frames.py)."""
+    cmd = [sys.executable, str(REPO / "tools" / "process_frames.py"), "--root", str(root), "--calibration",
+           str(calibration), "--take", str(take_path), *map(str, extra)]
+    out = subprocess.run(cmd, capture_output=True, text=True, check=True, cwd=REPO)
+    return json.loads(out.stdout.strip().splitlines()[-1])
 
-    frames = take.reorder(cals[8][0].markers).frames
+
+def bench_processing(take_path: Path, cals, baseline: Path | None, rounds: int, folder: Path):
+    """Pipeline.push with and without the muscle solve (rank 8 and 16, statistics running), this checkout against
+    the peer checkout (``--baseline``) in the same run: the two sides alternate ``rounds`` times and the table
+    shows each side's median over the rounds. Tight loop, and cold (one frame every 16 ms, 600 frames: the process
+    sleeps between frames as a 60 Hz daemon does). Results: the peer's and ours, element by element."""
+    sides = [("this checkout", REPO)] + ([("peer " + baseline.name, baseline)] if baseline else [])
+    print("\n## Per-frame processing (Pipeline.push, JawMoCap, 41 markers, statistics running)\n")
+    print(f"Each figure: the median over {rounds} alternating runs of each side; ratio = peer / this.\n")
+    print("| rank | solve | loop | side | p50 ms | p99 ms | max ms | residual sum | ratio p50 | ratio p99 |")
+    print("|---|---|---|---|---|---|---|---|---|---|")
     rows = []
-    for rank, (cal, _) in cals.items():
-        rig, _ = performer_rig(load_rig("streamer-face"), cal.rig_adaptation)
-        for with_solve in (False, True):
-            solver = ContractionSolver(rig, cal.markers, cal.neutral) if with_solve else None
-            pipeline = Pipeline(cal, rate=1.5, stats="running", solver=solver)
-            times = np.empty(len(frames))
-            clock = time.perf_counter_ns
-            for i, f in enumerate(frames):
-                start = clock()
-                pipeline.push(MarkerFrame(i, i / take.rate, f))
-                times[i] = clock() - start
-            p50, p99 = percentiles(times[10:] / 1e6)  # the first frames warm caches up
-            rows.append((rank, "yes" if with_solve else "no", p50, p99, float(times.max() / 1e6)))
-    print("\n## Per-frame processing (Pipeline.push, JawMoCap, 41 markers, %d frames)\n" % len(frames))
-    print("| rank | muscle solve | p50 ms | p99 ms | max ms |")
-    print("|---|---|---|---|---|")
-    for rank, solve, p50, p99, worst in rows:
-        print(f"| {rank} | {solve} | {p50:.3f} | {p99:.3f} | {worst:.3f} |")
+    for rank, (cal, path) in cals.items():
+        for solve in (False, True):
+            for loop, extra in (("tight", ()), ("cold 60 Hz", ("--interval-ms", 16, "--frames", 600))):
+                if loop != "tight" and rank != 8:
+                    continue
+                args = (*extra, *(["--solve"] if solve else []))
+                runs = {name: [] for name, _ in sides}
+                for _ in range(rounds):
+                    for name, root in sides:
+                        runs[name].append(run_side(root, path, take_path, *args))
+                median = {name: {k: float(np.median([r[k] for r in rs])) for k in rs[0]} for name, rs in runs.items()}
+                ours = median["this checkout"]
+                for name, _ in sides:
+                    m = median[name]
+                    ratio = (f"{m['p50_ms'] / ours['p50_ms']:.2f} | {m['p99_ms'] / ours['p99_ms']:.2f}"
+                             if name != "this checkout" else "| ")
+                    print(f"| {rank} | {'yes' if solve else 'no'} | {loop} | {name} | {m['p50_ms']:.3f} |"
+                          f" {m['p99_ms']:.3f} | {m['max_ms']:.3f} | {m.get('residual_sum', float('nan')):.6g} |"
+                          f" {ratio} |")
+                rows.append((rank, solve, loop, median))
+    if baseline:
+        # The same result: both sides' outputs frame by frame (rank 8, solve on, tight loop).
+        saved = {}
+        for name, root in sides:
+            saved[name] = folder / f"{name.replace(' ', '_')}.npz"
+            run_side(root, cals[8][1], take_path, "--solve", "--save", saved[name])
+        a, b = (np.load(saved[name]) for name, _ in sides)
+        print("\nSame result (rank 8, solve on): largest difference this checkout - peer over the take:"
+              f" markers {np.nanmax(np.abs(a['exaggerated'] - b['exaggerated'])):.2e} mm,"
+              f" weights {np.nanmax(np.abs(a['weights'] - b['weights'])):.2e},"
+              f" contractions {np.nanmax(np.abs(a['contractions'] - b['contractions'])):.2e};"
+              f" residual sum {a['residual'].sum():.9g} vs {b['residual'].sum():.9g}")
     print(f"\nLoad average after: {load()}.")
     return rows
 
@@ -391,6 +420,9 @@ def main():
     parser.add_argument("--most", type=int, default=6, help="most performers to try")
     parser.add_argument("--skip", default="", help="comma-separated parts to skip: processing,codec,latency,"
                                                     "performers,stop")
+    parser.add_argument("--baseline", type=Path, help="peer checkout for the processing part (today's code, e.g. "
+                                                      "git worktree add ../perf-baseline 7475aeb)")
+    parser.add_argument("--rounds", type=int, default=3, help="alternating runs of each side (processing)")
     args = parser.parse_args()
     skip = set(filter(None, args.skip.split(",")))
     from streamer.formats.takes import read_take
@@ -405,7 +437,7 @@ def main():
         folder = Path(tmp)
         cals = calibrations(take, folder)
         if "processing" not in skip:
-            bench_processing(take, cals)
+            bench_processing(jaw, cals, args.baseline, args.rounds, folder)
         if "codec" not in skip:
             bench_codec(take)
         if "latency" not in skip:

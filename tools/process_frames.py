@@ -88,13 +88,18 @@ def main(argv=None) -> int:
     ms = times[10:] / 1e6  # the first frames compile and warm caches up
     p50, p99 = np.percentile(ms, [50, 99])
     report = {"frames": len(frames), "p50_ms": float(p50), "p99_ms": float(p99), "max_ms": float(ms.max())}
+    residual = np.zeros(len(results))
     if solver is not None:
-        residual = [float(np.nansum((solver.forward(r.contractions) - r.exaggerated_head) ** 2)) for r in results]
-        report["residual_sum"] = float(np.sum(residual))
+        # The solve's residual per frame: squared distance of the rig's markers (under the solved contractions,
+        # mapped back to the performer) to the exaggerated markers, over the markers the solve uses.
+        residual = np.array([np.nansum((solver.forward(r.contractions) - r.exaggerated_head) ** 2) for r in results])
+        report["residual_sum"] = float(residual.sum())
     if args.save:
-        np.savez(args.save, exaggerated=np.array([r.exaggerated for r in results]),
-                 weights=np.array([r.weights for r in results]),
-                 contractions=np.array([r.contractions if r.contractions is not None else [] for r in results]))
+        np.savez_compressed(args.save, exaggerated=np.array([r.exaggerated for r in results]),
+                            weights=np.array([r.weights for r in results]),
+                            contractions=np.array([r.contractions if r.contractions is not None else []
+                                                   for r in results]),
+                            residual=residual)
     print(json.dumps(report))
     return 0
 
