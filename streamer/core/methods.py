@@ -25,7 +25,7 @@ from numba import njit
 
 from streamer.core.nanstats import nan_median
 from streamer.core.cartoon import CausalCartoonFilter, cartoon_exaggerate, dominant_frequency, sigma_for_frequency
-from streamer.core.nmf import KLProjector, fit_nmf
+from streamer.core.nmf import KLProjector, _kl_project, fit_nmf
 from streamer.core.stats import WeightStats
 from streamer.errors import UsageError
 
@@ -394,10 +394,6 @@ class SelectiveExaggerator(Exaggerator):
         return e
 
     def step(self, head, rates, time):
-        delta = head - self.neutral
-        e = self._project(delta)
-        self.stats.update(e, time)
-        scale = self.marker_scale()
         rates = np.asarray(rates, dtype=np.float64)
         # After a control change (rate, parameters, neutral) the slew limit's cap is lifted until the output has
         # reached its new target, so a still face settles onto the new Θ within a few frames.
@@ -405,23 +401,31 @@ class SelectiveExaggerator(Exaggerator):
         if self._settling is None or control != self._control:
             self._settling = np.ones(head.shape[0], dtype=bool)
             self._control = control
-        out = np.empty_like(head)
-        if self.knee_ratio is None:
-            _selective_output(head, delta, self.neutral, rates, scale, self.full_at, self.slope_margin,
-                              self.knee_floor, 0.0, self.rigid, False, self.catch_up, float(time),
-                              self._settling, head, head, self._no_times, self._no_times, RECENT_SPEED_SECONDS, out)
-            return out
-        if self._last_head is None:
+        slew = self.knee_ratio is not None
+        if slew and self._last_head is None:
             # Per marker: where it was last seen, what was output then, and when (a marker that drops out keeps
             # these, so on its return it is limited by how far it moved meanwhile instead of jumping to its target).
             self._last_head = np.full_like(head, np.nan)
             self._last_out = np.full_like(head, np.nan)
             self._last_time = np.full(head.shape[0], float(time))
             self._recent_step = np.zeros(head.shape[0])
-        _selective_output(head, delta, self.neutral, rates, scale, self.full_at, self.slope_margin,
-                          self.knee_floor, self.knee_ratio, self.rigid, True, self.catch_up, float(time),
-                          self._settling, self._last_head, self._last_out, self._last_time, self._recent_step,
-                          RECENT_SPEED_SECONDS, out)
+        stats = self.stats
+        alpha = stats.advance(time)
+        projector = self.projector
+        out = np.empty_like(head)
+        e = np.empty(self.basis.shape[1])
+        start = self._weights
+        iterations, converged = _selective_frame(
+            head, self.neutral, self._split, self._present2, projector.basis, start if start is not None else e,
+            start is not None, projector.tol, projector.max_iter, projector.newton_stop, e,
+            stats.mean, stats.var, alpha, not stats.frozen, self.abs_basis, self.stats_scale_ratio,
+            self.calibrated_scale, RUNNING_SCALE_FLOOR, rates, self.full_at, self.slope_margin, self.knee_floor,
+            self.knee_ratio if slew else 0.0, self.rigid, slew, self.catch_up, float(time), self._settling,
+            self._last_head if slew else head, self._last_out if slew else head,
+            self._last_time if slew else self._no_times, self._recent_step if slew else self._no_times,
+            RECENT_SPEED_SECONDS, out)
+        projector.last_iterations, projector.last_converged = iterations, converged
+        self._weights = e
         return out
 
     def fill(self, head):
@@ -556,6 +560,56 @@ def _selective_output(head, delta, neutral, rates, scale, full_at, slope_margin,
         last_out[i, 0], last_out[i, 1], last_out[i, 2] = out[i, 0], out[i, 1], out[i, 2]
         last_time[i] = time
         recent_step[i] = recent
+
+
+
+@njit(cache=True, error_model="numpy")
+def _selective_frame(head, neutral, split, present2, basis, start, has_start, tol, max_iter, newton_stop, e,
+                     stats_mean, stats_var, alpha, running, abs_basis, stats_scale_ratio, calibrated_scale,
+                     scale_floor, rates, full_at, slope_margin, knee_floor, knee_ratio, rigid, slew, catch_up, time,
+                     settling, last_head, last_out, last_time, recent_step, recent_seconds, out):
+    """One frame of :class:`SelectiveExaggerator` in one compiled call (a live frame's Python and dispatch cost
+    is paid once): the displacement and its sign-split rows (:func:`_split_displacement`), the weights e
+    (:func:`~streamer.core.nmf._kl_project`, warm-started from ``start``), the running statistics' update with
+    weight ``alpha`` (:meth:`WeightStats.update`'s arithmetic; 0: no update), the reference displacement per
+    marker (:meth:`SelectiveExaggerator.marker_scale`), then the expander and slew limit
+    (:func:`_selective_output`). Returns the projection's (iterations, converged)."""
+    k = head.shape[0]
+    delta = np.empty((k, 3))
+    for i in range(k):
+        for c in range(3):
+            delta[i, c] = head[i, c] - neutral[i, c]
+    all_present = _split_displacement(delta, split, present2)
+    if all_present:
+        present2[:] = True
+    iterations, converged = _kl_project(basis, split, present2, start, has_start, tol, max_iter, newton_stop, e)
+    r = e.size
+    if running and alpha > 0.0:
+        for j in range(r):
+            d = e[j] - stats_mean[j]
+            stats_mean[j] += alpha * d
+            stats_var[j] = (1.0 - alpha) * (stats_var[j] + alpha * d * d)
+    if running:
+        # The 2σ figure per marker (marker_scale_from_stats), times the calibration's ratio, never below
+        # scale_floor of the calibration's reference.
+        threshold = np.empty(r)
+        for j in range(r):
+            threshold[j] = stats_mean[j] + 2.0 * np.sqrt(stats_var[j])
+        scale = np.empty(k)
+        for i in range(k):
+            total = 0.0
+            for c in range(3):
+                v = 0.0
+                for j in range(r):
+                    v += abs_basis[3 * i + c, j] * threshold[j]
+                total += v * v
+            scale[i] = max(stats_scale_ratio[i] * np.sqrt(total), scale_floor * calibrated_scale[i])
+    else:
+        scale = calibrated_scale
+    _selective_output(head, delta, neutral, rates, scale, full_at, slope_margin, knee_floor, knee_ratio, rigid,
+                      slew, catch_up, time, settling, last_head, last_out, last_time, recent_step, recent_seconds,
+                      out)
+    return iterations, converged
 
 
 def marker_scale_from_stats(abs_basis: np.ndarray, mean: np.ndarray, std: np.ndarray) -> np.ndarray:

@@ -35,18 +35,26 @@ class WeightStats:
     def std(self) -> np.ndarray:
         return np.sqrt(self.var)
 
-    def update(self, weights: np.ndarray, time: float) -> None:
-        """Fold one frame's weights (r,) in; ``time`` in seconds. No-op when frozen."""
+    def advance(self, time: float) -> float:
+        """Move the clock to ``time`` (seconds) and return the weight the frame there gets, alpha = 1 - exp(-dt /
+        time constant) (0: no update: frozen, the first frame, or time not moving on). A caller that folds the
+        weights in itself (the compiled selective step) applies :meth:`update`'s arithmetic with it."""
         if self.time_constant is None:
-            return
+            return 0.0
         if self._last_time is None:
             dt = 0.0
         else:
             dt = max(0.0, time - self._last_time)
         self._last_time = time
         if dt <= 0.0:
+            return 0.0
+        return 1.0 - math.exp(-dt / self.time_constant)
+
+    def update(self, weights: np.ndarray, time: float) -> None:
+        """Fold one frame's weights (r,) in; ``time`` in seconds. No-op when frozen."""
+        alpha = self.advance(time)
+        if alpha <= 0.0:
             return
-        alpha = 1.0 - math.exp(-dt / self.time_constant)
         delta = weights - self.mean
         self.mean += alpha * delta
         # West's incremental form of an exponentially weighted variance.
