@@ -22,6 +22,15 @@ SHARED_DATA = REPO / "tests" / "data"
 ANIMFACE = SHARED_DATA / "animface"
 
 
+@pytest.fixture(scope="session", autouse=True)
+def compiled_kernels():
+    """Compile (or load from numba's cache) the per-frame kernels once, before any test: on a fresh clone that is
+    about a minute, and the daemons the tests start would otherwise each compile them on their first frame."""
+    from streamer.core.compiled import warm_up
+
+    warm_up()
+
+
 @pytest.fixture(scope="session")
 def shared_data() -> Path:
     """The shared data folder; tests that need it skip (with the reason) only where it is absent."""

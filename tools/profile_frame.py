@@ -20,19 +20,20 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 REPO = Path(__file__).resolve().parents[1]
 
-#: Stage -> the functions whose cumulative time it is (file suffix, function name); the first match counts.
+#: Stage -> the functions whose cumulative time it is (file suffix, function name). Rows starting "of which" are
+#: parts of the exaggerator's step (the compiled step has none: it is one call).
 STAGES = (
     ("stabilisation (head fit, to head frame)", (("stabilise.py", "pose"), ("stabilise.py", "to_head"),
                                                   ("stabilise.py", "pose_into"), ("stabilise.py", "clean_pose_into"))),
-    ("projection (KL, projected Newton)", (("methods.py", "_project"),)),
-    ("running statistics, marker scale", (("stats.py", "update"), ("methods.py", "marker_scale"))),
-    ("expander and slew limit", (("methods.py", "_curve"), ("methods.py", "apply_expander"),
-                                 ("methods.py", "_slew_limit"), ("methods.py", "_selective_output"))),
+    ("exaggerator step (selective), all of it", (("methods.py", "step"),)),
+    ("of which projection (KL, projected Newton)", (("methods.py", "_project"),)),
+    ("of which running statistics, marker scale", (("stats.py", "update"), ("methods.py", "marker_scale"))),
+    ("of which expander and slew limit", (("methods.py", "_curve"), ("methods.py", "apply_expander"),
+                                          ("methods.py", "_slew_limit"))),
     ("lip guard", (("lips.py", "apply"),)),
     ("back to capture space", (("stabilise.py", "to_capture"), ("stabilise.py", "capture_into"))),
     ("muscle solve", (("solve.py", "solve"),)),
 )
-
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -72,7 +73,8 @@ def main(argv=None) -> int:
     for stage, functions in STAGES:
         seconds = sum(v[3] for (f, _, name), v in stats.items()
                       if any(f.endswith(suffix) and name == fn for suffix, fn in functions))
-        accounted += seconds
+        if not stage.startswith("of which"):
+            accounted += seconds
         print(f"| {stage} | {seconds / len(frames) * 1e3:.3f} | {seconds / total:.0%} |")
     rest = total - accounted
     print(f"| push itself: checks, small numpy calls, the result | {rest / len(frames) * 1e3:.3f} | {rest / total:.0%} |")
