@@ -18,7 +18,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import shutil
 import subprocess
 import sys
 import tempfile
@@ -99,11 +98,17 @@ def compare_with_peer(take_path: Path, take, baseline: Path, n_takes: int) -> No
         print(f"\nRatio {np.median(fps['this checkout']) / np.median(fps[f'peer {baseline.name}']):.1f}x; largest"
               f" output difference {np.nanmax(np.abs(ours - peer)):.2e} mm,"
               f" same missing markers: {bool(np.array_equal(np.isnan(ours), np.isnan(peer)))}")
+        # Takes long enough that the work, not each worker's start (imports, the compiled kernels from the cache),
+        # is what is measured: the real take looped 10 times (15,900 frames, 2.2 minutes at 120 Hz).
+        from streamer.formats.takes import write_take
+
+        long_take = take.replace(frames=np.concatenate([take.frames] * 10))
         takes = []
         for i in range(n_takes):
-            takes.append(folder / f"take{i}{take_path.suffix}")
-            shutil.copy(take_path, takes[-1])
-        print(f"\n## streamer exaggerate on {n_takes} takes at once (wall time, process start and I/O included)\n")
+            takes.append(folder / f"take{i}.npz")
+            write_take(long_take, takes[-1])
+        print(f"\n## streamer exaggerate on {n_takes} takes of {long_take.n_frames} frames at once (wall time, process"
+              " start and I/O included)\n")
         print("| --jobs | seconds | frames/s |")
         print("|---|---|---|")
         for jobs in (1, 2):
@@ -112,7 +117,7 @@ def compare_with_peer(take_path: Path, take, baseline: Path, n_takes: int) -> No
                             "-o", str(folder / f"out{jobs}"), "--jobs", str(jobs)], check=True, capture_output=True,
                            cwd=repo)
             seconds = time.perf_counter() - started
-            print(f"| {jobs} | {seconds:.2f} | {n_takes * take.n_frames / seconds:.0f} |")
+            print(f"| {jobs} | {seconds:.2f} | {n_takes * long_take.n_frames / seconds:.0f} |")
         print(f"\nLoad average: {os.getloadavg()[0]:.2f}\n")
 
 
