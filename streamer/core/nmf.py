@@ -611,10 +611,11 @@ class KLProjector:
             out: (r,) float64 array to write the weights into (and return); a new one when None.
         """
         e = np.empty(self.basis.shape[1]) if out is None else out
-        f = np.asarray(f, dtype=np.float64)
-        rows = self._all_rows if present is None else np.asarray(present, dtype=bool)
+        # C-contiguous: the compiled iteration takes that one layout (a column of a matrix is copied).
+        f = np.ascontiguousarray(f, dtype=np.float64)
+        rows = self._all_rows if present is None else np.ascontiguousarray(present, dtype=bool)
         has_start = start is not None
-        start = self._no_start if start is None else np.asarray(start, dtype=np.float64)
+        start = self._no_start if start is None else np.ascontiguousarray(start, dtype=np.float64)
         self.last_iterations, self.last_converged = _kl_project(
             self.basis, f, rows, start, has_start, float(self.tol), int(self.max_iter), float(self.newton_stop), e)
         return e

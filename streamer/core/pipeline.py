@@ -228,7 +228,8 @@ class Pipeline:
         caller can send the markers before paying for the muscle solve; the two calls give exactly what one
         ``push`` gives, as long as every frame's :meth:`solve` comes before the next ``push``.
         """
-        positions = np.asarray(frame.positions, dtype=np.float64)
+        # C-contiguous float64: the compiled steps take that one layout (another would compile a variant of its own).
+        positions = np.ascontiguousarray(frame.positions, dtype=np.float64)
         if positions.shape != (len(self.markers), 3):
             raise InputError(f"frame {frame.number}: {positions.shape[0] if positions.ndim else 0} markers,"
                              f" expected {len(self.markers)} x 3")

@@ -529,7 +529,7 @@ class ContractionSolver:
     def _solve_fast(self, markers) -> np.ndarray:
         """:meth:`solve` on the fast model from the warm start: the targets in the hinge frame and the Gauss-Newton
         rounds compiled (:func:`_hinge_targets`, :func:`_gauss_newton`)."""
-        m = np.asarray(markers, dtype=np.float64)
+        m = np.ascontiguousarray(markers, dtype=np.float64)
         if m.shape != (len(self.marker_names), 3):
             raise UsageError(f"a frame must be ({len(self.marker_names)}, 3), got {m.shape}")
         reg, model = self.registration, self._model

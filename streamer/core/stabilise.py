@@ -210,7 +210,7 @@ class HeadStabiliser:
             (R (3, 3), t (3,), fitted: bool).
         """
         r, t = np.empty((3, 3)), np.empty(3)
-        fitted = self.pose_into(np.asarray(positions, dtype=np.float64), previous, r, t, None)
+        fitted = self.pose_into(np.ascontiguousarray(positions, dtype=np.float64), previous, r, t, None)
         return r, t, fitted
 
     def pose_into(self, positions: np.ndarray, previous, r: np.ndarray, t: np.ndarray,
