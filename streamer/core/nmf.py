@@ -18,8 +18,10 @@ from dataclasses import dataclass, field
 from typing import Callable
 
 import numpy as np
+from numba import njit
 from scipy.linalg.lapack import dposv as _dposv
 
+from streamer.core.dense import cholesky, cholesky_substitute
 from streamer.errors import UsageError
 
 #: Floor that keeps B E away from zero where M > 0 (log and division stay finite).
@@ -82,7 +84,8 @@ class NMFResult:
     Attributes:
         basis: (n, r) float64, columns scaled to sum 1 (weights scaled to match; B E is unchanged).
         weights: (r, m) float64.
-        divergence: (sweeps + 1,) D(M || BE) before the first sweep and after each one.
+        divergence: D(M || BE) before the first sweep and after each one evaluated (every sweep by default:
+            (sweeps + 1,); see ``check_every``).
         n_iter: sweeps run.
         converged: the relative decrease fell below ``tol`` before ``max_iter``.
     """
@@ -93,44 +96,13 @@ class NMFResult:
     n_iter: int
     converged: bool
     meta: dict = field(default_factory=dict)
+    #: The sweep each ``divergence`` entry was evaluated after (0: the start); every sweep unless ``check_every``.
+    divergence_sweeps: np.ndarray | None = None
 
 
-def fit_nmf(
-    m: np.ndarray,
-    rank: int,
-    *,
-    mask: np.ndarray | None = None,
-    init: tuple[np.ndarray, np.ndarray] | None = None,
-    max_iter: int = 500,
-    tol: float = 1e-6,
-    dtype=np.float32,
-    track_divergence: bool = True,
-    progress: Callable[[int, float], None] | None = None,
-    block_bytes: int = 1 << 19,
-) -> NMFResult:
-    """Factorise M ~ B E under the KL divergence (Lee & Seung multiplicative updates, NIPS-2000 form).
-
-    One sweep updates B then E::
-
-        B <- B * ((W*M / BE) E^T) / (W E^T)
-        E <- E * (B^T (W*M / BE)) / (B^T W)
-
-    where W is the 0/1 mask of observed entries (all ones without a mask; then the denominators are the row sums
-    of E and the column sums of B). The work is done in ``dtype`` (float32 by default: half the memory traffic,
-    and these products are memory-bound) with every n x m temporary allocated once; the reported divergence is
-    accumulated in float64.
-
-    Args:
-        m: (n, m) non-negative data; entries where ``mask`` is False may hold anything (NaN included).
-        rank: r.
-        mask: (n, m) bool, True where observed.
-        init: (B0, E0); NNDSVDa of M (missing entries set to the row mean) when None.
-        max_iter: sweep cap.
-        tol: stop when the divergence's relative decrease over one sweep is below this (0 = run all sweeps).
-        track_divergence: evaluate D after every sweep (one extra log per entry); with False only the first and
-            last are evaluated and ``tol`` is ignored.
-        progress: called as progress(sweep, divergence) after each sweep.
-    """
+def _check_data(m, rank, mask):
+    """Step 1: the data as float64, its mask (None when everything is observed) and the observed matrix (masked
+    entries 0), refusing what the factorisation cannot take."""
     m = np.asarray(m, dtype=np.float64)
     if m.ndim != 2:
         raise UsageError(f"NMF needs a matrix, got shape {m.shape}")
@@ -148,54 +120,179 @@ def fit_nmf(
         raise UsageError("NMF data has NaN or Inf in observed entries")
     if (observed < 0).any():
         raise UsageError("NMF data must be non-negative (offset or split it first)")
+    return observed, mask
+
+
+def _initial_factors(observed, mask, rank, init):
+    """Step 2: the start (B0, E0): ``init`` checked, or NNDSVDa of the data (missing entries at their row's mean)."""
+    n_rows, n_cols = observed.shape
     if init is None:
         filled = observed
         if mask is not None:
             counts = np.maximum(mask.sum(axis=1, keepdims=True), 1)
             row_mean = observed.sum(axis=1, keepdims=True) / counts
             filled = np.where(mask, observed, row_mean)
-        b0, e0 = nndsvda_init(filled, rank)
-    else:
-        b0, e0 = (np.array(x, dtype=np.float64) for x in init)
-        if b0.shape != (n_rows, rank) or e0.shape != (rank, n_cols):
-            raise UsageError(f"init shapes {b0.shape}, {e0.shape} do not fit ({n_rows}, {rank}), ({rank}, {n_cols})")
-        if (b0 < 0).any() or (e0 < 0).any():
-            raise UsageError("init must be non-negative")
+        return nndsvda_init(filled, rank)
+    b0, e0 = (np.array(x, dtype=np.float64) for x in init)
+    if b0.shape != (n_rows, rank) or e0.shape != (rank, n_cols):
+        raise UsageError(f"init shapes {b0.shape}, {e0.shape} do not fit ({n_rows}, {rank}), ({rank}, {n_cols})")
+    if (b0 < 0).any() or (e0 < 0).any():
+        raise UsageError("init must be non-negative")
+    return b0, e0
 
-    dt = np.dtype(dtype)
-    data = observed.astype(dt)
-    w = None if mask is None else mask.astype(dt)
-    b = b0.astype(dt)
-    e = e0.astype(dt)
-    # Floors on B and E (not on B E): an entry of either can underflow to zero under repeated multiplicative
-    # shrinking; kept above the floor, every product in B E stays a normal float and M / BE finite. The floors are
-    # far below any value that matters (scikit-learn's mu clips the same way).
-    floor = dt.type(1e-15 if dt == np.float32 else 1e-150)
-    np.maximum(b, floor, out=b)
-    np.maximum(e, floor, out=e)
-    m_sum = float(observed.sum(dtype=np.float64))
-    # log(ratio) is evaluated where M > 0 only: elsewhere 1 is added so the log is 0 (and M * log = 0).
-    log_pad = (data == 0).astype(dt) if (data == 0).any() else None
-    # The sweep runs over column blocks small enough that a block of M, B E and the ratio stay in the CPU's L2
-    # cache: the E update is separable by column, and the next B update's numerator (ratio E^T) is a sum over
-    # columns, so one pass per sweep after the B update does both halves. Same arithmetic as the textbook order.
-    # Each block is stored C-contiguous on its own: BLAS writes into it directly (a strided view of one big array
-    # makes matmul go through a copy, twice as slow).
-    block = max(64, int(block_bytes // (3 * dt.itemsize * n_rows)))
-    spans = [slice(j, min(j + block, n_cols)) for j in range(0, n_cols, block)]
-    blocks = [_Block(data[:, j], None if w is None else w[:, j], None if log_pad is None else log_pad[:, j],
-                     e[:, j]) for j in spans]
-    numer_b = np.zeros_like(b)
-    denom_b = np.zeros_like(b) if w is not None else None
 
-    def accumulate_b(k: _Block, want_d: bool) -> float:
+def fit_nmf(
+    m: np.ndarray,
+    rank: int,
+    *,
+    mask: np.ndarray | None = None,
+    init: tuple[np.ndarray, np.ndarray] | None = None,
+    max_iter: int = 500,
+    tol: float = 1e-6,
+    dtype=np.float32,
+    track_divergence: bool = True,
+    check_every: int = 1,
+    progress: Callable[[int, float], None] | None = None,
+    block_bytes: int = 1 << 19,
+) -> NMFResult:
+    """Factorise M ~ B E under the KL divergence (Lee & Seung multiplicative updates, NIPS-2000 form).
+
+    One sweep updates B then E::
+
+        B <- B * ((W*M / BE) E^T) / (W E^T)
+        E <- E * (B^T (W*M / BE)) / (B^T W)
+
+    where W is the 0/1 mask of observed entries (all ones without a mask; then the denominators are the row sums
+    of E and the column sums of B). In named steps, as scikit-learn splits its own: :func:`_check_data`,
+    :func:`_initial_factors`, the sweep and its divergence (:class:`_Sweep`), :func:`_finish`. The work is done in
+    ``dtype`` (float32 by default: half the memory traffic, and these products are memory-bound); the divergence
+    is accumulated in float64.
+
+    Args:
+        m: (n, m) non-negative data; entries where ``mask`` is False may hold anything (NaN included).
+        rank: r.
+        mask: (n, m) bool, True where observed.
+        init: (B0, E0); NNDSVDa of M (missing entries set to the row mean) when None.
+        max_iter: sweep cap.
+        tol: stop when the divergence's relative decrease, per sweep, is below this (0 = run all sweeps).
+        track_divergence: evaluate D every ``check_every`` sweeps; with False only the first and last are
+            evaluated and ``tol`` is ignored.
+        check_every: sweeps between evaluations of D (each costs a log per entry, as much as a sweep): the
+            convergence test then asks the decrease over those sweeps to be below ``check_every`` x ``tol``
+            (scikit-learn checks every 10). The history holds D at sweep 0, every ``check_every``-th and the last
+            (``NMFResult.divergence_sweeps``).
+        progress: called as progress(sweep, divergence) after each sweep whose divergence is evaluated.
+    """
+    observed, mask = _check_data(m, rank, mask)
+    b0, e0 = _initial_factors(observed, mask, rank, init)
+    check_every = max(1, int(check_every))
+    sweep = _Sweep(observed, mask, b0, e0, np.dtype(dtype), block_bytes)
+    history = [sweep.first_divergence()]
+    sweeps_at = [0]
+    converged = False
+    sweeps = 0
+    for sweeps in range(1, max_iter + 1):
+        # D costs a log per entry, as much as the sweep itself: evaluated only when the convergence test reads it.
+        want = (track_divergence and sweeps % check_every == 0) or sweeps == max_iter
+        d = sweep.run(want)
+        if not want:
+            continue
+        history.append(d)
+        sweeps_at.append(sweeps)
+        if progress is not None:
+            progress(sweeps, d)
+        if track_divergence and tol > 0:
+            prev = history[-2]
+            if prev - d <= tol * (sweeps_at[-1] - sweeps_at[-2]) * max(abs(prev), _TINY):
+                converged = True
+                break
+    return _finish(sweep.b, sweep.weights(), history, sweeps_at, sweeps, converged)
+
+
+def _finish(b, e, history, sweeps_at, sweeps, converged) -> NMFResult:
+    """Step 6: float64 factors with B's columns scaled to sum 1 (E scaled to match: B E unchanged)."""
+    b64 = b.astype(np.float64)
+    e64 = np.array(e, dtype=np.float64)
+    scale = b64.sum(axis=0)
+    scale[scale <= 0] = 1.0
+    b64 /= scale
+    e64 *= scale[:, None]
+    return NMFResult(basis=b64, weights=e64, divergence=np.array(history), n_iter=sweeps, converged=converged,
+                     divergence_sweeps=np.array(sweeps_at))
+
+
+class _Sweep:
+    """Steps 3 to 5: the state of the multiplicative sweep and its divergence.
+
+    The work is done in ``dtype`` with every n x m temporary allocated once. The sweep runs over column blocks
+    small enough that a block of M, B E and the ratio stay in the CPU's L2 cache: the E update is separable by
+    column, and the next B update's numerator (ratio E^T) is a sum over columns, so one pass per sweep after the B
+    update does both halves. Same arithmetic as the textbook order. Each block is stored C-contiguous on its own:
+    BLAS writes into it directly (a strided view of one big array makes matmul go through a copy, twice as slow).
+    """
+
+    def __init__(self, observed, mask, b0, e0, dt, block_bytes):
+        n_rows, n_cols = observed.shape
+        data = observed.astype(dt)
+        self.w = w = None if mask is None else mask.astype(dt)
+        self.b = b0.astype(dt)
+        e = e0.astype(dt)
+        # Floors on B and E (not on B E): an entry of either can underflow to zero under repeated multiplicative
+        # shrinking; kept above the floor, every product in B E stays a normal float and M / BE finite. The
+        # floors are far below any value that matters (scikit-learn's mu clips the same way).
+        self.floor = dt.type(1e-15 if dt == np.float32 else 1e-150)
+        np.maximum(self.b, self.floor, out=self.b)
+        np.maximum(e, self.floor, out=e)
+        self.m_sum = float(observed.sum(dtype=np.float64))
+        # log(ratio) is evaluated where M > 0 only: elsewhere 1 is added so the log is 0 (and M * log = 0).
+        log_pad = (data == 0).astype(dt) if (data == 0).any() else None
+        block = max(64, int(block_bytes // (3 * dt.itemsize * n_rows)))
+        spans = [slice(j, min(j + block, n_cols)) for j in range(0, n_cols, block)]
+        self.blocks = [_Block(data[:, j], None if w is None else w[:, j],
+                              None if log_pad is None else log_pad[:, j], e[:, j]) for j in spans]
+        self.numer_b = np.zeros_like(self.b)
+        self.denom_b = np.zeros_like(self.b) if w is not None else None
+
+    def first_divergence(self) -> float:
+        """D at the start (and the first B update's numerators)."""
+        return sum(self._accumulate_b(k, True) for k in self.blocks) - self.m_sum + self._approx_sum()
+
+    def run(self, want_d: bool) -> float:
+        """One sweep, B then E; D after it when ``want_d`` (else 0)."""
+        b, floor, w = self.b, self.floor, self.w
+        # Step 3, B: with a mask, a row (marker) or column (frame) that is never observed has a zero denominator
+        # (and a zero numerator): floored, its factor goes to the floor instead of 0 / 0 = NaN spreading.
+        e_row_sums = sum(k.e.sum(axis=1) for k in self.blocks)
+        b *= self.numer_b / (e_row_sums if w is None else np.maximum(self.denom_b, floor))
+        np.maximum(b, floor, out=b)
+        self.numer_b[:] = 0
+        if w is not None:
+            self.denom_b[:] = 0
+        b_t = np.ascontiguousarray(b.T)
+        col_sums = b.sum(axis=0)[:, None]
+        # Step 4, E, block by block, and the next B update's numerators from the new E.
+        m_log_ratio = 0.0
+        for k in self.blocks:
+            np.matmul(b, k.e, out=k.approx)
+            np.divide(k.data, k.approx, out=k.ratio)
+            if k.w is not None:
+                np.multiply(k.ratio, k.w, out=k.ratio)
+            np.matmul(b_t, k.ratio, out=k.numer_e)
+            k.numer_e /= col_sums if k.w is None else np.maximum(b_t @ k.w, floor)
+            k.e *= k.numer_e
+            np.maximum(k.e, floor, out=k.e)
+            m_log_ratio += self._accumulate_b(k, want_d)
+        # Step 5, D = sum M log(M / BE) - sum M + sum W BE.
+        return m_log_ratio - self.m_sum + self._approx_sum() if want_d else 0.0
+
+    def _accumulate_b(self, k: "_Block", want_d: bool) -> float:
         """Adds block k's share of ratio E^T (and W E^T) for the next B update; returns its part of sum M log ratio."""
-        np.matmul(b, k.e, out=k.approx)
+        np.matmul(self.b, k.e, out=k.approx)
         np.divide(k.data, k.approx, out=k.ratio)
         if k.w is not None:
             np.multiply(k.ratio, k.w, out=k.ratio)
-            denom_b.__iadd__(k.w @ k.e.T)
-        numer_b.__iadd__(k.ratio @ k.e.T)
+            self.denom_b.__iadd__(k.w @ k.e.T)
+        self.numer_b.__iadd__(k.ratio @ k.e.T)
         if not want_d:
             return 0.0
         sc = k.scratch
@@ -209,59 +306,15 @@ def fit_nmf(
         # about 1e-7 relative and four times cheaper than a float64 cast of every entry.
         return float(sc.sum(axis=0).sum(dtype=np.float64))
 
-    def approx_sum() -> float:
-        if w is None:
-            e_sums = sum(k.e.sum(axis=1, dtype=np.float64) for k in blocks)
-            return float(b.sum(axis=0, dtype=np.float64) @ e_sums)
+    def _approx_sum(self) -> float:
+        if self.w is None:
+            e_sums = sum(k.e.sum(axis=1, dtype=np.float64) for k in self.blocks)
+            return float(self.b.sum(axis=0, dtype=np.float64) @ e_sums)
         # Column sums in the working precision, their total in float64 (as for sum M log ratio).
-        return float(sum((k.w * k.approx).sum(axis=0).sum(dtype=np.float64) for k in blocks))
+        return float(sum((k.w * k.approx).sum(axis=0).sum(dtype=np.float64) for k in self.blocks))
 
-    m_log_ratio = sum(accumulate_b(k, True) for k in blocks)
-    history = [m_log_ratio - m_sum + approx_sum()]
-    converged = False
-    sweeps = 0
-    for sweeps in range(1, max_iter + 1):
-        # With a mask, a row (marker) or column (frame) that is never observed has a zero denominator (and a zero
-        # numerator): floored, its factor goes to the floor instead of 0 / 0 = NaN spreading through B and E.
-        e_row_sums = sum(k.e.sum(axis=1) for k in blocks)
-        b *= numer_b / (e_row_sums if w is None else np.maximum(denom_b, floor))
-        np.maximum(b, floor, out=b)
-        numer_b[:] = 0
-        if w is not None:
-            denom_b[:] = 0
-        b_t = np.ascontiguousarray(b.T)
-        col_sums = b.sum(axis=0)[:, None]
-        want = track_divergence or sweeps == max_iter
-        m_log_ratio = 0.0
-        for k in blocks:
-            np.matmul(b, k.e, out=k.approx)
-            np.divide(k.data, k.approx, out=k.ratio)
-            if k.w is not None:
-                np.multiply(k.ratio, k.w, out=k.ratio)
-            np.matmul(b_t, k.ratio, out=k.numer_e)
-            k.numer_e /= col_sums if k.w is None else np.maximum(b_t @ k.w, floor)
-            k.e *= k.numer_e
-            np.maximum(k.e, floor, out=k.e)
-            m_log_ratio += accumulate_b(k, want)
-        if want:
-            d = m_log_ratio - m_sum + approx_sum()
-            history.append(d)
-            if progress is not None:
-                progress(sweeps, d)
-            if track_divergence and tol > 0:
-                prev = history[-2]
-                if prev - d <= tol * max(abs(prev), _TINY):
-                    converged = True
-                    break
-
-    e = np.concatenate([k.e for k in blocks], axis=1)
-    b64 = b.astype(np.float64)
-    e64 = e.astype(np.float64)
-    scale = b64.sum(axis=0)
-    scale[scale <= 0] = 1.0
-    b64 /= scale
-    e64 *= scale[:, None]
-    return NMFResult(basis=b64, weights=e64, divergence=np.array(history), n_iter=sweeps, converged=converged)
+    def weights(self) -> np.ndarray:
+        return np.concatenate([k.e for k in self.blocks], axis=1)
 
 
 class _Block:
@@ -285,11 +338,231 @@ def _solve(h: np.ndarray, g: np.ndarray, diag: np.ndarray) -> np.ndarray:
     """h^-1 g for a small symmetric positive (semi)definite h; a diagonal step if h is not positive definite.
 
     LAPACK's Cholesky solve directly: for r <= 16 numpy's generic solve costs five times as much in overhead.
+    (The projector itself runs :func:`_kl_project`, compiled, with its own Cholesky; this is for Python callers.)
     """
     _, x, info = _dposv(h, g, lower=0, overwrite_a=0, overwrite_b=0)
     if info != 0:
         return g / diag
     return x
+
+
+@njit(cache=True)
+def _cholesky_solve(h, g, diag, out, factor):
+    """out <- h^-1 g by Cholesky (:mod:`streamer.core.dense`), or g / diag if h is not positive definite (the
+    diagonal step, as :func:`_solve` falls back to)."""
+    if cholesky(h, factor):
+        cholesky_substitute(factor, g, out)
+    else:
+        for i in range(g.shape[0]):
+            out[i] = g[i] / diag[i]
+
+
+@njit(cache=True)
+def _objective(bp, xp, npos, col_sums, e, y_out):
+    """y <- B+ e over the positive rows, and phi = sum(B e) - x+ . log(y) (the KL divergence up to a constant);
+    phi is NaN when a fitted value is not positive."""
+    r = e.shape[0]
+    phi = 0.0
+    for j in range(r):
+        phi += col_sums[j] * e[j]
+    for i in range(npos):
+        v = 0.0
+        for j in range(r):
+            v += bp[i, j] * e[j]
+        y_out[i] = v
+    for i in range(npos):
+        phi -= xp[i] * np.log(y_out[i])
+    return phi
+
+
+@njit(cache=True)
+def _line_search(bp, xp, npos, col_sums, e, step, grad, phi, y, trial, y_trial):
+    """Armijo search along the projection arc e(a) = max(e - a step, 0); fills trial, y_trial.
+    Returns (accepted, alpha, phi_trial)."""
+    r = e.shape[0]
+    alpha = 1.0
+    for _ in range(40):
+        for j in range(r):
+            trial[j] = max(e[j] - alpha * step[j], 0.0)
+        # Refuse steps that collapse a fitted value (more than 1000-fold at once): they land next to the log
+        # barrier, where Newton crawls.
+        ok = True
+        for i in range(npos):
+            v = 0.0
+            for j in range(r):
+                v += bp[i, j] * trial[j]
+            y_trial[i] = v
+            if not v >= 1e-3 * y[i]:
+                ok = False
+        if ok:
+            phi_trial = 0.0
+            decrease = 0.0
+            for j in range(r):
+                phi_trial += col_sums[j] * trial[j]
+                decrease += grad[j] * (e[j] - trial[j])
+            for i in range(npos):
+                phi_trial -= xp[i] * np.log(y_trial[i])
+            # Below phi's rounding (|phi| x 1e-16) a decrease cannot be seen: take the step on the model's word,
+            # else the last Newton step near the optimum is refused and precision stalls at ~1e-8.
+            if phi_trial <= phi - 1e-4 * decrease or 0.0 <= decrease <= 1e-13 * (abs(phi) + 1.0):
+                return True, alpha, phi_trial
+        alpha *= 0.5
+    return False, 0.0, phi
+
+
+@njit(cache=True)
+def _kl_project(basis, f, present, start, has_start, tol, max_iter, newton_stop, e):
+    """The projected Newton iteration of :meth:`KLProjector.project`, compiled: e <- argmin D(f || B e), e >= 0,
+    over the rows ``present``. Returns (iterations, converged). Same steps and tests as the description there."""
+    n, r = basis.shape
+    col_sums = np.zeros(r)
+    bp = np.empty((n, r))
+    xp = np.empty(n)
+    npos = 0
+    total = 0.0
+    for i in range(n):
+        if present[i]:
+            x = f[i]
+            total += x
+            for j in range(r):
+                col_sums[j] += basis[i, j]
+            # Rows with f = 0 add only sum(B e) to the objective: they enter through col_sums, not the log terms.
+            if x > 0:
+                for j in range(r):
+                    bp[npos, j] = basis[i, j]
+                xp[npos] = x
+                npos += 1
+    col_total = 0.0
+    for j in range(r):
+        col_total += col_sums[j]
+    cold = total / max(col_total, _TINY)
+    if has_start:
+        # Lift the previous frame's weights a little off zero (a weight that was exactly 0 may be needed now), then
+        # scale them to the frame's mass (the KL optimum along their ray: sum(B e) = sum f).
+        any_nonzero = False
+        mean = 0.0
+        for j in range(r):
+            e[j] = max(start[j], 0.0)
+            mean += e[j]
+            any_nonzero = any_nonzero or e[j] != 0.0
+        mean /= r
+        for j in range(r):
+            e[j] += 1e-6 * max(mean, _TINY) if any_nonzero else cold
+        mass = 0.0
+        for j in range(r):
+            mass += col_sums[j] * e[j]
+        if mass > 0:
+            for j in range(r):
+                e[j] *= total / mass
+    else:
+        for j in range(r):
+            e[j] = cold
+    y = np.empty(n)
+    phi = _objective(bp, xp, npos, col_sums, e, y)
+    y_min = np.inf
+    for i in range(npos):
+        y_min = min(y_min, y[i])
+    if npos and y_min <= 0:
+        for j in range(r):
+            e[j] = cold
+        phi = _objective(bp, xp, npos, col_sums, e, y)
+    grad = np.empty(r)
+    hess = np.empty((r, r))
+    diag = np.empty(r)
+    newton_diag = np.empty(r)
+    step = np.empty(r)
+    trial = np.empty(r)
+    y_trial = np.empty(n)
+    w = np.empty(n)
+    free = np.empty(r, dtype=np.int64)
+    h = np.empty((r, r))
+    factor = np.empty((r, r))
+    g_free = np.empty(r)
+    d_free = np.empty(r)
+    s_free = np.empty(r)
+    converged = False
+    it = 0
+    for it in range(1, max_iter + 1):
+        for j in range(r):
+            grad[j] = col_sums[j]
+            for k in range(r):
+                hess[j, k] = 0.0
+        for i in range(npos):
+            q = xp[i] / y[i]
+            w[i] = q / y[i]
+            for j in range(r):
+                grad[j] -= q * bp[i, j]
+        for i in range(npos):
+            wi = w[i]
+            for j in range(r):
+                bij = bp[i, j] * wi
+                for k in range(j, r):
+                    hess[j, k] += bij * bp[i, k]
+        for j in range(r):
+            for k in range(j):
+                hess[j, k] = hess[k, j]
+        scale = 1.0
+        for j in range(r):
+            scale = max(scale, e[j])
+        kkt = 0.0
+        for j in range(r):
+            d = hess[j, j]
+            diag[j] = d if d >= _TINY else _TINY
+            newton_diag[j] = grad[j] / diag[j]
+            kkt = max(kkt, abs(min(e[j], newton_diag[j])))
+        # KKT residual |min(e, g / h)| (in weight units): also the projected diagonal step.
+        if kkt <= tol * scale:
+            converged = True
+            break
+        # Bound-constrained Newton (Bertsekas 1982): variables within eps of the bound whose gradient pushes them
+        # onto it are held by a diagonal step; Newton acts on the rest.
+        eps = min(1e-2 * scale, kkt)
+        n_free = 0
+        for j in range(r):
+            if not (e[j] <= eps and grad[j] > 0):
+                free[n_free] = j
+                n_free += 1
+        for j in range(r):
+            step[j] = newton_diag[j]
+        if n_free:
+            trace = 0.0
+            for a in range(n_free):
+                trace += hess[free[a], free[a]]
+            for a in range(n_free):
+                for b in range(n_free):
+                    h[a, b] = hess[free[a], free[b]]
+                h[a, a] += 1e-12 * trace + _TINY
+                g_free[a] = grad[free[a]]
+                d_free[a] = diag[free[a]]
+            _cholesky_solve(h[:n_free, :n_free], g_free[:n_free], d_free[:n_free], s_free[:n_free],
+                            factor[:n_free, :n_free])
+            for a in range(n_free):
+                step[free[a]] = s_free[a]
+        # Armijo search; if the Newton direction fails (it need not descend once the projection bends it), fall
+        # back to the diagonal (scaled gradient) step.
+        accepted, alpha, phi_trial = _line_search(bp, xp, npos, col_sums, e, step, grad, phi, y, trial, y_trial)
+        if not accepted:
+            accepted, alpha, phi_trial = _line_search(bp, xp, npos, col_sums, e, newton_diag, grad, phi, y, trial,
+                                                      y_trial)
+            alpha = 0.0  # never treat a fallback step as a converged Newton step
+        if not accepted:
+            converged = True  # no descent left at float precision: at the optimum
+            break
+        moved = 0.0
+        same_face = True
+        for j in range(r):
+            moved = max(moved, abs(trial[j] - e[j]))
+            same_face = same_face and ((trial[j] > 0) == (e[j] > 0))
+            e[j] = trial[j]
+        for i in range(npos):
+            y[i] = y_trial[i]
+        phi = phi_trial
+        # A full Newton step this small, on an unchanged active set, leaves an error of order its square
+        # (quadratic convergence), far below tol.
+        if alpha == 1.0 and same_face and moved <= newton_stop * scale:
+            converged = True
+            break
+    return it, converged
 
 
 class KLProjector:
@@ -302,6 +575,9 @@ class KLProjector:
     (measured against L-BFGS-B at tight tolerance on every 10th frame of the Jaw take): far below what could move a
     weight across a 2σ threshold. A warm start from the previous frame usually converges in 3 to 5 iterations.
 
+    The iteration (:func:`_kl_project`) is compiled with numba: at r <= 16 and a few hundred rows each step is a
+    few hundred flops, and as numpy calls it cost ~0.7 ms a frame in call overhead alone.
+
     Args:
         basis: (n, r) non-negative.
     """
@@ -310,135 +586,39 @@ class KLProjector:
         basis = np.asarray(basis, dtype=np.float64)
         if basis.ndim != 2 or (basis < 0).any() or not np.isfinite(basis).all():
             raise UsageError("basis must be a finite non-negative (n, r) matrix")
-        self.basis = basis
+        self.basis = np.ascontiguousarray(basis)
         self.col_sums = basis.sum(axis=0)
         self.tol = tol
         self.max_iter = max_iter
         self.newton_stop = newton_stop
         self.last_iterations = 0
         self.last_converged = True
+        self._all_rows = np.ones(basis.shape[0], dtype=bool)
+        self._no_start = np.zeros(basis.shape[1])
 
     @property
     def rank(self) -> int:
         return self.basis.shape[1]
 
-    def start(self, f: np.ndarray, b: np.ndarray, col_sums: np.ndarray) -> np.ndarray:
-        """A cold start: equal weights that match the frame's total mass (the KL optimum along that ray)."""
-        total = float(f.sum())
-        return np.full(b.shape[1], total / max(float(col_sums.sum()), _TINY))
-
-    def project(self, f: np.ndarray, present: np.ndarray | None = None, start: np.ndarray | None = None) -> np.ndarray:
+    def project(self, f: np.ndarray, present: np.ndarray | None = None, start: np.ndarray | None = None,
+                out: np.ndarray | None = None) -> np.ndarray:
         """Weights (r,) of one frame.
 
         Args:
             f: (n,) non-negative data (entries not ``present`` are ignored, they may be NaN).
             present: (n,) bool rows to use; None = all.
             start: warm start (r,), e.g. the previous frame's weights.
+            out: (r,) float64 array to write the weights into (and return); a new one when None.
         """
-        if present is None:
-            b, col_sums, x = self.basis, self.col_sums, f
-        else:
-            b = self.basis[present]
-            col_sums = b.sum(axis=0)
-            x = f[present]
-        # Rows with f = 0 add only sum(B e) to the objective: they enter through col_sums, not the log terms.
-        positive = x > 0
-        if positive.all():
-            bp, xp = b, x
-        else:
-            bp, xp = b[positive], x[positive]
-        if start is None:
-            e = self.start(x, b, col_sums)
-        else:
-            # Lift the previous frame's weights a little off zero: a weight that was exactly 0 may be needed now,
-            # and starting at 0 would put the log barrier of its rows in Newton's way.
-            e = np.maximum(np.asarray(start, dtype=np.float64), 0.0)
-            e += 1e-6 * max(float(e.mean()), _TINY) if e.any() else self.start(x, b, col_sums)
-            # Scale the start to the frame's mass (the KL optimum along its ray: sum(B e) = sum f). The weights of
-            # a frame at rest are all near 0; from there every step is tiny in absolute terms and passes the
-            # absolute stopping rules while the weights are still far from the optimum.
-            mass = float(col_sums @ e)
-            if mass > 0:
-                e *= float(x.sum()) / mass
-        y = bp @ e
-        if y.size and y.min() <= 0:
-            e = self.start(x, b, col_sums)
-            y = bp @ e
-        phi = float(col_sums @ e - xp @ np.log(y))
-        tol = self.tol
-        converged = False
-        it = 0
-        for it in range(1, self.max_iter + 1):
-            q = xp / y
-            grad = col_sums - q @ bp
-            hess = (bp.T * (q / y)) @ bp
-            diag = hess.diagonal().copy()
-            diag[diag < _TINY] = _TINY
-            newton_diag = grad / diag
-            scale = max(1.0, float(e.max()))
-            # KKT residual |min(e, g / h)| (in weight units); it is also e - max(e - g / h, 0), the projected
-            # diagonal step, whose size sets the active set's margin below.
-            kkt = float(np.abs(np.minimum(e, newton_diag)).max())
-            if kkt <= tol * scale:
-                converged = True
-                break
-            # Bound-constrained Newton (Bertsekas 1982): variables within eps of the bound whose gradient pushes
-            # them onto it are held by a diagonal step; Newton acts on the rest. eps shrinks with the projected
-            # gradient, so near the optimum the set is exactly the active one (and convergence is quadratic).
-            eps = min(1e-2 * scale, kkt)
-            bound = (e <= eps) & (grad > 0)
-            if bound.any():
-                step = newton_diag.copy()
-                free = ~bound
-                if free.any():
-                    h = hess[free][:, free]  # (np.ix_ costs more than the solve at this size)
-                    h.flat[:: h.shape[0] + 1] += 1e-12 * float(h.trace()) + _TINY
-                    step[free] = _solve(h, grad[free], diag[free])
-            else:
-                hess.flat[:: hess.shape[0] + 1] += 1e-12 * float(hess.trace()) + _TINY
-                step = _solve(hess, grad, diag)
-            # Armijo search along the projection arc e(a) = max(e - a step, 0); if the Newton direction fails
-            # (it need not descend once the projection bends it), fall back to the diagonal (scaled gradient) step.
-            accepted, alpha, trial, y_trial, phi_trial = self._line_search(bp, xp, col_sums, e, step, grad, phi, y)
-            if not accepted:
-                accepted, alpha, trial, y_trial, phi_trial = self._line_search(bp, xp, col_sums, e, newton_diag, grad,
-                                                                               phi, y)
-                alpha = 0.0  # never treat a fallback step as a converged Newton step
-            if not accepted:
-                converged = True  # no descent left at float precision: at the optimum
-                break
-            moved = float(np.abs(trial - e).max())
-            # Same active set before and after the step: no weight reached or left zero, so the step was a pure
-            # Newton step on a fixed face of the bounds.
-            same_face = bool(((trial > 0) == (e > 0)).all())
-            e, y, phi = trial, y_trial, phi_trial
-            # A full Newton step this small, on an unchanged active set, leaves an error of order its square
-            # (quadratic convergence), far below tol: stop without paying for one more gradient and Hessian.
-            if alpha == 1.0 and same_face and moved <= self.newton_stop * scale:
-                converged = True
-                break
-        self.last_iterations = it
-        self.last_converged = converged
+        e = np.empty(self.basis.shape[1]) if out is None else out
+        # C-contiguous: the compiled iteration takes that one layout (a column of a matrix is copied).
+        f = np.ascontiguousarray(f, dtype=np.float64)
+        rows = self._all_rows if present is None else np.ascontiguousarray(present, dtype=bool)
+        has_start = start is not None
+        start = self._no_start if start is None else np.ascontiguousarray(start, dtype=np.float64)
+        self.last_iterations, self.last_converged = _kl_project(
+            self.basis, f, rows, start, has_start, float(self.tol), int(self.max_iter), float(self.newton_stop), e)
         return e
-
-    @staticmethod
-    def _line_search(bp, xp, col_sums, e, step, grad, phi, y):
-        alpha = 1.0
-        floor = 1e-3 * y
-        for _ in range(40):
-            trial = np.maximum(e - alpha * step, 0.0)
-            y_trial = bp @ trial
-            # Refuse steps that collapse a fitted value (more than 1000-fold at once): they land next to the
-            # log barrier, where Newton crawls.
-            if y_trial.size == 0 or (y_trial >= floor).all():
-                phi_trial = float(col_sums @ trial - xp @ np.log(y_trial))
-                decrease = float(grad @ (e - trial))
-                # Below phi's rounding (|phi| x 1e-16) a decrease cannot be seen: take the step on the model's
-                # word, else the last Newton step near the optimum is refused and precision stalls at ~1e-8.
-                if phi_trial <= phi - 1e-4 * decrease or 0.0 <= decrease <= 1e-13 * (abs(phi) + 1.0):
-                    return True, alpha, trial, y_trial, phi_trial
-            alpha *= 0.5
-        return False, 0.0, e, None, phi
 
     def project_many(self, data: np.ndarray, present: np.ndarray | None = None) -> np.ndarray:
         """Weights (r, m) of columns of ``data`` (n, m), each warm-started from the previous column."""
