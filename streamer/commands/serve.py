@@ -136,9 +136,15 @@ def config_from_args(args):
 
 
 def run(args) -> int:
+    import logging
+
+    from streamer.core.compiled import warm_up
     from streamer.daemon import serve
 
     config = config_from_args(args)
+    # The per-frame kernels compile on first use (about a minute on a fresh install, a second from the cache):
+    # before listening, so the first live frame is not the one that pays for it.
+    logging.getLogger("streamer.serve").info("per-frame kernels ready in %.1f s", warm_up())
 
     def ready(listening):
         # One machine-readable line on standard output, for scripts (and tests) that start the daemon.
