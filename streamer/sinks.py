@@ -134,6 +134,60 @@ class Recorder:
         return take
 
 
+def output_path(pattern: str, subject: str, several: bool) -> Path:
+    """The take file for ``subject``: ``pattern`` with ``{subject}`` filled in, a folder (ending in ``/``) holding
+    ``SUBJECT.c3d``, or the file itself for a single subject."""
+    safe = "".join(c if c.isalnum() or c in "-_." else "_" for c in subject) or "subject"
+    if "{subject}" in pattern:
+        return Path(pattern.replace("{subject}", safe))
+    if pattern.endswith(("/", "\\")) or Path(pattern).is_dir():
+        return Path(pattern) / f"{safe}.c3d"
+    if several:
+        raise UsageError(f"-o {pattern}: several subjects need a folder (DIR/) or a {{subject}} pattern")
+    return Path(pattern)
+
+
+class SubjectRecorders:
+    """A take per capture subject (``streamer record --from natnet://...``): a :class:`Recorder` for each subject
+    of the :class:`~streamer.core.frames.CaptureFrame` s added, by ``pattern`` (a file, a folder ``DIR/`` or a
+    ``{subject}`` pattern; one file takes one subject). ``wanted``: only these subjects (empty: all);
+    ``convert``: ``(N, 3) -> (N, 3)``, the source's units and axes to the take's. Frames a subject sends after its
+    marker list changed are not recorded (a take keeps one list); they are counted in ``refused``."""
+
+    def __init__(self, pattern: str, units: str, wanted=(), convert=None):
+        self.pattern, self.units = str(pattern), units
+        self.several = "{subject}" in self.pattern or self.pattern.endswith("/") or Path(self.pattern).is_dir()
+        check_record_path(output_path(self.pattern, "subject", True) if self.several else self.pattern)
+        self.wanted = set(wanted or ())
+        self.convert = convert or (lambda positions: positions)
+        self.recorders: dict[str, Recorder] = {}
+        self.refused: dict[str, int] = {}
+
+    def add(self, frame) -> None:
+        for name, subject in frame.subjects.items():
+            if self.wanted and name not in self.wanted:
+                continue
+            recorder = self.recorders.get(name)
+            if recorder is None:
+                if self.recorders and not self.several:
+                    if name not in self.refused:
+                        log.warning("subject %r not recorded: -o names one file (use DIR/ or {subject})", name)
+                    self.refused[name] = self.refused.get(name, 0) + 1
+                    continue
+                recorder = self.recorders[name] = Recorder(output_path(self.pattern, name, self.several),
+                                                           subject.names, self.units)
+                log.info("recording %s (%d markers) to %s", name, len(subject.names), recorder.path)
+            if subject.names != recorder.markers:
+                self.refused[name] = self.refused.get(name, 0) + 1
+                continue
+            recorder.write(frame.number, frame.time, self.convert(subject.positions))
+
+    def close(self) -> None:
+        for name, recorder in self.recorders.items():
+            take = recorder.close()
+            log.info("wrote %s: %d frames to %s", name, take.n_frames if take else 0, recorder.path)
+
+
 def check_record_path(path, check_format: bool = True) -> Path:
     """Refuse (:class:`UsageError`) a take path whose format is unknown or whose folder does not exist; returns the
     folder. Called at start, so a typo does not surface only when the recording is written."""

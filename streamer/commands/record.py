@@ -47,66 +47,25 @@ def run(args) -> int:
     return _record_osc(args)
 
 
-def output_path(pattern: str, subject: str, several: bool):
-    """The take file for ``subject``: ``pattern`` with ``{subject}`` filled in, a folder (ending in ``/``) holding
-    ``SUBJECT.c3d``, or the file itself for a single subject."""
-    from pathlib import Path
-
-    from streamer.errors import UsageError
-
-    safe = "".join(c if c.isalnum() or c in "-_." else "_" for c in subject) or "subject"
-    if "{subject}" in pattern:
-        return Path(pattern.replace("{subject}", safe))
-    if pattern.endswith(("/", "\\")) or Path(pattern).is_dir():
-        return Path(pattern) / f"{safe}.c3d"
-    if several:
-        raise UsageError(f"-o {pattern}: several subjects need a folder (DIR/) or a {{subject}} pattern")
-    return Path(pattern)
-
-
 async def _record_capture(args) -> int:
     import asyncio
-    from pathlib import Path
 
     from streamer.capture.convert import convert, default_conversion
     from streamer.capture.sources import NatNetSource, QtmSource
     from streamer.capture.spec import parse_input
     from streamer.errors import UsageError
-    from streamer.sinks import Recorder, check_record_path
+    from streamer.sinks import SubjectRecorders
 
     spec = parse_input(args.source)
     conversion = default_conversion(spec.kind, args.units, args.input_units, args.input_axes)
-    pattern = str(args.output)
-    several_allowed = "{subject}" in pattern or pattern.endswith("/") or Path(pattern).is_dir()
-    if not several_allowed:
-        check_record_path(pattern)
-    else:
-        check_record_path(output_path(pattern, "subject", True))
-    wanted = set(args.subject or ())
-    recorders: dict = {}
-    refused: dict = {}
+    takes = SubjectRecorders(str(args.output), args.units, args.subject, lambda p: convert(p, conversion))
+    wanted, recorders, refused = takes.wanted, takes.recorders, takes.refused
     state = {"first": None, "last": None, "frames": 0}
     done = asyncio.Event()
     loop = asyncio.get_running_loop()
 
     def on_frame(frame, arrival_ns):
-        for name, subject in frame.subjects.items():
-            if wanted and name not in wanted:
-                continue
-            recorder = recorders.get(name)
-            if recorder is None:
-                if recorders and not several_allowed:
-                    if name not in refused:
-                        log.warning("subject %r not recorded: -o names one file (use DIR/ or {subject})", name)
-                    refused[name] = refused.get(name, 0) + 1
-                    continue
-                recorder = recorders[name] = Recorder(output_path(pattern, name, several_allowed), subject.names,
-                                                      args.units)
-                log.info("recording %s (%d markers) to %s", name, len(subject.names), recorder.path)
-            if subject.names != recorder.markers:
-                refused[name] = refused.get(name, 0) + 1  # its definition changed: a take keeps one marker list
-                continue
-            recorder.write(frame.number, frame.time, convert(subject.positions, conversion))
+        takes.add(frame)
         state["frames"] += 1
         state["last"] = loop.time()
         if state["first"] is None:
@@ -133,9 +92,7 @@ async def _record_capture(args) -> int:
     finally:
         source.stop()
         await task
-        for name, recorder in recorders.items():
-            take = recorder.close()
-            log.info("wrote %s: %d frames to %s", name, take.n_frames if take else 0, recorder.path)
+        takes.close()
     if not recorders:
         log.warning("no frames arrived from %s; nothing written", spec.url)
     if refused:
