@@ -428,15 +428,9 @@ class LiveSession:
     def _decode_message(self, message, datagram, events) -> None:
         peer, address = datagram.peer, message.address
         try:
-            performer = self._by_frame_address.get(address)
+            performer = self._by_frame_address.get(address) or self._by_markers_address.get(address)
             if performer is not None:
-                self.frames_in += 1
-                sender = performer.sender(peer)
-                events.append(("frame", performer, sender, sender.decoder.decode(message), datagram.arrival_ns))
-                return
-            performer = self._by_markers_address.get(address)
-            if performer is not None:
-                self._declare(performer, performer.sender(peer).decoder, message, peer)
+                self._decode_performer_message(performer, message, datagram, events)
                 return
             if address.startswith("/mocap/"):
                 self.frames_in += address.endswith("/frame")
@@ -452,6 +446,18 @@ class LiveSession:
             self.reject("bad_token", f"{request.type} from {self._who(peer)}: the control token is missing or wrong")
             return
         events.append(("control", request, f"osc {self._who(peer)}"))
+
+    def _decode_performer_message(self, performer: Performer, message, datagram, events) -> None:
+        """A frame or a marker declaration of one performer: a refusal is that performer's too."""
+        sender = performer.sender(datagram.peer)
+        try:
+            if message.address == performer.frame_address:
+                self.frames_in += 1
+                events.append(("frame", performer, sender, sender.decoder.decode(message), datagram.arrival_ns))
+            else:
+                self._declare(performer, sender.decoder, message, datagram.peer)
+        except OscRejected as exc:
+            self.reject(exc.reason, f"from {self._who(datagram.peer)}: {exc}", performer)
 
     def _declare(self, performer: Performer, decoder, message, peer) -> None:
         if decoder.sender_markers == tuple(message.args) and message.types == "s" * len(message.args):

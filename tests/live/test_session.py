@@ -398,3 +398,32 @@ def test_a_single_performer_binds_to_the_first_subject_that_fits():
     rig.collect(rig.session.receive_capture(frame, rig.clock.ns, "qtm test"))
     assert sorted(rig.out) == [1] and rig.session.performers["jaw"].subject == "Face"
     assert rig.rejected == {"unknown_subject": 1}
+
+
+def test_one_performers_bad_frames_never_stop_the_other():
+    from pythonosc.osc_message import OscMessage as PyOscMessage
+
+    from live_helpers import live_files
+    from streamer.sources import Datagram
+
+    calibration, session = two_performers()
+    data = live_files()["excerpt"].reorder(calibration.markers).frames
+    k = len(calibration.markers)
+    bob = []
+    for n in range(30):
+        values = [float(v) for v in data[n].reshape(-1)]
+        batch = [Datagram(encode_message("/mocap/alice/frame", "id" + "f" * (3 * k - 3), [n, n / 60, *values[:-3]]),
+                          SENDER, n * 16_666_667),                                     # a marker short: refused
+                 Datagram(encode_message("/mocap/alice/frame", "id" + "f" * 3 * k, [n, math.inf, *values]),
+                          SENDER, n * 16_666_667),                                     # an infinite time: refused
+                 Datagram(encode_message("/mocap/bob/frame", "id" + "f" * 3 * k, [n, n / 60, *values]),
+                          OTHER, n * 16_666_667)]
+        for send in session.receive_datagrams(batch):
+            message = PyOscMessage(send.payload)
+            assert message.address.startswith("/streamer/bob/")
+            if message.address == "/streamer/bob/markers":
+                bob.append(message.params[0])
+    status = session.status()
+    assert bob == list(range(30)) and status["performers"]["alice"]["frames_out"] == 0
+    assert status["performers"]["alice"]["rejected"] == {"bad_count": 30, "non_finite": 30}
+    assert status["performers"]["bob"]["rejected"] == {}
