@@ -17,7 +17,6 @@ and prints fit_rms_mm / displacement_rms_mm (head frame, take units) per Θ, wit
 from __future__ import annotations
 
 import argparse
-import contextlib
 import json
 import os
 import sys
@@ -26,7 +25,7 @@ from pathlib import Path
 
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
-from streamer.cli import main as streamer_main  # noqa: E402
+from in_process import streamer  # noqa: E402
 
 SKULL = "ForeHead_M,ForeHead_L,ForeHead_R,NoseTop"
 DEFAULT_DATA = Path(__file__).resolve().parents[1] / "tests" / "data" / "animface"
@@ -35,24 +34,6 @@ CALIBRATIONS = {
     "plain `calibrate` (auto)": [],
 }
 RIGS = {"adapted": [], "as built (`--no-rig-fit`)": ["--no-rig-fit"]}
-
-
-def streamer(argv) -> str:
-    """Run a streamer command in this process; returns its standard output (raises on a non-zero status)."""
-    captured = []
-
-    class Collect:
-        def write(self, text):
-            captured.append(text)
-
-        def flush(self):
-            pass
-
-    with contextlib.redirect_stdout(Collect()):
-        code = streamer_main([str(a) for a in argv])
-    if code:
-        raise SystemExit(f"streamer {' '.join(map(str, argv))} exited with {code}")
-    return "".join(captured)
 
 
 def main(argv=None) -> int:

@@ -94,19 +94,8 @@ class Server:
         self.thread.join(5)
 
 
-class RawReceiver:
-    """NatNet frame-of-data packets forwarded by the relay: {frame number: receive time}."""
-
-    def __init__(self):
-        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 22)
-        self.sock.bind(("127.0.0.1", 0))
-        self.sock.settimeout(0.1)
-        self.port = self.sock.getsockname()[1]
-        self.frames: dict[int, tuple[float, None]] = {}
-        self._running = True
-        self.thread = threading.Thread(target=self._run, daemon=True)
-        self.thread.start()
+class RawReceiver(Receiver):
+    """NatNet frame-of-data packets forwarded by the relay: {frame number: (receive time, None)}."""
 
     def _run(self):
         while self._running:
@@ -116,11 +105,6 @@ class RawReceiver:
                 continue
             number = int.from_bytes(data[4:8], "little", signed=True)  # the payload starts with the frame number
             self.frames[number] = (time.perf_counter(), None)
-
-    def close(self):
-        self._running = False
-        self.thread.join(2)
-        self.sock.close()
 
 
 def measure(kind: str, path, take, rate: float, seconds: float) -> tuple[float, float, int, int]:

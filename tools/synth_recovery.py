@@ -18,7 +18,6 @@ engaged frames of any channel.
 from __future__ import annotations
 
 import argparse
-import contextlib
 import json
 import os
 import sys
@@ -29,27 +28,9 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 import numpy as np  # noqa: E402
 
-from streamer.cli import main as streamer_main  # noqa: E402
+from in_process import streamer  # noqa: E402
 
 SKULL = "ForeHead_M,ForeHead_L,ForeHead_R,NoseTop"
-
-
-def streamer(argv) -> str:
-    """Run a streamer command in this process; returns its standard output (raises on a non-zero status)."""
-    captured = []
-
-    class Collect:
-        def write(self, text):
-            captured.append(text)
-
-        def flush(self):
-            pass
-
-    with contextlib.redirect_stdout(Collect()):
-        code = streamer_main([str(a) for a in argv])
-    if code:
-        raise SystemExit(f"streamer {' '.join(map(str, argv))} exited with {code}")
-    return "".join(captured)
 
 
 def read_contractions_csv(path: Path) -> tuple[list[str], np.ndarray]:
