@@ -40,7 +40,8 @@ class BadDatagrams:
             "random bytes": lambda: rng.bytes(int(rng.integers(1, 1500))),
             "truncated frame": lambda: self.good[:int(rng.integers(1, len(self.good)))],
             "bit-flipped frame": self.bit_flipped,
-            "oversized": lambda: encode_message("/mocap/frame", "id" + "f" * 16000, [1, 0.0] + [0.0] * 16000),
+            # (as large as one UDP datagram can be: 12,000 floats and their type tags, about 60 kB)
+            "oversized": lambda: encode_message("/mocap/frame", "id" + "f" * 12000, [1, 0.0] + [0.0] * 12000),
             "deeply nested bundle": self.nested,
             "too many messages": lambda: encode_bundle([encode_message("/streamer/rate", "f", [99.0])] * 300),
             "malformed bundle elements": lambda: b"#bundle\x00" + struct.pack(">Q", 1) + (
