@@ -93,32 +93,40 @@ def _dumps(obj) -> str:
     return json.dumps(obj, separators=(",", ":"), allow_nan=False)
 
 
-def encode_hello(*, markers, channels, units, regions, state, control, outputs, mesh=None, performer=None,
-                 performers=()) -> str:
-    """The hello message. ``mesh``: None or a dict with ``vertices`` (V, 3), ``triangles`` (T, 3) int,
-    ``basis`` (M, V, 3) or None (its channels go in :func:`encode_basis` messages; the hello says how many),
-    ``jaw`` (None or a dict: ``channel`` int, ``pivot`` (3,), ``axis`` (3,), ``weights`` (V,)), ``to_mesh`` (4, 4)
-    or None."""
-    wire_mesh = None
-    if mesh is not None:
-        basis = mesh.get("basis")
-        to_mesh = mesh.get("to_mesh")
-        jaw = mesh.get("jaw")
-        wire_mesh = {
-            "vertices": _flat(mesh["vertices"], 5),
-            "triangles": np.asarray(mesh["triangles"], dtype=np.int64).reshape(-1).tolist(),
-            "basis_channels": 0 if basis is None else int(np.asarray(basis).shape[0]),
-            "jaw": None if jaw is None else {
-                "channel": int(jaw["channel"]), "pivot": _flat(jaw["pivot"], 6), "axis": _flat(jaw["axis"], 9),
-                "weights": _flat(jaw["weights"], 5)},
-            "to_mesh": None if to_mesh is None else _flat(to_mesh, 9),
-        }
+def encode_mesh(mesh) -> str:
+    """The hello's ``mesh`` as JSON text (encoded once per performer and spliced into every client's hello: the rest
+    mesh is hundreds of kilobytes). ``mesh``: a dict with ``vertices`` (V, 3), ``triangles`` (T, 3) int, ``basis``
+    (M, V, 3) or None (its channels go in :func:`encode_basis` messages; the hello says how many), ``jaw`` (None or
+    a dict: ``channel`` int, ``pivot`` (3,), ``axis`` (3,), ``weights`` (V,)), ``to_mesh`` (4, 4) or None."""
+    basis = mesh.get("basis")
+    to_mesh = mesh.get("to_mesh")
+    jaw = mesh.get("jaw")
     return _dumps({
+        "vertices": _flat(mesh["vertices"], 5),
+        "triangles": np.asarray(mesh["triangles"], dtype=np.int64).reshape(-1).tolist(),
+        "basis_channels": 0 if basis is None else int(np.asarray(basis).shape[0]),
+        "jaw": None if jaw is None else {
+            "channel": int(jaw["channel"]), "pivot": _flat(jaw["pivot"], 6), "axis": _flat(jaw["axis"], 9),
+            "weights": _flat(jaw["weights"], 5)},
+        "to_mesh": None if to_mesh is None else _flat(to_mesh, 9),
+    })
+
+
+def encode_hello(*, markers, channels, units, regions, state, control, outputs, mesh=None, performer=None,
+                 performers=(), mesh_json: str | None = None) -> str:
+    """The hello message. ``mesh``: see :func:`encode_mesh`; or ``mesh_json``, its text already encoded."""
+    if mesh_json is None and mesh is not None:
+        mesh_json = encode_mesh(mesh)
+    text = _dumps({
         "type": "hello", "version": WIRE_VERSION, "performer": performer, "performers": list(performers),
         "markers": list(markers), "channels": list(channels), "units": units,
         "regions": {k: list(v) for k, v in (regions or {}).items()},
-        "state": _jsonable(state), "control": bool(control), "outputs": list(outputs), "mesh": wire_mesh,
+        "state": _jsonable(state), "control": bool(control), "outputs": list(outputs), "mesh": None,
     })
+    if mesh_json is None:
+        return text
+    assert text.endswith('"mesh":null}')  # the last key, by construction above
+    return text[:-len("null}")] + mesh_json + "}"
 
 
 def encode_basis(channel: int, displacement) -> str:

@@ -251,6 +251,8 @@ class Performer:
         self.mappings: dict[tuple, tuple] = {}   # capture marker names -> (source index, calibration index)
         self.mapping_status: dict = {}
         self._index = {name: i for i, name in enumerate(self.markers)}
+        # The hello's mesh and the basis messages are encoded once; every client gets the same text.
+        self.mesh_json = None if self.mesh is None else wire.encode_mesh(self.mesh)
         basis = None if self.mesh is None else self.mesh.get("basis")
         # The mesh basis goes to each page as one message per channel after the hello: encoded once.
         self.basis_messages = [] if basis is None else [wire.encode_basis(c, b) for c, b in enumerate(basis)]
@@ -710,8 +712,8 @@ class LiveSession:
         client = ClientQueue(name, self.client_queue, performer=performer, control=role is Role.CONTROL)
         client.put_control(wire.encode_hello(
             markers=p.markers, channels=p.channels, units=p.units, regions=p.regions, state=p.pipeline.state(),
-            control=client.control_allowed, outputs=self.outputs_described(), mesh=p.mesh, performer=p.name,
-            performers=list(self.performers)))
+            control=client.control_allowed, outputs=self.outputs_described(), mesh_json=p.mesh_json,
+            performer=p.name, performers=list(self.performers)))
         client.put_bulk(p.basis_messages)
         self.clients.add(client)
         return client
