@@ -47,9 +47,20 @@ CLIENT_SNDBUF = 64 * 1024
 #: How many datagrams one read of the input socket takes at most before the loop serves others.
 READ_BATCH = 512
 
-#: WebSocket clients sent bulk data (the preview's mesh basis) at once; the others wait their turn, so a crowd of
-#: pages loading their face never holds the frame path.
+#: WebSocket clients sent bulk data (the preview's mesh basis, and any message of more than BULK_BYTES: the hello
+#: carries the rest mesh) at once; the others wait their turn, so a crowd of pages loading their face never holds
+#: the frame path.
 BULK_SENDERS = 2
+BULK_BYTES = 32 * 1024
+
+#: The cyclic garbage collector's thresholds while serving: a crowd of WebSocket connections makes many objects, and
+#: with the default (700, 10, 10) its collections came every few hundred frames and took tens of milliseconds
+#: each; per-frame objects are freed by reference counting, so collecting rarely loses nothing.
+GC_THRESHOLDS = (50_000, 50, 100)
+
+#: Connections the WebSocket server accepts per turn of the loop (the listen backlog): a crowd connecting at once is
+#: taken in small steps, between which the input socket is read.
+ACCEPT_BACKLOG = 16
 
 
 def _load_web_files() -> dict[str, tuple[bytes, str]]:
@@ -130,6 +141,7 @@ class Daemon:
         # what the stream itself allocates (per-frame objects are freed by reference counting anyway).
         gc.collect()
         gc.freeze()
+        gc.set_threshold(*GC_THRESHOLDS)
         return dict(self.listening)
 
     def _start_source(self) -> None:
@@ -193,7 +205,7 @@ class Daemon:
             self._ws_server = await serve(
                 self._ws_handler, host, port, process_request=self._process_request, compression=None,
                 max_size=4 * 4096, max_queue=8, write_limit=16 * 1024, close_timeout=0.2,
-                ping_interval=20, ping_timeout=20, server_header=None, logger=_ws_log)
+                ping_interval=20, ping_timeout=20, server_header=None, logger=_ws_log, backlog=ACCEPT_BACKLOG)
         except OSError as exc:
             raise UsageError(f"cannot listen on {self.config.ws}: {exc.strerror}") from exc
         bound = self._ws_server.sockets[0].getsockname()
@@ -373,9 +385,9 @@ class Daemon:
                     await wake.wait()
                     continue
                 lane, text = item
-                if lane == "bulk":
+                if lane == "bulk" or len(text) > BULK_BYTES:
                     async with self._bulk_gate:
-                        await connection.send(text)
+                        await connection.send(text, text=True)
                     await asyncio.sleep(0)  # let the frame path run between two bulk messages
                 else:
                     await connection.send(text, text=True)  # frames come as UTF-8 bytes, the rest as str

@@ -5,8 +5,10 @@ the OSC output must lose nothing and stay fast.
         [--rig streamer-face] [--max-clients 64]
 
 Each round connects the clients at once (each is sent the hello and, with a rig, the preview's mesh basis: about
-5 MB for the adapted rig), reads for a few seconds, and disconnects them. End to end is measured by this process
-(send time to receive time of each frame's /streamer/markers, one clock), beside the daemon's own /status.
+5 MB for the adapted rig), reads for a few seconds, and disconnects them. The crowd runs in a process of its own:
+in the process that sends and receives the OSC stream its reading would hold the sender's and the receiver's
+threads back (the GIL) and put its own delays into the figures. End to end is measured by this process (send time
+to receive time of each frame's /streamer/markers, one clock), beside the daemon's own /status.
 """
 
 from __future__ import annotations
@@ -63,6 +65,13 @@ def crowd(ws: str, n: int, seconds: float) -> dict:
     return result
 
 
+def crowd_in_a_process(ws: str, n: int, seconds: float) -> dict:
+    import multiprocessing
+
+    with multiprocessing.get_context("spawn").Pool(1) as pool:
+        return pool.apply(crowd, (ws, n, seconds))
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--clients", type=int, default=300)
@@ -104,7 +113,7 @@ def main() -> int:
     try:
         for _ in range(args.rounds):
             first = n_sent[0]
-            outcome = crowd(daemon.ws, args.clients, args.seconds)
+            outcome = crowd_in_a_process(daemon.ws, args.clients, args.seconds)
             last = n_sent[0]
             rounds.append((first, last, outcome))
             time.sleep(1.0)
