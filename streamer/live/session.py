@@ -261,7 +261,10 @@ class Performer:
         state = self.senders.get(key)
         if state is None:
             if len(self.senders) >= MAX_SENDERS:
-                self.senders.popitem(last=False)
+                # Forget the least recently heard sender, never the one streaming: a flood of new source ports
+                # must not reset the stream's own marker order.
+                oldest = next(k for k in self.senders if k != self.owner)
+                del self.senders[oldest]
             state = self.senders[key] = _Sender(key, osc.FrameDecoder(self.markers, self.frame_address), FrameOrder())
         else:
             self.senders.move_to_end(key)

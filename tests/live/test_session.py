@@ -427,3 +427,23 @@ def test_one_performers_bad_frames_never_stop_the_other():
     assert bob == list(range(30)) and status["performers"]["alice"]["frames_out"] == 0
     assert status["performers"]["alice"]["rejected"] == {"bad_count": 30, "non_finite": 30}
     assert status["performers"]["bob"]["rejected"] == {}
+
+
+def test_a_flood_of_new_senders_never_forgets_the_streaming_one():
+    rig = SessionRig()
+    names = list(rig.calibration.markers)
+    order = names[::-1]                                   # the sender streams in an order of its own
+    rig.feed(encode_message("/mocap/markers", "s" * len(order), order))
+    k = len(names)
+
+    def reversed_frame(n):
+        values = [float(v) for v in rig.positions(n)[::-1].reshape(-1)]
+        return encode_message("/mocap/frame", "id" + "f" * 3 * k, [n, n / 60, *values])
+
+    for n in range(10):
+        rig.feed(reversed_frame(n), step_s=1 / 60)
+        for port in range(100):                            # 100 new "senders" between two frames
+            rig.feed(encode_message("/mocap/markers", "s", ["ForeHead_M"]), peer=("127.0.0.1", 20000 + 100 * n + port),
+                     step_s=0.0)
+    assert_equal_to_reference(rig, list(range(10)))
+    assert len(rig.session.performers["jaw"].senders) <= 64
