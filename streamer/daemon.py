@@ -127,7 +127,7 @@ class Daemon:
         self._send_all(self.session.names())
         self._tasks.append(asyncio.create_task(self._every(config.names_interval, self._send_names)))
         self._tasks.append(asyncio.create_task(self._every(config.status_interval, self.session.log_status)))
-        self._tasks.append(asyncio.create_task(self._every(1.0, self.session.push_status)))
+        self._tasks.append(asyncio.create_task(self._every(1.0, self._push_status)))
         for name in ("osc_in", "ws"):
             if name in self.listening:
                 log.info("listening %s on %s", name, self.listening[name])
@@ -136,13 +136,16 @@ class Daemon:
                         "add --allow-from for the capture machines")
         for output in self.session.outputs:
             log.info("output %s", output.name)
+        if self.control_token is not None:
+            self.listening["control"] = "token required"
         # Everything built so far (calibration, rig, solver factors, modules) lives as long as the daemon: move it
         # out of the cyclic garbage collector's sight, so a full collection in the middle of a frame scans only
         # what the stream itself allocates (per-frame objects are freed by reference counting anyway).
         gc.collect()
         gc.freeze()
         gc.set_threshold(*GC_THRESHOLDS)
-        return dict(self.listening)
+        # The token goes to whoever started the daemon (the first line on standard output), never into /status.
+        return {**self.listening, **({"control_token": self.control_token} if self.control_token else {})}
 
     def _start_source(self) -> None:
         """The capture-system source: its frames go through the session as the OSC datagrams do."""
@@ -170,6 +173,8 @@ class Daemon:
 
         if spec.kind == "natnet":
             self.source = NatNetSource(spec, on_frame)
+        elif spec.kind != "qtm":
+            raise UsageError(f"input {spec.url}: OSC input is osc_in, not a capture source")
         else:
             logging.getLogger("qtm_rt").setLevel(logging.CRITICAL)  # it logs every refused connection while we retry
             subjects = [p.subject for p in self.session.performers.values() if p.subject]
@@ -190,7 +195,6 @@ class Daemon:
             token = access.new_token()
             log.warning("listening beyond loopback: control requests need the token %s (the page: add ?token=%s to "
                         "its address)", token, token)
-        self.listening["control_token"] = token
         return token
 
     async def _start_ws(self):
@@ -260,9 +264,16 @@ class Daemon:
             except Exception:  # a periodic chore must never end the daemon
                 log.exception("periodic task failed")
 
-    def status(self) -> dict:
+    def _refresh_sources(self) -> None:
         if self.source is not None:
             self.session.sources[self.source.spec.url] = self.source.describe()
+
+    def _push_status(self) -> None:
+        self._refresh_sources()
+        self.session.push_status(self.listening)
+
+    def status(self) -> dict:
+        self._refresh_sources()
         return self.session.status(self.listening)
 
     # ---------------------------------------------------------------------------------------- sending
@@ -294,8 +305,12 @@ class Daemon:
             self.session.kind_log("socket", f"reading the input socket failed: {exc}")
             return
         send = self._send
-        for item in self.session.receive_datagrams(batch):
-            send(item)
+        try:
+            for item in self.session.receive_datagrams(batch):
+                send(item)
+        except Exception as exc:  # a bug: the rest of this batch is lost, counted and logged; the next is read
+            self.session.rejected["internal_error"] += 1
+            self.session.kind_log("internal_error", f"a read batch: {exc!r}", logging.ERROR, exc_info=True)
 
     # ---------------------------------------------------------------------------------------- HTTP + WebSocket
 

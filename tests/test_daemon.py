@@ -378,3 +378,17 @@ def test_a_config_nested_too_deeply_is_a_usage_error(tmp_path):
     config.write_text("rate = " + "[" * 5000 + "]" * 5000 + "\n")
     with pytest.raises(UsageError, match="nested too deeply"):
         load_config(config)
+
+
+def test_config_file_forms_of_the_input_and_the_page(tmp_path):
+    from streamer.errors import UsageError
+    from streamer.live.config import load_config, make_config
+
+    files = live_files()
+    config = tmp_path / "c.toml"
+    config.write_text(f'calibration = "{files["calibration"]}"\ninput = "osc://127.0.0.1:9100"\nws = "off"\n')
+    made = make_config(load_config(config), {})
+    assert made.input is None and made.osc_in == "127.0.0.1:9100" and made.ws is None
+    config.write_text(f'calibration = "{files["calibration"]}"\ninput_units = "m"\n')
+    with pytest.raises(UsageError, match="need a natnet:// or qtm:// input"):
+        make_config(load_config(config), {})

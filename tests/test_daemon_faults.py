@@ -123,6 +123,8 @@ def test_listening_beyond_loopback_generates_a_control_token():
         with_token = Reader(f"ws://127.0.0.1:{port}/stream?token={token}", origin=page)
         wait_for(lambda: without.of_type("hello") and with_token.of_type("hello"), 10, what="the hellos")
         assert without.of_type("hello")[0]["control"] is False and with_token.of_type("hello")[0]["control"] is True
+        status_text = json.dumps(daemon.status())
+        assert token not in status_text and daemon.status()["listening"]["control"] == "token required"
         without.close()
         with_token.close()
     finally:

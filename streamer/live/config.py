@@ -302,6 +302,10 @@ class DaemonConfig:
             make_conversion(self.input_units or "mm", self.input_axes or "x,y,z", "mm")  # checks both, at start
             if spec.kind == "osc" and (self.input_units or self.input_axes):
                 raise UsageError("input_units and input_axes apply to natnet:// and qtm:// inputs")
+            if spec.kind != "qtm" and self.label_separator is not None:
+                raise UsageError("label_separator applies to a qtm:// input")
+        elif self.input_units or self.input_axes or self.label_separator is not None:
+            raise UsageError("input_units, input_axes and label_separator need a natnet:// or qtm:// input")
         parse_networks(self.allow_from)
         if self.control_token is not None and (not isinstance(self.control_token, str) or not self.control_token):
             raise UsageError("control_token must be a non-empty string ('off' for none)")
@@ -418,6 +422,8 @@ def load_config(path) -> dict:
             value = path.parent / value
         elif key in ("rig", "vmc_map"):
             value = _resolve_rig(value, path.parent)
+        elif key == "ws" and value == "off":
+            value = None
         elif key in ("region_rates", "params") and not isinstance(value, dict):
             raise UsageError(f"{path}: {key} must be a table")
         out[key] = value
@@ -438,6 +444,11 @@ def make_config(file_values: dict, overrides: dict) -> DaemonConfig:
         values.pop("performers")  # -c on the command line replaces the file's performers
     if overrides.get("performers") and overrides.get("calibration") is None:
         values.pop("calibration", None)  # and --performer the file's calibration
+    if isinstance(values.get("input"), str) and values["input"].strip().lower().startswith("osc://"):
+        from streamer.capture.spec import parse_input
+
+        spec = parse_input(values.pop("input"))  # osc://HOST:PORT is the OSC input: osc_in
+        values["osc_in"] = format_hostport(spec.host, spec.port)
     if values.get("calibration") is not None:
         values["calibration"] = Path(values["calibration"])
     if values.get("record") is not None:

@@ -222,8 +222,10 @@ def from_json(text) -> Control:
         return CaptureNeutral(int(frames), performer)
     if kind == "set_param":
         value = obj.get("value")
-        if not isinstance(value, (int, float, str, bool)) or (isinstance(value, float) and not math.isfinite(value)):
+        if not isinstance(value, (int, float, str, bool)):
             raise WireRejected("bad_value", f"set_param: 'value' must be a number, string or boolean, got {value!r}")
+        if isinstance(value, (int, float)) and not isinstance(value, bool):
+            value = _number(obj, "value")  # finite, and within a float's range (JSON integers have no limit)
         return SetParam(_name(obj, "name"), value, performer)
     if kind == "set_output":
         enabled = obj.get("enabled")

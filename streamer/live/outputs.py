@@ -44,7 +44,8 @@ class Output:
         self.enabled = True
         self.failed: str | None = None
         self.produced = 0
-        self.errors = 0
+        self.errors = 0          # payloads the pump could not send
+        self.encode_errors = 0   # frames the encoder failed on (a bug)
         self.max_rate = max_rate
         self._caps: dict[str, RateCap] = {}
 
@@ -75,7 +76,7 @@ class Output:
 
     def stats(self) -> dict:
         return {**self.describe(), "sent": self.produced - self.errors, "errors": self.errors,
-                "failed": self.failed, "max_rate": self.max_rate}
+                "encode_errors": self.encode_errors, "failed": self.failed, "max_rate": self.max_rate}
 
 
 class OscOutput(Output):

@@ -243,6 +243,7 @@ class Performer:
         self.senders: collections.OrderedDict = collections.OrderedDict()
         self.frames_out = 0
         self.last_number: int | None = None
+        self.runs = 0                  # runs of frames taken (a sender's first frames, or a restart), only rising
         self.owner = None              # the sender whose frames this performer takes (see LiveSession._process)
         self.owner_arrival = 0.0
         self.processing = LatencyWindow()
@@ -269,10 +270,6 @@ class Performer:
         else:
             self.senders.move_to_end(key)
         return state
-
-    @property
-    def runs(self) -> int:
-        return sum(s.order.runs for s in self.senders.values())
 
     def mapping(self, names: tuple) -> tuple:
         """(source indices, calibration indices, calibration markers missing, source names ignored) for a capture
@@ -375,21 +372,22 @@ class LiveSession:
         return self._act(self._decode_batch(batch))
 
     def _act(self, events):
-        """Second pass: per performer only the newest ``input_backlog`` frames; controls in their place."""
+        """Second pass: per performer and sender only the newest ``input_backlog`` frames (another sender's flood
+        never trims the stream's own frames); controls in their place."""
         skip = collections.Counter()
-        for kind, performer, *_ in events:
-            if kind == "frame":
-                skip[performer] += 1
-        for performer in list(skip):
-            skip[performer] -= self.input_backlog
+        for event in events:
+            if event[0] == "frame":
+                skip[event[2]] += 1
+        for sender in list(skip):
+            skip[sender] -= self.input_backlog
         for event in events:
             if event[0] == "control":
                 _, request, who = event
                 self.control(request, who)
                 continue
             _, performer, sender, frame, arrival_ns = event
-            if skip[performer] > 0:
-                skip[performer] -= 1
+            if skip[sender] > 0:
+                skip[sender] -= 1
                 self.reject("burst", f"more than {self.input_backlog} frames waiting for {performer.name}; dropped "
                                      f"the oldest to stay current", performer)
                 continue
@@ -477,11 +475,11 @@ class LiveSession:
         """Handle one :class:`~streamer.core.frames.CaptureFrame` from a capture-system source; yields
         :class:`Send` items. ``convert``: ``(N, 3) -> (N, 3)``, the source's units and axes to the calibrations'."""
         self.frames_in += 1
+        unbound = []
         for subject, markers in frame.subjects.items():
             performer = self._performer_for_subject(subject, markers.names)
             if performer is None:
-                self.reject("unknown_subject", f"{source}: no performer is bound to subject {subject!r} (performers: "
-                                               f"{', '.join(f'{p.name}={p.subject}' for p in self.performers.values())})")
+                unbound.append(subject)
                 continue
             src, dst, missing, ignored = performer.mapping(markers.names)
             if len(src) == 0:
@@ -507,6 +505,9 @@ class LiveSession:
             full[np.isnan(full).any(axis=1)] = np.nan
             sender = performer.sender(("capture", source))
             yield from self._process(performer, sender, int(frame.number), float(frame.time), full, arrival_ns)
+        if unbound:  # once a frame, however many subjects nobody takes
+            self.reject("unknown_subject", f"{source}: no performer is bound to subject(s) {', '.join(unbound)} "
+                                           f"(performers: {', '.join(f'{p.name}={p.subject}' for p in self.performers.values())})")
 
     def _performer_for_subject(self, subject: str, names) -> Performer | None:
         performer = self._by_subject.get(subject)
@@ -565,8 +566,10 @@ class LiveSession:
         if pipeline_time != frame_time:
             result = dataclasses.replace(result, time=frame_time)  # outputs carry the sender's own time
         processed = clock()
-        if kind is Arrival.NEW_RUN and order.last_number is not None:
-            log.info("new run: %s frame %d after %d", performer.name, number, order.last_number)
+        if kind is Arrival.NEW_RUN:
+            performer.runs += 1
+            if order.last_number is not None:
+                log.info("new run: %s frame %d after %d", performer.name, number, order.last_number)
         if result.neutral_captured:
             log.info("%s: neutral pose re-captured (frames up to %d; applies from the next frame)", performer.name,
                      number)
@@ -597,10 +600,16 @@ class LiveSession:
         performer.end_to_end.add(sent - arrival_ns)
         clients = [c for c in self.clients if c.performer == performer.name]
         if clients:
-            # Encoded once, as UTF-8 bytes: each client's writer sends them as a text frame without re-encoding.
-            text = wire.encode_frame(result.number, result.time, result.original, result.exaggerated,
-                                     result.head_pose, result.contractions, (sent - arrival_ns) / 1e6,
-                                     self.wall_clock(), performer.name).encode()
+            try:
+                # Encoded once, as UTF-8 bytes: each client's writer sends them as a text frame without re-encoding.
+                text = wire.encode_frame(result.number, result.time, result.original, result.exaggerated,
+                                         result.head_pose, result.contractions, (sent - arrival_ns) / 1e6,
+                                         self.wall_clock(), performer.name).encode()
+            except Exception as exc:  # a bug: the outputs have the frame; the pages miss it, counted
+                self.rejected["internal_error"] += 1
+                self.kind_log("internal_error", f"{performer.name}: frame {number} (page): {exc!r}", logging.ERROR,
+                              exc_info=True)
+                return
             for client in clients:
                 client.put_frame(text)
 
@@ -608,7 +617,10 @@ class LiveSession:
         try:
             payloads = getattr(output, what)(performer, result)
         except Exception as exc:
-            self.output_failed(output, f"frame {number} {what}", exc)
+            output.encode_errors += 1
+            self.output_errors[output.name] += 1
+            self.kind_log(f"output_error {output.name}", f"frame {number} {what}: encoding failed: {exc!r}",
+                          logging.ERROR, exc_info=True)
             return
         output.produced += len(payloads)
         for payload in payloads:
@@ -653,6 +665,10 @@ class LiveSession:
             text = str(exc) or repr(exc)
             self.reject("bad_control", f"{request.type} from {who}: {text}")
             return text
+        except Exception as exc:  # a bug: counted and logged with its traceback, the stream goes on
+            self.rejected["internal_error"] += 1
+            self.kind_log("internal_error", f"{request.type} from {who}: {exc!r}", logging.ERROR, exc_info=True)
+            return f"internal error: {exc!r}"
         self._broadcast_state(changed)
         return None
 
@@ -743,10 +759,10 @@ class LiveSession:
         problem = self.control(request, client.name, default_performer=client.performer)
         client.put_control(wire.encode_ack(request) if problem is None else wire.encode_error("bad_value", problem))
 
-    def push_status(self) -> None:
+    def push_status(self, listening: dict | None = None) -> None:
         """The status to every client (about once a second)."""
         if self.clients:
-            status = self.status()
+            status = self.status(listening)
             for client in self.clients:
                 client.put_control(wire.encode_status(status, client.dropped))
 

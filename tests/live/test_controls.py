@@ -86,6 +86,7 @@ def test_json_controls(text, expected):
     ('{"type":"capture_neutral","frames":0}', "bad_value"),
     ('{"type":"capture_neutral","frames":2.5}', "bad_value"),
     ('{"type":"set_param","name":"x","value":[1]}', "bad_value"),
+    ('{"type":"set_param","name":"x","value":1' + "0" * 400 + '}', "bad_value"),
     ('{"type":"set_output","name":"x","enabled":"no"}', "bad_value"),
     ('{"type":"shutdown"}', "unknown_type"),
     ('{"type":"set_rate","value":1.3,"pad":"' + "x" * 5000 + '"}', "malformed"),

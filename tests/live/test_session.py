@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from session_kit import OTHER, SENDER, SessionRig
+from streamer.sources import Datagram
 from streamer.formats.osc import encode_bundle, encode_message
 from streamer.live import controls
 from streamer.live.access import Role
@@ -447,3 +448,16 @@ def test_a_flood_of_new_senders_never_forgets_the_streaming_one():
                      step_s=0.0)
     assert_equal_to_reference(rig, list(range(10)))
     assert len(rig.session.performers["jaw"].senders) <= 64
+
+
+def test_another_senders_flood_never_trims_the_streams_own_frames():
+    rig = SessionRig()
+    rig.feed(rig.good(0))
+    for n in range(1, 20):
+        # the stream's frame and a hundred frames of another sender in one read
+        batch = [Datagram(rig.good(n), SENDER, rig.clock.ns)]
+        batch += [Datagram(rig.good(10_000 + m), OTHER, rig.clock.ns) for m in range(100)]
+        rig.clock.advance(1 / 60)
+        rig.collect(rig.session.receive_datagrams(batch))
+    assert_equal_to_reference(rig, list(range(20)))
+    assert rig.rejected == {"burst": 19 * 68, "other_sender": 19 * 32}
