@@ -232,7 +232,7 @@ class DaemonConfig:
         record: take file the exaggerated stream is recorded to (written on stop), or None; with several
             performers it must contain ``{performer}``.
         client_queue: frames queued per WebSocket client before its oldest are dropped.
-        input_backlog: waiting input frames (per performer) beyond which the oldest are dropped as a burst (32: a
+        input_backlog: waiting input frames (per sender) beyond which the oldest are dropped as a burst (32: a
             stall of the daemon of up to 133 ms at 240 Hz loses nothing and is caught up in about 20 ms; a
             sender's burst far above its rate is cut to its newest 32 frames).
         status_interval: seconds between status log lines.

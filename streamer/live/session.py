@@ -13,8 +13,8 @@ The pump (:mod:`streamer.daemon`) feeds it what arrives and sends what it return
 
 A batch of datagrams is decoded first, in order: marker declarations apply to the sender that made them from the
 next frame on; frames that do not decode are rejected and counted at once and never count toward the backlog.
-Then, per performer, if more than ``input_backlog`` decoded frames wait, the oldest are dropped as ``burst`` (the
-output stays current). Control requests apply in their place in the batch, from the next frame on. Each frame is
+Then, per sender, if more than ``input_backlog`` decoded frames wait, the oldest are dropped as ``burst`` (the output
+stays current). Control requests apply in their place in the batch, from the next frame on. Each frame is
 checked against its sender's frame order (:class:`FrameOrder`), pushed through its performer's pipeline, and
 its markers go out (yielded) before its muscle solve is paid for; then the contractions; then one JSON message for
 the performer's WebSocket clients.
@@ -293,7 +293,7 @@ class LiveSession:
     Args:
         performers: :class:`PerformerSetup` each (one for the single-calibration form).
         outputs: :class:`~streamer.live.outputs.Output` each.
-        input_backlog: decoded frames per performer per batch beyond which the oldest are dropped.
+        input_backlog: decoded frames per sender per batch beyond which the oldest are dropped.
         allow_from: networks that may send OSC frames and control (``ADDRESS[/BITS]`` strings or networks).
         control_token: required of every control request, or None.
         client_queue: frames queued per WebSocket client; max_clients: clients served at once.
