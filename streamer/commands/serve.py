@@ -102,7 +102,6 @@ def config_from_args(args):
     from streamer.live.config import load_config, make_config
 
     file_values = load_config(args.config) if args.config else {}
-    ws = args.ws
     overrides = {
         "calibration": args.calibration, "performers": _performers(args.performer), "rig": args.rig,
         "rate": args.rate, "allow_from": tuple(args.allow_from) if args.allow_from else None,
@@ -115,24 +114,9 @@ def config_from_args(args):
         "livelink_out": tuple(args.livelink_out) if args.livelink_out else None,
         "vmc_map": args.vmc_map, "allowed_origins": tuple(args.allow_origin) if args.allow_origin else None,
         "record": args.record, "client_queue": args.client_queue, "input_backlog": args.input_backlog,
-        "status_interval": args.status_interval,
+        "status_interval": args.status_interval, "input": args.input, "ws": args.ws,
     }
-    if args.input is not None:
-        from streamer.capture.spec import parse_input
-
-        spec = parse_input(args.input)
-        if spec.kind == "osc":  # --input osc://HOST:PORT is --osc-in HOST:PORT
-            from streamer.live.config import format_hostport
-
-            overrides["osc_in"] = format_hostport(spec.host, spec.port)
-        else:
-            overrides["input"] = args.input
-    config = make_config(file_values, overrides)
-    if ws is not None:
-        import dataclasses
-
-        config = dataclasses.replace(config, ws=None if ws == "off" else ws)
-    return config
+    return make_config(file_values, overrides)
 
 
 def run(args) -> int:

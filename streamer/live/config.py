@@ -422,8 +422,6 @@ def load_config(path) -> dict:
             value = path.parent / value
         elif key in ("rig", "vmc_map"):
             value = _resolve_rig(value, path.parent)
-        elif key == "ws" and value == "off":
-            value = None
         elif key in ("region_rates", "params") and not isinstance(value, dict):
             raise UsageError(f"{path}: {key} must be a table")
         out[key] = value
@@ -444,6 +442,8 @@ def make_config(file_values: dict, overrides: dict) -> DaemonConfig:
         values.pop("performers")  # -c on the command line replaces the file's performers
     if overrides.get("performers") and overrides.get("calibration") is None:
         values.pop("calibration", None)  # and --performer the file's calibration
+    if values.get("ws") == "off":  # the flag and the file say "off" for no page (TOML has no null)
+        values["ws"] = None
     if isinstance(values.get("input"), str) and values["input"].strip().lower().startswith("osc://"):
         from streamer.capture.spec import parse_input
 
