@@ -30,6 +30,7 @@ from streamer.errors import ClientRefused, UsageError
 from streamer.formats import wire
 from streamer.live import access
 from streamer.live.config import DaemonConfig, format_hostport, parse_destination, parse_hostport
+from streamer.live.controls import MAX_CONTROL_CHARS
 from streamer.live.outputs import LiveLinkOutput, OscOutput, OutputKind, RecorderOutput, VmcOutput
 from streamer.live.session import LiveSession, PerformerSetup
 from streamer.formats.blendmap import ARKIT_52, BlendMap, load_vmc_map
@@ -208,7 +209,7 @@ class Daemon:
         try:
             self._ws_server = await serve(
                 self._ws_handler, host, port, process_request=self._process_request, compression=None,
-                max_size=4 * 4096, max_queue=8, write_limit=16 * 1024, close_timeout=0.2,
+                max_size=4 * MAX_CONTROL_CHARS, max_queue=8, write_limit=16 * 1024, close_timeout=0.2,
                 ping_interval=20, ping_timeout=20, server_header=None, logger=_ws_log, backlog=ACCEPT_BACKLOG)
         except OSError as exc:
             raise UsageError(f"cannot listen on {self.config.ws}: {exc.strerror}") from exc

@@ -9,6 +9,7 @@ from __future__ import annotations
 import json
 import os
 import socket
+import struct
 import subprocess
 import sys
 import tempfile
@@ -45,8 +46,6 @@ def calibration(folder: Path | None = None) -> tuple[Path, object, object]:
 
 def frame_datagram(number: int, t: float, positions) -> bytes:
     head = osc.message_header(osc.FRAME_ADDRESS, "id" + "f" * positions.size)
-    import struct
-
     return head + struct.pack(">id", number, t) + np.asarray(positions, dtype=">f4").tobytes()
 
 

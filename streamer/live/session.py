@@ -42,6 +42,7 @@ from streamer.formats import osc, wire
 from streamer.live import controls
 from streamer.live.access import Role, SenderFilter, parse_networks, token_matches
 from streamer.live.clients import ClientQueue
+from streamer.live.config import format_hostport
 from streamer.live.telemetry import KindLog, LatencyWindow
 
 log = logging.getLogger("streamer.daemon")
@@ -357,8 +358,6 @@ class LiveSession:
                       logging.ERROR if disable or not isinstance(exc, OSError) else logging.WARNING)
 
     def _who(self, peer) -> str:
-        from streamer.live.config import format_hostport
-
         if peer and peer[0] == "capture":
             return str(peer[1])
         return format_hostport(*peer[:2]) if peer else "?"
