@@ -3,9 +3,9 @@
 Everything the daemon decides (decoding, burst and frame-order policy, controls, the pipeline, what goes where,
 the counters) is the session's. This module only moves bytes: it reads the OSC input socket when it is readable
 (a batch of waiting datagrams at a time) and sends what the session yields for it at once, so a frame waits for
-nothing but its own processing; it serves the preview page, ``/status`` and ``/stream`` and writes each WebSocket
-client's outbox; it spools the recorder; and it runs the periodic chores (names on OSC, status to the log and to
-the page).
+nothing but its own processing; it spools the recorder; and it runs the periodic chores (names on OSC, status to
+the log and to the page). The preview page, ``/status`` and ``/stream`` are served from a thread of their own
+(:mod:`streamer.web.server`), which hands everything it asks of the session to this loop.
 
 Configuration: :mod:`streamer.live.config`. Building the session from it: :func:`build_session`.
 """
@@ -14,69 +14,33 @@ from __future__ import annotations
 
 import asyncio
 import gc
-import http
-import json
 import logging
 import signal
-import socket
+import sys
 import uuid
-from importlib import resources
 from pathlib import Path
-from urllib.parse import parse_qs, urlsplit
 
 import numpy as np
 
-from streamer.errors import ClientRefused, UsageError
-from streamer.formats import wire
+from streamer.errors import UsageError
 from streamer.live import access
 from streamer.live.config import DaemonConfig, format_hostport, parse_destination, parse_hostport
-from streamer.live.controls import MAX_CONTROL_CHARS
 from streamer.live.outputs import LiveLinkOutput, OscOutput, OutputKind, RecorderOutput, VmcOutput
 from streamer.live.session import LiveSession, PerformerSetup
 from streamer.formats.blendmap import ARKIT_52, BlendMap, load_vmc_map
 from streamer.sinks import Recorder, UdpTransport
 from streamer.sources import drain, open_udp
+from streamer.web.server import SWITCH_INTERVAL_S, WebServer
 
 log = logging.getLogger("streamer.daemon")
-#: websockets logs every HTTP request at INFO; the daemon logs what matters itself.
-_ws_log = logging.getLogger("streamer.daemon.websockets")
-_ws_log.setLevel(logging.WARNING)
-
-#: Kernel send buffer of each WebSocket connection (bytes).
-CLIENT_SNDBUF = 64 * 1024
 
 #: How many datagrams one read of the input socket takes at most before the loop serves others.
 READ_BATCH = 512
-
-#: WebSocket clients sent bulk data (the preview's mesh basis, and any message of more than BULK_BYTES: the hello
-#: carries the rest mesh) at once; the others wait their turn, so a crowd of pages loading their face never holds
-#: the frame path.
-BULK_SENDERS = 2
-BULK_BYTES = 32 * 1024
 
 #: The cyclic garbage collector's thresholds while serving: a crowd of WebSocket connections makes many objects, and
 #: with the default (700, 10, 10) its collections came every few hundred frames and took tens of milliseconds
 #: each; per-frame objects are freed by reference counting, so collecting rarely loses nothing.
 GC_THRESHOLDS = (50_000, 50, 100)
-
-#: Connections the WebSocket server accepts per turn of the loop (the listen backlog): a crowd connecting at once is
-#: taken in small steps, between which the input socket is read.
-ACCEPT_BACKLOG = 16
-
-
-def _load_web_files() -> dict[str, tuple[bytes, str]]:
-    """The preview page's files from package data: {url path: (bytes, content type)}."""
-    types = {".html": "text/html; charset=utf-8", ".js": "text/javascript; charset=utf-8",
-             ".css": "text/css; charset=utf-8", ".png": "image/png", ".ico": "image/x-icon"}
-    files = {}
-    root = resources.files("streamer.web")
-    for entry in root.iterdir():
-        suffix = Path(entry.name).suffix
-        if entry.is_file() and suffix in types:
-            files["/" + entry.name] = (entry.read_bytes(), types[suffix])
-    if "/index.html" in files:
-        files["/"] = files["/index.html"]
-    return files
 
 
 class Daemon:
@@ -92,13 +56,10 @@ class Daemon:
         self.listening: dict[str, str] = {}
         self.control_token: str | None = None
         self._transports: dict = {}
-        self._client_serial = 0
         self._tasks: list[asyncio.Task] = []
         self._sock = None
-        self._ws_server = None
-        self._web_files: dict = {}
-        self._web_access: access.WebAccess | None = None
-        self._bulk_gate: asyncio.Semaphore | None = None
+        self._web: WebServer | None = None
+        self._switch_interval: float | None = None
         self.source = None          # a capture-system source (NatNet, QTM), if the input is one
         self._stopped = asyncio.Event()
         self._stopping = False
@@ -199,23 +160,15 @@ class Daemon:
         return token
 
     async def _start_ws(self):
-        from websockets.asyncio.server import serve
-
-        host, port = parse_hostport(self.config.ws, "ws")
-        self._web_files = _load_web_files()
-        self._bulk_gate = asyncio.Semaphore(BULK_SENDERS)
-        self._web_access = access.WebAccess.for_bind(host, self.config.allowed_hosts, self.config.allowed_origins,
-                                                     self.control_token)
-        try:
-            self._ws_server = await serve(
-                self._ws_handler, host, port, process_request=self._process_request, compression=None,
-                max_size=4 * MAX_CONTROL_CHARS, max_queue=8, write_limit=16 * 1024, close_timeout=0.2,
-                ping_interval=20, ping_timeout=20, server_header=None, logger=_ws_log, backlog=ACCEPT_BACKLOG)
-        except OSError as exc:
-            raise UsageError(f"cannot listen on {self.config.ws}: {exc.strerror}") from exc
-        bound = self._ws_server.sockets[0].getsockname()
-        self.listening["ws"] = format_hostport(host, bound[1])
-        if self._web_access.any_host:
+        """The page and the WebSocket stream, served from a thread of their own (streamer.web.server)."""
+        config = self.config
+        self._web = WebServer(self.session, config.ws, asyncio.get_running_loop(), self.status,
+                              config.allowed_hosts, config.allowed_origins, self.control_token)
+        self.listening["ws"] = await asyncio.get_running_loop().run_in_executor(None, self._web.start)
+        # The frame path waits for the interpreter lock while the web thread runs Python: at most this long.
+        self._switch_interval = sys.getswitchinterval()
+        sys.setswitchinterval(min(self._switch_interval, SWITCH_INTERVAL_S))
+        if self._web.any_host:
             log.warning("the page is served on every interface to any Host name; list allowed_hosts to restrict it")
 
     def request_stop(self) -> None:
@@ -239,12 +192,11 @@ class Daemon:
             task.cancel()
         for client in list(self.session.clients):
             client.close()
-        if self._ws_server is not None:
-            self._ws_server.close()
-            try:
-                await asyncio.wait_for(self._ws_server.wait_closed(), timeout=0.5)
-            except asyncio.TimeoutError:
-                log.warning("some WebSocket clients did not close in time")
+        if self._web is not None:
+            # In an executor: the web thread may still hand calls to this loop while it closes its connections.
+            await loop.run_in_executor(None, self._web.stop)
+            if self._switch_interval is not None:
+                sys.setswitchinterval(self._switch_interval)
         for transport in self._transports.values():
             transport.close()
         for output, recorder in self.recorders.items():
@@ -312,104 +264,6 @@ class Daemon:
         except Exception as exc:  # a bug: the rest of this batch is lost, counted and logged; the next is read
             self.session.rejected["internal_error"] += 1
             self.session.kind_log("internal_error", f"a read batch: {exc!r}", logging.ERROR, exc_info=True)
-
-    # ---------------------------------------------------------------------------------------- HTTP + WebSocket
-
-    def _process_request(self, connection, request):
-        from websockets.datastructures import Headers
-        from websockets.http11 import Response
-
-        def respond(status: http.HTTPStatus, body: bytes, content_type: str = "text/plain; charset=utf-8"):
-            headers = Headers([("Content-Type", content_type), ("Content-Length", str(len(body))),
-                               ("Cache-Control", "no-store"), ("X-Content-Type-Options", "nosniff"),
-                               ("Connection", "close")])
-            return Response(status.value, status.phrase, headers, body)
-
-        web = self._web_access
-        host = request.headers.get("Host")
-        if not web.host_ok(host):
-            self.session.kind_log("forbidden_host", f"refused a request for Host {host!r}")
-            return respond(http.HTTPStatus.MISDIRECTED_REQUEST, b"unknown Host\n")
-        url = urlsplit(request.path)
-        query = parse_qs(url.query)
-        if url.path == "/stream":
-            token = query.get("token", [None])[0]
-            role = web.role(request.headers.get("Origin"), host, token)
-            if role is access.Role.FOREIGN:
-                self.session.reject("forbidden_origin",
-                                    f"refused a WebSocket from origin {request.headers.get('Origin')!r}")
-                return respond(http.HTTPStatus.FORBIDDEN, b"origin not allowed\n")
-            if len(self.session.clients) >= self.session.max_clients:
-                self.session.reject("too_many_clients", f"refused a WebSocket: {self.session.max_clients} clients "
-                                                        f"already")
-                return respond(http.HTTPStatus.SERVICE_UNAVAILABLE, b"too many clients\n")
-            connection.streamer_role = role
-            connection.streamer_performer = query.get("performer", [None])[0]
-            return None
-        if url.path == "/status":
-            body = (json.dumps(wire._jsonable(self.status()), indent=1) + "\n").encode()
-            return respond(http.HTTPStatus.OK, body, "application/json")
-        if url.path in self._web_files:
-            body, content_type = self._web_files[url.path]
-            return respond(http.HTTPStatus.OK, body, content_type)
-        return respond(http.HTTPStatus.NOT_FOUND, b"not found\n")
-
-    async def _ws_handler(self, connection) -> None:
-        from websockets.exceptions import ConnectionClosed
-
-        # A fixed, small kernel send buffer (instead of loopback's autotuned megabytes): a client that stops
-        # reading then holds only a few frames in flight, and its queue drops the oldest instead of the kernel
-        # keeping seconds of stale frames for it.
-        sock = connection.transport.get_extra_info("socket")
-        if sock is not None:
-            try:
-                sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, CLIENT_SNDBUF)
-            except OSError:
-                pass
-        role = getattr(connection, "streamer_role", access.Role.READ)
-        self._client_serial += 1
-        peer = connection.remote_address
-        name = f"ws#{self._client_serial} {format_hostport(*peer[:2]) if peer else '?'}"
-        try:
-            client = self.session.open_client(name, role, getattr(connection, "streamer_performer", None))
-        except ClientRefused as exc:
-            await connection.close(1008 if exc.status == 404 else 1013, exc.problem[:120])
-            return
-        log.info("client %s connected to %s (%s)", name, client.performer,
-                 "control" if client.control_allowed else "read only")
-        writer = asyncio.create_task(self._ws_writer(connection, client))
-        try:
-            async for text in connection:
-                self.session.client_text(client, text)
-        except ConnectionClosed:
-            pass
-        finally:
-            self.session.close_client(client)
-            writer.cancel()
-            log.info("client %s left (%d frames dropped for it)", name, client.dropped)
-
-    async def _ws_writer(self, connection, client) -> None:
-        from websockets.exceptions import ConnectionClosed
-
-        wake = asyncio.Event()
-        client.notify = wake.set
-        try:
-            while not client.closed:
-                item = client.next_message()
-                if item is None:
-                    wake.clear()
-                    await wake.wait()
-                    continue
-                lane, text = item
-                if lane == "bulk" or len(text) > BULK_BYTES:
-                    async with self._bulk_gate:
-                        await connection.send(text, text=True)
-                    await asyncio.sleep(0)  # let the frame path run between two bulk messages
-                else:
-                    await connection.send(text, text=True)  # frames come as UTF-8 bytes, the rest as str
-                client.sent += 1
-        except ConnectionClosed:
-            pass
 
 
 # ------------------------------------------------------------------------------------------------- building

@@ -7,8 +7,10 @@ the OSC output must lose nothing and stay fast.
 Each round connects the clients at once (each is sent the hello and, with a rig, the preview's mesh basis: about
 5 MB for the adapted rig), reads for a few seconds, and disconnects them. The crowd runs in a process of its own:
 in the process that sends and receives the OSC stream its reading would hold the sender's and the receiver's
-threads back (the GIL) and put its own delays into the figures. End to end is measured by this process (send time
-to receive time of each frame's /streamer/markers, one clock), beside the daemon's own /status.
+threads back (the GIL) and put its own delays into the figures. End to end is measured by this process, one clock:
+from the send of a frame to the kernel's delivery of its /streamer/markers to the receiving socket (what the
+daemon adds), and to the receiving thread's read of it ("read p99": that thread's own wait for a core and the
+interpreter lock in), beside the daemon's own /status (arrival to send, in the daemon).
 """
 
 from __future__ import annotations
@@ -128,15 +130,18 @@ def main() -> int:
         rx.close()
     print(f"# clients: {machine()}; {args.clients} clients a round x {args.rounds}, OSC at {args.rate:g} Hz, rig "
           f"{args.rig}, max_clients {args.max_clients}\n")
-    print("| round | OSC frames sent | lost | end-to-end p50 ms | p99 ms | max ms | clients in | refused | failed | "
-          "got the whole basis |")
-    print("|---|---|---|---|---|---|---|---|---|---|")
+    print("| round | OSC frames sent | lost | end-to-end p50 ms | p99 ms | max ms | read p99 ms | clients in | refused | "
+          "failed | got the whole basis |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
     for i, (first, last, outcome) in enumerate(rounds, 1):
         numbers = range(first, last)
         lost = sum(1 for n in numbers if n not in rx.frames)
         latency = np.array([(rx.frames[n][0] - sent_at[n]) * 1e3 for n in numbers if n in rx.frames])
         p50, p99, worst = (np.percentile(latency, [50, 99]).tolist() + [latency.max()]) if len(latency) else [0] * 3
-        print(f"| {i} | {last - first:,} | {lost} | {p50:.2f} | {p99:.2f} | {worst:.2f} | {outcome['connected']} | "
+        read = [(rx.read_at[n] - sent_at[n]) * 1e3 for n in numbers if n in rx.read_at]
+        read_p99 = float(np.percentile(read, 99)) if read else 0.0
+        print(f"| {i} | {last - first:,} | {lost} | {p50:.2f} | {p99:.2f} | {worst:.2f} | {read_p99:.2f} | "
+              f"{outcome['connected']} | "
               f"{outcome['refused']} | {outcome['failed']} | {outcome['complete_basis']} |")
     total_lost = n_sent[0] - len(rx.frames)
     print(f"\nall rounds: {n_sent[0]:,} frames sent, {total_lost} lost; the daemon counted "

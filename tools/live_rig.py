@@ -94,16 +94,31 @@ class Daemon:
         return self.proc.returncode
 
 
+#: Linux's socket option (and control message type) for receive times in nanoseconds; Python does not name it.
+SO_TIMESTAMPNS = getattr(socket, "SO_TIMESTAMPNS", 35)
+
+
 class Receiver:
-    """The daemon's OSC output on 127.0.0.1, assembled into frames by a thread: {number: (receive time, (K, 3))}."""
+    """The daemon's OSC output on 127.0.0.1, assembled into frames by a thread: {number: (receive time, (K, 3))}.
+
+    The receive time is when the kernel delivered the datagram to this socket (``SO_TIMESTAMPNS``), on the
+    ``time.perf_counter`` clock the senders use: what the daemon's output costs, without this thread's own wait for
+    the interpreter lock and a core (a Python thread that shares its process with a sender is not the daemon's
+    delay). ``read_at`` keeps the time this thread read each frame, for the figure with that wait in.
+    """
 
     def __init__(self):
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 22)
+        try:
+            self.sock.setsockopt(socket.SOL_SOCKET, SO_TIMESTAMPNS, 1)
+        except OSError:  # not Linux: the read time stands in for the delivery time
+            pass
         self.sock.bind(("127.0.0.1", 0))
         self.sock.settimeout(0.1)
         self.port = self.sock.getsockname()[1]
         self.frames: dict[int, tuple[float, np.ndarray]] = {}
+        self.read_at: dict[int, float] = {}
         self.duplicates = 0
         self._running = True
         self.thread = threading.Thread(target=self._run, daemon=True)
@@ -111,17 +126,25 @@ class Receiver:
 
     def _run(self):
         assembler = OutputAssembler()
+        ancillary = socket.CMSG_SPACE(16)
         while self._running:
             try:
-                data = self.sock.recv(65536)
+                data, cmsgs, _, _ = self.sock.recvmsg(65536, ancillary)
             except (socket.timeout, OSError):
                 continue
             now = time.perf_counter()
+            delivered = now
+            for level, kind, value in cmsgs:
+                if level == socket.SOL_SOCKET and kind == SO_TIMESTAMPNS and len(value) >= 16:
+                    seconds, nanoseconds = struct.unpack("qq", value[:16])
+                    # The kernel's stamp is wall-clock time: moved onto perf_counter by the two clocks read now.
+                    delivered = seconds + nanoseconds * 1e-9 - time.time() + time.perf_counter()
             for kind, number, _, values in assembler.feed(data):
                 if kind == "markers":
                     if number in self.frames:
                         self.duplicates += 1
-                    self.frames[number] = (now, values)
+                    self.frames[number] = (min(delivered, now), values)
+                    self.read_at[number] = now
 
     def close(self):
         self._running = False

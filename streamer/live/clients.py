@@ -12,11 +12,14 @@ Three lanes, taken in this order by the client's writer:
    page that is still loading its face never delays its frames, and the pump paces bulk sends across clients.
 
 Nothing here blocks or awaits: the pump sets :attr:`ClientQueue.notify` to wake its writer when a message arrives.
+The session's thread fills a queue and the web server's thread empties it, so each queue locks itself (briefly:
+never while calling ``notify``).
 """
 
 from __future__ import annotations
 
 import collections
+import threading
 
 from streamer.errors import UsageError
 
@@ -41,16 +44,23 @@ class ClientQueue:
         self.dropped = 0
         self.sent = 0
         self.closed = False
+        self._lock = threading.Lock()
         #: Called (no arguments) whenever a message is queued; the pump's wake-up.
         self.notify = _nothing
 
     def put_frame(self, text) -> None:
-        if len(self.frames) == self.frames.maxlen:
-            self.dropped += 1
-        self.frames.append(text)
+        with self._lock:
+            if len(self.frames) == self.frames.maxlen:
+                self.dropped += 1
+            self.frames.append(text)
         self.notify()
 
     def put_control(self, text) -> None:
+        with self._lock:
+            self._put_control(text)
+        self.notify()
+
+    def _put_control(self, text) -> None:
         control = self.control
         control.append(text)
         if len(control) > self.control_maxlen:
@@ -58,29 +68,36 @@ class ClientQueue:
                 del control[1]  # the oldest other message goes; the current state stays
             else:
                 control.popleft()
-        self.notify()
 
     def put_state(self, text) -> None:
         """A state message: queued like any control message, and never the one dropped while it is the latest."""
-        self._latest_state = text
-        self.put_control(text)
+        with self._lock:
+            self._latest_state = text
+            self._put_control(text)
+        self.notify()
 
     def put_bulk(self, texts) -> None:
-        self.bulk.extend(texts)
+        with self._lock:
+            self.bulk.extend(texts)
         self.notify()
+
+    def waiting(self) -> bool:
+        """Whether a message waits in any lane."""
+        return bool(self.control or self.frames or self.bulk)
 
     def next_message(self) -> tuple[str, object] | None:
         """``(lane, message)`` of the next message to send ("control", "frame" or "bulk"), or None."""
-        if self.control:
-            text = self.control.popleft()
-            if text is self._latest_state:
-                self._latest_state = None
-            return "control", text
-        if self.frames:
-            return "frame", self.frames.popleft()
-        if self.bulk:
-            return "bulk", self.bulk.popleft()
-        return None
+        with self._lock:
+            if self.control:
+                text = self.control.popleft()
+                if text is self._latest_state:
+                    self._latest_state = None
+                return "control", text
+            if self.frames:
+                return "frame", self.frames.popleft()
+            if self.bulk:
+                return "bulk", self.bulk.popleft()
+            return None
 
     def close(self) -> None:
         self.closed = True

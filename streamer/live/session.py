@@ -603,7 +603,7 @@ class LiveSession:
                 # Encoded once, as UTF-8 bytes: each client's writer sends them as a text frame without re-encoding.
                 text = wire.encode_frame(result.number, result.time, result.original, result.exaggerated,
                                          result.head_pose, result.contractions, (sent - arrival_ns) / 1e6,
-                                         self.wall_clock(), performer.name).encode()
+                                         self.wall_clock(), performer.name)
             except Exception as exc:  # a bug: the outputs have the frame; the pages miss it, counted
                 self.rejected["internal_error"] += 1
                 self.kind_log("internal_error", f"{performer.name}: frame {number} (page): {exc!r}", logging.ERROR,

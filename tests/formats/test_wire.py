@@ -14,9 +14,27 @@ def test_frame_message_literal():
         exaggerated=np.array([[1.123456789, 2.0, 3.0], [np.nan, np.nan, np.nan]]),
         head_pose=None, contractions=np.array([0.5, 0.0]), end_to_end_ms=0.123456, sent=1700000000.25,
         performer="jaw")
-    assert text == ('{"type":"frame","n":12,"t":0.2,"orig":[1.0,2.0,3.0,null,null,null],'
-                    '"exag":[1.1235,2.0,3.0,null,null,null],"head":null,"c":[0.5,0.0],"end_to_end_ms":0.1235,'
-                    '"sent":1700000000.25,"performer":"jaw"}')
+    assert text == (b'{"type":"frame","n":12,"t":0.2,"orig":[1.0,2.0,3.0,null,null,null],'
+                    b'"exag":[1.1235,2.0,3.0,null,null,null],"head":null,"c":[0.5,0.0],"end_to_end_ms":0.1235,'
+                    b'"sent":1700000000.25,"performer":"jaw"}')
+
+
+def test_frame_message_parses_back_to_the_rounded_values():
+    """Every float written parses back to the wire's rounding of the input, NaN as null, infinities as null."""
+    rng = np.random.default_rng(3)
+    original = rng.normal(0, 80, (41, 3))
+    original[5] = np.nan
+    exaggerated = original * 1.5
+    exaggerated[7, 1] = np.inf
+    contractions = rng.random(38) * 1e-3
+    message = json.loads(wire.encode_frame(7, 1 / 240, original, exaggerated, None, contractions, 0.5, 1.0))
+    for key, values, decimals in (("orig", original, wire.COORD_DECIMALS), ("exag", exaggerated, wire.COORD_DECIMALS),
+                                  ("c", contractions, wire.CONTRACTION_DECIMALS)):
+        expected = np.round(values.reshape(-1), decimals)
+        got = np.array([np.nan if v is None else v for v in message[key]])
+        finite = np.isfinite(expected)
+        assert np.array_equal(np.isnan(got), ~finite), key
+        assert np.array_equal(got[finite], expected[finite]), key
 
 
 def test_frame_message_is_strict_json_with_head_pose():

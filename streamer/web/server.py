@@ -1,0 +1,321 @@
+"""The web side of the daemon: the preview page, ``/status`` and ``/stream``, served from a thread of its own.
+
+Why a thread: a crowd of pages costs Python work (handshakes, the megabytes of mesh basis each page is sent, one
+WebSocket send per client per frame: 15,000 a second for 63 clients at 240 Hz). On the daemon's one event loop that
+work ran between two reads of the OSC input socket, and a frame that arrived meanwhile waited for it: 16 to 22 ms at
+p99 while 300 clients connected. Here the web side has its own event loop in its own thread, and the frame path
+only waits for the interpreter lock, which the running thread hands over within :data:`SWITCH_INTERVAL_S`.
+
+Who touches what, so that nothing needs a lock but the outboxes:
+
+- The :class:`~streamer.live.session.LiveSession` belongs to the daemon's thread (its event loop). This thread
+  never calls it directly: opening and closing a client, a client's control text, a refusal to count and
+  ``/status`` are handed to the daemon's loop (:meth:`WebServer._on_main`, :meth:`WebServer._ask_main`).
+- Each client's :class:`~streamer.live.clients.ClientQueue` is filled by the daemon's thread and emptied by this
+  one; it locks itself. Its ``notify`` schedules one wake-up of this loop, however many messages were queued
+  before the wake-up runs (a frame for 63 clients is one wake-up, not 63).
+- The page's files and the access rules are read-only once built.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import concurrent.futures
+import http
+import json
+import logging
+import socket
+import threading
+from importlib import resources
+from pathlib import Path
+from urllib.parse import parse_qs, urlsplit
+
+from streamer.errors import ClientRefused, UsageError
+from streamer.formats import wire
+from streamer.live import access
+from streamer.live.config import format_hostport, parse_hostport
+from streamer.live.controls import MAX_CONTROL_CHARS
+
+log = logging.getLogger("streamer.daemon")
+#: websockets logs every HTTP request at INFO; the daemon logs what matters itself.
+_ws_log = logging.getLogger("streamer.daemon.websockets")
+_ws_log.setLevel(logging.WARNING)
+
+#: Kernel send buffer of each WebSocket connection (bytes).
+CLIENT_SNDBUF = 64 * 1024
+
+#: WebSocket clients sent bulk data (the preview's mesh basis, and any message of more than BULK_BYTES: the hello
+#: carries the rest mesh) at once; the others wait their turn, so a crowd of pages loading their face is served a
+#: few at a time instead of all holding the interpreter at once.
+BULK_SENDERS = 2
+BULK_BYTES = 32 * 1024
+
+#: Connections the WebSocket server accepts per turn of its loop (the listen backlog): a crowd connecting at once
+#: is taken in small steps.
+ACCEPT_BACKLOG = 16
+
+#: The interpreter's thread switch interval while the daemon serves (seconds; Python's default is 0.005): how long
+#: the frame path can wait for the interpreter lock while this thread runs Python.
+SWITCH_INTERVAL_S = 0.0005
+
+#: How long a request handed to the daemon's loop may take before the web side gives up on it (seconds).
+MAIN_TIMEOUT_S = 5.0
+
+
+def load_web_files() -> dict[str, tuple[bytes, str]]:
+    """The preview page's files from package data: {url path: (bytes, content type)}."""
+    types = {".html": "text/html; charset=utf-8", ".js": "text/javascript; charset=utf-8",
+             ".css": "text/css; charset=utf-8", ".png": "image/png", ".ico": "image/x-icon"}
+    files = {}
+    root = resources.files("streamer.web")
+    for entry in root.iterdir():
+        suffix = Path(entry.name).suffix
+        if entry.is_file() and suffix in types:
+            files["/" + entry.name] = (entry.read_bytes(), types[suffix])
+    if "/index.html" in files:
+        files["/"] = files["/index.html"]
+    return files
+
+
+class WebServer:
+    """The page and the WebSocket stream for ``session``, on ``address`` ("HOST:PORT"), in a thread of its own.
+
+    ``main_loop`` is the daemon's event loop (the session's thread); ``status`` returns the ``/status`` document
+    and is called on that loop. :meth:`start` binds (or raises :class:`UsageError`) and returns "HOST:PORT";
+    :meth:`stop` closes every connection and ends the thread.
+    """
+
+    def __init__(self, session, address: str, main_loop: asyncio.AbstractEventLoop, status,
+                 allowed_hosts=(), allowed_origins=(), control_token: str | None = None):
+        self.session = session
+        self.address = address
+        self._main = main_loop
+        self._status = status
+        self._host, self._port = parse_hostport(address, "ws")
+        self._files = load_web_files()
+        self._access = access.WebAccess.for_bind(self._host, allowed_hosts, allowed_origins, control_token)
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._thread: threading.Thread | None = None
+        self._server = None
+        self._bulk_gate: asyncio.Semaphore | None = None
+        self._serial = 0
+        self._writers: dict = {}          # ClientQueue -> asyncio.Event of its writer (this thread's)
+        self._admitted: set = set()       # connections let through the handshake and not yet ended
+        self._wake_pending = False
+        self._closed = threading.Event()
+
+    @property
+    def any_host(self) -> bool:
+        return self._access.any_host
+
+    # ------------------------------------------------------------------------------------------ life cycle
+
+    def start(self) -> str:
+        """Start the thread, bind, and return the bound "HOST:PORT"."""
+        ready: concurrent.futures.Future = concurrent.futures.Future()
+        self._thread = threading.Thread(target=self._run, args=(ready,), name="streamer-web", daemon=True)
+        self._thread.start()
+        port = ready.result()  # raises what binding raised
+        return format_hostport(self._host, port)
+
+    def _run(self, ready: concurrent.futures.Future) -> None:
+        loop = asyncio.new_event_loop()
+        self._loop = loop
+        asyncio.set_event_loop(loop)
+        try:
+            try:
+                port = loop.run_until_complete(self._listen())
+            except BaseException as exc:
+                ready.set_exception(exc)
+                return
+            ready.set_result(port)
+            loop.run_forever()
+        finally:
+            try:
+                loop.run_until_complete(loop.shutdown_asyncgens())
+            finally:
+                loop.close()
+                self._closed.set()
+
+    async def _listen(self) -> int:
+        from websockets.asyncio.server import serve
+
+        self._bulk_gate = asyncio.Semaphore(BULK_SENDERS)
+        try:
+            self._server = await serve(
+                self._handle, self._host, self._port, process_request=self._process_request, compression=None,
+                max_size=4 * MAX_CONTROL_CHARS, max_queue=8, write_limit=16 * 1024, close_timeout=0.2,
+                ping_interval=20, ping_timeout=20, server_header=None, logger=_ws_log, backlog=ACCEPT_BACKLOG)
+        except OSError as exc:
+            raise UsageError(f"cannot listen on {self.address}: {exc.strerror}") from exc
+        return self._server.sockets[0].getsockname()[1]
+
+    def stop(self, timeout: float = 2.0) -> None:
+        """Close the connections and the server, end the thread (blocking: call it from an executor)."""
+        loop = self._loop
+        if loop is None or self._closed.is_set():
+            return
+        try:
+            asyncio.run_coroutine_threadsafe(self._close(), loop).result(timeout)
+        except (concurrent.futures.TimeoutError, RuntimeError):
+            log.warning("some WebSocket clients did not close in time")
+        try:
+            loop.call_soon_threadsafe(loop.stop)
+        except RuntimeError:  # already closed
+            pass
+        self._thread.join(timeout)
+
+    async def _close(self) -> None:
+        for event in self._writers.values():
+            event.set()
+        if self._server is not None:
+            self._server.close()
+            try:
+                await asyncio.wait_for(self._server.wait_closed(), timeout=0.5)
+            except asyncio.TimeoutError:
+                log.warning("some WebSocket clients did not close in time")
+
+    # ------------------------------------------------------------------------------------------ the daemon's side
+
+    def _on_main(self, fn, *args) -> None:
+        """Run ``fn(*args)`` on the daemon's loop, in order with everything else handed over; not waited for."""
+        self._main.call_soon_threadsafe(fn, *args)
+
+    async def _ask_main(self, fn, *args):
+        """``fn(*args)`` run on the daemon's loop, its result (or exception) here."""
+        future: concurrent.futures.Future = concurrent.futures.Future()
+
+        def run():
+            try:
+                future.set_result(fn(*args))
+            except BaseException as exc:  # handed back to the caller, who decides
+                future.set_exception(exc)
+
+        self._main.call_soon_threadsafe(run)
+        return await asyncio.wait_for(asyncio.wrap_future(future), MAIN_TIMEOUT_S)
+
+    def _notify(self) -> None:
+        """A client's outbox got a message (called from either thread): wake the writers, once per burst."""
+        if not self._wake_pending:
+            self._wake_pending = True
+            try:
+                self._loop.call_soon_threadsafe(self._wake_writers)
+            except RuntimeError:  # the loop is closed: the daemon is stopping
+                pass
+
+    def _wake_writers(self) -> None:
+        self._wake_pending = False  # first: a message queued from now on schedules another wake-up
+        for client, event in self._writers.items():
+            if client.closed or client.waiting():
+                event.set()
+
+    # ------------------------------------------------------------------------------------------ HTTP + WebSocket
+
+    async def _process_request(self, connection, request):
+        from websockets.datastructures import Headers
+        from websockets.http11 import Response
+        from websockets.protocol import State
+
+        def respond(status: http.HTTPStatus, body: bytes, content_type: str = "text/plain; charset=utf-8"):
+            headers = Headers([("Content-Type", content_type), ("Content-Length", str(len(body))),
+                               ("Cache-Control", "no-store"), ("X-Content-Type-Options", "nosniff"),
+                               ("Connection", "close")])
+            return Response(status.value, status.phrase, headers, body)
+
+        web, session = self._access, self.session
+        host = request.headers.get("Host")
+        if not web.host_ok(host):
+            self._on_main(session.kind_log, "forbidden_host", f"refused a request for Host {host!r}")
+            return respond(http.HTTPStatus.MISDIRECTED_REQUEST, b"unknown Host\n")
+        url = urlsplit(request.path)
+        query = parse_qs(url.query)
+        if url.path == "/stream":
+            token = query.get("token", [None])[0]
+            role = web.role(request.headers.get("Origin"), host, token)
+            if role is access.Role.FOREIGN:
+                self._on_main(session.reject, "forbidden_origin",
+                              f"refused a WebSocket from origin {request.headers.get('Origin')!r}")
+                return respond(http.HTTPStatus.FORBIDDEN, b"origin not allowed\n")
+            # Counted here, where connections are let in (the session's own count lags by a hand-over to its
+            # thread, and a crowd would get past it); the session checks again when it opens the client.
+            if len(self._admitted) >= session.max_clients:
+                self._admitted = {c for c in self._admitted if c.state is not State.CLOSED}  # handshakes that failed
+            if len(self._admitted) >= session.max_clients:
+                self._on_main(session.reject, "too_many_clients",
+                              f"refused a WebSocket: {session.max_clients} clients already")
+                return respond(http.HTTPStatus.SERVICE_UNAVAILABLE, b"too many clients\n")
+            self._admitted.add(connection)
+            connection.streamer_role = role
+            connection.streamer_performer = query.get("performer", [None])[0]
+            return None
+        if url.path == "/status":
+            body = (json.dumps(wire._jsonable(await self._ask_main(self._status)), indent=1) + "\n").encode()
+            return respond(http.HTTPStatus.OK, body, "application/json")
+        if url.path in self._files:
+            body, content_type = self._files[url.path]
+            return respond(http.HTTPStatus.OK, body, content_type)
+        return respond(http.HTTPStatus.NOT_FOUND, b"not found\n")
+
+    async def _handle(self, connection) -> None:
+        from websockets.exceptions import ConnectionClosed
+
+        # A fixed, small kernel send buffer (instead of loopback's autotuned megabytes): a client that stops
+        # reading then holds only a few frames in flight, and its queue drops the oldest instead of the kernel
+        # keeping seconds of stale frames for it.
+        sock = connection.transport.get_extra_info("socket")
+        if sock is not None:
+            try:
+                sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, CLIENT_SNDBUF)
+            except OSError:
+                pass
+        role = getattr(connection, "streamer_role", access.Role.READ)
+        self._serial += 1
+        peer = connection.remote_address
+        name = f"ws#{self._serial} {format_hostport(*peer[:2]) if peer else '?'}"
+        try:
+            client = await self._ask_main(self.session.open_client, name, role,
+                                          getattr(connection, "streamer_performer", None))
+        except ClientRefused as exc:
+            self._admitted.discard(connection)
+            await connection.close(1008 if exc.status == 404 else 1013, exc.problem[:120])
+            return
+        log.info("client %s connected to %s (%s)", name, client.performer,
+                 "control" if client.control_allowed else "read only")
+        wake = asyncio.Event()
+        self._writers[client] = wake
+        client.notify = self._notify
+        writer = asyncio.create_task(self._write(connection, client, wake))
+        try:
+            async for text in connection:
+                self._on_main(self.session.client_text, client, text)
+        except ConnectionClosed:
+            pass
+        finally:
+            self._admitted.discard(connection)
+            self._writers.pop(client, None)
+            self._on_main(self.session.close_client, client)
+            writer.cancel()
+            log.info("client %s left (%d frames dropped for it)", name, client.dropped)
+
+    async def _write(self, connection, client, wake: asyncio.Event) -> None:
+        from websockets.exceptions import ConnectionClosed
+
+        try:
+            while not client.closed:
+                item = client.next_message()
+                if item is None:
+                    wake.clear()
+                    if client.waiting() or client.closed:  # queued between the look and the clear
+                        continue
+                    await wake.wait()
+                    continue
+                lane, text = item
+                if lane == "bulk" or len(text) > BULK_BYTES:
+                    async with self._bulk_gate:
+                        await connection.send(text, text=True)
+                    await asyncio.sleep(0)  # let the other clients' frames go between two bulk messages
+                else:
+                    await connection.send(text, text=True)  # frames come as UTF-8 bytes, the rest as str
+                client.sent += 1
+        except ConnectionClosed:
+            pass
