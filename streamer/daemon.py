@@ -15,6 +15,7 @@ from __future__ import annotations
 import asyncio
 import gc
 import logging
+import os
 import signal
 import sys
 import uuid
@@ -41,6 +42,14 @@ READ_BATCH = 512
 #: with the default (700, 10, 10) its collections came every few hundred frames and took tens of milliseconds
 #: each; per-frame objects are freed by reference counting, so collecting rarely loses nothing.
 GC_THRESHOLDS = (50_000, 50, 100)
+
+#: The frame path's scheduling priority with ``realtime`` (SCHED_RR, 1 to 99): above every ordinary process, below
+#: the kernel's interrupt threads (50) and the audio servers' (70 and up). The kernel keeps 5% of each second for
+#: ordinary processes whatever the priority (sched_rt_runtime_us), so a flood cannot freeze the machine.
+REALTIME_PRIORITY = 20
+#: The web thread's with ``realtime``: below the frame path's, so it never delays a frame, and above ordinary
+#: processes, so it is never preempted by them while it holds the interpreter lock the frame path waits for.
+WEB_REALTIME_PRIORITY = 10
 
 
 class Daemon:
@@ -83,6 +92,8 @@ class Daemon:
         self.session.control_token = self.control_token
         if config.ws is not None:
             await self._start_ws()
+        if config.realtime:
+            self._raise_priority()  # this thread only (the web thread set its own, lower)
         loop.add_reader(self._sock.fileno(), self._on_readable)
         if config.input is not None:
             self._start_source()
@@ -147,6 +158,16 @@ class Daemon:
         log.info("input %s: %s, axes %s, to %s (connecting; retried until it answers)", name, conversion.units,
                  conversion.axes, conversion.target_units)
 
+    def _raise_priority(self) -> None:
+        try:
+            os.sched_setscheduler(0, os.SCHED_RR, os.sched_param(REALTIME_PRIORITY))
+        except (OSError, AttributeError) as exc:  # no permission, or not Linux
+            log.warning("realtime: the frame path stays at normal priority (%s); allow real-time priority with "
+                        "CAP_SYS_NICE (sudo setcap cap_sys_nice+ep on the Python binary) or an rtprio limit of at "
+                        "least %d (ulimit -r, /etc/security/limits.conf)", exc, REALTIME_PRIORITY)
+            return
+        log.info("realtime: the frame path runs at SCHED_RR priority %d", REALTIME_PRIORITY)
+
     def _token(self, hosts) -> str | None:
         token = self.config.control_token
         if token == "off":
@@ -163,7 +184,8 @@ class Daemon:
         """The page and the WebSocket stream, served from a thread of their own (streamer.web.server)."""
         config = self.config
         self._web = WebServer(self.session, config.ws, asyncio.get_running_loop(), self.status,
-                              config.allowed_hosts, config.allowed_origins, self.control_token)
+                              config.allowed_hosts, config.allowed_origins, self.control_token,
+                              WEB_REALTIME_PRIORITY if config.realtime else None)
         self.listening["ws"] = await asyncio.get_running_loop().run_in_executor(None, self._web.start)
         # The frame path waits for the interpreter lock while the web thread runs Python: at most this long.
         self._switch_interval = sys.getswitchinterval()

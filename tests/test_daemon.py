@@ -2,12 +2,14 @@
 exaggerate`` of the same take frame for frame, as received by python-osc's server and by liblo's oscdump; VMC
 carries one Apply per frame; the recorder and ``streamer record`` write what was streamed; signals stop it cleanly."""
 
+import os
 import re
 import shutil
 import signal
 import socket
 import subprocess
 import threading
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -392,3 +394,45 @@ def test_config_file_forms_of_the_input_and_the_page(tmp_path):
     config.write_text(f'calibration = "{files["calibration"]}"\ninput_units = "m"\n')
     with pytest.raises(UsageError, match="need a natnet:// or qtm:// input"):
         make_config(load_config(config), {})
+    config.write_text(f'calibration = "{files["calibration"]}"\nrealtime = true\n')
+    assert make_config(load_config(config), {}).realtime is True
+    assert make_config(load_config(config), {"realtime": None}).realtime is True  # the flag not given
+    config.write_text(f'calibration = "{files["calibration"]}"\nrealtime = "yes"\n')
+    with pytest.raises(UsageError, match="realtime must be true or false"):
+        make_config(load_config(config), {})
+
+
+def _scheduling_policies(pid: int) -> dict[int, tuple[int, int]]:
+    """{thread id: (scheduling policy, real-time priority)} of a process's threads, from /proc (fields 41 and 40 of
+    each task's stat)."""
+    policies = {}
+    for task in Path(f"/proc/{pid}/task").iterdir():
+        fields = (task / "stat").read_text().rsplit(")", 1)[1].split()
+        policies[int(task.name)] = (int(fields[41 - 3]), int(fields[40 - 3]))
+    return policies
+
+
+@pytest.mark.skipif(not Path("/proc/self/task").is_dir(), reason="reads thread policies from Linux's /proc")
+def test_realtime_raises_the_frame_path_only():
+    """--realtime puts the daemon's main thread (input, pipeline, outputs) at SCHED_RR 20 and the web thread at a
+    lower SCHED_RR 10, and leaves the other threads as they were; where the machine refuses it, the daemon says how
+    to allow it and runs."""
+    files = live_files()
+    daemon = DaemonProcess("-c", files["calibration"], "--osc-in", "127.0.0.1:0", "--ws", "127.0.0.1:0",
+                           "--realtime")
+    try:
+        daemon.status()  # the web thread is up and answering
+        policies = _scheduling_policies(daemon.proc.pid)
+        log = daemon.stderr()
+    finally:
+        daemon.stop()
+        daemon.close()
+    assert len(policies) >= 2  # the main thread and the web thread at least
+    others = sorted(policy for tid, policy in policies.items() if tid != daemon.proc.pid)
+    if "runs at SCHED_RR priority" in log:
+        assert policies[daemon.proc.pid] == (os.SCHED_RR, 20)
+        assert others.count((os.SCHED_RR, 10)) == 1, policies  # the web thread
+        assert set(others) <= {(os.SCHED_RR, 10), (os.SCHED_OTHER, 0)}, policies
+    else:
+        assert "realtime: the frame path stays at normal priority" in log and "CAP_SYS_NICE" in log, log
+        assert set(policies.values()) == {(os.SCHED_OTHER, 0)}, policies

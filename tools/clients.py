@@ -2,7 +2,7 @@
 the OSC output must lose nothing and stay fast.
 
     OPENBLAS_NUM_THREADS=1 .venv/bin/python tools/clients.py [--clients 300] [--rounds 3] [--rate 240]
-        [--rig streamer-face] [--max-clients 64]
+        [--rig streamer-face] [--max-clients 64] [--realtime]
 
 Each round connects the clients at once (each is sent the hello and, with a rig, the preview's mesh basis: about
 5 MB for the adapted rig), reads for a few seconds, and disconnects them. The crowd runs in a process of its own:
@@ -82,11 +82,13 @@ def main() -> int:
     parser.add_argument("--seconds", type=float, default=6.0, help="seconds each round's clients stay")
     parser.add_argument("--rig", default="streamer-face", help="'none' for no mesh basis")
     parser.add_argument("--max-clients", type=int, default=64)
+    parser.add_argument("--realtime", action="store_true", help="run the daemon with serve --realtime")
     args = parser.parse_args()
     path, cal, take = calibration()
     data = take.reorder(cal.markers).frames
     rx = Receiver()
-    daemon = Daemon(path, rx.port, "--max-clients", str(args.max_clients), rig=args.rig)
+    daemon = Daemon(path, rx.port, "--max-clients", str(args.max_clients), *(["--realtime"] if args.realtime else []),
+                    rig=args.rig)
     stalled = socket.create_connection(("127.0.0.1", int(daemon.ws.rsplit(":", 1)[1])))
     stalled.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)
     stalled.sendall((f"GET /stream HTTP/1.1\r\nHost: {daemon.ws}\r\nUpgrade: websocket\r\nConnection: Upgrade\r\n"
@@ -129,7 +131,7 @@ def main() -> int:
         daemon.stop()
         rx.close()
     print(f"# clients: {machine()}; {args.clients} clients a round x {args.rounds}, OSC at {args.rate:g} Hz, rig "
-          f"{args.rig}, max_clients {args.max_clients}\n")
+          f"{args.rig}, max_clients {args.max_clients}, {'realtime' if args.realtime else 'normal priority'}\n")
     print("| round | OSC frames sent | lost | end-to-end p50 ms | p99 ms | max ms | read p99 ms | clients in | refused | "
           "failed | got the whole basis |")
     print("|---|---|---|---|---|---|---|---|---|---|---|")

@@ -82,6 +82,9 @@ def add_arguments(parser) -> None:
     parser.add_argument("--input-backlog", type=int, metavar="N",
                         help="waiting input frames beyond which the oldest are dropped (default 32)")
     parser.add_argument("--status-interval", type=float, metavar="S", help="seconds between status log lines")
+    parser.add_argument("--realtime", action="store_true", default=None,
+                        help="run the frame path at a real-time priority (Linux SCHED_RR; needs CAP_SYS_NICE or an "
+                             "rtprio limit), so other processes on the machine never delay a frame")
 
 
 def _performers(values):
@@ -114,7 +117,7 @@ def config_from_args(args):
         "livelink_out": tuple(args.livelink_out) if args.livelink_out else None,
         "vmc_map": args.vmc_map, "allowed_origins": tuple(args.allow_origin) if args.allow_origin else None,
         "record": args.record, "client_queue": args.client_queue, "input_backlog": args.input_backlog,
-        "status_interval": args.status_interval, "input": args.input, "ws": args.ws,
+        "status_interval": args.status_interval, "input": args.input, "ws": args.ws, "realtime": args.realtime,
     }
     return make_config(file_values, overrides)
 

@@ -238,6 +238,10 @@ class DaemonConfig:
         status_interval: seconds between status log lines.
         names_interval: seconds between repeats of the marker and channel names on OSC.
         log_interval: a kind of fault is logged at most once per this many seconds (with a count of the rest).
+        realtime: run the frame path (input, pipeline, outputs) at a real-time scheduling priority (Linux
+            SCHED_RR), so that no other process on the machine delays a frame; the web side runs at a lower
+            real-time priority. Needs CAP_SYS_NICE or an rtprio limit; without either the daemon says so and runs
+            as usual.
     """
 
     calibration: Path | None = None
@@ -269,10 +273,13 @@ class DaemonConfig:
     status_interval: float = 10.0
     names_interval: float = 1.0
     log_interval: float = 10.0
+    realtime: bool = False
 
     def __post_init__(self):
         if self.stats not in ("running", "frozen"):
             raise UsageError(f"stats must be 'running' or 'frozen', got {self.stats!r}")
+        if not isinstance(self.realtime, bool):
+            raise UsageError(f"realtime must be true or false, got {self.realtime!r}")
         for name in ("client_queue", "input_backlog", "max_clients"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < 1:

@@ -24,6 +24,7 @@ import concurrent.futures
 import http
 import json
 import logging
+import os
 import socket
 import threading
 from importlib import resources
@@ -86,7 +87,8 @@ class WebServer:
     """
 
     def __init__(self, session, address: str, main_loop: asyncio.AbstractEventLoop, status,
-                 allowed_hosts=(), allowed_origins=(), control_token: str | None = None):
+                 allowed_hosts=(), allowed_origins=(), control_token: str | None = None,
+                 realtime_priority: int | None = None):
         self.session = session
         self.address = address
         self._main = main_loop
@@ -103,6 +105,7 @@ class WebServer:
         self._admitted: set = set()       # connections let through the handshake and not yet ended
         self._wake_pending = False
         self._closed = threading.Event()
+        self._realtime_priority = realtime_priority
 
     @property
     def any_host(self) -> bool:
@@ -119,6 +122,14 @@ class WebServer:
         return format_hostport(self._host, port)
 
     def _run(self, ready: concurrent.futures.Future) -> None:
+        if self._realtime_priority is not None:
+            # Below the frame path, above every ordinary process: this thread holds the interpreter lock while it
+            # runs, and the frame path waits for the lock. Left at normal priority, it would be preempted by other
+            # processes while holding it, and the frame path would wait behind them (a priority inversion).
+            try:
+                os.sched_setscheduler(0, os.SCHED_RR, os.sched_param(self._realtime_priority))
+            except (OSError, AttributeError):  # the daemon's own attempt says why
+                pass
         loop = asyncio.new_event_loop()
         self._loop = loop
         asyncio.set_event_loop(loop)
