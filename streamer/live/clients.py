@@ -99,6 +99,18 @@ class ClientQueue:
                 return "bulk", self.bulk.popleft()
             return None
 
+    def next_small(self, max_bytes: int):
+        """The next control or frame message if it is at most ``max_bytes`` long, else None (a bulk message, a long
+        one or none: it stays, for :meth:`next_message`)."""
+        with self._lock:
+            lane = self.control if self.control else self.frames
+            if not lane or len(lane[0]) > max_bytes:
+                return None
+            text = lane.popleft()
+            if text is self._latest_state:
+                self._latest_state = None
+            return text
+
     def close(self) -> None:
         self.closed = True
         self.notify()

@@ -31,6 +31,8 @@ from importlib import resources
 from pathlib import Path
 from urllib.parse import parse_qs, urlsplit
 
+from websockets.asyncio.server import broadcast, serve
+
 from streamer.errors import ClientRefused, UsageError
 from streamer.formats import wire
 from streamer.live import access
@@ -50,6 +52,10 @@ CLIENT_SNDBUF = 64 * 1024
 #: few at a time instead of all holding the interpreter at once.
 BULK_SENDERS = 2
 BULK_BYTES = 32 * 1024
+
+#: A connection's outgoing buffer (bytes) below which a frame is written at once, without waking its writer: the
+#: websockets library's write limit (its high-water mark), so a client that stops reading still stalls its writer.
+WRITE_LIMIT = 16 * 1024
 
 #: Connections the WebSocket server accepts per turn of its loop (the listen backlog): a crowd connecting at once
 #: is taken in small steps.
@@ -101,7 +107,7 @@ class WebServer:
         self._server = None
         self._bulk_gate: asyncio.Semaphore | None = None
         self._serial = 0
-        self._writers: dict = {}          # ClientQueue -> asyncio.Event of its writer (this thread's)
+        self._writers: dict = {}          # ClientQueue -> its _Writer (this thread's)
         self._admitted: set = set()       # connections let through the handshake and not yet ended
         self._wake_pending = False
         self._closed = threading.Event()
@@ -149,13 +155,11 @@ class WebServer:
                 self._closed.set()
 
     async def _listen(self) -> int:
-        from websockets.asyncio.server import serve
-
         self._bulk_gate = asyncio.Semaphore(BULK_SENDERS)
         try:
             self._server = await serve(
                 self._handle, self._host, self._port, process_request=self._process_request, compression=None,
-                max_size=4 * MAX_CONTROL_CHARS, max_queue=8, write_limit=16 * 1024, close_timeout=0.2,
+                max_size=4 * MAX_CONTROL_CHARS, max_queue=8, write_limit=WRITE_LIMIT, close_timeout=0.2,
                 ping_interval=20, ping_timeout=20, server_header=None, logger=_ws_log, backlog=ACCEPT_BACKLOG)
         except OSError as exc:
             raise UsageError(f"cannot listen on {self.address}: {exc.strerror}") from exc
@@ -177,8 +181,8 @@ class WebServer:
         self._thread.join(timeout)
 
     async def _close(self) -> None:
-        for event in self._writers.values():
-            event.set()
+        for writer in self._writers.values():
+            writer.wake.set()
         if self._server is not None:
             self._server.close()
             try:
@@ -216,9 +220,26 @@ class WebServer:
 
     def _wake_writers(self) -> None:
         self._wake_pending = False  # first: a message queued from now on schedules another wake-up
-        for client, event in self._writers.items():
-            if client.closed or client.waiting():
-                event.set()
+        for client, writer in self._writers.items():
+            if writer.busy or client.closed:
+                writer.wake.set()
+            elif client.waiting():
+                self._write_now(client, writer)
+
+    def _write_now(self, client, writer) -> None:
+        """Write the client's short messages while its connection's buffer is low, in this call, without awaiting
+        (a frame for 63 clients is 63 writes, not 63 task switches); what is left (bulk, a long message, a full
+        buffer) wakes the client's writer, which awaits the connection."""
+        connection = writer.connection
+        transport = connection.transport
+        while transport.get_write_buffer_size() < WRITE_LIMIT:
+            text = client.next_small(BULK_BYTES)
+            if text is None:
+                break
+            broadcast((connection,), text, text=True)  # websockets' own unawaited send: one frame, no fragments
+            client.sent += 1
+        if client.waiting():
+            writer.wake.set()
 
     # ------------------------------------------------------------------------------------------ HTTP + WebSocket
 
@@ -292,10 +313,10 @@ class WebServer:
             return
         log.info("client %s connected to %s (%s)", name, client.performer,
                  "control" if client.control_allowed else "read only")
-        wake = asyncio.Event()
-        self._writers[client] = wake
+        writer = _Writer(connection)
+        self._writers[client] = writer
         client.notify = self._notify
-        writer = asyncio.create_task(self._write(connection, client, wake))
+        task = asyncio.create_task(self._write(client, writer))
         try:
             async for text in connection:
                 self._on_main(self.session.client_text, client, text)
@@ -305,12 +326,15 @@ class WebServer:
             self._admitted.discard(connection)
             self._writers.pop(client, None)
             self._on_main(self.session.close_client, client)
-            writer.cancel()
+            task.cancel()
             log.info("client %s left (%d frames dropped for it)", name, client.dropped)
 
-    async def _write(self, connection, client, wake: asyncio.Event) -> None:
+    async def _write(self, client, writer: "_Writer") -> None:
+        """The client's writer: what :meth:`_write_now` leaves (bulk, long messages, a connection that is behind),
+        awaited, in lane order."""
         from websockets.exceptions import ConnectionClosed
 
+        connection, wake = writer.connection, writer.wake
         try:
             while not client.closed:
                 item = client.next_message()
@@ -321,12 +345,28 @@ class WebServer:
                     await wake.wait()
                     continue
                 lane, text = item
-                if lane == "bulk" or len(text) > BULK_BYTES:
-                    async with self._bulk_gate:
-                        await connection.send(text, text=True)
-                    await asyncio.sleep(0)  # let the other clients' frames go between two bulk messages
-                else:
-                    await connection.send(text, text=True)  # frames come as UTF-8 bytes, the rest as str
+                writer.busy = True
+                try:
+                    if lane == "bulk" or len(text) > BULK_BYTES:
+                        async with self._bulk_gate:
+                            await connection.send(text, text=True)
+                        await asyncio.sleep(0)  # let the other clients' frames go between two bulk messages
+                    else:
+                        await connection.send(text, text=True)  # frames come as UTF-8 bytes, the rest as str
+                finally:
+                    writer.busy = False
                 client.sent += 1
         except ConnectionClosed:
             pass
+
+
+class _Writer:
+    """A client's connection, its writer's wake-up, and whether the writer is inside an awaited send (then
+    :meth:`WebServer._write_now` leaves the connection to it, so messages keep their order)."""
+
+    __slots__ = ("connection", "wake", "busy")
+
+    def __init__(self, connection):
+        self.connection = connection
+        self.wake = asyncio.Event()
+        self.busy = False

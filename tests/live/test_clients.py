@@ -56,3 +56,25 @@ def test_the_latest_state_is_never_lost():
     queue.put_state("a")
     queue.put_state("b")
     assert drain(queue) == ["a", "b"]
+
+
+def test_next_small_takes_short_control_and_frames_and_leaves_the_rest():
+    """What the web thread writes at once: short control messages first, then frames; a long message or bulk data
+    stays for the writer, in its place."""
+    queue = ClientQueue("c", maxlen=4)
+    queue.put_control("x" * 100)          # a long hello
+    queue.put_frame(b"frame 0")
+    queue.put_bulk(["basis 0"])
+    assert queue.next_small(50) is None   # the long control message blocks the lanes behind it
+    assert queue.next_message() == ("control", "x" * 100)
+    assert queue.next_small(50) == b"frame 0"
+    assert queue.next_small(50) is None   # bulk is never taken here
+    assert queue.next_message() == ("bulk", "basis 0")
+    queue.put_state("state 1")
+    queue.put_frame(b"frame 1")
+    assert [queue.next_small(50), queue.next_small(50), queue.next_small(50)] == ["state 1", b"frame 1", None]
+    queue.put_state("state 2")
+    for i in range(70):                   # the latest state survives a full control lane (and next_small clears it)
+        queue.put_control(f"status {i}")
+    taken = [queue.next_small(50) for _ in range(ClientQueue.CONTROL_MAXLEN)]
+    assert taken[0] == "state 2" and queue.next_small(50) is None
