@@ -127,11 +127,14 @@ def run(args) -> int:
 
     from streamer.core.compiled import warm_up
     from streamer.daemon import serve
+    from streamer.live import outputs
 
     config = config_from_args(args)
     # The per-frame kernels compile on first use (about a minute on a fresh install, a second from the cache):
     # before listening, so the first live frame is not the one that pays for it.
-    logging.getLogger("streamer.serve").info("per-frame kernels ready in %.1f s", warm_up())
+    seconds = warm_up()
+    outputs.warm_up()
+    logging.getLogger("streamer.serve").info("per-frame kernels ready in %.1f s", seconds)
 
     def ready(listening):
         # One machine-readable line on standard output, for scripts (and tests) that start the daemon.

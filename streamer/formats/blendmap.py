@@ -25,12 +25,14 @@ all 52.
 
 from __future__ import annotations
 
+import math
 import tomllib
 from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
 
 import numpy as np
+from numba import njit
 
 from streamer.errors import UsageError
 
@@ -85,30 +87,27 @@ class BlendMap:
     unreached: tuple[str, ...] = ()
 
     def __post_init__(self):
-        # One product per frame: c = max(c, 0) - max(-c, 0), so the signed weights fold into the two parts'.
+        # One pass per frame: c = max(c, 0) - max(-c, 0), so the signed weights fold into the two parts'.
         if self.positive is None and self.negative is None:
-            folded = None
+            weights, signed = np.ascontiguousarray(self.matrix, dtype=np.float64), True
         else:
             pos = self.matrix + (0.0 if self.positive is None else self.positive)
             neg = (0.0 if self.negative is None else self.negative) - self.matrix
-            folded = np.hstack([pos, neg])
-        object.__setattr__(self, "_folded", folded)
+            weights, signed = np.ascontiguousarray(np.hstack([pos, neg]), dtype=np.float64), False
+        object.__setattr__(self, "_weights", weights)
+        object.__setattr__(self, "_signed", signed)
+        object.__setattr__(self, "_bounds", (-math.inf if self.low is None else float(self.low),
+                                             math.inf if self.high is None else float(self.high)))
 
     def apply(self, contractions) -> np.ndarray:
-        """(B,) values for (C,) contractions."""
-        c = np.asarray(contractions, dtype=np.float64)
-        if self._folded is None:
-            values = self.matrix @ c
-        else:
-            parts = np.empty(2 * c.size)
-            np.maximum(c, 0.0, out=parts[:c.size])
-            np.maximum(-c, 0.0, out=parts[c.size:])
-            values = self._folded @ parts
-        if self.low is not None:
-            np.maximum(values, self.low, out=values)
-        if self.high is not None:
-            np.minimum(values, self.high, out=values)
-        return values
+        """(B,) values for (C,) contractions (a missing, NaN, contraction makes the values it feeds NaN)."""
+        c = np.ascontiguousarray(contractions, dtype=np.float64).reshape(-1)
+        columns = self._weights.shape[1] // (1 if self._signed else 2)
+        if c.size != columns:
+            raise UsageError(f"{self.source}: expected {columns} contractions, got {c.size}")
+        out = np.empty(len(self.names))
+        _blend_values(self._weights, self._signed, c, *self._bounds, out)
+        return out
 
     def select(self, names) -> "BlendMap":
         """This map with its shapes in the order ``names`` (for a protocol with a fixed list, like Live Link's
@@ -208,3 +207,29 @@ def load_vmc_map(path, channels) -> BlendMap:
     except UnicodeDecodeError as exc:
         raise UsageError(f"{path}: the blend shape mapping is not UTF-8 text") from exc
     return parse_vmc_map(text, channels, str(path))
+
+
+@njit(cache=True)
+def _blend_values(weights, signed, c, low, high, out):
+    """``out = clip(weights @ c, low, high)`` for signed weights, else ``clip(weights @ [max(c, 0), max(-c, 0)])``,
+    in one pass (a frame's map costs a microsecond, not a dozen numpy calls); NaN propagates as numpy's would."""
+    n = c.shape[0]
+    for b in range(out.shape[0]):
+        total = 0.0
+        if signed:
+            for j in range(n):
+                total += weights[b, j] * c[j]
+        else:
+            for j in range(n):
+                x = c[j]
+                if x > 0.0:
+                    total += weights[b, j] * x
+                elif x < 0.0:
+                    total -= weights[b, n + j] * x
+                elif x != x:
+                    total += x
+        if total < low:
+            total = low
+        elif total > high:
+            total = high
+        out[b] = total

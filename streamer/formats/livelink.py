@@ -50,6 +50,7 @@ import struct
 from fractions import Fraction
 
 import numpy as np
+from numba import njit
 
 from streamer.errors import UsageError
 from streamer.formats.blendmap import ARKIT_52
@@ -112,7 +113,6 @@ class LiveLinkEncoder:
         self._head = (struct.pack(">B", PACKET_VERSION) + _string(self.device_id, "device id")
                       + _string(self.subject, "subject name"))
         self._rate = struct.pack(">iiB", self.numerator, self.denominator, N_VALUES)
-        self._values = struct.Struct(f">{N_VALUES}f")
 
     def frame_time(self, number: int, time: float) -> tuple[int, float]:
         """(frame, sub-frame) of a frame at ``time`` seconds (``number`` when the time is not finite)."""
@@ -127,17 +127,40 @@ class LiveLinkEncoder:
     def frame(self, number: int, time: float, arkit_values, head_pose=None) -> bytes:
         """The packet for one frame. ``arkit_values``: (52,) in :data:`ARKIT_52` order; ``head_pose``: (4, 4) (the
         head frame to capture space) or None (head angles 0)."""
-        values = np.asarray(arkit_values, dtype=np.float64).reshape(-1)
+        values = np.ascontiguousarray(arkit_values, dtype=np.float64).reshape(-1)
         if values.size != len(ARKIT_52):
             raise UsageError(f"Live Link: expected {len(ARKIT_52)} ARKit values, got {values.size}")
-        if not np.isfinite(values).all():
-            values = np.where(np.isfinite(values), values, 0.0)
-        values = np.minimum(np.maximum(values, 0.0), 1.0).tolist()
-        angles = [0.0] * 9
+        pose = _NO_POSE
         if head_pose is not None:
-            pose = np.asarray(head_pose, dtype=np.float64)
-            if pose.shape == (4, 4) and np.isfinite(pose[:3, :3]).all():
-                angles[:3] = yaw_pitch_roll(pose[:3, :3])
+            pose = np.ascontiguousarray(head_pose, dtype=np.float64)
+            if pose.shape != (4, 4):
+                pose = _NO_POSE
+        out = np.empty(N_VALUES, dtype=np.float32)
+        _packet_values(values, pose, out)
         whole, sub = self.frame_time(number, time)
-        return (self._head + struct.pack(">if", whole, sub) + self._rate
-                + self._values.pack(*values, *angles))
+        return self._head + struct.pack(">if", whole, sub) + self._rate + out.byteswap().tobytes()
+
+
+#: "No head pose" for :func:`_packet_values` (a compiled kernel takes one array type).
+_NO_POSE = np.zeros((0, 0))
+
+
+@njit(cache=True)
+def _packet_values(values, pose, out):
+    """The packet's 61 values, native float32: the blend shapes with a non-finite value as 0, clipped to 0..1;
+    the head's yaw, pitch and roll (:func:`yaw_pitch_roll`) from a (4, 4) pose whose rotation is finite, else 0;
+    the eyes' six angles 0. One compiled pass instead of a dozen numpy calls and a 61-argument pack."""
+    for i in range(values.shape[0]):
+        v = values[i]
+        if not np.isfinite(v) or v < 0.0:
+            v = 0.0
+        elif v > 1.0:
+            v = 1.0
+        out[i] = v
+    for i in range(values.shape[0], out.shape[0]):
+        out[i] = 0.0
+    if pose.shape[0] == 4 and np.isfinite(pose[:3, :3]).all():
+        head = values.shape[0]
+        out[head] = math.atan2(pose[0, 2], pose[2, 2])
+        out[head + 1] = math.asin(max(-1.0, min(1.0, -pose[1, 2])))
+        out[head + 2] = math.atan2(pose[1, 0], pose[1, 1])

@@ -252,6 +252,19 @@ class _BundleTemplate:
             size += need
         if current:
             self._close(frame_message, current, first)
+        # Every bundle one after the other, so a frame is one copy, three assignments and one copy out.
+        words, numbers, times, values, self._cuts, start = [], [], [], [], [], 0
+        for template, number_slot, time_slot, slots in self.bundles:
+            words.append(template)
+            numbers.append(start + number_slot)
+            times.append(start + time_slot)
+            values.append(start + slots)
+            self._cuts.append((4 * start, 4 * (start + len(template))))
+            start += len(template)
+        self._words = np.frombuffer(b"".join(w.tobytes() for w in words), dtype=">f4").copy()  # big-endian kept
+        self._number_slots = np.array(numbers, dtype=np.intp)
+        self._time_slots = np.array(times, dtype=np.intp)
+        self._value_slots = np.concatenate(values) if values else np.zeros(0, dtype=np.intp)
 
     def _close(self, frame_message: bytes, group, first_message: int) -> None:
         parts = [_BUNDLE_HEAD, struct.pack(">i", len(frame_message) + 8), frame_message]
@@ -271,15 +284,12 @@ class _BundleTemplate:
         self.bundles.append((template, number_slot, time_slot, np.array(slots, dtype=np.intp)))
 
     def encode(self, number: int, time: float, values: np.ndarray) -> list[bytes]:
-        out, start = [], 0
-        for template, number_slot, time_slot, slots in self.bundles:
-            buffer = template.copy()
-            buffer[slots] = values[start:start + len(slots)]
-            buffer[time_slot] = float32(time)
-            buffer.view(">i4")[number_slot] = int32(number)
-            out.append(buffer.tobytes())
-            start += len(slots)
-        return out
+        buffer = self._words.copy()
+        buffer[self._value_slots] = values
+        buffer[self._time_slots] = float32(time)
+        buffer.view(">i4")[self._number_slots] = int32(number)
+        data = buffer.tobytes()
+        return [data[start:stop] for start, stop in self._cuts]
 
 
 def _unique_parts(names, what: str) -> list[str]:

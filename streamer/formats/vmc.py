@@ -228,25 +228,28 @@ class VmcEncoder:
         return bundles
 
     def _template(self, n_head: int):
-        """For frames whose values are all finite (the usual case) with ``n_head`` head floats: each bundle's bytes
-        as float32 words, the word slots its floats go in, and their range in the frame's float vector (time, head
-        floats, values: the messages' order)."""
+        """For frames whose values are all finite (the usual case) with ``n_head`` head floats: every bundle's
+        bytes one after the other as float32 words, the word slots of the time and head floats, those of the
+        values, and each bundle's byte range, so a frame is two assignments and one copy out."""
         template = self._templates.get(n_head)
         if template is not None:
             return template
         values = np.zeros(len(self.blend_names))
         messages = self._messages(0.0, [0.0] * n_head, values, np.ones(len(values), bool))
-        template, first = [], 0
+        chunks, slots, cuts, start = [], [], [], 0
         for indices in self._pack(messages):
             data = _BUNDLE_HEAD + b"".join(messages[i][0] for i in indices)
-            slots, offset = [], len(_BUNDLE_HEAD)
+            offset = start + len(_BUNDLE_HEAD)
             for i in indices:
                 message, n_floats = messages[i]
                 offset += len(message)
                 slots.extend(range(offset // 4 - n_floats, offset // 4))
-            template.append((np.frombuffer(data, dtype=">f4").copy(), np.array(slots, dtype=np.intp),
-                             first, first + len(slots)))
-            first += len(slots)
+            chunks.append(data)
+            cuts.append((start, start + len(data)))
+            start += len(data)
+        slots = np.array(slots, dtype=np.intp)  # time, head floats, values: the messages' order
+        template = (np.frombuffer(b"".join(chunks), dtype=">f4").copy(), slots[:1 + n_head], slots[1 + n_head:],
+                    cuts)
         self._templates[n_head] = template
         return template
 
@@ -267,16 +270,12 @@ class VmcEncoder:
         if not finite.all():  # rare: some values left out, bundles packed for this frame
             messages = self._messages(time, head_floats, values, finite)
             return [_BUNDLE_HEAD + b"".join(messages[i][0] for i in indices) for indices in self._pack(messages)]
-        vector = np.empty(1 + len(head_floats) + len(values))
-        vector[0] = time
-        vector[1:1 + len(head_floats)] = head_floats
-        vector[1 + len(head_floats):] = values
-        out = []
-        for words, slots, first, stop in self._template(len(head_floats)):
-            bundle = words.copy()
-            bundle[slots] = vector[first:stop]
-            out.append(bundle.tobytes())
-        return out
+        words, head_slots, value_slots, cuts = self._template(len(head_floats))
+        words = words.copy()
+        words[head_slots] = [time, *head_floats]
+        words[value_slots] = values
+        data = words.tobytes()
+        return [data[start:stop] for start, stop in cuts]
 
 
 def _point(value, what: str) -> np.ndarray:

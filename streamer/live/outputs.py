@@ -10,7 +10,10 @@ from __future__ import annotations
 
 import enum
 
+import numpy as np
+
 from streamer.formats import osc
+from streamer.formats.blendmap import ARKIT_52, BlendMap, parse_vmc_map
 from streamer.formats.livelink import LiveLinkEncoder
 from streamer.formats.osc_layouts import DEFAULT_PREFIX, RateCap, make_layout, performer_prefix
 from streamer.formats.vmc import MAX_BUNDLE, VmcEncoder, head_pivot
@@ -159,3 +162,14 @@ class RecorderOutput(Output):
 
     def markers(self, view, result):
         return [(result.number, result.time, result.exaggerated)]
+
+
+def warm_up() -> None:
+    """Compile (or load from the cache) the outputs' kernels, the blend shape map's and the Live Link packet's, so a daemon's first frame compiles nothing (:func:`streamer.core.compiled.warm_up`
+    does the same for the pipeline's)."""
+    channels = ("a", "b")
+    contractions = np.zeros(len(channels))
+    BlendMap.identity(channels).apply(contractions)
+    in_parts = parse_vmc_map('[blend]\nup = { "a+" = 1 }\n', channels)
+    LiveLinkEncoder("warm-up", "warm-up").frame(0, 0.0, np.resize(in_parts.apply(contractions), len(ARKIT_52)),
+                                                np.eye(4))

@@ -29,6 +29,31 @@ def test_signed_positive_and_negative_parts_and_unreached_shapes():
     assert plain.positive is None and plain.negative is None and plain.low is None
 
 
+@pytest.mark.parametrize("parts", [False, True])
+def test_apply_is_the_documented_formula_with_missing_contractions(parts):
+    """``clip(matrix @ c + positive @ max(c, 0) + negative @ max(-c, 0), low, high)`` computed with numpy here, for
+    random maps and contractions; a NaN contraction makes every value NaN (numpy's products propagate it)."""
+    rng = np.random.default_rng(11)
+    shapes, channels = 7, 5
+    matrix = rng.normal(size=(shapes, channels))
+    positive = rng.normal(size=(shapes, channels)) if parts else None
+    negative = rng.normal(size=(shapes, channels)) if parts else None
+    for low, high in ((None, None), (0.0, 1.0), (-0.5, None)):
+        blend = BlendMap(tuple("abcdefg"), matrix, low, high, "m", positive, negative)
+        for _ in range(20):
+            c = rng.normal(size=channels) * 2
+            c[rng.integers(channels)] = 0.0
+            want = matrix @ c
+            if parts:
+                want = want + positive @ np.maximum(c, 0) + negative @ np.maximum(-c, 0)
+            want = np.clip(want, -np.inf if low is None else low, np.inf if high is None else high)
+            np.testing.assert_allclose(blend.apply(c), want, rtol=1e-12, atol=1e-12)
+        c[2] = np.nan
+        assert np.isnan(blend.apply(c)).all()
+        with pytest.raises(UsageError, match="expected 5 contractions, got 4"):
+            blend.apply(c[:4])
+
+
 def test_select_orders_the_shapes_for_a_fixed_list():
     blend = parse_vmc_map('[blend]\nb = "y"\na = "x"\n', ("x", "y"))
     chosen = blend.select(("a", "c", "b"))

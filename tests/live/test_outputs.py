@@ -88,3 +88,18 @@ def test_osc_output_layouts_and_prefix():
                  for m in OscBundle(d)]
     assert addresses == ["/face/frame", "/face/markers/a", "/face/markers/b"]
     assert flat.describe()["layout"] == "flat"
+
+
+def test_warm_up_compiles_the_outputs_kernels_in_a_fresh_process():
+    """In a process that has compiled nothing (here every test shares one), the outputs' warm-up leaves the blend
+    map's kernel (one specialisation: signed or in parts is an argument) and the Live Link packet's compiled."""
+    import subprocess
+    import sys
+
+    code = ("from streamer.formats import blendmap, livelink\n"
+            "assert not blendmap._blend_values.signatures and not livelink._packet_values.signatures\n"
+            "from streamer.live.outputs import warm_up\nwarm_up()\n"
+            "print(len(blendmap._blend_values.signatures), len(livelink._packet_values.signatures))\n")
+    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert result.returncode == 0, result.stderr
+    assert result.stdout.split() == ["1", "1"]
