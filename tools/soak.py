@@ -56,11 +56,12 @@ def main() -> int:
     parser.add_argument("--rate", type=float, default=240.0, help="frames per second sent")
     parser.add_argument("--readers", type=int, default=3, help="WebSocket readers (plus one stalled client)")
     parser.add_argument("--every", type=float, default=30.0, help="seconds between samples")
+    parser.add_argument("--realtime", action="store_true", help="run the daemon with serve --realtime")
     args = parser.parse_args()
     path, cal, take = calibration()
     data = take.reorder(cal.markers).frames
     rx = Receiver()
-    daemon = Daemon(path, rx.port, rig="streamer-face")
+    daemon = Daemon(path, rx.port, *(["--realtime"] if args.realtime else []), rig="streamer-face")
     counts, thread, stop, stalled = start_readers(daemon.ws, args.readers)
     tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     print(f"# soak: {machine()}; {args.minutes:g} min at {args.rate:g} Hz, {args.readers} WebSocket readers and "
