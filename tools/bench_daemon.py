@@ -14,9 +14,12 @@ beside python-osc's, how many performers one 2-core machine sustains at 120 Hz, 
 3. End-to-end latency: one process sends ``/mocap/frame`` at 60, 120 and 240 Hz and receives ``/streamer/markers``
    (a single-threaded select loop: no GIL hand-offs between a sender and a receiver thread); the same sender and
    receiver measure, in the same run, a bare relay (python-osc parses each datagram and sends it on as
-   /streamer/markers, in a process of its own like the daemon). Latency = receive time - send time, one clock.
-4. Performers: N daemons (one per performer, each its own process) fed N streams at 120 Hz at once; the largest N
-   with no frame lost.
+   /streamer/markers, in a process of its own like the daemon), the daemon with OSC out only, and the daemon with
+   every output on (OSC, VMC with the head, Live Link, and a WebSocket client reading the stream from a process of
+   its own). Latency = receive time - send time, one clock.
+4. Performers: one daemon with N performers (``--performer pK=CALIB``, each fed its own ``/mocap/pK/frame``
+   stream and sending to its own OSC destination), at 120 and at 240 Hz; the largest N with no frame lost and an
+   end-to-end p99 under 5 ms (``--performers-at`` the counts to try).
 5. Stop: SIGTERM to exit, with a recorder to flush.
 """
 
@@ -213,19 +216,53 @@ def bench_codec(take):
 # ------------------------------------------------------------------------------------------- latency
 
 
-def start_daemon(calibration: Path, out_port: int, rig: bool = True, extra=()):
-    cmd = [sys.executable, "-m", "streamer", "-q", "serve", "-c", str(calibration), "--stats", "frozen",
-           "--osc-in", "127.0.0.1:0", "--ws", "127.0.0.1:0", "--osc-out", f"127.0.0.1:{out_port}", *extra]
+WS_READER_SOURCE = r"""
+import asyncio, sys
+from websockets.asyncio.client import connect
+
+async def main():
+    async with connect(sys.argv[1], max_size=None, compression=None) as connection:
+        print("ready", flush=True)
+        async for _ in connection:
+            pass
+
+asyncio.run(main())
+"""
+
+
+def start_daemon(calibration, out_port: int, rig: bool = True, extra=(), performers: int = 0,
+                 realtime: bool = False):
+    """``streamer serve`` in a process of its own: one performer from ``calibration``, or ``performers`` of them
+    (p0, p1, ... each with the same calibration file and its own OSC destination, ``out_port`` + k)."""
+    cmd = [sys.executable, "-m", "streamer", "-q", "serve", "--stats", "frozen", "--osc-in", "127.0.0.1:0",
+           "--ws", "127.0.0.1:0"]
+    if performers:
+        for k in range(performers):
+            cmd += ["--performer", f"p{k}={calibration}", "--osc-out", f"127.0.0.1:{out_port[k]}?performer=p{k}"]
+    else:
+        cmd += ["-c", str(calibration), "--osc-out", f"127.0.0.1:{out_port}"]
     if rig:
         cmd += ["--rig", "streamer-face"]
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, text=True, cwd=REPO)
+    if realtime:
+        cmd += ["--realtime"]
+    proc = subprocess.Popen([*cmd, *extra], stdout=subprocess.PIPE, text=True, cwd=REPO)
     line = proc.stdout.readline()
     if not line:
         raise SystemExit("the daemon did not start")
     listening = json.loads(line)
     host, port = listening["osc_in"].rsplit(":", 1)
     proc.status_url = f"http://{listening['ws']}/status"
+    proc.ws = listening["ws"]
     return proc, (host, int(port))
+
+
+def start_ws_reader(ws: str):
+    """A WebSocket client reading the daemon's stream, in a process of its own (a preview page's load)."""
+    proc = subprocess.Popen([sys.executable, "-c", WS_READER_SOURCE, f"ws://{ws}/stream"], stdout=subprocess.PIPE,
+                            text=True, cwd=REPO)
+    if proc.stdout.readline().strip() != "ready":
+        raise SystemExit("the WebSocket reader did not connect")
+    return proc
 
 
 def daemon_status(proc) -> dict:
@@ -242,25 +279,27 @@ def start_relay(out_port: int):
     return proc, (host, int(port))
 
 
-def frame_datagrams(take, n_frames: int):
-    """n_frames /mocap/frame datagrams (the take looped), numbered 0.. ."""
+def frame_datagrams(take, n_frames: int, address: str = "/mocap/frame"):
+    """n_frames ``address`` datagrams (the take looped), numbered 0.. ."""
     from streamer.formats import osc
 
-    head = osc.message_header(osc.FRAME_ADDRESS, "id" + "f" * (3 * take.n_markers))
+    head = osc.message_header(address, "id" + "f" * (3 * take.n_markers))
     frames = take.frames.astype(">f4")
     return [head + struct.pack(">id", i, i / take.rate) + frames[i % take.n_frames].tobytes() for i in range(n_frames)]
 
 
-def run_streams(targets, rx_socks, datagrams, rate):
-    """Send ``datagrams`` to each target at ``rate`` Hz (all streams in step) while receiving on ``rx_socks``.
+def run_streams(targets, rx_socks, datagrams, rate, sinks=()):
+    """Send ``datagrams[j]`` to ``targets[j]`` at ``rate`` Hz (all streams in step) while receiving each stream's
+    markers on ``rx_socks[j]``; ``sinks`` are other outputs' sockets, drained and otherwise ignored.
 
     Returns per stream (latencies in ms, frames received)."""
-    n = len(datagrams)
+    n = len(datagrams[0])
     interval = 1.0 / rate
     tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     sent_at = [np.zeros(n) for _ in targets]
     got_at = [np.full(n, np.nan) for _ in targets]
     index = {s.fileno(): j for j, s in enumerate(rx_socks)}
+    every = list(rx_socks) + list(sinks)
     clock = time.perf_counter
     start = clock() + 0.05
     k = 0
@@ -272,7 +311,7 @@ def run_streams(targets, rx_socks, datagrams, rate):
             if now >= due:
                 for j, target in enumerate(targets):
                     sent_at[j][k] = clock()
-                    tx.sendto(datagrams[k], target)
+                    tx.sendto(datagrams[j][k], target)
                 k += 1
                 continue
             timeout = due - now
@@ -282,19 +321,20 @@ def run_streams(targets, rx_socks, datagrams, rate):
             if now >= drain_until:
                 break
             timeout = drain_until - now
-        ready, _, _ = select.select(rx_socks, [], [], timeout)
+        ready, _, _ = select.select(every, [], [], timeout)
         for sock in ready:
-            j = index[sock.fileno()]
+            j = index.get(sock.fileno())
             while True:
                 try:
                     data = sock.recv(65536)
                 except BlockingIOError:
                     break
+                if j is None:
+                    continue
                 t = clock()
-                if data.startswith(b"/streamer/markers\x00"):
-                    number = _frame_number(data)
-                    if 0 <= number < n and np.isnan(got_at[j][number]):
-                        got_at[j][number] = t
+                number = _markers_frame_number(data)
+                if number is not None and 0 <= number < n and np.isnan(got_at[j][number]):
+                    got_at[j][number] = t
     tx.close()
     out = []
     for j in range(len(targets)):
@@ -303,9 +343,13 @@ def run_streams(targets, rx_socks, datagrams, rate):
     return out
 
 
-def _frame_number(datagram: bytes) -> int:
-    """The int32 frame number of a /streamer/markers message (after its address and type tags)."""
-    tags_start = 20
+def _markers_frame_number(datagram: bytes) -> int | None:
+    """The int32 frame number of a /streamer[/NAME]/markers message (after its address and type tags), or None
+    for any other message."""
+    end = datagram.find(b"\x00")
+    if end < 0 or not datagram[:end].endswith(b"/markers") or not datagram.startswith(b"/streamer/"):
+        return None
+    tags_start = (end + 4) & ~3
     tags_end = datagram.index(b"\x00", tags_start)
     return struct.unpack_from(">i", datagram, (tags_end + 4) & ~3)[0]
 
@@ -327,73 +371,98 @@ def stop(proc):
         proc.wait()
 
 
-def bench_latency(take, calibration: Path, seconds: float):
+def bench_latency(take, calibration: Path, seconds: float, realtime: bool = False):
+    sides = ("relay", "daemon, OSC", "daemon, every output")
     rows = []
     for rate in (60, 120, 240):
         n = int(rate * seconds)
         datagrams = frame_datagrams(take, n)
-        results = {}
-        inside = None
-        for name in ("relay", "daemon"):
+        results, inside = {}, {}
+        for name in sides:
             rx = receiver()
-            proc, target = (start_relay if name == "relay" else
-                            lambda port: start_daemon(calibration, port))(rx.getsockname()[1])
+            sinks = [receiver(), receiver()] if name == "daemon, every output" else []
+            reader = None
+            if name == "relay":
+                proc, target = start_relay(rx.getsockname()[1])
+            else:
+                extra = ()
+                if sinks:
+                    extra = ("--vmc-out", f"127.0.0.1:{sinks[0].getsockname()[1]}",
+                             "--livelink-out", f"127.0.0.1:{sinks[1].getsockname()[1]}")
+                proc, target = start_daemon(calibration, rx.getsockname()[1], extra=extra, realtime=realtime)
+                if sinks:
+                    reader = start_ws_reader(proc.ws)
             try:
                 time.sleep(0.3)
-                [(lat, got)] = run_streams([target], [rx], datagrams, rate)
-                if name == "daemon":
-                    inside = daemon_status(proc)["latency_ms"]
+                [(lat, got)] = run_streams([target], [rx], [datagrams], rate, sinks)
+                if name != "relay":
+                    status = daemon_status(proc)
+                    inside[name] = (status["latency_ms"], status["clients"])
             finally:
+                if reader is not None:
+                    reader.kill()
+                    reader.wait()
                 stop(proc)
-                rx.close()
-            results[name] = (lat, got)
-        (rl, rg), (dl, dg) = results["relay"], results["daemon"]
-        r50, r99 = percentiles(rl)
-        d50, d99 = percentiles(dl)
-        rows.append((rate, n, r50, r99, n - rg, d50, d99, n - dg, inside))
+                for sock in (rx, *sinks):
+                    sock.close()
+            results[name] = (percentiles(lat), n - got)
+        rows.append((rate, n, results, inside))
     print(f"\n## End-to-end latency, /mocap/frame sent -> /streamer/markers received ({seconds:g} s per rate)\n")
-    print("Daemon: JawMoCap calibration rank 8, muscle solve on (rig streamer-face), --stats frozen.\n")
-    print("| rate Hz | frames | relay p50 ms | relay p99 ms | relay lost | daemon p50 ms | daemon p99 ms | daemon lost "
-          "| added p50 ms | added p99 ms |")
-    print("|---|---|---|---|---|---|---|---|---|---|")
-    for rate, n, r50, r99, rlost, d50, d99, dlost, _ in rows:
-        print(f"| {rate} | {n} | {r50:.3f} | {r99:.3f} | {rlost} | {d50:.3f} | {d99:.3f} | {dlost} "
-              f"| {d50 - r50:.3f} | {d99 - r99:.3f} |")
+    print(f"Daemon: JawMoCap calibration rank 8, muscle solve on (rig streamer-face), --stats frozen"
+          f"{', --realtime' if realtime else ''}; every output: OSC, VMC with the head and Live Link to sockets of "
+          f"this process, and a WebSocket client reading /stream in a process of its own.\n")
+    print("| rate Hz | frames | relay p50 / p99 ms | daemon, OSC p50 / p99 ms | daemon, every output p50 / p99 ms "
+          "| lost (relay, OSC, every) | added p50 ms (OSC, every) | added p99 ms (OSC, every) |")
+    print("|---|---|---|---|---|---|---|---|")
+    for rate, n, results, _ in rows:
+        (r50, r99), rl = results["relay"]
+        (o50, o99), ol = results["daemon, OSC"]
+        (e50, e99), el = results["daemon, every output"]
+        print(f"| {rate} | {n} | {r50:.3f} / {r99:.3f} | {o50:.3f} / {o99:.3f} | {e50:.3f} / {e99:.3f} | {rl}, {ol}, "
+              f"{el} | {o50 - r50:.3f}, {e50 - r50:.3f} | {o99 - r99:.3f}, {e99 - r99:.3f} |")
     print(f"\nLoad average after: {load()}.")
     print("\nInside the daemon (its /status): processing (Pipeline.push and the muscle solve), and datagram read ->"
           " last /streamer/markers datagram sent (the markers go out before the solve).\n")
-    print("| rate Hz | processing p50 ms | processing p99 ms | read to markers sent p50 ms | p99 ms |")
-    print("|---|---|---|---|---|")
-    for rate, *_, inside in rows:
-        p, e = inside["processing"], inside["end_to_end"]
-        print(f"| {rate} | {p['p50']:.3f} | {p['p99']:.3f} | {e['p50']:.3f} | {e['p99']:.3f} |")
+    print("| rate Hz | daemon | WebSocket clients | processing p50 ms | processing p99 ms | read to markers sent p50 ms "
+          "| p99 ms |")
+    print("|---|---|---|---|---|---|---|")
+    for rate, _, _, inside in rows:
+        for name, (latency, clients) in inside.items():
+            p, e = latency["processing"], latency["end_to_end"]
+            print(f"| {rate} | {name} | {clients} | {p['p50']:.3f} | {p['p99']:.3f} | {e['p50']:.3f} | "
+                  f"{e['p99']:.3f} |")
     return rows
 
 
-def bench_performers(take, calibration: Path, seconds: float, most: int):
-    print(f"\n## Performers at 120 Hz (one daemon each, muscle solve on, {seconds:g} s)\n")
-    print("| performers | lost frames | p50 ms | p99 ms |")
-    print("|---|---|---|---|")
-    datagrams = frame_datagrams(take, int(120 * seconds))
+def bench_performers(take, calibration: Path, seconds: float, counts, rate: int, realtime: bool = False):
+    print(f"\n## Performers at {rate} Hz (one daemon, N performers, muscle solve on each, {seconds:g} s"
+          f"{', --realtime' if realtime else ''})\n")
+    print("| performers | frames sent | lost frames | p50 ms | p99 ms | daemon's processing p99 ms |")
+    print("|---|---|---|---|---|---|")
+    n = int(rate * seconds)
     best = 0
-    for count in range(1, most + 1):
+    for count in counts:
+        streams = [frame_datagrams(take, n, f"/mocap/p{k}/frame") for k in range(count)]
         rxs = [receiver() for _ in range(count)]
-        daemons = [start_daemon(calibration, rx.getsockname()[1]) for rx in rxs]
+        proc, target = start_daemon(calibration, [rx.getsockname()[1] for rx in rxs], performers=count,
+                                    realtime=realtime)
         try:
             time.sleep(0.5)
-            results = run_streams([t for _, t in daemons], rxs, datagrams, 120)
+            results = run_streams([target] * count, rxs, streams, rate)
+            status = daemon_status(proc)
         finally:
-            for proc, _ in daemons:
-                stop(proc)
+            stop(proc)
             for rx in rxs:
                 rx.close()
-        lost = sum(len(datagrams) - got for _, got in results)
+        lost = sum(n - got for _, got in results)
         p50, p99 = percentiles(np.concatenate([lat for lat, _ in results]))
-        print(f"| {count} | {lost} | {p50:.3f} | {p99:.3f} |")
-        if lost:
+        print(f"| {count} | {count * n:,} | {lost} | {p50:.3f} | {p99:.3f} | "
+              f"{status['latency_ms']['processing']['p99']:.3f} |")
+        if lost or p99 >= 5.0:
             break
         best = count
-    print(f"\nMost performers sustained at 120 Hz with no loss: {best} (load average after: {load()})")
+    print(f"\nMost performers sustained at {rate} Hz with no loss and p99 under 5 ms: {best} (load average after: "
+          f"{load()})")
     return best
 
 
@@ -402,7 +471,7 @@ def bench_stop(take, calibration: Path, folder: Path):
     proc, target = start_daemon(calibration, rx.getsockname()[1], extra=("--record", str(folder / "rec.npz")))
     try:
         datagrams = frame_datagrams(take, 600)
-        run_streams([target], [rx], datagrams, 240)
+        run_streams([target], [rx], [datagrams], 240)
         start = time.perf_counter()
         proc.send_signal(signal.SIGTERM)
         proc.wait(10)
@@ -419,7 +488,9 @@ def main():
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--data", type=Path, default=DEFAULT_DATA, help="folder with JawMoCap.c3d")
     parser.add_argument("--seconds", type=float, default=4.0, help="seconds of stream per latency measurement")
-    parser.add_argument("--most", type=int, default=6, help="most performers to try")
+    parser.add_argument("--performers-at", default="1,2,4,6,8,10,12,14,16",
+                        help="performer counts to try, in order, until one fails")
+    parser.add_argument("--realtime", action="store_true", help="run the daemons with serve --realtime")
     parser.add_argument("--skip", default="", help="comma-separated parts to skip: processing,codec,latency,"
                                                     "performers,stop")
     parser.add_argument("--baseline", type=Path, help="peer checkout for the processing part (today's code, e.g. "
@@ -443,9 +514,11 @@ def main():
         if "codec" not in skip:
             bench_codec(take)
         if "latency" not in skip:
-            bench_latency(take, cals[8][1], args.seconds)
+            bench_latency(take, cals[8][1], args.seconds, args.realtime)
         if "performers" not in skip:
-            bench_performers(take, cals[8][1], args.seconds, args.most)
+            counts = [int(c) for c in args.performers_at.split(",")]
+            for rate in (120, 240):
+                bench_performers(take, cals[8][1], args.seconds, counts, rate, args.realtime)
         if "stop" not in skip:
             bench_stop(take, cals[8][1], folder)
 
