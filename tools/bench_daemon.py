@@ -437,12 +437,14 @@ def bench_latency(take, calibration: Path, seconds: float, realtime: bool = Fals
 def bench_performers(take, calibration: Path, seconds: float, counts, rate: int, realtime: bool = False):
     print(f"\n## Performers at {rate} Hz (one daemon, N performers, muscle solve on each, {seconds:g} s"
           f"{', --realtime' if realtime else ''})\n")
-    print("| performers | frames sent | lost frames | p50 ms | p99 ms | daemon's processing p99 ms |")
+    print("| performers | frames sent | lost frames | p50 ms | p99 ms | daemon's processing p99 ms (worst performer) |")
     print("|---|---|---|---|---|---|")
     n = int(rate * seconds)
     best = 0
     for count in counts:
-        streams = [frame_datagrams(take, n, f"/mocap/p{k}/frame") for k in range(count)]
+        # One performer is the daemon's plain case (/mocap/frame); several send /mocap/NAME/frame each.
+        streams = [frame_datagrams(take, n, "/mocap/frame" if count == 1 else f"/mocap/p{k}/frame")
+                   for k in range(count)]
         rxs = [receiver() for _ in range(count)]
         proc, target = start_daemon(calibration, [rx.getsockname()[1] for rx in rxs], performers=count,
                                     realtime=realtime)
@@ -456,8 +458,10 @@ def bench_performers(take, calibration: Path, seconds: float, counts, rate: int,
                 rx.close()
         lost = sum(n - got for _, got in results)
         p50, p99 = percentiles(np.concatenate([lat for lat, _ in results]))
+        worst = [p["latency_ms"]["processing"]["p99"] for p in status["performers"].values()]
+        inside = max((w for w in worst if w is not None), default=None)
         print(f"| {count} | {count * n:,} | {lost} | {p50:.3f} | {p99:.3f} | "
-              f"{status['latency_ms']['processing']['p99']:.3f} |")
+              f"{'-' if inside is None else f'{inside:.3f}'} |")
         if lost or p99 >= 5.0:
             break
         best = count
