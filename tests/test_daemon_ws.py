@@ -274,3 +274,33 @@ def test_the_page_gets_the_adapted_face_one_channel_a_message_after_the_hello():
         got[message["index"]] = np.reshape(message["delta"], (-1, 3))
         np.testing.assert_allclose(got, mesh["basis"][message["channel"]], atol=1e-6)
     assert sorted(m["channel"] for m in reader.of_type("basis")) == list(range(channels))
+
+
+def test_a_flood_of_control_messages_is_answered_in_order_and_frames_keep_flowing():
+    """A page that sends 2,000 control messages as fast as its socket takes them, while frames stream: each message
+    is handed to the frame path one at a time (the page's reader waits for each answer), so every one is answered
+    in order, the last value is the one in effect, and no frame is lost meanwhile."""
+    files = live_files()
+    data = files["excerpt"].reorder(files["calibration_obj"].markers).frames
+    collector = UdpCollector()
+    daemon = make_daemon(collector)
+    tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    page = Reader(f"ws://{daemon.ws}/stream", origin=f"http://{daemon.ws}")
+    values = [1.0 + (i % 100) / 100 for i in range(2000)]
+    try:
+        wait_for(lambda: page.of_type("hello"), 10, what="the hello")
+        for i, value in enumerate(values):
+            page.connection.send(json.dumps({"type": "set_rate", "value": value}))
+            if i % 10 == 0:
+                tx.sendto(frame_datagram(i // 10, i / 600, data[(i // 10) % len(data)]), daemon.osc_in)
+        wait_for(lambda: len(page.of_type("ack")) == len(values), 60, what="every answer")
+        wait_for(lambda: len(collector.frames()) == len(values) // 10, 20, what="every frame at the output")
+        status = daemon.status()
+    finally:
+        tx.close()
+        page.close()
+        daemon.stop()
+        collector.close()
+    assert [a["request"]["value"] for a in page.of_type("ack")] == pytest.approx(values)
+    assert status["state"]["rate"] == pytest.approx(values[-1])
+    assert sorted(collector.frames()) == list(range(len(values) // 10))

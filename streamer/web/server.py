@@ -319,7 +319,9 @@ class WebServer:
         task = asyncio.create_task(self._write(client, writer))
         try:
             async for text in connection:
-                self._on_main(self.session.client_text, client, text)
+                # Awaited, one message at a time per client: a client that floods control messages is paced by
+                # the frame path's loop (and then by TCP), never queues thousands of calls ahead of a frame.
+                await self._ask_main(self.session.client_text, client, text)
         except ConnectionClosed:
             pass
         finally:
