@@ -43,7 +43,7 @@ from streamer.live import controls
 from streamer.live.access import Role, SenderFilter, parse_networks, token_matches
 from streamer.live.clients import ClientQueue
 from streamer.live.config import format_hostport
-from streamer.live.telemetry import KindLog, LatencyWindow
+from streamer.live.telemetry import ChangeLog, KindLog, LatencyWindow
 
 log = logging.getLogger("streamer.daemon")
 
@@ -325,6 +325,7 @@ class LiveSession:
         self.clock = clock
         self.wall_clock = wall_clock
         self.kind_log = KindLog(log, log_interval, clock=lambda: self.clock() * 1e-9)
+        self.change_log = ChangeLog(log, 1.0, clock=lambda: self.clock() * 1e-9)
         self.frames_in = 0
         self.rejected: collections.Counter = collections.Counter()
         self.output_errors: collections.Counter = collections.Counter()
@@ -678,18 +679,21 @@ class LiveSession:
         if isinstance(request, controls.SetRate):
             before = p.rate
             p.set_rate(request.value)
-            log.info("%s: rate %s -> %s %s (from %s)", performer.name, before, request.value, since, who)
+            self.change_log(f"{performer.name} rate", f"{performer.name}: rate {before} -> {request.value} {since} "
+                                                      f"(from {who})")
         elif isinstance(request, controls.SetRegionRate):
             p.set_region_rate(request.region, request.value)
-            log.info("%s: rate of region %s -> %s %s (from %s)", performer.name, request.region, request.value,
-                     since, who)
+            self.change_log(f"{performer.name} region {request.region}",
+                            f"{performer.name}: rate of region {request.region} -> {request.value} {since} "
+                            f"(from {who})")
         elif isinstance(request, controls.CaptureNeutral):
             p.capture_neutral(request.frames)
             log.info("%s: capturing the neutral pose from the next %d frames, %s (from %s)", performer.name,
                      request.frames, since, who)
         elif isinstance(request, controls.SetParam):
             p.set_param(request.name, request.value)
-            log.info("%s: parameter %s -> %r %s (from %s)", performer.name, request.name, request.value, since, who)
+            self.change_log(f"{performer.name} param {request.name}",
+                            f"{performer.name}: parameter {request.name} -> {request.value!r} {since} (from {who})")
         else:  # pragma: no cover - every request type is handled above
             raise UsageError(f"unknown control request {request!r}")
 
@@ -701,7 +705,8 @@ class LiveSession:
         if request.enabled and output.failed:
             raise UsageError(f"{output.name} failed ({output.failed}) and cannot be turned on again")
         output.enabled = request.enabled
-        log.info("output %s %s (from %s)", output.name, "on" if output.enabled else "off", who)
+        self.change_log(f"output {output.name}", f"output {output.name} {'on' if output.enabled else 'off'} "
+                                                 f"(from {who})")
 
     def outputs_described(self) -> list[dict]:
         return [o.describe() for o in self.outputs]
@@ -759,7 +764,8 @@ class LiveSession:
         client.put_control(wire.encode_ack(request) if problem is None else wire.encode_error("bad_value", problem))
 
     def push_status(self, listening: dict | None = None) -> None:
-        """The status to every client (about once a second)."""
+        """The status to every client (about once a second); held-back change logs out."""
+        self.change_log.flush()
         if self.clients:
             status = self.status(listening)
             for client in self.clients:
@@ -796,6 +802,7 @@ class LiveSession:
         return status
 
     def log_status(self) -> None:
+        self.change_log.flush(force=True)
         s = self.status()
         parts = []
         for name, p in s["performers"].items():

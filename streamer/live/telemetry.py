@@ -32,6 +32,40 @@ class KindLog:
         self._last[kind] = now
 
 
+class ChangeLog:
+    """Logs changes of a setting (a key each: a performer's Θ, a region's, a parameter, an output) at most once per
+    ``interval`` seconds per key, and never loses the last one: a slider dragged on the page sends dozens of
+    changes a second; the first is logged at once, the ones after it are held back, and :meth:`flush` (called
+    about once a second, and at stop) logs the latest held back with how many it stands for. So the log always
+    ends with the value in effect."""
+
+    def __init__(self, logger, interval: float = 1.0, clock=time.monotonic):
+        self.logger, self.interval, self.clock = logger, interval, clock
+        self._last: dict[str, float] = {}
+        self._held: dict[str, tuple[str, int]] = {}
+
+    def __call__(self, key: str, text: str) -> None:
+        now = self.clock()
+        last = self._last.get(key)
+        if last is not None and now - last < self.interval:
+            _, count = self._held.get(key, ("", 0))
+            self._held[key] = (text, count + 1)
+            return
+        self._held.pop(key, None)  # superseded by this one, which is logged
+        self.logger.info("%s", text)
+        self._last[key] = now
+
+    def flush(self, force: bool = False) -> None:
+        """Log what has been held back for at least ``interval`` (everything with ``force``)."""
+        now = self.clock()
+        for key, (text, count) in list(self._held.items()):
+            if force or now - self._last[key] >= self.interval:
+                del self._held[key]
+                extra = f" (the last of {count} changes in {now - self._last[key]:.1f} s)" if count > 1 else ""
+                self.logger.info("%s%s", text, extra)
+                self._last[key] = now
+
+
 class LatencyWindow:
     """The last :data:`LATENCY_WINDOW` durations (ns) and their percentiles in ms."""
 

@@ -1,0 +1,52 @@
+"""The live session's logs: changes of a setting logged at most once a second each, the last one never lost."""
+
+from __future__ import annotations
+
+import logging
+
+from streamer.live.telemetry import ChangeLog
+
+
+class Clock:
+    def __init__(self):
+        self.now = 0.0
+
+    def __call__(self):
+        return self.now
+
+
+def records(caplog):
+    return [r.getMessage() for r in caplog.records]
+
+
+def test_a_dragged_slider_logs_its_first_and_its_last_value(caplog):
+    caplog.set_level(logging.INFO, logger="test.changes")
+    clock = Clock()
+    changes = ChangeLog(logging.getLogger("test.changes"), 1.0, clock)
+    for i in range(50):  # 50 changes in half a second, as a page sends them while its slider moves
+        changes("alice rate", f"alice: rate -> {1 + i / 100:.2f}")
+        clock.now += 0.01
+    changes("bob rate", "bob: rate -> 2.00")  # another key is not held back by alice's
+    assert records(caplog) == ["alice: rate -> 1.00", "bob: rate -> 2.00"]
+    changes.flush()  # too early: alice's last change was logged less than a second ago
+    assert len(caplog.records) == 2
+    clock.now = 1.2
+    changes.flush()
+    assert records(caplog)[2] == "alice: rate -> 1.49 (the last of 49 changes in 1.2 s)"
+    changes.flush()
+    assert len(caplog.records) == 3  # nothing held back any more
+
+
+def test_a_change_after_the_interval_is_logged_at_once_and_supersedes_the_held_one(caplog):
+    caplog.set_level(logging.INFO, logger="test.changes")
+    clock = Clock()
+    changes = ChangeLog(logging.getLogger("test.changes"), 1.0, clock)
+    changes("k", "a")
+    clock.now = 0.5
+    changes("k", "b")   # held back
+    clock.now = 1.5
+    changes("k", "c")   # logged at once; "b" is no longer the value in effect
+    clock.now = 1.7
+    changes("k", "d")   # held back
+    changes.flush(force=True)  # at stop: whatever is held goes out
+    assert records(caplog) == ["a", "c", "d"]
