@@ -56,6 +56,7 @@ from scipy.sparse.linalg import splu
 
 from streamer.core.muscles import Rig
 from streamer.core.solve import ContractionSolver
+from streamer.core.spanning import spanning_frames
 from streamer.errors import UsageError
 
 #: Ridge weight, relative to the mean energy of the channels' contractions (module docstring). Chosen on held-out
@@ -73,7 +74,10 @@ DEFAULT_ROUNDS = 8
 #: every column of ``tools/rig_fit_holdout.py`` worse.)
 REACH_POWER = 1.0
 REACH_FLOOR = 0.01
-#: Frames used at most (evenly spaced over the takes): enough for a range-of-motion take, bounded time.
+#: Frames the adaptation learns from at most: a longer take gives it a subset that spans its motion
+#: (:func:`streamer.core.spanning.spanning_frames`: each coordinate's extremes and an even stride). Above both
+#: AnimFace takes (1,590 and 1,499 frames), so they are used whole; docs/rig-fit.md has what a smaller subset
+#: changes on them.
 DEFAULT_MAX_FRAMES = 3000
 
 
@@ -183,7 +187,7 @@ def _with_corrections(rig: Rig, vertex_corrections: np.ndarray | None) -> Rig:
 
 
 def _fit_ratio(solver: ContractionSolver, targets: np.ndarray, q: np.ndarray) -> float:
-    model = np.array([solver.forward_rig(qq) for qq in q])
+    model = solver.forward_rig_many(q)
     rest = solver.rest_points[None]
     seen = np.isfinite(targets[..., 0])
     err = np.sum((model - targets) ** 2, axis=-1)[seen].sum()
@@ -210,8 +214,11 @@ def fit_adaptation(rig: Rig, markers, neutral, frames, *, strength: float = DEFA
     frames = np.asarray(frames, dtype=np.float64)
     if frames.ndim != 3 or frames.shape[1:] != (len(markers), 3):
         raise UsageError(f"frames must be (T, {len(markers)}, 3), got {frames.shape}")
-    if len(frames) > max_frames:
-        frames = frames[np.linspace(0, len(frames) - 1, max_frames).round().astype(int)]
+    total_frames = len(frames)
+    if total_frames > max_frames:
+        # A long take: a subset that spans its motion (each coordinate's extremes and an even stride).
+        frames = frames[spanning_frames((frames - np.asarray(neutral, dtype=np.float64)).reshape(total_frames, -1),
+                                        max_frames)]
     template = ContractionSolver(rig, markers, neutral, marker_set=marker_set)
     surface = template.surface
     targets = np.array([template.targets(f) for f in frames])            # (T, K, 3) rig frame, NaN: missing
@@ -238,7 +245,7 @@ def fit_adaptation(rig: Rig, markers, neutral, frames, *, strength: float = DEFA
         before = ratio if before is None else before
         if progress is not None:
             progress(r - 1, rounds, ratio)
-        left = unturn(targets - np.array([template.forward_rig(qq) for qq in q]), q)   # what the rig leaves
+        left = unturn(targets - template.forward_rig_many(q), q)                     # what the rig leaves
         s = q[:, adaptable] / span[adaptable]                                          # in range units
         if ridge is None:
             ridge = strength * float(np.mean(np.sum(s**2, axis=0)))     # fixed from here: one objective
@@ -257,7 +264,8 @@ def fit_adaptation(rig: Rig, markers, neutral, frames, *, strength: float = DEFA
     after = _fit_ratio(solver, targets, solver.solve_take(frames))
     if progress is not None:
         progress(done, rounds, after)
-    info = {"frames": int(len(frames)), "rounds": done, "fit_ratio_template": round(before, 4),
+    info = {"frames": int(len(frames)), "take_frames": int(total_frames), "rounds": done,
+            "fit_ratio_template": round(before, 4),
             "fit_ratio_adapted": round(after, 4)}
     return RigAdaptation(rig=rig.name, fingerprint=rig_fingerprint(rig, template.marker_set),
                          marker_set=template.marker_set, markers=surface.names, channels=rig.channels[:m],

@@ -8,7 +8,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from streamer.core.adaptation import DEFAULT_STRENGTH, RigAdaptation, check_strength, fit_adaptation
-from streamer.core.methods import DEFAULT_METHOD, FittedModel, NMFOptions, get_method
+from streamer.core.methods import DEFAULT_METHOD, FittedModel, NMFOptions, get_method, nmf_sweeps
 from streamer.core.stabilise import (
     HeadStabiliser,
     choose_stable_markers,
@@ -192,8 +192,10 @@ def calibrate(
     info = {
         "takes": [t.meta.get("source", f"take {i + 1}") for i, t in enumerate(takes)],
         "frames": int(head.shape[0]),
-        "nmf_sweeps": int(max(0, model.divergence.size - 1)),
+        "nmf_sweeps": nmf_sweeps(model),
     }
+    if model.basis_frames is not None and model.basis_frames < head.shape[0]:
+        info["nmf_basis_frames"] = int(model.basis_frames)
     adaptation = None
     if rig is not None and not rig.marker_sets:
         info["rig_adaptation"] = f"skipped: rig {rig.name} has no marker set to solve from"

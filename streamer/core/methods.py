@@ -26,6 +26,7 @@ from numba import njit
 from streamer.core.nanstats import nan_median
 from streamer.core.cartoon import CausalCartoonFilter, cartoon_exaggerate, dominant_frequency, sigma_for_frequency
 from streamer.core.nmf import KLProjector, _kl_project, fit_nmf
+from streamer.core.spanning import spanning_frames
 from streamer.core.stats import WeightStats
 from streamer.errors import UsageError
 
@@ -61,6 +62,11 @@ class FittedModel:
     weight_std: np.ndarray
     extra: dict
     divergence: np.ndarray
+    #: Sweeps the NMF ran, when the model was just fitted (not stored: the divergence's length says it only when
+    #: it was recorded after every sweep).
+    sweeps: int | None = None
+    #: Frames the NMF basis was learnt from, when the model was just fitted (all of them below the frame cap).
+    basis_frames: int | None = None
 
 
 def rows_present(head: np.ndarray) -> np.ndarray:
@@ -71,14 +77,41 @@ def rows_present(head: np.ndarray) -> np.ndarray:
 #: Sweeps between the calibration NMF's divergence evaluations (each costs a log per entry, as much as a sweep):
 #: the convergence test asks the decrease over them to be below 10 x tol, as scikit-learn checks every 10.
 NMF_CHECK_EVERY = 10
+#: Frames the calibration NMF learns its basis from at most: a longer take gives the basis a subset that spans
+#: its motion (:func:`streamer.core.spanning.spanning_frames`: each coordinate's extremes and an even stride);
+#: every frame still gets its weights (and so the statistics and reference displacements). 16,000 frames are
+#: 2.2 minutes at 120 Hz, ten times the AnimFace takes; a sweep's cost grows with the frames.
+NMF_MAX_FRAMES = 16_000
+#: Frames projected at once when the weights of a long take are found (bounds the sign-split copy's memory).
+PROJECT_CHUNK = 16_384
 
 
-def _fit_weights(matrix: np.ndarray, mask: np.ndarray, options: NMFOptions, progress) -> tuple:
-    result = fit_nmf(matrix, options.rank, mask=mask, max_iter=options.max_iter, tol=options.tol, progress=progress,
-                     check_every=NMF_CHECK_EVERY)
-    projector = KLProjector(result.basis)
-    weights = projector.project_many(np.where(mask, matrix, 0.0), None if mask.all() else mask)
-    return result, weights
+def _fit_basis(matrix: np.ndarray, mask: np.ndarray, options: NMFOptions, progress):
+    """The NMF of the calibration matrix (n, m): basis and divergence history."""
+    return fit_nmf(matrix, options.rank, mask=mask, max_iter=options.max_iter, tol=options.tol, progress=progress,
+                   check_every=NMF_CHECK_EVERY)
+
+
+def _project_rows(basis: np.ndarray, frame_rows, t: int) -> np.ndarray:
+    """(r, t) weights of t frames on ``basis``, each warm-started from the previous one; ``frame_rows(a, b)``
+    gives frames a..b-1 as ((b - a, n) values, (b - a, n) present), built a chunk at a time."""
+    projector = KLProjector(basis)
+    weights = np.empty((basis.shape[1], t))
+    last = None
+    for a in range(0, t, PROJECT_CHUNK):
+        b = min(t, a + PROJECT_CHUNK)
+        values, present = frame_rows(a, b)
+        chunk = projector.project_frames(values, present, last)
+        weights[:, a:b] = chunk.T
+        last = chunk[-1]
+    return weights
+
+
+def nmf_sweeps(model: "FittedModel") -> int:
+    """Sweeps the calibration NMF ran (its divergence is recorded every few sweeps only)."""
+    if model.sweeps is not None:
+        return int(model.sweeps)
+    return int(max(0, model.divergence.size - 1))
 
 
 class Exaggerator:
@@ -196,19 +229,27 @@ class SwitchExaggerator(Exaggerator):
 
 def _fit_offset_nmf(head, options, progress) -> FittedModel:
     t, k, _ = head.shape
-    x = head.reshape(t, 3 * k).T
-    mask = np.isfinite(x)
+    rows = head.reshape(t, 3 * k)                                   # one row per frame
     with np.errstate(invalid="ignore"):
-        lo = np.nanmin(x, axis=1)
-        hi = np.nanmax(x, axis=1)
+        lo = np.nanmin(rows, axis=0)
+        hi = np.nanmax(rows, axis=0)
     # Shift each row so its minimum sits a little above zero: KL needs positive data, and the margin keeps
     # ordinary frames of later takes (slightly outside the calibration's range) positive too.
     offset = -lo + 0.05 * (hi - lo) + 1e-3
-    matrix = np.where(mask, x + offset[:, None], 0.0)
-    result, weights = _fit_weights(matrix, mask, options, progress)
+    chosen = spanning_frames(rows, NMF_MAX_FRAMES)
+    x = rows[chosen].T
+    mask = np.isfinite(x)
+    result = _fit_basis(np.where(mask, x + offset[:, None], 0.0), mask, options, progress)
+
+    def frame_rows(a, b):
+        part = rows[a:b]
+        present = np.isfinite(part)
+        return np.where(present, part + offset, 0.0), present
+
+    weights = _project_rows(result.basis, frame_rows, t)
     return FittedModel(
         basis=result.basis, weights=weights, weight_mean=weights.mean(axis=1), weight_std=weights.std(axis=1),
-        extra={"offset": offset}, divergence=result.divergence,
+        extra={"offset": offset}, divergence=result.divergence, sweeps=result.n_iter, basis_frames=len(chosen),
     )
 
 
@@ -668,22 +709,38 @@ class SelectiveMethod(Method):
     @classmethod
     def fit(cls, head, neutral, options, progress=None):
         t, k, _ = head.shape
-        delta = (head - neutral).reshape(t, 3 * k).T
-        mask = np.isfinite(delta)
-        matrix = split_signs(np.where(mask, delta, 0.0))
-        mask2 = np.concatenate([mask, mask], axis=0)
-        result, weights = _fit_weights(matrix, mask2, options, progress)
+        delta = (head - neutral).reshape(t, 3 * k)                  # one row per frame
+        chosen = spanning_frames(delta, NMF_MAX_FRAMES)
+        sub = delta[chosen].T
+        mask = np.isfinite(sub)
+        result = _fit_basis(split_signs(np.where(mask, sub, 0.0)), np.concatenate([mask, mask], axis=0), options,
+                            progress)
+        del sub, mask
+
+        def frame_rows(a, b):
+            part = delta[a:b]
+            present = np.isfinite(part)
+            values = np.where(present, part, 0.0)
+            return (np.concatenate([np.maximum(values, 0.0), np.maximum(-values, 0.0)], axis=1),
+                    np.concatenate([present, present], axis=1))
+
+        weights = _project_rows(result.basis, frame_rows, t)
         mean, std = weights.mean(axis=1), weights.std(axis=1)
         abs_basis = result.basis[: 3 * k] + result.basis[3 * k :]
         signed = result.basis[: 3 * k] - result.basis[3 * k :]
-        recon = (signed @ weights).T.reshape(t, k, 3)
-        scale = np.percentile(np.sqrt((recon**2).sum(axis=2)), SCALE_PERCENTILE, axis=0)
+        # Each marker's displacement as the basis reconstructs it, a chunk of frames at a time (bounded memory).
+        length = np.empty((t, k))
+        for a in range(0, t, PROJECT_CHUNK):
+            b = min(t, a + PROJECT_CHUNK)
+            recon = (signed @ weights[:, a:b]).T.reshape(b - a, k, 3)
+            length[a:b] = np.sqrt((recon**2).sum(axis=2))
+        scale = np.percentile(length, SCALE_PERCENTILE, axis=0)
         stats_scale = marker_scale_from_stats(abs_basis, mean, std)
         return FittedModel(
             basis=result.basis, weights=weights, weight_mean=mean, weight_std=std,
             extra={"marker_scale": scale, "stats_scale_ratio": scale / np.maximum(stats_scale, 1e-12),
                    "noise": marker_noise(head)},
-            divergence=result.divergence,
+            divergence=result.divergence, sweeps=result.n_iter, basis_frames=len(chosen),
         )
 
     @classmethod

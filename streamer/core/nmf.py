@@ -565,6 +565,26 @@ def _kl_project(basis, f, present, start, has_start, tol, max_iter, newton_stop,
     return it, converged
 
 
+@njit(cache=True)
+def _project_frames(basis, rows, present, start, has_start, tol, max_iter, newton_stop, out):
+    """out[j] <- the weights of frame ``rows[j]`` (over its ``present`` entries), each warm-started from the
+    previous frame's (the first from ``start`` if ``has_start``): :meth:`KLProjector.project` frame after frame,
+    without a Python call per frame. Returns the number of frames that did not converge."""
+    r = basis.shape[1]
+    previous = start.copy()
+    e = np.empty(r)
+    unconverged = 0
+    for j in range(rows.shape[0]):
+        _, converged = _kl_project(basis, rows[j], present[j], previous, has_start or j > 0, tol, max_iter,
+                                   newton_stop, e)
+        if not converged:
+            unconverged += 1
+        for k in range(r):
+            out[j, k] = e[k]
+            previous[k] = e[k]
+    return unconverged
+
+
 class KLProjector:
     """Weights of frames on a frozen basis: argmin over e >= 0 of D(f || B e), by projected Newton.
 
@@ -622,12 +642,20 @@ class KLProjector:
 
     def project_many(self, data: np.ndarray, present: np.ndarray | None = None) -> np.ndarray:
         """Weights (r, m) of columns of ``data`` (n, m), each warm-started from the previous column."""
-        out = np.empty((self.rank, data.shape[1]))
-        previous = None
-        for j in range(data.shape[1]):
-            col_present = None if present is None else present[:, j]
-            if col_present is not None and col_present.all():
-                col_present = None
-            previous = self.project(data[:, j], col_present, previous)
-            out[:, j] = previous
+        frames = np.ascontiguousarray(np.asarray(data, dtype=np.float64).T)
+        return self.project_frames(frames, None if present is None else np.asarray(present, dtype=bool).T).T
+
+    def project_frames(self, frames: np.ndarray, present: np.ndarray | None = None,
+                       start: np.ndarray | None = None) -> np.ndarray:
+        """Weights (m, r) of the rows of ``frames`` (m, n) (entries not ``present`` ignored), each warm-started
+        from the previous row's, the first from ``start`` (e.g. the last of an earlier chunk) when given."""
+        frames = np.ascontiguousarray(frames, dtype=np.float64)
+        if present is None:
+            present = np.ones(frames.shape, dtype=bool)
+        present = np.ascontiguousarray(present, dtype=bool)
+        out = np.empty((frames.shape[0], self.rank))
+        has_start = start is not None
+        first = self._no_start if start is None else np.ascontiguousarray(start, dtype=np.float64)
+        _project_frames(self.basis, frames, present, first, has_start, float(self.tol), int(self.max_iter),
+                        float(self.newton_stop), out)
         return out

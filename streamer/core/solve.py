@@ -667,6 +667,37 @@ class ContractionSolver:
         q = np.asarray(contractions, dtype=np.float64)
         return self._blend(self._field.deform(q))
 
+    def forward_rig_many(self, contractions, chunk: int = 512) -> np.ndarray:
+        """(T, K_used, 3) :meth:`forward_rig` of each row of ``contractions`` (T, C), a chunk of frames at a time
+        with numpy's batched products instead of a Python call per frame (the rig adaptation's many forwards).
+        Frames where the collapse guard acts go through :meth:`forward_rig` itself. Equal to it to rounding (the
+        sums over the channels run in another order)."""
+        q = np.asarray(contractions, dtype=np.float64)
+        field = self._field
+        m = len(field.muscles)
+        out = np.empty((len(q), len(self._blend_w), 3))
+        for a in range(0, len(q), chunk):
+            qc = q[a:a + chunk]
+            if field.guard_floor is None:
+                inert = np.ones(len(qc), dtype=bool)
+            else:
+                # The guard is inert where every point's scale 1 + k c stays at or above its knee (2 floor).
+                lowest = np.min(1.0 + qc[:, :m, None] * field.collapse[None], axis=(1, 2))
+                inert = lowest >= 2.0 * field.guard_floor
+            moved = field.points[None] + np.einsum("tm,mnd->tnd", qc[:, :m], field.directions)
+            if field.jaw is not None:
+                jaw = field.jaw
+                turning = qc[:, -1] != 0.0
+                rel = moved[turning] - jaw.pivot
+                angles = field.jaw_weights[None, :] * qc[turning, -1:]
+                cos, sin = np.cos(angles)[..., None], np.sin(angles)[..., None]
+                along = (rel @ jaw.axis)[..., None] * jaw.axis
+                moved[turning] = jaw.pivot + rel * cos + np.cross(jaw.axis, rel) * sin + along * (1.0 - cos)
+            out[a:a + len(qc)] = np.einsum("kj,tkjd->tkd", self._blend_w, moved[:, self._blend_idx])
+            for t in np.flatnonzero(~inert):
+                out[a + t] = self.forward_rig(qc[t])
+        return out
+
     def forward(self, contractions) -> np.ndarray:
         """(K, 3) where the contractions put the performer's markers (head frame, take units); NaN rows for the
         markers the solve does not use."""

@@ -104,6 +104,32 @@ def test_finds_the_corrections_a_performer_has(rig, points):
         assert 0.2 < sizes[DEFAULT_STRENGTH, c] < sizes[0.03, c] < 1.2, (rig.channels[c], sizes)
 
 
+def test_a_take_longer_than_the_cap_is_learnt_from_a_subset_that_still_finds_the_corrections(rig, points):
+    """Above ``max_frames`` the adaptation learns from a subset spanning the take (its extremes and a stride):
+    the same performer's corrections are still found, and the fit ratio on the whole take is about the fit's on
+    every frame."""
+    rng = np.random.default_rng(5)
+    changed = [_channel(rig, n) for n in ("Left_Zygomatic_Major", "Right_Angular_Depressor")]
+    truth = _local_corrections(rig, points, changed, rng)
+    performer = adapt_rig(rig, _adaptation(rig, points, truth))
+    take = synthesize(performer, SynthConfig(seconds=30, seed=2, **STILL))
+    whole = fit_adaptation(rig, take.markers, take.clean[0], take.clean)
+    part = fit_adaptation(rig, take.markers, take.clean[0], take.clean, max_frames=400)
+    assert part.info["frames"] == 400 and part.info["take_frames"] == whole.info["frames"] == len(take.clean)
+    complement = _span_complement(rig, points)
+    index = {n: i for i, n in enumerate(part.markers)}
+    found = part.corrections[:, [index[n] for n in points.names]]
+    for c in changed:
+        seen, true = complement @ found[c].ravel(), complement @ truth[c].ravel()
+        assert seen @ true / (np.linalg.norm(seen) * np.linalg.norm(true)) > 0.9, rig.channels[c]
+    solver = ContractionSolver(adapt_rig(rig, part), take.markers, take.clean[0])
+    q = solver.solve_take(take.clean)
+    model = solver.forward_rig_many(q)
+    targets = np.array([solver.targets(f) for f in take.clean])
+    ratio = np.sqrt(np.sum((model - targets) ** 2) / np.sum((targets - solver.rest_points[None]) ** 2))
+    assert ratio <= 1.1 * whole.info["fit_ratio_adapted"], (ratio, whole.info)
+
+
 def test_a_rig_on_its_own_motion_stays_as_built(rig, points):
     """The rig's own synthetic take (marker noise, gaps): nothing to correct, so the corrections stay small and
     the solve on the adapted rig still recovers the truth."""

@@ -197,3 +197,90 @@ def test_resolve_stable_spellings():
     assert resolve_stable(None, s.take.markers, s.take.frames).size == 0
     assert list(resolve_stable(" M02 , M00,M01 ", s.take.markers, s.take.frames)) == [0, 1, 2]
     assert list(resolve_stable("AUTO", s.take.markers, s.take.frames)) == list(s.skull)
+
+
+# ------------------------------------------------------------------------------------ a take longer than the caps
+@pytest.fixture(scope="module")
+def long_take():
+    return make_synthetic_take(1500, noise=0.02, gaps=True, seed=21)
+
+
+def _split_of(s, cal):
+    head = own_stabilisation(s.take.frames, cal.stable, cal.neutral)
+    delta = (head - cal.neutral).reshape(len(head), -1).T
+    present = np.isfinite(delta)
+    return split_signs(np.where(present, delta, 0.0)), np.concatenate([present, present])
+
+
+@pytest.mark.parametrize("method", ["selective", "paper"])
+def test_a_take_longer_than_the_nmf_cap_learns_its_basis_from_a_subset_and_weights_every_frame(
+        long_take, monkeypatch, method):
+    from streamer.core import methods
+
+    monkeypatch.setattr(methods, "NMF_MAX_FRAMES", 400)
+    monkeypatch.setattr(methods, "PROJECT_CHUNK", 256)     # several chunks, the warm start carried across
+    s = long_take
+    cal = calibrate(s.take, method=method, components=5, max_iter=150, neutral=s.rest_window)
+    assert 390 <= cal.info["nmf_basis_frames"] <= 400 and cal.info["frames"] == 1500
+    weights = cal.model.weights
+    assert weights.shape == (5, 1500) and np.isfinite(weights).all()
+    np.testing.assert_allclose(cal.model.weight_mean, weights.mean(axis=1), rtol=1e-12)
+    np.testing.assert_allclose(cal.model.weight_std, weights.std(axis=1), rtol=1e-12)
+    assert np.all(np.diff(cal.model.divergence) <= 1e-6 * cal.model.divergence[0])
+    if method == "selective":
+        split, present = _split_of(s, cal)
+        for j in range(45, 1500, 97):                  # every frame's weights, not only the subset's
+            rows = present[:, j]
+            reference = lbfgsb_projection(cal.model.basis[rows], split[rows, j])
+            np.testing.assert_allclose(weights[:, j], reference, atol=1e-6 * max(1.0, reference.max()))
+        k = len(cal.markers)
+        signed = cal.model.basis[: 3 * k] - cal.model.basis[3 * k:]
+        recon = (signed @ weights).T.reshape(-1, k, 3)
+        np.testing.assert_allclose(cal.model.extra["marker_scale"],
+                                   np.percentile(np.linalg.norm(recon, axis=2), 99.5, axis=0), rtol=1e-9)
+
+
+def test_a_basis_from_the_subset_fits_the_whole_take_about_as_well_as_one_from_every_frame(long_take, monkeypatch):
+    from streamer.core import methods
+    from streamer.core.nmf import kl_divergence
+
+    s = long_take
+    whole = calibrate(s.take, method="selective", components=5, max_iter=150, neutral=s.rest_window)
+    monkeypatch.setattr(methods, "NMF_MAX_FRAMES", 400)
+    part = calibrate(s.take, method="selective", components=5, max_iter=150, neutral=s.rest_window)
+    assert "nmf_basis_frames" not in whole.info and part.info["nmf_basis_frames"] <= 400
+    split, present = _split_of(s, whole)
+    d_whole = kl_divergence(split, whole.model.basis @ whole.model.weights, present)
+    d_part = kl_divergence(split, part.model.basis @ part.model.weights, present)
+    assert d_part <= 1.05 * d_whole, (d_part, d_whole)
+
+
+def test_the_sweeps_reported_are_the_sweeps_run():
+    # The divergence is recorded every few sweeps only: the count must not come from its length.
+    s = make_synthetic_take(300, seed=3)
+    cal = calibrate(s.take, method="selective", components=4, max_iter=37, tol=0)
+    assert cal.info["nmf_sweeps"] == 37
+    assert cal.model.divergence.size < 37
+
+
+def test_the_jaw_calibration_is_the_one_the_code_before_the_caps_learnt(animface):
+    """A take below the caps (the Jaw take, 1,590 frames) is calibrated as before they existed: the result that
+    commit d2d453d itself recorded (tools/record_calibration.py, tests/core/data), to float64 rounding."""
+    from pathlib import Path
+
+    from streamer.formats.takes import read_take
+    from streamer.rigs import load_rig
+
+    recorded = np.load(Path(__file__).parent / "data" / "jaw-d2d453d-calibration.npz")
+    take = read_take(animface / "JawMoCap.c3d")
+    cal = calibrate(take, stable="ForeHead_M,ForeHead_L,ForeHead_R,NoseTop", neutral=(0, 30),
+                    rig=load_rig("streamer-face"))
+    m = cal.model
+    np.testing.assert_allclose(m.basis, recorded["basis"], rtol=0, atol=1e-12)
+    np.testing.assert_allclose(m.divergence, recorded["divergence"], rtol=1e-12)
+    for key in ("weight_mean", "weight_std"):
+        np.testing.assert_allclose(getattr(m, key), recorded[key], rtol=1e-10)
+    for key in ("marker_scale", "stats_scale_ratio", "noise"):
+        np.testing.assert_allclose(m.extra[key], recorded[key], rtol=1e-10)
+    np.testing.assert_allclose(cal.rig_adaptation.corrections, recorded["corrections"], rtol=0, atol=1e-9)
+    assert cal.info["rig_adaptation"]["frames"] == cal.info["frames"] == 1590

@@ -495,3 +495,20 @@ def test_divergence_every_k_sweeps_stops_on_the_decrease_per_sweep():
     assert (d[-2] - d[-1]) <= 10 * 1e-4 * d[-2]
     assert np.all((d[:-2] - d[1:-1]) > 10 * 1e-4 * d[:-2])  # not earlier than it had to
     assert np.all(np.diff(d) <= 0)
+
+
+def test_project_frames_in_chunks_is_one_pass_over_the_frames():
+    # A long take's weights are found a chunk of frames at a time, the warm start carried from one to the next:
+    # the same weights as one pass, and each frame's the projection L-BFGS-B finds.
+    basis = random_basis(seed=12)
+    rng = np.random.default_rng(4)
+    frames = (basis @ rng.uniform(0, 3, (6, 30)) * rng.uniform(0.9, 1.1, (40, 30))).T
+    present = rng.uniform(size=frames.shape) > 0.1
+    projector = KLProjector(basis)
+    whole = projector.project_frames(np.where(present, frames, np.nan), present)
+    first = projector.project_frames(frames[:11], present[:11])
+    rest = projector.project_frames(frames[11:], present[11:], start=first[-1])
+    np.testing.assert_array_equal(np.vstack([first, rest]), whole)
+    for j in range(0, 30, 7):
+        reference = lbfgsb_projection(basis[present[j]], frames[j, present[j]])
+        np.testing.assert_allclose(whole[j], reference, atol=1e-6 * max(1.0, reference.max()))

@@ -204,3 +204,26 @@ def test_working_frame_is_the_frame_the_linear_problem_is_in(face):
         q[c] = step
         moved = (markers.positions(face.deform(q)) - rest) / step
         np.testing.assert_allclose(in_rig[:, :, c], moved, atol=1e-6)
+
+
+def test_forward_of_many_frames_is_the_rigs_own_deformation_of_each(face):
+    # The rig adaptation's batched forward against the rig's deformation of the whole mesh, frame by frame: with
+    # the jaw shut and open, inside the ranges and far outside them (where the collapse guard acts).
+    markers = face.marker_set("animface")
+    solver = ContractionSolver(face, markers.names, markers.positions(face.vertices))
+    rng = np.random.default_rng(8)
+    lo, hi = face.ranges.T
+    q = np.array([_random_contractions(face, rng) for _ in range(40)])
+    q[::5, -1] = 0.0                                          # the jaw shut
+    far = 30.0 * np.maximum(np.abs(lo[:-1]), np.abs(hi[:-1]))
+    q[1::7, :-1], q[3::7, :-1] = far, -far                    # far outside, both ways: some scale collapses
+    field = solver._field
+    collapse_low = np.min(1.0 + q[:, : len(face.muscles), None] * field.collapse[None], axis=(1, 2))
+    assert (collapse_low < 2.0 * field.guard_floor).any() and (collapse_low >= 2.0 * field.guard_floor).any()
+    many = solver.forward_rig_many(q, chunk=16)
+    for t, qq in enumerate(q):
+        np.testing.assert_allclose(many[t], markers.positions(face.deform(qq)), rtol=0, atol=1e-9)
+        if collapse_low[t] < 2.0 * field.guard_floor:         # (those frames go through forward_rig itself)
+            np.testing.assert_array_equal(many[t], solver.forward_rig(qq))
+        else:
+            np.testing.assert_allclose(many[t], solver.forward_rig(qq), rtol=0, atol=1e-12)
