@@ -15,7 +15,11 @@ per ``--strength`` (the ridge weight, :data:`streamer.core.adaptation.DEFAULT_ST
 the muscles' fields moved (root mean square of the corrections at the markers over that of the fields, per unit of
 each channel's range).
 
+``--max-frames N`` caps the frames each adaptation learns from (a subset spanning the take or half above it,
+as ``calibrate`` does with a long take): how much the subset changes these figures.
+
 Run:  .venv/bin/python tools/rig_fit_holdout.py [--rig NAME] [--rate 1.5] [--strength 0.1,0.3,1] [--data DIR]
+          [--max-frames N]
 """
 
 from __future__ import annotations
@@ -30,7 +34,13 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from streamer.core.adaptation import DEFAULT_STRENGTH, adapt_rig, fit_adaptation, muscle_fields_at  # noqa: E402
+from streamer.core.adaptation import (  # noqa: E402
+    DEFAULT_MAX_FRAMES,
+    DEFAULT_STRENGTH,
+    adapt_rig,
+    fit_adaptation,
+    muscle_fields_at,
+)
 from streamer.core.calibration import calibrate  # noqa: E402
 from streamer.core.pipeline import exaggerate_take  # noqa: E402
 from streamer.core.solve import ContractionSolver  # noqa: E402
@@ -79,26 +89,31 @@ def main(argv=None):
     p.add_argument("--rate", type=float, default=1.5)
     p.add_argument("--strength", default=str(DEFAULT_STRENGTH), help="comma-separated ridge weights")
     p.add_argument("--data", default=str(REPO / "tests" / "data" / "animface"))
+    p.add_argument("--max-frames", type=int, default=DEFAULT_MAX_FRAMES,
+                   help="frames each adaptation learns from at most (a longer take or half gives it a subset that "
+                        f"spans its motion; default {DEFAULT_MAX_FRAMES}, above both AnimFace takes)")
     args = p.parse_args(argv)
     rig = load_rig(args.rig)
     strengths = [float(s) for s in args.strength.split(",")]
     data = {name: prepared(Path(args.data) / f"{name}.c3d", args.rate) for name in TAKES}
     print(f"rig {rig.name} ({len(rig.channels)} channels), Θ = {args.rate}: fit_rms / displacement_rms of the "
-          "solve on the exaggerated take")
+          f"solve on the exaggerated take; each adaptation from at most {args.max_frames} frames")
     print("| take | strength | as built | same frames | other half | other take | fields moved | fit time |")
     print("|---|---|---|---|---|---|---|---|")
     for strength in strengths:
         adapted = {}
         for name, (cal, head, _) in data.items():
             started = time.perf_counter()
-            adaptation = fit_adaptation(rig, cal.markers, cal.neutral, head, strength=strength)
+            adaptation = fit_adaptation(rig, cal.markers, cal.neutral, head, strength=strength,
+                                        max_frames=args.max_frames)
             adapted[name] = (adapt_rig(rig, adaptation), field_change(rig, adaptation),
                              time.perf_counter() - started)
         for name, (cal, head, target) in data.items():
             half = len(head) // 2
             halves = []
             for learn, measure in ((slice(0, half), slice(half, None)), (slice(half, None), slice(0, half))):
-                fit = fit_adaptation(rig, cal.markers, cal.neutral, head[learn], strength=strength)
+                fit = fit_adaptation(rig, cal.markers, cal.neutral, head[learn], strength=strength,
+                                     max_frames=args.max_frames)
                 halves.append(fit_sums(adapt_rig(rig, fit), cal, target[measure]))
             other = next(n for n in TAKES if n != name)
             own_rig, moved, seconds = adapted[name]

@@ -172,7 +172,8 @@ def calibrate(
         check_strength(rig_strength)                 # before the NMF's work, not after it
     method_cls = get_method(method)
     first = takes[0]
-    all_frames = np.concatenate([t.frames for t in takes], axis=0)
+    # (One take is used as it is: a copy of a half-hour take is 200 MB.)
+    all_frames = first.frames if len(takes) == 1 else np.concatenate([t.frames for t in takes], axis=0)
     stable_idx = resolve_stable(stable, first.markers, all_frames)
     if neutral is None:
         neutral = auto_neutral_window(first, stable_idx)  # the calibrate command reports it
@@ -180,7 +181,9 @@ def calibrate(
     if not (0 <= start < end <= first.n_frames):
         raise UsageError(f"neutral range {start}:{end} is outside the first take's {first.n_frames} frames")
     neutral_positions, stabiliser = neutral_pose(first.frames, stable_idx, (start, end), first.markers)
-    head = np.concatenate([stabilise_frames(t.frames, stabiliser)[0] for t in takes], axis=0)
+    head = stabilise_frames(first.frames, stabiliser)[0] if len(takes) == 1 else \
+        np.concatenate([stabilise_frames(t.frames, stabiliser)[0] for t in takes], axis=0)
+    del all_frames
     n_rows = method_cls.basis_rows(first.n_markers)
     rank = int(components)
     if method_cls.uses_nmf and not 1 <= rank <= min(n_rows, head.shape[0]):

@@ -369,9 +369,16 @@ def marker_noise(head: np.ndarray) -> np.ndarray:
     x_t - (x_{t-1} + x_{t+1}) / 2 removes smooth motion and leaves noise with variance 1.5 σ² per coordinate;
     the median absolute value (/ 0.6745 for a normal) makes it robust to fast moves and gaps.
     """
-    second = head[1:-1] - 0.5 * (head[:-2] + head[2:])
-    with np.errstate(invalid="ignore"):
-        mad = nan_median(np.abs(second), axis=0) / 0.6745  # (K, 3)
+    t, k, _ = head.shape
+    mad = np.empty((k, 3))
+    # One coordinate at a time: the same medians as over the whole (T, K, 3) array, without its temporaries (three
+    # copies of a long take).
+    for i in range(k):
+        for d in range(3):
+            x = head[:, i, d]
+            second = x[1:-1] - 0.5 * (x[:-2] + x[2:])
+            with np.errstate(invalid="ignore"):
+                mad[i, d] = nan_median(np.abs(second)) / 0.6745
     sigma = mad / np.sqrt(1.5)
     return np.nan_to_num(np.sqrt((sigma**2).sum(axis=1)), nan=0.0)
 
