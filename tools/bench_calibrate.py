@@ -149,7 +149,7 @@ def main(argv=None) -> int:
             print(f"{label:42s} {r['seconds']:7.1f} {r['rss_mb']:11.0f} {r['load']:5.2f}  {s['frames']} frames, "
                   f"{s['nmf_sweeps']} NMF sweeps, D {s['divergence']:.6g}{fit_text}")
             for line in r["stdout"].splitlines():
-                if line.startswith("calibration frames") or line.startswith("timing"):
+                if line.startswith("NMF basis") or line.startswith("rig "):
                     print(f"    {line}")
     return 0
 

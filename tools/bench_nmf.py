@@ -7,7 +7,12 @@ Prints wall time and the final divergence D(M || BE) (evaluated in float64 by on
 fit as ``calibrate`` runs it (the selective method's rows, tol 1e-6, the divergence every 10 sweeps) beside
 scikit-learn running the same number of sweeps from the same start, and the 1-minute load average.
 
-    OPENBLAS_NUM_THREADS=1 .venv/bin/python tools/bench_nmf.py [--data tests/data/animface]
+``--sections sparse`` times one sweep of the blocked dense sweep ``fit_nmf`` runs beside two compiled sweeps
+over the matrix's nonzeros only (defined below), on the Jaw selective matrix and on the half-hour take of
+``tools/bench_calibrate.py`` (246 x 216,000).
+
+    OPENBLAS_NUM_THREADS=1 .venv/bin/python tools/bench_nmf.py [--sections fixed,calibrate,sparse,projection]
+        [--runs 3] [--ranks 8,16] [--data tests/data/animface]
 """
 
 from __future__ import annotations
@@ -21,6 +26,7 @@ from pathlib import Path
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 import numpy as np  # noqa: E402
+from numba import njit  # noqa: E402
 
 from streamer.core.nmf import KLProjector, fit_nmf, kl_divergence, nndsvda_init  # noqa: E402
 
@@ -56,19 +62,222 @@ def time_it(fn, repeats):
     return best, result
 
 
-def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--data", type=Path, default=Path(__file__).resolve().parents[1] / "tests" / "data" / "animface")
-    ap.add_argument("--rank", type=int, default=8)
-    ap.add_argument("--iterations", type=int, default=500)
-    ap.add_argument("--repeats", type=int, default=3)
-    args = ap.parse_args(argv)
-    try:
-        from sklearn.decomposition import NMF
-    except ImportError:
-        print("scikit-learn is needed for the peer (pip install scikit-learn)", file=sys.stderr)
-        return 2
+# ------------------------------------------------------------------------------------------------------------------
+# The sweep on the nonzeros only, measured against the blocked dense sweep ``fit_nmf`` runs (``--sparse``). Zeros of
+# M add nothing to either numerator of the KL update (only to the row and column sums, which are constants), so a
+# sweep over the nonzeros skips half of the selective matrix. Two compiled forms were tried: a CSC sweep (any
+# pattern of zeros; per nonzero a dot product with its basis row, a division and an update of the numerators) and
+# one for the sign-split structure (per frame and coordinate one of the two rows is the nonzero one, so each
+# frame's 123 coordinates are processed as contiguous vectors with the basis row chosen by the sign). Both run the
+# same multiplicative update in float64 accumulators; they are here to be measured, not used.
+_FAST = {"reassoc", "contract"}
 
+
+@njit(fastmath=_FAST)
+def _csc_sweep(indptr, rows, vals, b, et, numer_b, update_e, want_d, floor):
+    n, r = b.shape
+    col = np.zeros(r)
+    for i in range(n):
+        for k in range(r):
+            col[k] += b[i, k]
+    numer_b[:, :] = 0.0
+    ne = np.empty(r)
+    acc = 0.0
+    for j in range(et.shape[0]):
+        e = et[j]
+        if update_e:
+            ne[:] = 0.0
+            for p in range(indptr[j], indptr[j + 1]):
+                i = rows[p]
+                a = 0.0
+                for k in range(r):
+                    a += b[i, k] * e[k]
+                q = vals[p] / a
+                for k in range(r):
+                    ne[k] += q * b[i, k]
+            for k in range(r):
+                v = e[k] * ne[k] / col[k]
+                e[k] = v if v > floor else floor
+        for p in range(indptr[j], indptr[j + 1]):
+            i = rows[p]
+            a = 0.0
+            for k in range(r):
+                a += b[i, k] * e[k]
+            q = vals[p] / a
+            for k in range(r):
+                numer_b[i, k] += q * e[k]
+            if want_d:
+                acc += vals[p] * np.log(q)
+    return acc
+
+
+@njit(fastmath=_FAST)
+def _split_sweep(delta, bp, bn, et, np_tot, nn_tot, update_e, want_d, floor, flush):
+    m, h = delta.shape
+    r = bp.shape[0]
+    dt = bp.dtype
+    col = np.zeros(r)
+    for k in range(r):
+        for c in range(h):
+            col[k] += bp[k, c] + bn[k, c]
+    np_tot[:, :] = 0.0
+    nn_tot[:, :] = 0.0
+    npa = np.zeros((r, h), dt)
+    nna = np.zeros((r, h), dt)
+    sel = np.empty((r, h), dt)
+    a = np.empty(h, dt)
+    x = np.empty(h, dt)
+    q = np.empty(h, dt)
+    pf = np.empty(h, dt)
+    qf = np.empty(h, dt)
+    zf = np.empty(h, dt)
+    ne = np.empty(r)
+    acc = 0.0
+    for j in range(m):
+        e = et[j]
+        dj = delta[j]
+        for c in range(h):
+            pos = dj[c] > 0
+            pf[c] = 1.0 if pos else 0.0
+            qf[c] = 0.0 if pos else 1.0
+            x[c] = abs(dj[c])
+            zf[c] = 1.0 if dj[c] == 0 else 0.0
+        for k in range(r):
+            sk, bpk, bnk = sel[k], bp[k], bn[k]
+            for c in range(h):
+                sk[c] = pf[c] * bpk[c] + qf[c] * bnk[c]       # exact: one of the two terms is zero
+        for stage in range(2):
+            if stage == 0 and not update_e:
+                continue
+            a[:] = 0.0
+            for k in range(r):
+                ek, sk = e[k], sel[k]
+                for c in range(h):
+                    a[c] += sk[c] * ek
+            for c in range(h):
+                q[c] = x[c] / a[c]
+            if stage == 0:
+                for k in range(r):
+                    total = 0.0
+                    sk = sel[k]
+                    for c in range(h):
+                        total += q[c] * sk[c]
+                    ne[k] = total
+                for k in range(r):
+                    v = e[k] * ne[k] / col[k]
+                    e[k] = v if v > floor else floor
+            else:
+                for k in range(r):
+                    ek, pk, nk = e[k], npa[k], nna[k]
+                    for c in range(h):
+                        t = q[c] * ek
+                        pk[c] += pf[c] * t
+                        nk[c] += qf[c] * t
+        if want_d:
+            total = 0.0
+            for c in range(h):
+                total += x[c] * np.log(q[c] + zf[c])
+            acc += total
+        if (j + 1) % flush == 0 or j == m - 1:
+            for k in range(r):
+                for c in range(h):
+                    np_tot[k, c] += npa[k, c]
+                    nn_tot[k, c] += nna[k, c]
+                    npa[k, c] = 0.0
+                    nna[k, c] = 0.0
+    return acc
+
+
+def sparse_rows(delta: np.ndarray, rank: int, sweeps: int) -> list[tuple[str, float, float]]:
+    """ms per sweep (median of ``sweeps``) and D after them for the dense sweep and the two nonzero-only sweeps,
+    on the sign-split matrix of ``delta`` (3K, m), all from the same NNDSVDa start."""
+    from streamer.core.methods import split_signs
+    from streamer.core.nmf import _Sweep
+
+    m = split_signs(delta)
+    b0, e0 = nndsvda_init(m, rank)
+    out = []
+    # Dense, as fit_nmf runs it (float32 blocks, BLAS).
+    sweep = _Sweep(m, None, b0, e0, np.dtype(np.float32), 1 << 19)
+    sweep.first_divergence()
+    times = []
+    for _ in range(sweeps):
+        t = time.perf_counter()
+        sweep.run(False)
+        times.append(time.perf_counter() - t)
+    out.append(("dense blocks, float32 BLAS (fit_nmf)", float(np.median(times)) * 1e3,
+                kl_divergence(m, sweep.b.astype(np.float64) @ sweep.weights().astype(np.float64))))
+    del sweep
+    # CSC over the nonzeros.
+    mt = np.ascontiguousarray(m.T)
+    nz = mt != 0
+    indptr = np.concatenate([[0], np.cumsum(nz.sum(axis=1))]).astype(np.int64)
+    rows = np.nonzero(nz)[1].astype(np.int32)
+    vals = mt[nz].astype(np.float32)
+    del mt, nz
+    b, et = b0.copy(), np.ascontiguousarray(e0.T)
+    numer = np.zeros_like(b)
+    _csc_sweep(indptr, rows, vals, b, et, numer, False, False, 1e-150)
+    times = []
+    for _ in range(sweeps):
+        t = time.perf_counter()
+        b *= numer / et.sum(axis=0)
+        np.maximum(b, 1e-150, out=b)
+        _csc_sweep(indptr, rows, vals, b, et, numer, True, False, 1e-150)
+        times.append(time.perf_counter() - t)
+    out.append(("nonzeros only, CSC (numba)", float(np.median(times)) * 1e3, kl_divergence(m, b @ et.T)))
+    del indptr, rows, vals
+    # The sign-split structure, float32 vectors.
+    h = delta.shape[0]
+    d32 = np.ascontiguousarray(delta.T, dtype=np.float32)
+    bp = np.ascontiguousarray(b0[:h].T, dtype=np.float32)
+    bn = np.ascontiguousarray(b0[h:].T, dtype=np.float32)
+    et = np.ascontiguousarray(e0.T, dtype=np.float32)
+    npt, nnt = np.zeros((rank, h)), np.zeros((rank, h))
+    _split_sweep(d32, bp, bn, et, npt, nnt, False, False, 1e-30, 64)
+    times = []
+    for _ in range(sweeps):
+        t = time.perf_counter()
+        e_sums = et.sum(axis=0, dtype=np.float64)[:, None]
+        bp *= (npt / e_sums).astype(np.float32)
+        bn *= (nnt / e_sums).astype(np.float32)
+        np.maximum(bp, 1e-30, out=bp)
+        np.maximum(bn, 1e-30, out=bn)
+        _split_sweep(d32, bp, bn, et, npt, nnt, True, False, 1e-30, 64)
+        times.append(time.perf_counter() - t)
+    basis = np.concatenate([bp.T, bn.T]).astype(np.float64)
+    out.append(("nonzeros only, sign-split vectors (numba)", float(np.median(times)) * 1e3,
+                kl_divergence(m, basis @ et.T.astype(np.float64))))
+    return out
+
+
+def selective_delta(data_dir: Path):
+    """The Jaw take's displacements from neutral (3K, m), as ``calibrate`` (neutral 0:30) makes them."""
+    from streamer.core.calibration import calibrate
+    from streamer.core.stabilise import stabilise_frames
+    from streamer.formats.takes import read_take
+
+    take = read_take(data_dir / "JawMoCap.c3d")
+    cal = calibrate(take, neutral=(0, 30), max_iter=1)
+    head, _ = stabilise_frames(take.frames, cal.stabiliser())
+    return (head - cal.neutral).reshape(take.n_frames, -1).T
+
+
+def long_delta(minutes: float, data_dir: Path):
+    """The displacements (3K, m) of the half-hour take ``tools/bench_calibrate.py`` builds, at 120 Hz."""
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    from bench_calibrate import build_take
+
+    from streamer.core.calibration import calibrate
+    from streamer.core.stabilise import stabilise_frames
+
+    take = build_take(data_dir, minutes, 120.0)
+    cal = calibrate(take, neutral=(0, 60), max_iter=1)
+    head, _ = stabilise_frames(take.frames, cal.stabiliser())
+    return (head - cal.neutral).reshape(take.n_frames, -1).T
+
+
+def section_fixed(args, NMF):
     print(f"NMF, KL, rank {args.rank}, {args.iterations} sweeps, same NNDSVDa start, best of {args.repeats}")
     print(f"{'matrix':36s} {'implementation':34s} {'time s':>8s} {'final D':>14s} {'speed-up':>8s}")
     for label, m in matrices(args.data):
@@ -92,43 +301,63 @@ def main(argv=None) -> int:
             rows.append((name, t_ours, kl_divergence(m, res.basis @ res.weights)))
         for name, t, d in rows:
             print(f"{label:36s} {name:34s} {t:8.3f} {d:14.6g} {t_peer / t:7.2f}x")
+    print(f"Load average: {os.getloadavg()[0]:.2f}")
 
-    # As `calibrate` runs it: the selective method's sign-split displacement rows, tol 1e-6 with the divergence
-    # every NMF_CHECK_EVERY sweeps, at most 400 sweeps; the peer runs the same number of sweeps from the same start.
+
+def section_calibrate(args, NMF):
+    """As ``calibrate`` runs it: the selective method's sign-split rows, tol 1e-6 with the divergence every
+    NMF_CHECK_EVERY sweeps, at most 400 sweeps; the peer runs as many sweeps from the same start, on the same
+    dense matrix and (a second peer) on it as a CSR matrix. ``--runs`` runs, each side once per run, alternating."""
+    import scipy.sparse
+
     from streamer.core.methods import NMF_CHECK_EVERY, NMFOptions, split_signs
 
-    jaw = args.data / "JawMoCap.c3d"
-    if jaw.exists():
-        from streamer.core.calibration import calibrate
-        from streamer.core.stabilise import stabilise_frames
-        from streamer.formats.takes import read_take
+    m = split_signs(selective_delta(args.data))
+    m_csr = scipy.sparse.csr_matrix(m)
+    options = NMFOptions()
+    print(f"\nAs calibrate runs it: Jaw selective rows {m.shape[0]} x {m.shape[1]} ({np.mean(m == 0):.0%} zeros), "
+          f"tol {options.tol}, D every {NMF_CHECK_EVERY} sweeps, at most {options.max_iter}; the peers run as many "
+          "sweeps from the same start")
+    print(f"{'rank':>4s} {'run':>3s} {'sweeps':>6s} {'ours s':>7s} {'sklearn s':>9s} {'sklearn CSR s':>13s} "
+          f"{'ratio':>6s} {'vs CSR':>6s} {'D ours':>12s} {'D sklearn':>12s} {'load':>5s}")
+    for rank in args.ranks:
+        b0, e0 = nndsvda_init(m, rank)
+        for run in range(1, args.runs + 1):
+            load = os.getloadavg()[0]
+            t0 = time.perf_counter()
+            res = fit_nmf(m, rank, init=(b0, e0), max_iter=options.max_iter, tol=options.tol,
+                          check_every=NMF_CHECK_EVERY)
+            t_ours = time.perf_counter() - t0
 
-        take = read_take(jaw)
-        cal = calibrate(take, components=args.rank, neutral=(0, 30), max_iter=1)
-        head, _ = stabilise_frames(take.frames, cal.stabiliser())
-        delta = (head - cal.neutral).reshape(take.n_frames, -1).T
-        if np.isfinite(delta).all():
-            m = split_signs(delta)
-            b0, e0 = nndsvda_init(m, args.rank)
-            options = NMFOptions(rank=args.rank)
-            t_ours, res = time_it(lambda: fit_nmf(m, args.rank, init=(b0, e0), max_iter=options.max_iter,
-                                                  tol=options.tol, check_every=NMF_CHECK_EVERY), args.repeats)
-
-            def peer_same():
-                model = NMF(n_components=args.rank, beta_loss="kullback-leibler", solver="mu", init="custom", tol=0,
+            def peer(matrix):
+                model = NMF(n_components=rank, beta_loss="kullback-leibler", solver="mu", init="custom", tol=0,
                             max_iter=res.n_iter)
-                w = model.fit_transform(m, W=b0.copy(), H=e0.copy())
-                return w, model.components_
+                t = time.perf_counter()
+                w = model.fit_transform(matrix, W=b0.copy(), H=e0.copy())
+                return time.perf_counter() - t, w @ model.components_
 
-            t_peer, (w, h) = time_it(peer_same, args.repeats)
-            label = f"Jaw selective rows {m.shape[0]} x {m.shape[1]}"
-            print(f"\nAs calibrate runs it (tol {options.tol}, D every {NMF_CHECK_EVERY} sweeps): {res.n_iter} sweeps,"
-                  f" converged={res.converged}; the peer runs as many")
-            print(f"{label:36s} {'scikit-learn mu (float64)':34s} {t_peer:8.3f} {kl_divergence(m, w @ h):14.6g} {1:7.2f}x")
-            print(f"{label:36s} {'streamer fit_nmf (as calibrate)':34s} {t_ours:8.3f}"
-                  f" {kl_divergence(m, res.basis @ res.weights):14.6g} {t_peer / t_ours:7.2f}x")
+            t_peer, approx = peer(m)
+            t_csr, _ = peer(m_csr)
+            print(f"{rank:4d} {run:3d} {res.n_iter:6d} {t_ours:7.3f} {t_peer:9.3f} {t_csr:13.3f} "
+                  f"{t_peer / t_ours:5.2f}x {t_csr / t_ours:5.2f}x {kl_divergence(m, res.basis @ res.weights):12.6g} "
+                  f"{kl_divergence(m, approx):12.6g} {load:5.2f}")
 
-    print(f"\nLoad average: {os.getloadavg()[0]:.2f}")
+
+def section_sparse(args):
+    print(f"\nOne sweep, ms (median of {args.sweeps}): the dense blocked sweep against the two sweeps over the "
+          "nonzeros only, same start; D after those sweeps")
+    print(f"{'matrix':28s} {'rank':>4s} {'sweep':42s} {'ms':>9s} {'D':>14s} {'load':>5s}")
+    cases = [("Jaw selective 246 x 1590", selective_delta(args.data))]
+    if args.long_minutes > 0:
+        delta = long_delta(args.long_minutes, args.data)
+        cases.append((f"{args.long_minutes:g} min 246 x {delta.shape[1]:,}", delta))
+    for label, delta in cases:
+        for rank in args.ranks:
+            for name, ms, d in sparse_rows(delta, rank, args.sweeps):
+                print(f"{label:28s} {rank:4d} {name:42s} {ms:9.2f} {d:14.8g} {os.getloadavg()[0]:5.2f}")
+
+
+def section_projection(args):
     # Per-frame projection: the live path's cost, warm-started frame to frame as in the daemon.
     print()
     print("Projection of one frame on a frozen basis (projected Newton, KKT tolerance 1e-9), warm-started")
@@ -161,6 +390,39 @@ def main(argv=None) -> int:
             p = np.percentile
             print(f"{label:36s} {rank:4d} {p(times, 50) * 1e6:8.0f} {p(times, 99) * 1e6:8.0f} {np.median(iters):9.0f}"
                   f" {p(peer_times, 50) * 1e6:12.0f} / {p(peer_times, 99) * 1e6:.0f}")
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--data", type=Path, default=Path(__file__).resolve().parents[1] / "tests" / "data" / "animface")
+    ap.add_argument("--rank", type=int, default=8, help="rank of the fixed-sweep rows")
+    ap.add_argument("--ranks", default="8,16", help="ranks of the calibrate and sparse sections")
+    ap.add_argument("--iterations", type=int, default=500)
+    ap.add_argument("--repeats", type=int, default=3, help="best of, for the fixed-sweep rows")
+    ap.add_argument("--runs", type=int, default=3, help="runs of the calibrate section (each side once per run)")
+    ap.add_argument("--sweeps", type=int, default=5, help="sweeps timed per row of the sparse section")
+    ap.add_argument("--long-minutes", type=float, default=30.0,
+                    help="the sparse section's long take in minutes at 120 Hz (0: the Jaw take only)")
+    ap.add_argument("--sections", default="fixed,calibrate,projection",
+                    help="comma-separated: fixed, calibrate, sparse, projection")
+    args = ap.parse_args(argv)
+    args.ranks = [int(r) for r in args.ranks.split(",") if r.strip()]
+    sections = {x.strip() for x in args.sections.split(",") if x.strip()}
+    try:
+        from sklearn.decomposition import NMF
+    except ImportError:
+        print("scikit-learn is needed for the peer (pip install scikit-learn)", file=sys.stderr)
+        return 2
+    print(f"Load average before: {os.getloadavg()[0]:.2f}")
+    if "fixed" in sections:
+        section_fixed(args, NMF)
+    if "calibrate" in sections:
+        section_calibrate(args, NMF)
+    if "sparse" in sections:
+        section_sparse(args)
+    if "projection" in sections:
+        section_projection(args)
+    print(f"\nLoad average after: {os.getloadavg()[0]:.2f}")
     return 0
 
 

@@ -92,13 +92,20 @@ def run(args) -> int:
         "regions": list(cal.region_names()),
         "rig_fit": cal.info.get("rig_adaptation", "off"),
     }
+    if "nmf_basis_frames" in cal.info:
+        summary["nmf_basis_frames"] = cal.info["nmf_basis_frames"]
     print(f"neutral pose: frames {cal.neutral_window[0]}:{cal.neutral_window[1]} of {takes[0].meta['source']}"
           f"{' (found automatically)' if args.neutral is None else ''}")
     print(f"stable markers: {', '.join(cal.stable_names) or 'none (no head stabilisation)'}")
+    if "nmf_basis_frames" in cal.info:
+        print(f"NMF basis learnt from {cal.info['nmf_basis_frames']} of the {cal.info['frames']} frames (a subset "
+              "spanning the takes' motion); every frame weighted")
     fit = cal.info.get("rig_adaptation")
     if isinstance(fit, dict):
+        subset = (f", learnt from {fit['frames']} of its {fit['take_frames']} frames"
+                  if fit.get("take_frames", fit["frames"]) > fit["frames"] else "")
         print(f"rig {fit['rig']} adapted to the performer: the solve leaves {fit['fit_ratio_adapted']:.1%} of the "
-              f"calibration's motion (rig as built: {fit['fit_ratio_template']:.1%})")
+              f"calibration's motion (rig as built: {fit['fit_ratio_template']:.1%}){subset}")
     elif fit:
         print(f"rig not adapted: {fit}")
     print(json.dumps(summary))

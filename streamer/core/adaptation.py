@@ -196,12 +196,14 @@ def _fit_ratio(solver: ContractionSolver, targets: np.ndarray, q: np.ndarray) ->
 
 
 def fit_adaptation(rig: Rig, markers, neutral, frames, *, strength: float = DEFAULT_STRENGTH,
-                   rounds: int = DEFAULT_ROUNDS, max_frames: int = DEFAULT_MAX_FRAMES,
+                   rounds: int = DEFAULT_ROUNDS, max_frames: int | None = None,
                    marker_set: str | None = None, progress=None) -> RigAdaptation:
     """Learn a performer's :class:`RigAdaptation` of ``rig`` from their head-frame ``frames`` (T, K, 3) and
     ``neutral`` (K, 3) pose (calibration's marker order ``markers``). ``progress(refits, rounds, fit_ratio)`` is
     called before each refit and once at the end (fit_ratio: the solve's fit_rms / displacement_rms on these
-    frames with the corrections so far; 0 refits: the rig as built).
+    frames with the corrections so far; 0 refits: the rig as built). Above ``max_frames`` frames
+    (:data:`DEFAULT_MAX_FRAMES` when None) it learns from a subset that spans them
+    (:func:`~streamer.core.spanning.spanning_frames`); ``info`` then says how many of how many.
 
     Raises :class:`~streamer.errors.MarkerMismatchError` when too few markers are in the rig's marker set, and
     UsageError when the frames hold no motion to learn from.
@@ -215,6 +217,7 @@ def fit_adaptation(rig: Rig, markers, neutral, frames, *, strength: float = DEFA
     if frames.ndim != 3 or frames.shape[1:] != (len(markers), 3):
         raise UsageError(f"frames must be (T, {len(markers)}, 3), got {frames.shape}")
     total_frames = len(frames)
+    max_frames = DEFAULT_MAX_FRAMES if max_frames is None else int(max_frames)
     if total_frames > max_frames:
         # A long take: a subset that spans its motion (each coordinate's extremes and an even stride).
         frames = frames[spanning_frames((frames - np.asarray(neutral, dtype=np.float64)).reshape(total_frames, -1),

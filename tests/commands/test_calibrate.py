@@ -252,3 +252,18 @@ def test_a_bad_rig_fit_strength_is_a_one_line_usage_error(cli, animface_excerpts
     code, out, err = cli("calibrate", animface_excerpts["Cheeks"], "-o", tmp_path / "s.npz", "--neutral", "0:30",
                          "--iterations", "20", "--rig-fit-strength", "0")
     assert code == 2 and "strength" in last_line(err) and "Traceback" not in err
+
+
+def test_a_take_longer_than_the_caps_says_what_its_fits_learnt_from(cli, animface_excerpts, tmp_path, monkeypatch):
+    from streamer.core import adaptation, methods
+
+    monkeypatch.setattr(methods, "NMF_MAX_FRAMES", 120)
+    monkeypatch.setattr(adaptation, "DEFAULT_MAX_FRAMES", 150)
+    code, out, err = cli("calibrate", animface_excerpts["Cheeks"], "-o", tmp_path / "cal.npz", "--neutral", "0:30",
+                         "--iterations", "50")
+    assert code == 0, err
+    summary = json.loads(out.strip().splitlines()[-1])
+    assert summary["frames"] == 300 and summary["nmf_basis_frames"] == 120
+    assert summary["rig_fit"]["frames"] == 150 and summary["rig_fit"]["take_frames"] == 300
+    assert "NMF basis learnt from 120 of the 300 frames" in out and "learnt from 150 of its 300 frames" in out
+    assert load(tmp_path / "cal.npz")["weights"].shape[1] == 300
