@@ -95,13 +95,15 @@ def build_take(data_dir: Path, minutes: float, rate: float, seed: int = 0) -> Ta
                 meta={"source": f"{rep} perturbed repetitions of the AnimFace takes"})
 
 
-def run_calibrate(take_path: Path, out: Path, extra: list[str]) -> dict:
-    """``streamer calibrate`` in a child process: wall time, the child's own peak RSS (``wait4``), its summary."""
+def run_calibrate(take_path: Path, out: Path, extra: list[str], root: Path = REPO) -> dict:
+    """``streamer calibrate`` of checkout ``root`` in a child process: wall time, the child's own peak RSS
+    (``wait4``), its summary."""
     cmd = [sys.executable, "-m", "streamer", "calibrate", str(take_path), "-o", str(out), *extra]
     load = os.getloadavg()[0]
+    env = {**os.environ, "PYTHONPATH": str(root)}
     with tempfile.TemporaryFile("w+") as stdout, tempfile.TemporaryFile("w+") as stderr:
         started = time.perf_counter()
-        proc = subprocess.Popen(cmd, stdout=stdout, stderr=stderr, text=True, cwd=REPO)
+        proc = subprocess.Popen(cmd, stdout=stdout, stderr=stderr, text=True, cwd=root, env=env)
         _, status, usage = os.wait4(proc.pid, 0)       # this child's rusage alone (not the earlier runs')
         seconds = time.perf_counter() - started
         proc.returncode = os.waitstatus_to_exitcode(status)
@@ -115,6 +117,20 @@ def run_calibrate(take_path: Path, out: Path, extra: list[str]) -> dict:
             "stdout": out_text, "stderr": err_text}
 
 
+def report(label: str, side: str, r: dict) -> None:
+    """One row of the table, and the lines where calibrate says what its fits learnt from."""
+    s = r["summary"]
+    fit = s.get("rig_fit")
+    fit_text = (f", rig fit {fit['fit_ratio_template']:.3f} -> {fit['fit_ratio_adapted']:.3f} on {fit['frames']} "
+                "frames" if isinstance(fit, dict) else "")
+    # (the baseline's "nmf_sweeps" counted the divergence's entries, one every 10 sweeps)
+    print(f"{label:42s} {side:14s} {r['seconds']:7.1f} {r['rss_mb']:11.0f} {r['load']:5.2f}  {s['frames']} frames, "
+          f"nmf_sweeps {s['nmf_sweeps']}, D {s['divergence']:.6g}{fit_text}")
+    for line in r["stdout"].splitlines():
+        if line.startswith("NMF basis") or line.startswith("rig "):
+            print(f"    {line}")
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--data", type=Path, default=REPO / "tests" / "data" / "animface")
@@ -122,6 +138,9 @@ def main(argv=None) -> int:
     ap.add_argument("--rate", type=float, default=120.0)
     ap.add_argument("--keep", type=Path, help="folder to keep the take and calibrations in (default: a temporary one)")
     ap.add_argument("--skip", default="", help="comma-separated runs to skip: norig, rig")
+    ap.add_argument("--baseline", type=Path,
+                    help="another checkout (e.g. the code before this work: git archive d2d453d | tar -x -C DIR) to "
+                         "run the same commands on, alternating with this one")
     args = ap.parse_args(argv)
     skip = {s.strip() for s in args.skip.split(",") if s.strip()}
     with tempfile.TemporaryDirectory() as tmp:
@@ -137,20 +156,13 @@ def main(argv=None) -> int:
               f"({take_path.stat().st_size / 1e6:.0f} MB)")
         runs = [("norig", "rig adaptation off (--no-rig-fit)", ["--no-rig-fit"]),
                 ("rig", "rig adaptation on (--rig streamer-face)", ["--rig", "streamer-face"])]
-        print(f"{'run':42s} {'wall s':>7s} {'peak RSS MB':>11s} {'load':>5s}  calibration")
+        sides = [("this checkout", REPO)] + ([("baseline", args.baseline.resolve())] if args.baseline else [])
+        print(f"{'run':42s} {'side':14s} {'wall s':>7s} {'peak RSS MB':>11s} {'load':>5s}  calibration")
         for key, label, extra in runs:
             if key in skip:
                 continue
-            r = run_calibrate(take_path, folder / f"calib-{key}.npz", extra)
-            s = r["summary"]
-            fit = s.get("rig_fit")
-            fit_text = (f", rig fit {fit['fit_ratio_template']:.3f} -> {fit['fit_ratio_adapted']:.3f} on "
-                        f"{fit['frames']} frames" if isinstance(fit, dict) else "")
-            print(f"{label:42s} {r['seconds']:7.1f} {r['rss_mb']:11.0f} {r['load']:5.2f}  {s['frames']} frames, "
-                  f"{s['nmf_sweeps']} NMF sweeps, D {s['divergence']:.6g}{fit_text}")
-            for line in r["stdout"].splitlines():
-                if line.startswith("NMF basis") or line.startswith("rig "):
-                    print(f"    {line}")
+            for side, root in sides:
+                report(label, side, run_calibrate(take_path, folder / f"calib-{key}-{side[:4]}.npz", extra, root))
     return 0
 
 
