@@ -1,10 +1,13 @@
-"""What ``streamer render`` draws, as library pieces: rigs deformed by contractions, contractions carried from one
-rig to another by channel name, the eyes' colours, scenes framed and rendered, and the frames that show each
-expression.
+"""What ``streamer render`` draws, as library pieces: rigs deformed by contractions or warped through the markers,
+contractions carried from one rig to another by channel name, the eyes' colours, scenes framed and rendered, and
+the frames that show each expression (or each region's largest moment).
 
 A take's faces (:func:`solve_faces`) are the take exaggerated at each rate and solved on each rig that has a
 marker set for it (:func:`streamer.core.solved.solve_take`); a rig without one is driven by the first rig's
-contractions, by channel name, as the same fraction of each channel's declared range.
+contractions, by channel name, as the same fraction of each channel's declared range. A rig with a marker set is
+drawn by one of two drives: ``markers`` (the default: its mesh warped through the exaggerated markers themselves,
+:mod:`streamer.core.warp`, exact at every marker) or ``muscles`` (its mesh deformed by the solved contractions,
+what engines receive).
 """
 
 from __future__ import annotations
@@ -17,10 +20,22 @@ import numpy as np
 from streamer import render
 from streamer.core.solve import ContractionSolver
 from streamer.core.solved import SolvedTake, solve_take
+from streamer.core.warp import marker_warp
 from streamer.errors import UsageError
 
 #: The six universal expressions, the grid's rows, in the seed paper's order of discussion.
 EXPRESSIONS = ("surprise", "fear", "disgust", "anger", "happiness", "sadness")
+#: How a solved rig's face is drawn: warped through the markers, or deformed by the solved contractions.
+DRIVES = ("markers", "muscles")
+DEFAULT_DRIVE = "markers"
+#: A guessed expression frame counts as showing its expression when the solved contractions point within this
+#: cosine of the rig's preset; a take whose guesses are all weaker than this is not the six expressions (the Jaw
+#: take's best were 0.50 to 0.80, all mouth-closed frames), and its grid shows its regions' largest moments instead.
+EXPRESSION_MATCH_MIN = 0.9
+#: Two regions whose largest moments are closer than this (seconds) show the same moment: one row for both.
+SAME_MOMENT_SECONDS = 0.5
+#: Rows of a grid of region moments at the most.
+MAX_MOMENT_ROWS = 6
 #: Exaggerated markers are drawn smaller than the captured ones and a little nearer the camera: where they coincide
 #: (Θ = 1, or a marker the method leaves alone) an orange dot sits inside a blue ring instead of the two fighting
 #: for the same pixels.
@@ -240,6 +255,41 @@ def choose_expression_frames(given: dict[str, int], known: dict[str, int] | None
     return {name: f for name, (f, _) in guess.items()}, {name: round(c, 3) for name, (_, c) in guess.items()}
 
 
+def region_moments(original_head, neutral, regions, rate: float, max_rows: int = MAX_MOMENT_ROWS,
+                   same_moment: float = SAME_MOMENT_SECONDS) -> dict[str, tuple[int, float]]:
+    """A take's own largest moments, for a grid of a take that is not the six expressions: for each region (the
+    markers' ``regions``, K names, "" for none) the frame where its markers are furthest from ``neutral`` (K, 3)
+    (root mean square over the region's seen markers of ``original_head`` (T, K, 3)), and that distance, largest
+    first. A region whose moment falls within ``same_moment`` seconds of a larger one's is the same moment and
+    left out; at most ``max_rows``."""
+    head = np.asarray(original_head, dtype=np.float64)
+    offset = np.sum((head - np.asarray(neutral, dtype=np.float64)[None]) ** 2, axis=-1)   # (T, K)
+    peaks = []
+    for region in sorted({r for r in regions if r}):
+        cols = [k for k, r in enumerate(regions) if r == region]
+        part = offset[:, cols]
+        seen = np.isfinite(part)
+        count = seen.sum(axis=1)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            rms = np.sqrt(np.where(seen, part, 0.0).sum(axis=1) / count)
+        rms = np.where(count > 0, rms, -1.0)
+        best = int(np.argmax(rms))
+        if rms[best] > 0:
+            peaks.append((float(rms[best]), region, best))
+    out: dict[str, tuple[int, float]] = {}
+    window = same_moment * float(rate)
+    for distance, region, frame in sorted(peaks, reverse=True):
+        if all(abs(frame - f) > window for f, _ in out.values()) and len(out) < max_rows:
+            out[region] = (frame, distance)
+    return out
+
+
+def expressions_match(match: dict[str, float] | None, floor: float = EXPRESSION_MATCH_MIN) -> bool:
+    """Whether a guess of expression frames (cosine per expression) found the expressions: every one at ``floor``
+    or closer. None (the frames were given or known, not guessed) matches."""
+    return match is None or (bool(match) and min(match.values()) >= floor)
+
+
 # ------------------------------------------------------------------------------------------------ a take's faces
 
 
@@ -256,29 +306,51 @@ class RigFaces:
 
 @dataclass(frozen=True, eq=False)
 class TakeFaces:
-    """A take's faces: ``faces[rate][i]`` for rig ``rigs[i]``."""
+    """A take's faces: ``faces[rate][i]`` for rig ``rigs[i]``, drawn by ``drive`` (see :data:`DRIVES`) where the rig
+    was solved (``warps[i]``: its marker warp, for the markers drive)."""
 
     rigs: tuple
     faces: dict
+    drive: str = "muscles"
+    warps: tuple = ()
 
     def scene(self, rate: float, i: int, frame: int, markers: bool = False) -> Scene:
         """Rig ``i``'s face at ``frame`` of the take at ``rate``; with ``markers`` the original (blue) and
         exaggerated (orange) markers where the rig was solved."""
         face = self.faces[rate][i]
         if face.solved is None:
-            return Scene(deform(self.rigs[i], face.channel_map.apply(self.faces[rate][0].solved.contractions[frame])))
+            return Scene(self.vertices(rate, i, frame))
         layers = ()
         if markers:
             layers = (render.MarkerLayer(face.original[frame], render.ORIGINAL_MARKER_COLOR),
                       render.MarkerLayer(face.exaggerated[frame], render.EXAGGERATED_MARKER_COLOR,
                                          scale=EXAGGERATED_MARKER_SCALE, toward_camera=1.0))
-        return Scene(deform(self.rigs[i], face.solved.contractions[frame]), layers)
+        return Scene(self.vertices(rate, i, frame), layers)
+
+    def vertices(self, rate: float, i: int, frame: int, which: str = "exaggerated") -> np.ndarray:
+        """(V, 3) rig ``i``'s mesh at ``frame`` of the take at ``rate`` by this drive; ``which`` = "original" for
+        the input's face (the markers drive only: the solve has no input contractions)."""
+        face = self.faces[rate][i]
+        if face.solved is None:
+            return deform(self.rigs[i], face.channel_map.apply(self.faces[rate][0].solved.contractions[frame]))
+        if self.drive == "markers":
+            points = face.original[frame] if which == "original" else face.exaggerated[frame]
+            # The warp was built on the solver's marker points, in their order: the targets' order.
+            return self.warps[i].vertices(points)
+        if which == "original":
+            raise UsageError("the muscles drive has no input face (the solve sees only the exaggerated markers)")
+        return deform(self.rigs[i], face.solved.contractions[frame])
 
 
-def solve_faces(take, calibration, rigs, rates, neutral: tuple[int, int] | None = None) -> TakeFaces:
+def solve_faces(take, calibration, rigs, rates, neutral: tuple[int, int] | None = None,
+                drive: str = "muscles") -> TakeFaces:
     """``take`` exaggerated at each of ``rates`` with ``calibration`` and solved on each of ``rigs`` that has a
-    marker set for it; the first rig must have one (``neutral``: frames to re-capture the neutral pose from)."""
+    marker set for it; the first rig must have one (``neutral``: frames to re-capture the neutral pose from).
+    ``drive``: how solved rigs are drawn (:data:`DRIVES`)."""
+    if drive not in DRIVES:
+        raise UsageError(f"drive must be one of {', '.join(DRIVES)}, got {drive!r}")
     solvable = [can_solve(rig, calibration.markers) for rig in rigs]
+    warps = [None] * len(rigs)
     if not solvable[0]:
         raise UsageError(f"rig {rigs[0].name} has no marker set for this take's markers "
                          f"({', '.join(calibration.markers[:4])}, ...); name a rig that has one first")
@@ -294,8 +366,11 @@ def solve_faces(take, calibration, rigs, rates, neutral: tuple[int, int] | None 
             row.append(RigFaces(solved=solved,
                                 original=np.array([solver.targets(f) for f in solved.original_head]),
                                 exaggerated=np.array([solver.targets(f) for f in solved.exaggerated_head])))
+            if drive == "markers" and warps[len(row) - 1] is None:
+                warps[len(row) - 1] = marker_warp(rig, solver.surface.names, solver.marker_set)
         faces[rate] = row
-    return TakeFaces(rigs=tuple(rigs), faces=faces)
+    warps = tuple(warps)
+    return TakeFaces(rigs=tuple(rigs), faces=faces, drive=drive, warps=warps)
 
 
 def grid_blocks(renderer, faces: TakeFaces, frames: list[int], rates, view, markers: bool = False) -> list:

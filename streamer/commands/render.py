@@ -9,7 +9,13 @@ Sources (one of):
   per channel).
 * ``--preset NAME``: one of the rig's expression presets (``rest`` for the rest face).
 
-Modes: ``--grid`` (the seed paper's Fig. 3: rows = the six expressions, columns = Θ, one block per rig),
+Drives (``--drive``, for a TAKE or ``--synth``): ``markers`` (default) warps the rig's mesh through the exaggerated
+markers themselves (:mod:`streamer.core.warp`: every marker point on its marker, what the performer did, times Θ);
+``muscles`` deforms it by the solved contractions (what engines receive). Rigs carried by channel name are always
+drawn from the first rig's contractions.
+
+Modes: ``--grid`` (the seed paper's Fig. 3: rows = the six expressions, columns = Θ, one block per rig; for a take
+whose frames are guessed and do not match the expressions closely, rows = each region's largest moment),
 ``--frame N`` (one PNG) and ``--frames START:END`` (an image folder, or a video when ``-o`` ends in a video
 suffix). Frame numbers are 0-based indices into the take or CSV, END exclusive.
 """
@@ -91,6 +97,9 @@ def add_arguments(parser):
                       help="calibration to exaggerate with (default: calibrate on the take itself)")
     take.add_argument("--neutral", type=frame_range, metavar="START:END",
                       help="re-capture the neutral pose from these frames of the take (as `streamer exaggerate`)")
+    take.add_argument("--drive", choices=faces.DRIVES, default=faces.DEFAULT_DRIVE,
+                      help="markers (default): the mesh warped through the exaggerated markers, exact at each; "
+                           "muscles: the mesh deformed by the solved contractions")
     take.add_argument("--rate", type=float, default=1.5, metavar="THETA",
                       help="exaggeration rate for --frame/--frames (default 1.5)")
     take.add_argument("--rates", type=rate_list, default=list(DEFAULT_RATES), metavar="T1,T2,...",
@@ -189,32 +198,54 @@ def render_take(args, rigs, mode, out, view, platform) -> int:
     take, calibration, label, expression_frames = load_source_take(args, rigs)
     rigs = [adapted_to(rig, calibration) for rig in rigs]
     rates = list(args.rates) if mode == "grid" else [args.rate]
-    take_faces = faces.solve_faces(take, calibration, rigs, rates, args.neutral)
-    report = {"output": str(out), "source": label, "method": calibration.method, "rates": rates,
+    take_faces = faces.solve_faces(take, calibration, rigs, rates, args.neutral, drive=args.drive)
+    report = {"output": str(out), "source": label, "method": calibration.method, "drive": args.drive,
+              "rates": rates,
               "rigs": [r.name for r in rigs],
               "carried_by_channel_name": [r.name for r, f in zip(rigs, take_faces.faces[rates[0]]) if not f.solved]}
     if mode == "grid":
-        reference = take_faces.faces[1.0 if 1.0 in take_faces.faces else rates[0]][0].solved.contractions
+        first = take_faces.faces[1.0 if 1.0 in take_faces.faces else rates[0]][0].solved
         frames, match = faces.choose_expression_frames(parse_expression_frames(args.expression_frames),
-                                                       expression_frames, rigs[0], reference)
+                                                       expression_frames, rigs[0], first.contractions)
+        moments = None
         if match is not None:
             report["expression_match"] = match
             log.info("expression frames guessed from the rig's presets: %s", frames)
+            if not faces.expressions_match(match):
+                # Not the six expressions: show what the take does, each region at its furthest from neutral.
+                moments = faces.region_moments(first.original_head, first.neutral, calibration.regions, take.rate)
+                if moments:
+                    frames = {region: frame for region, (frame, _) in moments.items()}
+                    report["region_moments"] = {r: {"frame": f, "distance": round(d, 2)}
+                                                for r, (f, d) in moments.items()}
+                    log.info("expression guesses match at most %.2f: rows are the regions' largest moments %s",
+                             max(match.values()), frames)
+                else:
+                    moments = None
         bad = {n: f for n, f in frames.items() if not 0 <= f < take.n_frames}
         if bad:
             raise UsageError(f"expression frames outside the take's {take.n_frames} frames: {bad}")
-        rows = [n for n in faces.EXPRESSIONS if n in frames] + [n for n in frames if n not in faces.EXPRESSIONS]
+        if moments is None:
+            rows = [n for n in faces.EXPRESSIONS if n in frames] + [n for n in frames if n not in faces.EXPRESSIONS]
+        else:
+            rows = list(frames)
         if not rows:
             raise UsageError("no expression frames: give --expression-frames NAME=FRAME,...")
         width, height = parse_size(args.size, DEFAULT_CELL)
         with render.FaceRenderer(width, height, style=_style(args), platform=platform) as renderer:
             blocks = faces.grid_blocks(renderer, take_faces, [frames[n] for n in rows], rates, view, args.markers)
-        # A guessed frame is marked as such: the take may not hold that expression at all.
-        row_labels = [f"{'≈ ' if match is not None else ''}{n.capitalize()}\nframe {frames[n]}" for n in rows]
+        if moments is not None:
+            row_labels = [f"{n.capitalize()} furthest\nframe {frames[n]}" for n in rows]
+            what = "each region's largest moment"
+        else:
+            # A guessed frame is marked as such: the take may not hold that expression at all.
+            row_labels = [f"{'≈ ' if match is not None else ''}{n.capitalize()}\nframe {frames[n]}" for n in rows]
+            what = "expressions"
         grid = render.compose_grid(blocks, row_labels, [render.theta_label(t) for t in rates],
                                    group_labels=[r.name for r in rigs],
-                                   title=f"{label}: expressions by Θ ({calibration.method})")
+                                   title=f"{label}: {what} by Θ ({calibration.method}, {args.drive} drive)")
         render.save_png(grid, out)
+        report["rows"] = "region moments" if moments is not None else "expressions"
         report["expression_frames"] = {n: int(frames[n]) for n in rows}
     else:
         span = (args.frame, args.frame + 1) if mode == "frame" else args.frames
