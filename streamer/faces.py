@@ -33,9 +33,12 @@ DEFAULT_DRIVE = "markers"
 #: take's best were 0.50 to 0.80, all mouth-closed frames), and its grid shows its regions' largest moments instead.
 EXPRESSION_MATCH_MIN = 0.9
 #: Two regions whose largest moments are closer than this (seconds) show the same moment: one row for both.
-SAME_MOMENT_SECONDS = 0.5
+SAME_MOMENT_SECONDS = 1.0
 #: Rows of a grid of region moments at the most.
 MAX_MOMENT_ROWS = 6
+#: A region whose largest moment moves it less than this fraction of the take's largest is still (the Jaw take's
+#: forehead: 0.6 mm against the jaw's 21 mm, the head stabilisation's own markers): no row.
+MOMENT_FLOOR = 0.1
 #: Exaggerated markers are drawn smaller than the captured ones and a little nearer the camera: where they coincide
 #: (Θ = 1, or a marker the method leaves alone) an orange dot sits inside a blue ring instead of the two fighting
 #: for the same pixels.
@@ -261,7 +264,7 @@ def region_moments(original_head, neutral, regions, rate: float, max_rows: int =
     markers' ``regions``, K names, "" for none) the frame where its markers are furthest from ``neutral`` (K, 3)
     (root mean square over the region's seen markers of ``original_head`` (T, K, 3)), and that distance, largest
     first. A region whose moment falls within ``same_moment`` seconds of a larger one's is the same moment and
-    left out; at most ``max_rows``."""
+    left out, as is one that hardly moves (:data:`MOMENT_FLOOR`); at most ``max_rows``."""
     head = np.asarray(original_head, dtype=np.float64)
     offset = np.sum((head - np.asarray(neutral, dtype=np.float64)[None]) ** 2, axis=-1)   # (T, K)
     peaks = []
@@ -278,8 +281,9 @@ def region_moments(original_head, neutral, regions, rate: float, max_rows: int =
             peaks.append((float(rms[best]), region, best))
     out: dict[str, tuple[int, float]] = {}
     window = same_moment * float(rate)
+    floor = MOMENT_FLOOR * max((p[0] for p in peaks), default=0.0)
     for distance, region, frame in sorted(peaks, reverse=True):
-        if all(abs(frame - f) > window for f, _ in out.values()) and len(out) < max_rows:
+        if distance >= floor and all(abs(frame - f) > window for f, _ in out.values()) and len(out) < max_rows:
             out[region] = (frame, distance)
     return out
 
@@ -307,7 +311,7 @@ class RigFaces:
 @dataclass(frozen=True, eq=False)
 class TakeFaces:
     """A take's faces: ``faces[rate][i]`` for rig ``rigs[i]``, drawn by ``drive`` (see :data:`DRIVES`) where the rig
-    was solved (``warps[i]``: its marker warp, for the markers drive)."""
+    was solved (``warps[i]``: its marker warp, whose lid guard the muscles drive uses too)."""
 
     rigs: tuple
     faces: dict
@@ -339,7 +343,9 @@ class TakeFaces:
             return self.warps[i].vertices(points)
         if which == "original":
             raise UsageError("the muscles drive has no input face (the solve sees only the exaggerated markers)")
-        return deform(self.rigs[i], face.solved.contractions[frame])
+        # The muscles move the lids through the eyeballs at the top of their ranges (the lids' sphincters): the
+        # picture keeps them on the balls as the markers drive does.
+        return self.warps[i].guard.apply(deform(self.rigs[i], face.solved.contractions[frame]))
 
 
 def solve_faces(take, calibration, rigs, rates, neutral: tuple[int, int] | None = None,
@@ -366,7 +372,7 @@ def solve_faces(take, calibration, rigs, rates, neutral: tuple[int, int] | None 
             row.append(RigFaces(solved=solved,
                                 original=np.array([solver.targets(f) for f in solved.original_head]),
                                 exaggerated=np.array([solver.targets(f) for f in solved.exaggerated_head])))
-            if drive == "markers" and warps[len(row) - 1] is None:
+            if warps[len(row) - 1] is None:
                 warps[len(row) - 1] = marker_warp(rig, solver.surface.names, solver.marker_set)
         faces[rate] = row
     warps = tuple(warps)

@@ -235,15 +235,15 @@ def render_take(args, rigs, mode, out, view, platform) -> int:
         with render.FaceRenderer(width, height, style=_style(args), platform=platform) as renderer:
             blocks = faces.grid_blocks(renderer, take_faces, [frames[n] for n in rows], rates, view, args.markers)
         if moments is not None:
-            row_labels = [f"{n.capitalize()} furthest\nframe {frames[n]}" for n in rows]
-            what = "each region's largest moment"
+            row_labels = [f"{n.capitalize()} peak\nframe {frames[n]}" for n in rows]
+            what = "region peaks"
         else:
             # A guessed frame is marked as such: the take may not hold that expression at all.
             row_labels = [f"{'≈ ' if match is not None else ''}{n.capitalize()}\nframe {frames[n]}" for n in rows]
             what = "expressions"
         grid = render.compose_grid(blocks, row_labels, [render.theta_label(t) for t in rates],
                                    group_labels=[r.name for r in rigs],
-                                   title=f"{label}: {what} by Θ ({calibration.method}, {args.drive} drive)")
+                                   title=f"{label}: {what} by Θ ({calibration.method}, {args.drive})")
         render.save_png(grid, out)
         report["rows"] = "region moments" if moments is not None else "expressions"
         report["expression_frames"] = {n: int(frames[n]) for n in rows}

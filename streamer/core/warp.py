@@ -5,8 +5,13 @@ unexplained (18.6% on the AnimFace Cheeks calibration), so the exaggerated marke
 what was measured: the mesh moved so that each of the rig's marker points lands exactly on its marker, the skin
 between them following smoothly.
 
-The map. ``W`` (V x K) such that the mesh's displacement from rest is ``W @ D`` for the markers' displacements ``D``
-(K, 3) from the rig's marker points (all in the rig's frame and units). Each column is a biharmonic field over the
+The jaw. A jaw opening is a rotation: carried as a displacement, a 44 mm drop of the chin (88 mm at Θ = 2) folds
+the mouth's corners over. So the lower face is first turned about the rig's own hinge, each vertex by its jaw
+weight times the angle that best explains the jaw markers' motion (least squares, inside the rig's jaw range), as
+the rig's jaw turns it; the map below carries the rest.
+
+The map. ``W`` (V x K) such that the mesh's displacement from (the turned) rest is ``W @ D`` for the markers'
+displacements ``D`` (K, 3) from (the turned) marker points (all in the rig's frame and units). Each column is a biharmonic field over the
 skin: the displacement ``x`` (one coordinate, V values) minimising ``x^T Q x`` with ``Q = L^T L`` (``L`` the mesh
 graph's uniform Laplacian, as the rig adaptation uses), subject to
 
@@ -22,9 +27,11 @@ follows its own markers. The solve is one sparse factorisation and K right-hand 
 ``W_f = X (B_f X)^-1`` (f: the free vertices), precomputed once per rig and marker list; a frame is one product.
 
 The eyelids. The lids are skin wrapped round the eyeballs, which stay put; a lid marker moved down (a blink,
-doubled by Θ = 2) carries lid vertices along a straight line, into the ball. :class:`EyeGuard` keeps every lid
-vertex at least its own rest clearance's ``LID_CLEARANCE_KEPT`` fraction outside its eyeball, pushing it out
-along the ball's radius: the one step after the product, over the few hundred lid vertices only.
+doubled by Θ = 2) carries lid vertices along a straight line, into the ball, and a cheek raise lifts the lower lid
+off it (a dark gap opens). :class:`EyeGuard` puts each lid vertex back at its rest distance from its eyeball's
+centre, along the ball's radius (fully on the lid's rim, fading out over ``LID_ZONE``), never closer than
+``LID_CLEARANCE_KEPT`` of its rest clearance: the lids slide over the balls. The one step after the product, over
+the few hundred lid vertices only.
 
 Pure: arrays in, arrays out, no I/O.
 """
@@ -85,12 +92,17 @@ def eyeballs(vertices: np.ndarray, triangles: np.ndarray, deformable: np.ndarray
 
 @dataclass(frozen=True, eq=False)
 class EyeGuard:
-    """Keeps lid vertices outside the eyeballs: vertex ``lids[i]`` at least ``floors[i]`` from ``centres[eye[i]]``.
-    """
+    """Keeps the lids on the eyeballs. Lid vertex ``lids[i]`` (one of the deformable vertices within ``LID_ZONE``
+    of eyeball ``eye[i]`` at rest) keeps its distance from the ball's centre: its moved distance is blended back
+    toward its rest distance ``rest[i]`` by ``hold[i]`` (1 on the lid's rim, which lies on the ball, falling to 0 at
+    the zone's edge), and never below ``floors[i]``, along the ball's radius. The lids then slide over the balls
+    as real lids do, instead of lifting off them (a dark gap opens between lid and ball) or sinking into them."""
 
     lids: np.ndarray
     eye: np.ndarray
     centres: np.ndarray
+    rest: np.ndarray
+    hold: np.ndarray
     floors: np.ndarray
 
     @classmethod
@@ -98,38 +110,41 @@ class EyeGuard:
                  zone: float = LID_ZONE) -> "EyeGuard":
         vertices = np.asarray(vertices, dtype=np.float64)
         deformable = np.asarray(deformable, bool)
-        lids, eye, centres, floors = [], [], [], []
+        parts = []
         for i, (centre, radius, _) in enumerate(eyeballs(vertices, np.asarray(triangles), deformable)):
             distance = np.linalg.norm(vertices - centre, axis=1)
             near = np.flatnonzero(deformable & (distance < radius + zone))
             clearance = np.maximum(distance[near] - radius, 0.0)
-            lids.append(near)
-            eye.append(np.full(len(near), i))
-            centres.append(centre)
-            floors.append(radius + kept * clearance)
-        if not lids:
-            return cls(np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros((0, 3)), np.zeros(0))
-        return cls(np.concatenate(lids), np.concatenate(eye), np.array(centres), np.concatenate(floors))
+            # Smoothstep from 1 at the ball to 0 at the zone's edge: no crease where the guard lets go.
+            u = np.clip(clearance / zone, 0.0, 1.0)
+            parts.append((near, np.full(len(near), i), centre, distance[near], 1.0 - u * u * (3.0 - 2.0 * u),
+                          radius + kept * clearance))
+        if not parts:
+            empty = np.zeros(0)
+            return cls(np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros((0, 3)), empty, empty, empty)
+        return cls(np.concatenate([p[0] for p in parts]), np.concatenate([p[1] for p in parts]),
+                   np.array([p[2] for p in parts]), np.concatenate([p[3] for p in parts]),
+                   np.concatenate([p[4] for p in parts]), np.concatenate([p[5] for p in parts]))
 
     def apply(self, vertices: np.ndarray) -> np.ndarray:
-        """``vertices`` (V, 3) with every lid vertex inside its floor pushed out along the eyeball's radius (a
-        copy; the input is left alone)."""
+        """``vertices`` (V, 3) with the lid vertices put back at their held distance from their eyeball, along its
+        radius (a copy; the input is left alone)."""
         out = np.array(vertices, dtype=np.float64, copy=True)
         if not len(self.lids):
             return out
         offset = out[self.lids] - self.centres[self.eye]
-        distance = np.linalg.norm(offset, axis=1)
-        inside = distance < self.floors
-        if inside.any():
-            scale = self.floors[inside] / np.maximum(distance[inside], 1e-12)
-            out[self.lids[inside]] = self.centres[self.eye[inside]] + offset[inside] * scale[:, None]
+        distance = np.maximum(np.linalg.norm(offset, axis=1), 1e-12)
+        wanted = np.maximum(self.hold * self.rest + (1.0 - self.hold) * distance, self.floors)
+        out[self.lids] = self.centres[self.eye] + offset * (wanted / distance)[:, None]
         return out
 
 
 @dataclass(frozen=True, eq=False)
 class MarkerWarp:
-    """A rig's mesh driven by marker points: ``vertices(points)`` is the rest mesh plus ``W @ (points -
-    rest_points)``, then the eye guard.
+    """A rig's mesh driven by marker points (K, 3) in the rig's frame: the jaw's rotation fitted to the markers
+    (:meth:`jaw_angle`) turns the lower face about the rig's hinge, then ``W`` carries what the rotation leaves of
+    each marker's displacement over the skin, then the eye guard. Every marker point lands on its marker (the
+    guard aside: a lid marker pushed into its eyeball rides on the ball).
 
     Attributes:
         markers: the K marker names, the columns of ``weights``.
@@ -138,6 +153,9 @@ class MarkerWarp:
         weights: (V, K) the map W (zero rows on still vertices).
         still: (V,) bool, the vertices held at rest (eyeballs, skull).
         guard: the lid guard.
+        support, support_weights: (K, 3) each marker point's three vertices and blend weights.
+        jaw: the rig's :class:`~streamer.core.muscles.JawRotation`, or None (no jaw: W carries everything).
+        jaw_weights: (V,) each vertex's share of the jaw's angle; marker_jaw_weights (K,) each marker point's.
     """
 
     markers: tuple[str, ...]
@@ -146,17 +164,62 @@ class MarkerWarp:
     weights: np.ndarray
     still: np.ndarray
     guard: EyeGuard
+    support: np.ndarray | None = None
+    support_weights: np.ndarray | None = None
+    jaw: object = None
+    jaw_weights: np.ndarray | None = None
+    marker_jaw_weights: np.ndarray | None = None
 
-    def displacement(self, points) -> np.ndarray:
-        """(V, 3) the mesh's displacement for marker points (K, 3) in the rig's frame; a missing (NaN) marker
-        counts as at rest."""
-        d = np.asarray(points, dtype=np.float64) - self.rest_points
+    def jaw_angle(self, points) -> float:
+        """The jaw angle (radians, inside the rig's range) whose rotation best explains the markers' displacement
+        (least squares over the seen markers, each weighted by its jaw weight; Gauss-Newton from the rest)."""
+        if self.jaw is None:
+            return 0.0
+        y = np.asarray(points, dtype=np.float64)
+        seen = np.isfinite(y).all(axis=1) & (self.marker_jaw_weights > 0)
+        if not seen.any():
+            return 0.0
+        # The marker points as the turned mesh carries them: each the blend of its three turned support vertices.
+        support, blend, y = self.support[seen], self.support_weights[seen], y[seen]
+        rest, w = self.rest_vertices[support].reshape(-1, 3), self.jaw_weights[support].reshape(-1)
+        angle = 0.0
+        for _ in range(6):
+            turned = self.jaw.rotate(rest, w * angle)
+            points = np.einsum("kj,kjd->kd", blend, turned.reshape(-1, 3, 3))
+            rates = (w[:, None] * np.cross(self.jaw.axis, turned - self.jaw.pivot)).reshape(-1, 3, 3)
+            tangent = np.einsum("kj,kjd->kd", blend, rates)
+            step = float(np.sum(tangent * (y - points)) / max(float(np.sum(tangent * tangent)), 1e-12))
+            angle = min(max(angle + step, self.jaw.low), self.jaw.high)
+            if abs(step) < 1e-9:
+                break
+        return angle
+
+    def _turned(self, angle: float) -> tuple[np.ndarray, np.ndarray]:
+        """(rest mesh, rest marker points) turned by the jaw at ``angle``."""
+        if self.jaw is None or angle == 0.0:
+            return self.rest_vertices, self.rest_points
+        turned = self.jaw.rotate(self.rest_vertices, self.jaw_weights * angle)
+        # The marker points as the turned mesh carries them (the blend of their turned support vertices), so W's
+        # exactness at the markers holds whatever the angle.
+        return turned, np.einsum("kj,kjd->kd", self.support_weights, turned[self.support])
+
+    def displacement(self, points, angle: float = 0.0) -> np.ndarray:
+        """(V, 3) ``W`` applied to what the jaw's rotation by ``angle`` leaves of the markers' displacement; a
+        missing (NaN) marker counts as turned with the jaw and otherwise at rest."""
+        _, turned_points = self._turned(angle)
+        d = np.asarray(points, dtype=np.float64) - turned_points
         d = np.where(np.isfinite(d), d, 0.0)
         return self.weights @ d
 
+    def unguarded(self, points) -> np.ndarray:
+        """(V, 3) the warped mesh before the eye guard."""
+        angle = self.jaw_angle(points)
+        turned, _ = self._turned(angle)
+        return turned + self.displacement(points, angle)
+
     def vertices(self, points) -> np.ndarray:
-        """(V, 3) the warped mesh for marker points (K, 3) in the rig's frame, lids kept outside the eyeballs."""
-        return self.guard.apply(self.rest_vertices + self.displacement(points))
+        """(V, 3) the warped mesh for marker points (K, 3) in the rig's frame, lids kept on the eyeballs."""
+        return self.guard.apply(self.unguarded(points))
 
 
 def marker_warp(rig, markers=None, marker_set: str | None = None, reach: float = DEFAULT_REACH) -> MarkerWarp:
@@ -205,6 +268,10 @@ def marker_warp(rig, markers=None, marker_set: str | None = None, reach: float =
                          "the warp cannot hold both") from exc
     weights = np.zeros((n, k))
     weights[free] = w_free
+    jaw_weights = np.asarray(rig.jaw_weights, dtype=np.float64) if rig.jaw is not None else None
     return MarkerWarp(markers=names, rest_vertices=vertices.copy(), rest_points=points.positions(vertices),
                       weights=weights, still=still,
-                      guard=EyeGuard.for_mesh(vertices, triangles, deformable))
+                      guard=EyeGuard.for_mesh(vertices, triangles, deformable), support=points.vertices,
+                      support_weights=points.weights, jaw=rig.jaw, jaw_weights=jaw_weights,
+                      marker_jaw_weights=None if jaw_weights is None else np.einsum(
+                          "kj,kj->k", points.weights, jaw_weights[points.vertices]))

@@ -158,8 +158,8 @@ def test_take_frame_shows_the_contractions_the_pipeline_solves(tmp_path, short_t
     q = np.array([r.contractions for r in results])
     csv_path = write_contractions(tmp_path / "q.csv", rig.channels, q[110:111])
     via_take, via_csv = tmp_path / "take.png", tmp_path / "csv.png"
-    assert cli.main(["render", str(take_path), "-c", str(calib_path), "--drive", "muscles", "--rate", "1.5", "--frame", "110",
-                     "--size", "80x96", "-o", str(via_take)]) == 0
+    assert cli.main(["render", str(take_path), "-c", str(calib_path), "--drive", "muscles", "--rate", "1.5",
+                     "--frame", "110", "--size", "80x96", "-o", str(via_take)]) == 0
     report = capsys.readouterr().out.strip().splitlines()[-1]
     assert '"frames": [110, 111]' in report and '"method": "selective"' in report
     assert cli.main(["render", "--contractions", str(csv_path), "--frame", "0", "--size", "80x96",

@@ -47,10 +47,23 @@ def test_rest_is_rest_and_the_map_is_linear(rig, warp):
                                warp.displacement(a + b - warp.rest_points), atol=1e-9)
 
 
+def test_a_jaw_opening_is_the_rigs_own_jaw_turning(rig, warp):
+    # Markers moved exactly as the rig's jaw turns them at 0.3 rad: the fitted angle is that, and the face is
+    # the rig's jaw rotation (W has nothing left to carry).
+    turned = rig.jaw.rotate(rig.vertices, rig.jaw_weights * 0.3)
+    targets = rig.marker_set("animface").subset(warp.markers).positions(turned)
+    assert warp.jaw_angle(targets) == pytest.approx(0.3, abs=1e-6)
+    np.testing.assert_allclose(warp.unguarded(targets), turned, atol=1e-5)
+
+
 def test_skull_and_eyeballs_stay(rig, warp):
     targets = warp.rest_points + np.random.default_rng(3).normal(scale=8.0, size=warp.rest_points.shape)
     moved = warp.vertices(targets) - rig.vertices
-    assert np.abs(moved[warp.still]).max() == 0.0
+    # Still vertices move only as the jaw turns them (the throat, with the rig's jaw weights).
+    assert warp.jaw_angle(targets) != 0.0
+    assert np.abs(moved[warp.still & (rig.jaw_weights == 0)]).max() < 1e-12
+    turned = rig.jaw.rotate(rig.vertices, rig.jaw_weights * warp.jaw_angle(targets))
+    np.testing.assert_allclose(warp.vertices(targets)[warp.still], turned[warp.still], atol=1e-12)
     assert warp.still[~rig.deformable].all()
     # Beyond the warp's reach in space, it is beyond it over the skin too: the scalp and the neck stay.
     from streamer.core.warp import DEFAULT_REACH
