@@ -518,9 +518,11 @@ def build_solver(rig_name: str, calibration):
 
 def preview_mesh(rig, calibration, solver=None) -> dict:
     """The hello's mesh: rest vertices, triangles, each muscle's displacement per unit contraction on the rest face
-    (the rig's summed model), the jaw's hinge and weights, and a similarity transform from the calibration's head
-    frame onto the rig, so the markers can be drawn over the face: the similarity part of the solver's
-    registration, or a least-squares fit over the markers both know."""
+    (the rig's summed model), the jaw's hinge, range and weights, the vertices' colours (skin, eyes), and a
+    similarity transform from the calibration's head frame onto the rig, so the markers can be drawn over the face:
+    the similarity part of the solver's registration, or a least-squares fit over the markers both know. With a
+    solver, also the marker view's warp (``warp``, for the markers ``warp_markers`` of the calibration's) and the
+    solver's whole registration (``registration``)."""
     field = rig.mesh_field
     jaw = None
     if rig.jaw is not None:
@@ -532,8 +534,22 @@ def preview_mesh(rig, calibration, solver=None) -> dict:
         to_mesh[:3, 3] = registration.translation
     else:
         to_mesh = head_to_rig(rig, calibration)
-    return {"vertices": rig.vertices, "triangles": rig.triangles, "basis": field.directions, "jaw": jaw,
+    mesh = {"vertices": rig.vertices, "triangles": rig.triangles, "basis": field.directions, "jaw": jaw,
             "to_mesh": to_mesh}
+    if jaw is not None:
+        jaw["range"] = (rig.jaw.low, rig.jaw.high)
+    from streamer.faces import rig_colors
+
+    mesh["colors"] = rig_colors(rig)
+    if registration is not None:
+        # The marker view (streamer.core.warp): the page warps the mesh through the markers carried into the rig by
+        # the solver's registration, the same map the solve uses, so the markers sit on both faces.
+        from streamer.core.warp import marker_warp
+
+        mesh["warp"] = marker_warp(rig, solver.surface.names, solver.marker_set)
+        mesh["warp_markers"] = np.flatnonzero(solver.used)
+        mesh["registration"] = registration
+    return mesh
 
 
 def head_to_rig(rig, calibration) -> np.ndarray | None:

@@ -124,3 +124,128 @@ def test_page_shows_the_face_moving_and_its_slider_sets_the_rate(tmp_path):
     # and Θ = 1 does what it says once the method has caught up with the new rate: the input comes back
     for n in range(changed_after + SETTLE_FRAMES, neutral_after + 1):
         np.testing.assert_allclose(out[n][1], source(n).astype(np.float32), atol=0.01, err_msg=f"frame {n}")
+
+
+def _registered(frame, key, solver):
+    """The frame's markers ``key`` (capture space) carried into the rig by the solver's registration, here."""
+    head = np.asarray(frame["head"], dtype=np.float64).reshape(4, 4)
+    capture = np.array([np.nan if v is None else v for v in frame[key]], dtype=np.float64).reshape(-1, 3)
+    in_head = (capture - head[:3, 3]) @ head[:3, :3]        # the inverse of the rigid head pose
+    return solver.registration.map_points(in_head[solver.used])
+
+
+def test_page_shows_marker_and_muscle_views_input_beside_exaggerated(tmp_path):
+    from streamer.core.adaptation import performer_rig
+    from streamer.core.solve import ContractionSolver
+    from streamer.core.warp import marker_warp
+
+    files = live_files()
+    calibration = files["calibration_obj"]
+    rig, _ = performer_rig(load_rig("streamer-face"), calibration.rig_adaptation)
+    solver = ContractionSolver(rig, calibration.markers, calibration.neutral)
+    surface = solver.surface
+    warp = marker_warp(rig, surface.names, solver.marker_set)
+    daemon = DaemonProcess("-c", files["calibration"], "--rig", "streamer-face", "--stats", "frozen", "--rate", "2.0",
+                           "--osc-in", "127.0.0.1:0", "--ws", "127.0.0.1:0", "--input-backlog", "256")
+    # The 60 Hz take replayed at twice its speed: a 120 Hz stream.
+    replay = subprocess.Popen(streamer_command("replay", files["take"], "--to", daemon.osc_in, "--loop",
+                                               "--speed", "2"), stderr=subprocess.DEVNULL, env=child_env())
+    errors = []
+    try:
+        with playwright.sync_playwright() as p:
+            context = p.chromium.launch_persistent_context(
+                str(tmp_path / "profile"), executable_path=CHROMIUM, args=FLAGS, headless=True,
+                viewport={"width": 1280, "height": 560})
+            try:
+                page = context.new_page()
+                page.on("pageerror", lambda exc: errors.append(str(exc)))
+                page.goto(f"http://{daemon.ws}/")
+                page.wait_for_function("window.preview && preview.hello && preview.drawCount > 10 && "
+                                       "preview.basisReceived === preview.hello.mesh.basis_channels && "
+                                       "preview.warpReceived === preview.hello.mesh.warp.markers.length",
+                                       timeout=60000)
+                page.wait_for_timeout(500)
+                assert page.evaluate("preview.views.map(v => v.name + ':' + v.visible)") == \
+                    ["input:true", "markers:true", "muscles:true"]
+                # Every view drawn, each a different face: the input's, the exaggerated markers', the muscles'.
+                not_lids = [i for i, n in enumerate(surface.names) if not n.startswith(("Leye", "Reye"))]
+                gaps, mesh_gaps, spreads = [], [], []
+                for _ in range(8):
+                    page.wait_for_timeout(150)
+                    got = page.evaluate("({markers: preview.viewVertices('markers'), input: preview.viewVertices("
+                                        "'input'), muscles: preview.viewVertices('muscles'), frame: preview.lastDrawn})")
+                    for view, key in (("markers", "exag"), ("input", "orig")):
+                        vertices = np.asarray(got[view], dtype=np.float64).reshape(-1, 3)
+                        targets = _registered(got["frame"], key, solver)
+                        gaps.append(np.nanmax(np.linalg.norm(surface.positions(vertices) - targets, axis=1)[not_lids]))
+                        # The whole mesh is the warp's, lids and all (streamer.core.warp, run here).
+                        mesh_gaps.append(np.abs(vertices - warp.vertices(targets)).max())
+                    spreads.append((np.abs(np.subtract(got["markers"], got["input"])).max(),
+                                    np.abs(np.subtract(got["markers"], got["muscles"])).max()))
+                # The marker views' marker points sit on their markers (the registration computed here): 0.5 mm.
+                assert max(gaps) < 0.5, gaps
+                assert max(mesh_gaps) < 0.5, mesh_gaps
+                assert max(s[0] for s in spreads) > 1.0 and max(s[1] for s in spreads) > 1.0, spreads
+                ARTIFACTS.mkdir(exist_ok=True)
+                page.screenshot(path=str(ARTIFACTS / "preview-views.png"))
+                # The region gains: every region the hello names has one, the page's figure is the exaggerated
+                # markers' distance from rest over the input's (rig frame, summed over the region), as computed here.
+                got = page.evaluate("({gains: Object.assign({}, preview.gains), frame: preview.lastDrawn, "
+                                    "regions: preview.hello.regions})")
+                assert set(got["gains"]) == set(got["regions"])
+                rest = surface.positions(rig.vertices)
+                moved = {key: np.linalg.norm(_registered(got["frame"], key, solver) - rest, axis=1)
+                         for key in ("orig", "exag")}
+                for region, names in got["regions"].items():
+                    cols = [surface.names.index(n) for n in names if n in surface.names]
+                    din, dout = np.nansum(moved["orig"][cols]), np.nansum(moved["exag"][cols])
+                    expected = None if din / max(1, len(names)) < 0.5 else dout / din
+                    if expected is None:
+                        assert got["gains"][region] is None, region
+                    else:
+                        assert got["gains"][region] == pytest.approx(expected, rel=1e-3), region
+                assert max(g for g in got["gains"].values() if g is not None) > 1.05, got["gains"]
+                # The frame rate: the page takes the 120 Hz stream at its rate, every frame (no gap in the frame
+                # numbers it receives), and draws the newest at the rate the browser lets it (software GL here).
+                page.wait_for_timeout(1000)
+                gaps_before, rates = page.evaluate("preview.gaps"), []
+                for _ in range(6):
+                    page.wait_for_timeout(500)
+                    rates.append(page.evaluate("[preview.stats.fps, preview.stats.drawFps, preview.stats.drawMs]"))
+                print("page per second during the 120 Hz replay (received, drawn, ms per draw):", rates)
+                assert np.median([r[0] for r in rates]) >= 108, rates
+                assert page.evaluate("preview.gaps") == gaps_before
+                assert min(r[1] for r in rates) >= 5, rates
+                # Toggling: the muscle view off leaves two faces, each wider; on again, three.
+                before = canvas_png(page)
+                page.click("#show-muscles")
+                page.wait_for_function("!preview.views[2].visible && preview.views[0].visible", timeout=5000)
+                two = canvas_png(page)
+                assert np.mean(np.abs(two - before) > 8) > 0.02
+                page.click("#show-muscles")
+                page.wait_for_function("preview.views.every(v => v.visible)", timeout=5000)
+                # Orbiting: a drag turns every view together (one camera), the wheel zooms, a double-click resets.
+                box = page.locator("#canvas").bounding_box()
+                page.mouse.move(box["x"] + 200, box["y"] + 200)
+                page.mouse.down()
+                page.mouse.move(box["x"] + 320, box["y"] + 230, steps=5)
+                page.mouse.up()
+                camera = page.evaluate("({yaw: preview.camera.yaw, pitch: preview.camera.pitch})")
+                assert camera["yaw"] == pytest.approx(-1.2, abs=0.05) and camera["pitch"] == pytest.approx(0.3, abs=0.05)
+                page.wait_for_timeout(300)
+                page.screenshot(path=str(ARTIFACTS / "preview-orbit.png"))
+                turned = canvas_png(page)
+                assert np.mean(np.abs(turned - before) > 8) > 0.02
+                page.mouse.move(box["x"] + 640, box["y"] + 280)
+                page.mouse.wheel(0, -400)
+                page.wait_for_function("preview.camera.zoom > 1.2", timeout=5000)
+                page.dblclick("#canvas")
+                assert page.evaluate("[preview.camera.yaw, preview.camera.pitch, preview.camera.zoom]") == [0, 0, 1]
+            finally:
+                context.close()
+    finally:
+        replay.terminate()
+        replay.wait(5)
+        daemon.stop()
+        daemon.close()
+    assert errors == []

@@ -26,11 +26,16 @@ in space), so a jaw opening that carries the lower lip and chin markers down har
 follows its own markers. The solve is one sparse factorisation and K right-hand sides: ``X = Q_ff^-1 B_f^T``,
 ``W_f = X (B_f X)^-1`` (f: the free vertices), precomputed once per rig and marker list; a frame is one product.
 
-The eyelids. The lids are skin wrapped round the eyeballs, which stay put; a lid marker moved down (a blink,
+The eyelids. The markers sit on the lids' skin above and below the eyes, not on their rims, so they cannot say
+where a rim is: carried by W, a smile's rising cheek marker carries the lower rim up with it, and at Θ = 2 the
+rims cross and the eyes tear open. The rims (the skin within ``LID_RIM`` of an eyeball) are therefore held still
+with the skull, and the lids' skin between rim and marker follows the markers. The lids are skin wrapped round the
+eyeballs, which stay put; a lid marker moved down (a blink,
 doubled by Θ = 2) carries lid vertices along a straight line, into the ball, and a cheek raise lifts the lower lid
-off it (a dark gap opens). :class:`EyeGuard` puts each lid vertex back at its rest distance from its eyeball's
-centre, along the ball's radius (fully on the lid's rim, fading out over ``LID_ZONE``), never closer than
-``LID_CLEARANCE_KEPT`` of its rest clearance: the lids slide over the balls. The one step after the product, over
+off it (a dark gap opens). :class:`EyeGuard` puts each lid-rim vertex back at its rest distance from its eyeball's
+centre, along the ball's radius (fully on the rim, fading out ``LID_HOLD`` off the ball), and keeps every vertex
+within ``LID_ZONE`` of a ball at least ``LID_CLEARANCE_KEPT`` of its rest clearance off it: the lids slide over the
+balls. The one step after the product, over
 the few hundred lid vertices only.
 
 Pure: arrays in, arrays out, no I/O.
@@ -52,10 +57,17 @@ from streamer.errors import UsageError
 #: it the skin is the skull's and stays. The AnimFace markers are about 15 mm apart; the jaw's markers sit 40 mm
 #: above the throat, whose skin then stretches over that distance when the jaw drops.
 DEFAULT_REACH = 45.0
+#: Skin vertices this close to an eyeball at rest (rig units) are the lids' rims: the warp holds them (the AnimFace
+#: lid markers sit on the lids' skin 2.6 mm and more off the balls on streamer-face, the rims 1 to 2 mm).
+LID_RIM = 2.0
 #: Lid vertices keep at least this fraction of their rest distance outside the eyeball.
 LID_CLEARANCE_KEPT = 0.5
 #: Vertices this far (rig units) outside an eyeball at rest are lid vertices the guard watches.
 LID_ZONE = 8.0
+#: Lid vertices this close to their eyeball at rest (the lid's rim, which lies on the ball) are held at their rest
+#: distance from its centre, fully on the ball and fading out to here; farther out (the lid markers sit 2.6 mm and
+#: more off the ball on streamer-face) only the floor acts, so the markers stay exact.
+LID_HOLD = 2.0
 
 
 def _edge_graph(vertices: np.ndarray, triangles: np.ndarray) -> sp.csr_matrix:
@@ -94,8 +106,8 @@ def eyeballs(vertices: np.ndarray, triangles: np.ndarray, deformable: np.ndarray
 class EyeGuard:
     """Keeps the lids on the eyeballs. Lid vertex ``lids[i]`` (one of the deformable vertices within ``LID_ZONE``
     of eyeball ``eye[i]`` at rest) keeps its distance from the ball's centre: its moved distance is blended back
-    toward its rest distance ``rest[i]`` by ``hold[i]`` (1 on the lid's rim, which lies on the ball, falling to 0 at
-    the zone's edge), and never below ``floors[i]``, along the ball's radius. The lids then slide over the balls
+    toward its rest distance ``rest[i]`` by ``hold[i]`` (1 on the lid's rim, which lies on the ball, falling to 0
+    ``LID_HOLD`` off it), and never below ``floors[i]``, along the ball's radius. The lids then slide over the balls
     as real lids do, instead of lifting off them (a dark gap opens between lid and ball) or sinking into them."""
 
     lids: np.ndarray
@@ -107,7 +119,7 @@ class EyeGuard:
 
     @classmethod
     def for_mesh(cls, vertices, triangles, deformable, kept: float = LID_CLEARANCE_KEPT,
-                 zone: float = LID_ZONE) -> "EyeGuard":
+                 zone: float = LID_ZONE, hold: float = LID_HOLD) -> "EyeGuard":
         vertices = np.asarray(vertices, dtype=np.float64)
         deformable = np.asarray(deformable, bool)
         parts = []
@@ -115,8 +127,8 @@ class EyeGuard:
             distance = np.linalg.norm(vertices - centre, axis=1)
             near = np.flatnonzero(deformable & (distance < radius + zone))
             clearance = np.maximum(distance[near] - radius, 0.0)
-            # Smoothstep from 1 at the ball to 0 at the zone's edge: no crease where the guard lets go.
-            u = np.clip(clearance / zone, 0.0, 1.0)
+            # Smoothstep from 1 at the ball to 0 at ``hold``: no crease where the guard lets go.
+            u = np.clip(clearance / hold, 0.0, 1.0)
             parts.append((near, np.full(len(near), i), centre, distance[near], 1.0 - u * u * (3.0 - 2.0 * u),
                           radius + kept * clearance))
         if not parts:
@@ -222,7 +234,8 @@ class MarkerWarp:
         return self.guard.apply(self.unguarded(points))
 
 
-def marker_warp(rig, markers=None, marker_set: str | None = None, reach: float = DEFAULT_REACH) -> MarkerWarp:
+def marker_warp(rig, markers=None, marker_set: str | None = None, reach: float = DEFAULT_REACH,
+                rim: float = LID_RIM) -> MarkerWarp:
     """The :class:`MarkerWarp` of ``rig`` for ``markers`` (names; default: the whole marker set), on its marker set
     ``marker_set`` (default: the one sharing the most names). Markers the set lacks are left out; UsageError if
     fewer than 3 remain."""
@@ -245,6 +258,9 @@ def marker_warp(rig, markers=None, marker_set: str | None = None, reach: float =
     support = np.unique(points.vertices)
     over_skin = dijkstra(_edge_graph(vertices, triangles), indices=support, min_only=True)
     still = ~deformable | (over_skin > reach)
+    # The lids' rims stay on the eyeballs (module docstring): no marker says where a rim is.
+    for centre, radius, _ in eyeballs(vertices, triangles, deformable):
+        still |= deformable & (np.linalg.norm(vertices - centre, axis=1) < radius + rim)
     still[support] = False
     if not deformable[support].all():
         raise UsageError(f"rig {rig.name}: a marker of set {marker_set} sits on a non-deformable part")

@@ -15,12 +15,28 @@ Server to client:
      "outputs": [{"name": "osc 127.0.0.1:9001", "kind": "osc", "enabled": true}, ...],
      "mesh": null | {"vertices": [V*3], "triangles": [T*3],
                      "basis_channels": M,
-                     "jaw": null | {"channel": j, "pivot": [3], "axis": [3], "weights": [V]},
-                     "to_mesh": [16] | null}}
+                     "jaw": null | {"channel": j, "pivot": [3], "axis": [3], "weights": [V], "range": [2]},
+                     "to_mesh": [16] | null,
+                     "colors": null | [V*3],
+                     "registration": null | {"scale": s, "rotation": [9], "translation": [3],
+                                             "centres": [N*3], "weights": [N*3], "affine": [12]},
+                     "warp": null | {"markers": [K], "support": [K*3], "blend": [K*3],
+                                     "eye_guard": {"lids": [L], "eye": [L], "centres": [E*3], "rest": [L],
+                                                   "hold": [L], "floors": [L]}}}}
 
   ``mesh.vertices`` is the rig's rest mesh (x1, y1, z1, x2, ...), ``mesh.triangles`` vertex indices. ``to_mesh`` is a
   row-major 4 x 4 transform from the head frame (marker coordinates with the head motion taken out) to the mesh's
-  space, so markers can be drawn over the face.
+  space: the similarity part of ``registration``. ``colors`` are RGB in 0..1 per vertex (skin; the eyeballs white
+  with an iris and pupil). ``registration`` is the solver's whole performer -> rig map
+  (:mod:`streamer.core.registration`): a head-frame point p goes to ``x = scale * rotation p + translation``
+  (rotation row-major), then ``x + sum_j |x - centres_j|^3 weights_j + affine_xyz^T x + affine_1`` (``affine`` rows
+  x, y, z, 1, three columns each); the performer's neutral markers land exactly on the rig's marker points.
+  ``warp`` is the marker view's map (:mod:`streamer.core.warp`): its K markers (indices into ``markers``), each
+  marker point's three ``support`` vertices and ``blend`` weights, and the lid guard; its W follows in ``warp``
+  messages. The page draws ``jaw-turned rest + W @ (map(markers) - jaw-turned marker points)``, the jaw's angle
+  fitted to the markers (least squares, inside ``jaw.range``), then the lid guard: lid vertex ``lids[i]`` put at
+  ``max(hold * rest + (1 - hold) * d, floors)`` from its eyeball's centre ``centres[eye[i]]`` along the radius,
+  d its distance before.
 
 * ``basis``, ``mesh.basis_channels`` of them right after the hello, one per muscle channel c (the first M
   channels)::
@@ -33,6 +49,12 @@ Server to client:
   ``weights[v] * k_j`` radians. One message per channel, not one for the whole basis in the hello: a rig adapted
   to its performer moves most of the face with most channels (about 5 MB of JSON for streamer-face), more than a
   WebSocket client takes in one message by default (1 MiB); a channel's message stays well under that.
+
+* ``warp``, ``len(mesh.warp.markers)`` of them after the basis, one per warp marker k (column k of W)::
+
+    {"type": "warp", "marker": k, "index": [n vertex indices], "weight": [n]}
+
+  the share ``weight[i]`` of marker k's displacement that vertex ``index[i]`` takes (sparse: the others take none).
 
 * ``frame``, one per processed frame, in order::
 
@@ -101,15 +123,35 @@ def encode_mesh(mesh) -> str:
     basis = mesh.get("basis")
     to_mesh = mesh.get("to_mesh")
     jaw = mesh.get("jaw")
-    return _dumps({
+    colors = mesh.get("colors")
+    doc = {
         "vertices": _flat(mesh["vertices"], 5),
         "triangles": np.asarray(mesh["triangles"], dtype=np.int64).reshape(-1).tolist(),
         "basis_channels": 0 if basis is None else int(np.asarray(basis).shape[0]),
         "jaw": None if jaw is None else {
             "channel": int(jaw["channel"]), "pivot": _flat(jaw["pivot"], 6), "axis": _flat(jaw["axis"], 9),
-            "weights": _flat(jaw["weights"], 5)},
+            "weights": _flat(jaw["weights"], 5), **({"range": _flat(jaw["range"], 6)} if "range" in jaw else {})},
         "to_mesh": None if to_mesh is None else _flat(to_mesh, 9),
-    })
+    }
+    if colors is not None:
+        doc["colors"] = _flat(colors, 3)
+    registration = mesh.get("registration")
+    if registration is not None:
+        doc["registration"] = {
+            "scale": round(float(registration.scale), 12), "rotation": _flat(registration.rotation, 12),
+            "translation": _flat(registration.translation, 9), "centres": _flat(registration.centres, 9),
+            "weights": _flat(registration.weights, 12), "affine": _flat(registration.affine, 12)}
+    warp = mesh.get("warp")
+    if warp is not None:
+        guard = warp.guard
+        doc["warp"] = {
+            "markers": np.asarray(mesh["warp_markers"], dtype=np.int64).tolist(),
+            "support": np.asarray(warp.support, dtype=np.int64).reshape(-1).tolist(),
+            "blend": _flat(warp.support_weights, 7),
+            "eye_guard": {"lids": guard.lids.tolist(), "eye": guard.eye.tolist(), "centres": _flat(guard.centres, 6),
+                          "rest": _flat(guard.rest, 6), "hold": _flat(guard.hold, 6),
+                          "floors": _flat(guard.floors, 6)}}
+    return _dumps(doc)
 
 
 def encode_hello(*, markers, channels, units, regions, state, control, outputs, mesh=None, performer=None,
@@ -133,6 +175,17 @@ def encode_basis(channel: int, displacement) -> str:
     """A ``basis`` message: channel ``channel``'s displacement per unit contraction (V, 3), sparse."""
     return _dumps({"type": "basis", "channel": int(channel),
                    **_sparse(np.asarray(displacement, dtype=np.float64))})
+
+
+#: Decimals kept for the warp's weights: 41 markers each displaced 50 mm move a vertex by 0.02 mm more or less at most.
+WARP_DECIMALS = 5
+
+
+def encode_warp(marker: int, weights) -> str:
+    """A ``warp`` message: column ``marker`` of the marker view's W (V,), sparse (the vertices that take a share)."""
+    rounded = np.round(np.asarray(weights, dtype=np.float64).reshape(-1), WARP_DECIMALS)
+    index = np.flatnonzero(rounded)
+    return _dumps({"type": "warp", "marker": int(marker), "index": index.tolist(), "weight": rounded[index].tolist()})
 
 
 def encode_frame(number: int, time: float, original, exaggerated, head_pose, contractions,

@@ -258,6 +258,10 @@ class Performer:
         basis = None if self.mesh is None else self.mesh.get("basis")
         # The mesh basis goes to each page as one message per channel after the hello: encoded once.
         self.basis_messages = [] if basis is None else [wire.encode_basis(c, b) for c, b in enumerate(basis)]
+        # The marker view's W, one message per marker column after the basis, encoded once too.
+        warp = None if self.mesh is None else self.mesh.get("warp")
+        self.basis_messages += [] if warp is None else [wire.encode_warp(k, warp.weights[:, k])
+                                                        for k in range(warp.weights.shape[1])]
 
     def sender(self, key) -> _Sender:
         state = self.senders.get(key)
@@ -716,7 +720,7 @@ class LiveSession:
     # -------------------------------------------------------------------------------------------- WebSocket
 
     def open_client(self, name: str, role: Role, performer: str | None = None) -> ClientQueue:
-        """A new WebSocket client's outbox, with the hello (and the mesh basis) queued; raises
+        """A new WebSocket client's outbox, with the hello (and the mesh basis and warp) queued; raises
         :class:`ClientRefused`."""
         if len(self.clients) >= self.max_clients:
             self.reject("too_many_clients", f"refused {name}: {self.max_clients} clients already")

@@ -1,5 +1,7 @@
-// streamer preview page: the rig's face driven by the live contractions, the input and exaggerated markers over
-// it, live controls, and the stream's frame rate, latency and drops. Plain WebGL 1, no build step, no libraries.
+// streamer preview page: the rig's face warped through the input markers and through the exaggerated markers (the
+// marker views) beside the face the muscle solve makes of the exaggerated markers (the muscle view), one camera for
+// all, the markers over each, how much each region is exaggerated now, live controls, and the stream's frame rate,
+// latency and drops. Plain WebGL 1, no build step, no libraries.
 // The stream's layout is documented in streamer/formats/wire.py.
 "use strict";
 
@@ -21,6 +23,8 @@
   const neutralFrames = document.getElementById("neutral-frames");
   const regionsBox = document.getElementById("regions");
   const canvas = document.getElementById("canvas");
+  const captions = document.getElementById("captions");
+  const gainsCanvas = document.getElementById("gains");
 
   // ------------------------------------------------------------------------------------------------ maths
   function perspective(fovy, aspect, near, far) {
@@ -77,48 +81,87 @@
     return p;
   }
   if (gl) {
+    // Smooth shading: the vertex normals (area-weighted over the triangles round each vertex, recomputed every
+    // frame from the deformed mesh) lit at each vertex and blended across each triangle (Gouraud: a software
+    // renderer such as headless Chromium's draws a lit pixel several times slower), a key light over the camera's
+    // shoulder, a fill from below, a soft highlight; the vertices' own colours (skin, eyes).
     meshProgram = compile(
-      "attribute vec3 pos; attribute vec3 nrm; uniform mat4 mvp; varying float shade;" +
-      "void main() { gl_Position = mvp * vec4(pos, 1.0);" +
-      "  shade = 0.3 + 0.7 * abs(dot(normalize(nrm), normalize(vec3(0.35, 0.45, 1.0)))); }",
-      "precision mediump float; varying float shade;" +
-      "void main() { gl_FragColor = vec4(vec3(0.93, 0.78, 0.68) * shade, 1.0); }");
+      "attribute vec3 pos; attribute vec3 nrm; attribute vec3 col; uniform mat4 mvp; uniform mat4 view;" +
+      "varying vec3 c;" +
+      "void main() { gl_Position = mvp * vec4(pos, 1.0); vec3 nn = normalize((view * vec4(nrm, 0.0)).xyz);" +
+      "  vec3 v = normalize(-(view * vec4(pos, 1.0)).xyz); if (dot(nn, v) < 0.0) nn = -nn;" +
+      "  vec3 key = normalize(vec3(0.4, 0.55, 1.0)); vec3 fill = normalize(vec3(-0.5, -0.3, 0.8));" +
+      "  float d = 0.22 + 0.68 * max(dot(nn, key), 0.0) + 0.18 * max(dot(nn, fill), 0.0);" +
+      "  float s = pow(max(dot(nn, normalize(key + v)), 0.0), 24.0) * 0.12;" +
+      "  c = col * d + vec3(s); }",
+      "precision mediump float; varying vec3 c; uniform float alpha;" +
+      "void main() { gl_FragColor = vec4(c, alpha); }");
     pointProgram = compile(
       "attribute vec3 pos; uniform mat4 mvp; uniform float size;" +
       "void main() { gl_Position = mvp * vec4(pos, 1.0);" +
       "  gl_PointSize = size; }",
       "precision mediump float; uniform vec3 color;" +
       "void main() { vec2 d = gl_PointCoord - 0.5; if (dot(d, d) > 0.25) discard; gl_FragColor = vec4(color, 1.0); }");
-    for (const name of ["mesh", "normals", "index", "orig", "exag"]) buffers[name] = gl.createBuffer();
+    for (const name of ["mesh", "normals", "colors", "index", "orig", "exag"]) buffers[name] = gl.createBuffer();
     gl.enable(gl.DEPTH_TEST);
   } else {
     preview.lastError = "WebGL is not available in this browser";
   }
 
   // ------------------------------------------------------------------------------------------------ scene
-  let mesh = null;        // {rest, basis, jaw, triangles, deformed, normals, toMesh}
-  let camera = { center: [0, 0, 0], radius: 100, yaw: 0, pitch: 0 };
+  // mesh: {rest, colors, basis, jaw, triangles, count, toMesh, registration, warp, guard}
+  let mesh = null;
+  // One camera for every view: orbit by dragging, zoom with the wheel, double-click to face the head again.
+  let camera = { center: [0, 0, 0], radius: 100, yaw: 0, pitch: 0, zoom: 1 };
   let cameraSet = false;
   let latest = null;      // the newest frame message not drawn yet
   let markerCount = 0;
+  // The faces side by side: the input and the exaggerated markers warping the mesh (the marker views), and the
+  // exaggerated markers as the muscle solve reproduces them (the muscle view).
+  const VIEWS = [
+    { name: "input", drive: "markers", source: "orig", caption: "input · markers", show: "show-input" },
+    { name: "markers", drive: "markers", source: "exag", caption: "exaggerated · markers", show: "show-markers" },
+    { name: "muscles", drive: "muscles", source: "exag", caption: "exaggerated · muscles", show: "show-muscles" },
+  ];
+  preview.views = VIEWS.map((v) => ({ name: v.name, visible: true, drawn: 0 }));
+  preview.camera = camera;
 
   function setupMesh(m) {
     const rest = new Float32Array(m.vertices);
+    const n = rest.length / 3;
     mesh = {
-      rest, deformed: new Float32Array(rest.length), normals: new Float32Array(rest.length),
+      rest, count: m.triangles.length, toMesh: m.to_mesh, registration: m.registration || null,
       // filled by the "basis" messages that follow the hello, one per channel (until then a channel moves nothing)
       basis: Array.from({ length: m.basis_channels || 0 }, () => ({ index: new Uint32Array(0), delta: new Float32Array(0) })),
-      jaw: m.jaw || null,
-      triangles: new Uint16Array(m.triangles.length), toMesh: m.to_mesh, count: m.triangles.length,
+      jaw: m.jaw || null, colors: new Float32Array(m.colors || []),
+      triangles: new Uint16Array(m.triangles.length), warp: null, guard: null,
     };
-    if (rest.length / 3 > 65535) { mesh.triangles = new Uint32Array(m.triangles); gl && gl.getExtension("OES_element_index_uint"); }
+    if (!m.colors) for (let i = 0; i < n; i++) mesh.colors.set([0.93, 0.78, 0.68], 3 * i);
+    if (n > 65535) { mesh.triangles = new Uint32Array(m.triangles); gl && gl.getExtension("OES_element_index_uint"); }
     mesh.triangles.set(m.triangles);
     if (mesh.jaw) mesh.jaw.weights = new Float32Array(mesh.jaw.weights);
-    mesh.deformed.set(rest);
+    if (m.warp) {
+      const k = m.warp.markers.length;
+      mesh.warp = { markers: Int32Array.from(m.warp.markers), support: Uint32Array.from(m.warp.support),
+                    blend: new Float32Array(m.warp.blend), k, weights: new Float32Array(n * k), received: 0,
+                    restPoints: new Float32Array(3 * k) };
+      blendPoints(rest, mesh.warp.restPoints);
+      const g = m.warp.eye_guard;
+      mesh.guard = { lids: Uint32Array.from(g.lids), eye: Uint32Array.from(g.eye), centres: g.centres,
+                     rest: new Float32Array(g.rest), hold: new Float32Array(g.hold), floors: new Float32Array(g.floors) };
+    }
+    for (const v of VIEWS) {
+      v.vertices = new Float32Array(rest); v.normals = new Float32Array(rest.length);
+      v.held = mesh.warp ? new Float32Array(3 * mesh.warp.k) : null;   // a marker's last seen place
+      v.points = new Float32Array(0);
+      computeNormals(v);
+    }
     fitCamera(rest);
     if (gl) {
       gl.bindBuffer(gl.ELEMENT_ARRAY_BUFFER, buffers.index);
       gl.bufferData(gl.ELEMENT_ARRAY_BUFFER, mesh.triangles, gl.STATIC_DRAW);
+      gl.bindBuffer(gl.ARRAY_BUFFER, buffers.colors);
+      gl.bufferData(gl.ARRAY_BUFFER, mesh.colors, gl.STATIC_DRAW);
     }
   }
 
@@ -135,8 +178,31 @@
     cameraSet = true;
   }
 
-  function deform(c) {
-    const out = mesh.deformed, rest = mesh.rest, n = rest.length;
+  // The warp markers' points on a mesh (each the blend of its three support vertices).
+  function blendPoints(vertices, out) {
+    const w = mesh.warp;
+    for (let k = 0; k < w.k; k++) {
+      let x = 0, y = 0, z = 0;
+      for (let j = 0; j < 3; j++) {
+        const v = 3 * w.support[3 * k + j], b = w.blend[3 * k + j];
+        x += b * vertices[v]; y += b * vertices[v + 1]; z += b * vertices[v + 2];
+      }
+      out[3 * k] = x; out[3 * k + 1] = y; out[3 * k + 2] = z;
+    }
+  }
+
+  // Vertex v of src turned about the jaw's hinge by angle th into out (Rodrigues).
+  function turn(src, out, v, th) {
+    const a = mesh.jaw.axis, p = mesh.jaw.pivot;
+    const x = src[3 * v] - p[0], y = src[3 * v + 1] - p[1], z = src[3 * v + 2] - p[2];
+    const cs = Math.cos(th), sn = Math.sin(th), dot = (a[0] * x + a[1] * y + a[2] * z) * (1 - cs);
+    out[3 * v] = p[0] + x * cs + (a[1] * z - a[2] * y) * sn + a[0] * dot;
+    out[3 * v + 1] = p[1] + y * cs + (a[2] * x - a[0] * z) * sn + a[1] * dot;
+    out[3 * v + 2] = p[2] + z * cs + (a[0] * y - a[1] * x) * sn + a[2] * dot;
+  }
+
+  function deform(c, out) {
+    const rest = mesh.rest, n = rest.length;
     out.set(rest);
     for (let k = 0; k < mesh.basis.length; k++) {
       const q = c[k];
@@ -149,104 +215,325 @@
     }
     const jaw = mesh.jaw;
     if (jaw && c[jaw.channel]) {
-      const a = jaw.axis, p = jaw.pivot, w = jaw.weights, angle = c[jaw.channel];
-      for (let v = 0; v < n / 3; v++) {
-        const th = w[v] * angle;
-        if (!th) continue;
-        const x = out[3 * v] - p[0], y = out[3 * v + 1] - p[1], z = out[3 * v + 2] - p[2];
-        const cs = Math.cos(th), sn = Math.sin(th), dot = (a[0] * x + a[1] * y + a[2] * z) * (1 - cs);
-        out[3 * v] = p[0] + x * cs + (a[1] * z - a[2] * y) * sn + a[0] * dot;
-        out[3 * v + 1] = p[1] + y * cs + (a[2] * x - a[0] * z) * sn + a[1] * dot;
-        out[3 * v + 2] = p[2] + z * cs + (a[0] * y - a[1] * x) * sn + a[2] * dot;
-      }
+      const w = jaw.weights, angle = c[jaw.channel];
+      for (let v = 0; v < n / 3; v++) if (w[v]) turn(out, out, v, w[v] * angle);
     }
-    let motion = 0;
-    for (let i = 0; i < n; i++) motion += Math.abs(out[i] - rest[i]);
-    preview.meshMotion = motion / (n / 3);
-    const nr = mesh.normals, t = mesh.triangles;
+    guard(out);
+  }
+
+  // The jaw's angle that best explains the warp markers' points (least squares, Gauss-Newton from the rest, inside
+  // the rig's jaw range), as streamer.core.warp.MarkerWarp.jaw_angle.
+  const scratch = { support: null, turnedPoints: null };
+  function jawAngle(points, seen) {
+    const jaw = mesh.jaw, w = mesh.warp;
+    if (!jaw || !jaw.range) return 0;
+    const weights = jaw.weights, a = jaw.axis, p = jaw.pivot;
+    let any = false;
+    for (let k = 0; k < w.k; k++) if (seen[k]) for (let j = 0; j < 3; j++) if (weights[w.support[3 * k + j]] > 0) any = true;
+    if (!any) return 0;
+    const tv = new Float32Array(3);
+    let angle = 0;
+    for (let it = 0; it < 6; it++) {
+      let num = 0, den = 0;
+      for (let k = 0; k < w.k; k++) {
+        if (!seen[k]) continue;
+        let px = 0, py = 0, pz = 0, tx = 0, ty = 0, tz = 0;
+        for (let j = 0; j < 3; j++) {
+          const v = w.support[3 * k + j], b = w.blend[3 * k + j], wt = weights[v];
+          const x = mesh.rest[3 * v] - p[0], y = mesh.rest[3 * v + 1] - p[1], z = mesh.rest[3 * v + 2] - p[2];
+          const th = wt * angle, cs = Math.cos(th), sn = Math.sin(th), dot = (a[0] * x + a[1] * y + a[2] * z) * (1 - cs);
+          tv[0] = x * cs + (a[1] * z - a[2] * y) * sn + a[0] * dot;
+          tv[1] = y * cs + (a[2] * x - a[0] * z) * sn + a[1] * dot;
+          tv[2] = z * cs + (a[0] * y - a[1] * x) * sn + a[2] * dot;
+          px += b * (p[0] + tv[0]); py += b * (p[1] + tv[1]); pz += b * (p[2] + tv[2]);
+          tx += b * wt * (a[1] * tv[2] - a[2] * tv[1]); ty += b * wt * (a[2] * tv[0] - a[0] * tv[2]);
+          tz += b * wt * (a[0] * tv[1] - a[1] * tv[0]);
+        }
+        num += tx * (points[3 * k] - px) + ty * (points[3 * k + 1] - py) + tz * (points[3 * k + 2] - pz);
+        den += tx * tx + ty * ty + tz * tz;
+      }
+      const step = num / Math.max(den, 1e-12);
+      angle = Math.min(Math.max(angle + step, jaw.range[0]), jaw.range[1]);
+      if (Math.abs(step) < 1e-9) break;
+    }
+    return angle;
+  }
+
+  // The marker view: the rest mesh turned by the jaw fitted to the markers, plus W times what the turn leaves of
+  // each marker's displacement, then the lid guard (streamer/core/warp.py). A marker not seen in this frame keeps
+  // its last seen place.
+  function warp(points, view) {
+    const w = mesh.warp, rest = mesh.rest, out = view.vertices, n = rest.length / 3, k = w.k;
+    const seen = new Uint8Array(k), target = view.held;
+    for (let j = 0; j < k; j++) {
+      const x = points[3 * j];
+      if (x === null || !isFinite(x)) { if (!view.heldSeen) target.set(w.restPoints.subarray(3 * j, 3 * j + 3), 3 * j); continue; }
+      seen[j] = 1;
+      target[3 * j] = x; target[3 * j + 1] = points[3 * j + 1]; target[3 * j + 2] = points[3 * j + 2];
+    }
+    view.heldSeen = true;
+    const angle = jawAngle(target, seen);
+    out.set(rest);
+    if (angle && mesh.jaw) { const jw = mesh.jaw.weights; for (let v = 0; v < n; v++) if (jw[v]) turn(rest, out, v, jw[v] * angle); }
+    const turnedPoints = scratch.turnedPoints && scratch.turnedPoints.length === 3 * k ? scratch.turnedPoints
+      : (scratch.turnedPoints = new Float32Array(3 * k));
+    blendPoints(out, turnedPoints);
+    const d = new Float64Array(3 * k);
+    for (let i = 0; i < 3 * k; i++) d[i] = target[i] - turnedPoints[i];
+    const W = w.weights;
+    for (let v = 0; v < n; v++) {
+      let x = 0, y = 0, z = 0;
+      const row = v * k;
+      for (let j = 0; j < k; j++) {
+        const s = W[row + j];
+        if (s) { x += s * d[3 * j]; y += s * d[3 * j + 1]; z += s * d[3 * j + 2]; }
+      }
+      out[3 * v] += x; out[3 * v + 1] += y; out[3 * v + 2] += z;
+    }
+    guard(out);
+  }
+
+  // The lids kept on the eyeballs: each lid vertex back toward its rest distance from its ball's centre.
+  function guard(out) {
+    const g = mesh.guard;
+    if (!g) return;
+    for (let i = 0; i < g.lids.length; i++) {
+      const v = 3 * g.lids[i], c = 3 * g.eye[i];
+      const x = out[v] - g.centres[c], y = out[v + 1] - g.centres[c + 1], z = out[v + 2] - g.centres[c + 2];
+      const dist = Math.max(Math.hypot(x, y, z), 1e-12);
+      const wanted = Math.max(g.hold[i] * g.rest[i] + (1 - g.hold[i]) * dist, g.floors[i]);
+      const s = wanted / dist;
+      out[v] = g.centres[c] + x * s; out[v + 1] = g.centres[c + 1] + y * s; out[v + 2] = g.centres[c + 2] + z * s;
+    }
+  }
+
+  function computeNormals(view) {
+    const out = view.vertices, nr = view.normals, t = mesh.triangles;
     nr.fill(0);
     for (let f = 0; f < mesh.count; f += 3) {
       const i = 3 * t[f], j = 3 * t[f + 1], k = 3 * t[f + 2];
       const ux = out[j] - out[i], uy = out[j + 1] - out[i + 1], uz = out[j + 2] - out[i + 2];
       const vx = out[k] - out[i], vy = out[k + 1] - out[i + 1], vz = out[k + 2] - out[i + 2];
       const nx = uy * vz - uz * vy, ny = uz * vx - ux * vz, nz = ux * vy - uy * vx;
-      for (const idx of [i, j, k]) { nr[idx] += nx; nr[idx + 1] += ny; nr[idx + 2] += nz; }
+      nr[i] += nx; nr[i + 1] += ny; nr[i + 2] += nz; nr[j] += nx; nr[j + 1] += ny; nr[j + 2] += nz;
+      nr[k] += nx; nr[k + 1] += ny; nr[k + 2] += nz;
     }
   }
 
-  // Markers to the space they are drawn in: the mesh's (head frame, then to_mesh) or, without a mesh, capture space.
+  // A head-frame point into the rig's frame: the solver's registration (similarity, then its smooth correction),
+  // or the similarity alone (to_mesh) where the daemon sent none.
+  function toRig(p) {
+    const r = mesh.registration;
+    if (!r) return mesh.toMesh ? apply(mesh.toMesh, p[0], p[1], p[2]) : p;
+    const R = r.rotation, s = r.scale, t = r.translation;
+    const x = [s * (R[0] * p[0] + R[1] * p[1] + R[2] * p[2]) + t[0], s * (R[3] * p[0] + R[4] * p[1] + R[5] * p[2]) + t[1],
+               s * (R[6] * p[0] + R[7] * p[1] + R[8] * p[2]) + t[2]];
+    const A = r.affine, out = [x[0] + A[9], x[1] + A[10], x[2] + A[11]];
+    for (let d = 0; d < 3; d++) out[d] += x[0] * A[d] + x[1] * A[3 + d] + x[2] * A[6 + d];
+    const c = r.centres, w = r.weights;
+    for (let j = 0; j < c.length / 3; j++) {
+      const rr = Math.hypot(x[0] - c[3 * j], x[1] - c[3 * j + 1], x[2] - c[3 * j + 2]), phi = rr * rr * rr;
+      out[0] += phi * w[3 * j]; out[1] += phi * w[3 * j + 1]; out[2] += phi * w[3 * j + 2];
+    }
+    return out;
+  }
+
+  // Markers in the rig's frame (head frame, then the registration), K*3 with null where missing; without a mesh,
+  // capture space.
   function markerPoints(values, head) {
-    const pts = [];
+    const out = new Array(values.length).fill(null);
     const toHead = mesh && head ? invertRigid(head) : null;
     for (let i = 0; i + 2 < values.length; i += 3) {
       if (values[i] === null) continue;
       let p = [values[i], values[i + 1], values[i + 2]];
       if (toHead) p = apply(toHead, p[0], p[1], p[2]);
-      if (mesh && mesh.toMesh) p = apply(mesh.toMesh, p[0], p[1], p[2]);
-      pts.push(p[0], p[1], p[2]);
+      if (mesh) p = toRig(p);
+      out[i] = p[0]; out[i + 1] = p[1]; out[i + 2] = p[2];
     }
+    return out;
+  }
+  function packed(points) {
+    const pts = [];
+    for (let i = 0; i + 2 < points.length; i += 3) if (points[i] !== null) pts.push(points[i], points[i + 1], points[i + 2]);
     return new Float32Array(pts);
   }
+  function warpTargets(points) {
+    const w = mesh.warp, out = new Array(3 * w.k);
+    for (let j = 0; j < w.k; j++) for (let d = 0; d < 3; d++) out[3 * j + d] = points[3 * w.markers[j] + d];
+    return out;
+  }
 
+  // ------------------------------------------------------------------------------------------------ gains
+  // How much each region is exaggerated now: the exaggerated markers' distance from the rest marker points over
+  // the input's, summed over the region's markers (rig frame); "still" below half a millimetre of input motion.
+  const GAIN_HISTORY = 240;
+  const gainHistory = {};
+  preview.gains = {};
+  function updateGains(orig, exag) {
+    if (!mesh || !mesh.warp || !preview.hello) return;
+    const w = mesh.warp, index = {};
+    for (let j = 0; j < w.k; j++) index[preview.hello.markers[w.markers[j]]] = j;
+    for (const [region, names] of Object.entries(preview.hello.regions || {})) {
+      let din = 0, dout = 0;
+      for (const name of names) {
+        const j = index[name];
+        if (j === undefined) continue;
+        const m = w.markers[j];
+        if (orig[3 * m] === null || exag[3 * m] === null) continue;
+        din += Math.hypot(orig[3 * m] - w.restPoints[3 * j], orig[3 * m + 1] - w.restPoints[3 * j + 1],
+                          orig[3 * m + 2] - w.restPoints[3 * j + 2]);
+        dout += Math.hypot(exag[3 * m] - w.restPoints[3 * j], exag[3 * m + 1] - w.restPoints[3 * j + 1],
+                           exag[3 * m + 2] - w.restPoints[3 * j + 2]);
+      }
+      const gain = din / Math.max(1, names.length) < 0.5 ? null : dout / din;
+      preview.gains[region] = gain;
+      const h = gainHistory[region] || (gainHistory[region] = []);
+      h.push(gain);
+      if (h.length > GAIN_HISTORY) h.shift();
+    }
+  }
+  function drawGains() {
+    const c = gainsCanvas, g = c.getContext("2d"), regions = Object.keys(preview.gains);
+    const rowH = 22, width = c.clientWidth || 240;
+    const dpr = window.devicePixelRatio || 1;
+    c.height = Math.max(1, regions.length * rowH * dpr); c.width = width * dpr;
+    c.style.height = regions.length * rowH + "px";
+    g.scale(dpr, dpr);
+    g.font = "11px system-ui, sans-serif";
+    regions.forEach((region, i) => {
+      const y = i * rowH, gain = preview.gains[region], h = gainHistory[region] || [];
+      g.fillStyle = "#d8dbe2"; g.fillText(region, 0, y + 14);
+      const x0 = 64, barW = 70, max = 3;
+      g.fillStyle = "#2c3038"; g.fillRect(x0, y + 5, barW, 11);
+      if (gain !== null) { g.fillStyle = "#ff8a3d"; g.fillRect(x0, y + 5, barW * Math.min(gain, max) / max, 11); }
+      g.fillStyle = "#5aa0ff"; g.fillRect(x0 + barW / max - 1, y + 3, 2, 15);   // Θ = 1: no exaggeration
+      g.fillStyle = "#d8dbe2"; g.fillText(gain === null ? "still" : "×" + gain.toFixed(2), x0 + barW + 4, y + 14);
+      // the sparkline: the last few seconds of this region's gain
+      const sx = x0 + barW + 44, sw = width - sx - 2;
+      g.strokeStyle = "#ff8a3d"; g.lineWidth = 1; g.beginPath();
+      let started = false;
+      h.forEach((v, t) => {
+        if (v === null) { started = false; return; }
+        const px = sx + sw * t / GAIN_HISTORY, py = y + 18 - 14 * Math.min(v, max) / max;
+        if (started) g.lineTo(px, py); else { g.moveTo(px, py); started = true; }
+      });
+      g.stroke();
+    });
+  }
+
+  // ------------------------------------------------------------------------------------------------ drawing
   function resize() {
     const dpr = window.devicePixelRatio || 1;
     const w = Math.max(1, Math.round(canvas.clientWidth * dpr)), h = Math.max(1, Math.round(canvas.clientHeight * dpr));
     if (canvas.width !== w || canvas.height !== h) { canvas.width = w; canvas.height = h; }
   }
 
+  let drawTimes = [];
   function draw() {
     requestAnimationFrame(draw);
     if (!gl || !latest) return;
     const frame = latest;
     latest = null;
     resize();
-    if (mesh && frame.c) deform(frame.c);
     const orig = markerPoints(frame.orig, frame.head), exag = markerPoints(frame.exag, frame.head);
-    if (!cameraSet) fitCamera(orig);
+    if (!cameraSet) fitCamera(packed(orig));
+    const shown = VIEWS.filter((v) => document.getElementById(v.show).checked && (mesh || v.name !== "muscles")
+                                      && (v.drive !== "markers" || (mesh && mesh.warp) || !mesh));
+    let motion = 0;
+    const computeStart = performance.now();
+    if (mesh) {
+      for (const v of shown) {
+        if (v.drive === "markers" && mesh.warp) warp(warpTargets(v.source === "orig" ? orig : exag), v);
+        else if (frame.c) deform(frame.c, v.vertices);
+        computeNormals(v);
+      }
+      const moving = shown.find((v) => v.source === "exag") || shown[0];
+      if (moving) {
+        const out = moving.vertices, rest = mesh.rest;
+        for (let i = 0; i < rest.length; i++) motion += Math.abs(out[i] - rest[i]);
+        preview.meshMotion = motion / (rest.length / 3);
+      }
+      updateGains(orig, exag);
+    }
+    preview.stats.computeMs = performance.now() - computeStart;
     gl.viewport(0, 0, canvas.width, canvas.height);
     gl.clearColor(0.086, 0.094, 0.114, 1);
     gl.clear(gl.COLOR_BUFFER_BIT | gl.DEPTH_BUFFER_BIT);
-    const fov = 0.5, dist = camera.radius / Math.sin(fov / 2) * 1.05;
+    const cellW = Math.floor(canvas.width / Math.max(1, shown.length));
+    const fov = 0.5, dist = camera.radius / Math.sin(fov / 2) * 1.05 / camera.zoom;
     const cy = Math.cos(camera.pitch), eye = [camera.center[0] + dist * Math.sin(camera.yaw) * cy,
       camera.center[1] + dist * Math.sin(camera.pitch), camera.center[2] + dist * Math.cos(camera.yaw) * cy];
-    const mvp = mul(perspective(fov, canvas.width / canvas.height, dist / 20, dist * 4), lookAt(eye, camera.center, [0, 1, 0]));
-    if (mesh) {
-      gl.useProgram(meshProgram);
-      gl.uniformMatrix4fv(gl.getUniformLocation(meshProgram, "mvp"), false, mvp);
-      bindAttribute(meshProgram, "pos", buffers.mesh, mesh.deformed);
-      bindAttribute(meshProgram, "nrm", buffers.normals, mesh.normals);
-      gl.bindBuffer(gl.ELEMENT_ARRAY_BUFFER, buffers.index);
-      gl.drawElements(gl.TRIANGLES, mesh.count, mesh.triangles instanceof Uint32Array ? gl.UNSIGNED_INT : gl.UNSIGNED_SHORT, 0);
-      gl.disableVertexAttribArray(gl.getAttribLocation(meshProgram, "nrm"));
+    const view = lookAt(eye, camera.center, [0, 1, 0]);
+    const mvp = mul(perspective(fov, cellW / canvas.height, dist / 20, dist * 4), view);
+    preview.lastMvp = Array.from(mvp);
+    captions.textContent = "";
+    shown.forEach((v, i) => {
+      gl.viewport(i * cellW, 0, cellW, canvas.height);
+      if (mesh) {
+        gl.useProgram(meshProgram);
+        gl.uniformMatrix4fv(gl.getUniformLocation(meshProgram, "mvp"), false, mvp);
+        gl.uniformMatrix4fv(gl.getUniformLocation(meshProgram, "view"), false, view);
+        gl.uniform1f(gl.getUniformLocation(meshProgram, "alpha"), 1.0);
+        bindAttribute(meshProgram, "pos", buffers.mesh, v.vertices);
+        bindAttribute(meshProgram, "nrm", buffers.normals, v.normals);
+        bindAttribute(meshProgram, "col", buffers.colors, null);
+        gl.bindBuffer(gl.ELEMENT_ARRAY_BUFFER, buffers.index);
+        gl.drawElements(gl.TRIANGLES, mesh.count, mesh.triangles instanceof Uint32Array ? gl.UNSIGNED_INT : gl.UNSIGNED_SHORT, 0);
+        for (const a of ["nrm", "col"]) gl.disableVertexAttribArray(gl.getAttribLocation(meshProgram, a));
+      }
+      gl.useProgram(pointProgram);
+      gl.uniformMatrix4fv(gl.getUniformLocation(pointProgram, "mvp"), false, mvp);
+      // Markers sit on the skin: drawn over the face, each face its own (the input face the input markers, blue;
+      // the exaggerated faces the exaggerated markers, orange), so a marker off the skin shows the face missing it.
+      gl.disable(gl.DEPTH_TEST);
+      const size = Math.max(5, Math.min(10, canvas.height / 80));
+      const layers = v.source === "orig" ? [[packed(orig), [0.35, 0.63, 1.0], buffers.orig, 1.0]]
+        : [[packed(exag), [1.0, 0.54, 0.24], buffers.exag, 1.0]];
+      for (const [pts, color, buffer, scale] of layers) {
+        if (!pts.length) continue;
+        gl.uniform3fv(gl.getUniformLocation(pointProgram, "color"), color);
+        gl.uniform1f(gl.getUniformLocation(pointProgram, "size"), size * scale);
+        bindAttribute(pointProgram, "pos", buffer, pts);
+        gl.drawArrays(gl.POINTS, 0, pts.length / 3);
+      }
+      gl.enable(gl.DEPTH_TEST);
+      const label = document.createElement("div");
+      label.className = "caption";
+      label.textContent = v.caption;
+      label.style.left = (100 * i / shown.length) + "%";
+      label.style.width = (100 / shown.length) + "%";
+      captions.appendChild(label);
+    });
+    for (const pv of preview.views) {
+      pv.visible = shown.some((v) => v.name === pv.name);
+      if (pv.visible) pv.drawn += 1;
     }
-    gl.useProgram(pointProgram);
-    gl.uniformMatrix4fv(gl.getUniformLocation(pointProgram, "mvp"), false, mvp);
-    // Markers sit on (or just under) the skin: draw them over the face, the exaggerated ones smaller and on top
-    // so that both show where they coincide.
-    gl.disable(gl.DEPTH_TEST);
-    const size = Math.max(4, Math.min(10, canvas.height / 90));
-    for (const [pts, color, buffer, scale] of [[orig, [0.35, 0.63, 1.0], buffers.orig, 1.0],
-                                               [exag, [1.0, 0.54, 0.24], buffers.exag, 0.65]]) {
-      if (!pts.length) continue;
-      gl.uniform3fv(gl.getUniformLocation(pointProgram, "color"), color);
-      gl.uniform1f(gl.getUniformLocation(pointProgram, "size"), size * scale);
-      bindAttribute(pointProgram, "pos", buffer, pts);
-      gl.drawArrays(gl.POINTS, 0, pts.length / 3);
-    }
-    gl.enable(gl.DEPTH_TEST);
+    preview.stats.drawMs = performance.now() - computeStart;    // the page's own work: compute and GL calls
+    preview.rigMarkers = { orig, exag };
     preview.drawCount += 1;
     preview.lastDrawnFrame = frame.n;
+    preview.lastDrawn = frame;
+    const now = performance.now();
+    drawTimes.push(now);
+    while (drawTimes.length && drawTimes[0] < now - 1000) drawTimes.shift();
+    preview.stats.drawFps = drawTimes.length;
   }
+  // A view's current mesh, for the browser test (and the curious): a plain array of x, y, z.
+  preview.viewVertices = (name) => {
+    const v = VIEWS.find((x) => x.name === name);
+    return v && v.vertices ? Array.from(v.vertices) : null;
+  };
   function bindAttribute(program, name, buffer, data) {
     const loc = gl.getAttribLocation(program, name);
     gl.bindBuffer(gl.ARRAY_BUFFER, buffer);
-    gl.bufferData(gl.ARRAY_BUFFER, data, gl.DYNAMIC_DRAW);
+    if (data) gl.bufferData(gl.ARRAY_BUFFER, data, gl.DYNAMIC_DRAW);
     gl.enableVertexAttribArray(loc);
     gl.vertexAttribPointer(loc, 3, gl.FLOAT, false, 0, 0);
   }
   requestAnimationFrame(draw);
+  setInterval(drawGains, 100);
 
-  // Drag to turn the head; double-click to face it again.
+  // Drag to orbit (every view turns together), the wheel to zoom, double-click to face the head again.
   let drag = null;
   canvas.addEventListener("pointerdown", (e) => { drag = [e.clientX, e.clientY, camera.yaw, camera.pitch]; });
   window.addEventListener("pointerup", () => { drag = null; });
@@ -255,7 +542,11 @@
     camera.yaw = drag[2] - (e.clientX - drag[0]) * 0.01;
     camera.pitch = Math.max(-1.2, Math.min(1.2, drag[3] + (e.clientY - drag[1]) * 0.01));
   });
-  canvas.addEventListener("dblclick", () => { camera.yaw = 0; camera.pitch = 0; });
+  canvas.addEventListener("wheel", (e) => {
+    e.preventDefault();
+    camera.zoom = Math.max(0.5, Math.min(6, camera.zoom * Math.exp(-e.deltaY * 0.001)));
+  }, { passive: false });
+  canvas.addEventListener("dblclick", () => { camera.yaw = 0; camera.pitch = 0; camera.zoom = 1; });
 
   // ------------------------------------------------------------------------------------------------ stream
   let socket = null;
@@ -263,6 +554,15 @@
 
   function send(obj) {
     if (socket && socket.readyState === WebSocket.OPEN && preview.control) socket.send(JSON.stringify(obj));
+  }
+
+  function onWarp(m) {
+    // Column m.marker of the marker view's W (sparse), sent after the basis.
+    if (!mesh || !mesh.warp || !(m.marker >= 0 && m.marker < mesh.warp.k)) return;
+    const w = mesh.warp;
+    for (let i = 0; i < m.index.length; i++) w.weights[m.index[i] * w.k + m.marker] = m.weight[i];
+    w.received += 1;
+    preview.warpReceived = w.received;
   }
 
   function onBasis(b) {
@@ -367,6 +667,7 @@
       if (m.type === "frame") onFrame(m);
       else if (m.type === "hello") onHello(m);
       else if (m.type === "basis") onBasis(m);
+      else if (m.type === "warp") onWarp(m);
       else if (m.type === "state") onState(m.state);
       else if (m.type === "status") {
         preview.daemonDropped = m.dropped;
@@ -393,7 +694,7 @@
     s.transportMs = median(transportMs);
     const f = preview.lastFrame;
     hud.textContent = !preview.connected ? "connecting…" :
-      `frame ${f ? f.n : "–"}   ${s.fps} fps\n` +
+      `frame ${f ? f.n : "–"}   ${s.fps} fps in, ${s.drawFps || 0} drawn\n` +
       `latency: daemon ${s.daemonMs === null ? "–" : s.daemonMs.toFixed(2)} ms, ` +
       `to page ${s.transportMs === null ? "–" : s.transportMs.toFixed(1)} ms\n` +
       `drops: ${preview.gaps} missed, ${preview.daemonDropped} queue, ${preview.rejected} rejected input` +
