@@ -20,7 +20,7 @@ import numpy as np
 from streamer import render
 from streamer.core.solve import ContractionSolver
 from streamer.core.solved import SolvedTake, solve_take
-from streamer.core.warp import marker_warp
+from streamer.core.warp import EyeGuard, marker_warp
 from streamer.errors import UsageError
 
 #: The six universal expressions, the grid's rows, in the seed paper's order of discussion.
@@ -171,9 +171,23 @@ def rig_marker_layer(rig, vertices) -> tuple:
     return (render.MarkerLayer(points, render.EXAGGERATED_MARKER_COLOR),)
 
 
+def lid_guard(rig) -> EyeGuard:
+    """The rig's lid guard (:class:`~streamer.core.warp.EyeGuard`), made once per rig: every picture of a face
+    deformed by contractions keeps its lids on its eyeballs (the lids' sphincters push them through at the top of
+    their ranges), whichever source the contractions come from."""
+    guard = _LID_GUARDS.get(id(rig))
+    if guard is None or guard[0] is not rig:
+        guard = _LID_GUARDS[id(rig)] = (rig, EyeGuard.for_mesh(rig.vertices, rig.triangles, rig.deformable))
+    return guard[1]
+
+
+_LID_GUARDS: dict = {}
+
+
 def rig_scene(rig, contractions, markers: bool = False) -> Scene:
-    """``rig`` deformed by ``contractions`` (C,); with ``markers`` its first marker set drawn on the face."""
-    vertices = deform(rig, contractions)
+    """``rig`` deformed by ``contractions`` (C,), lids kept on the eyeballs; with ``markers`` its first marker set
+    drawn on the face."""
+    vertices = lid_guard(rig).apply(deform(rig, contractions))
     return Scene(vertices, rig_marker_layer(rig, vertices) if markers else ())
 
 
@@ -345,7 +359,7 @@ class TakeFaces:
             raise UsageError("the muscles drive has no input face (the solve sees only the exaggerated markers)")
         # The muscles move the lids through the eyeballs at the top of their ranges (the lids' sphincters): the
         # picture keeps them on the balls as the markers drive does.
-        return self.warps[i].guard.apply(deform(self.rigs[i], face.solved.contractions[frame]))
+        return lid_guard(self.rigs[i]).apply(deform(self.rigs[i], face.solved.contractions[frame]))
 
 
 def solve_faces(take, calibration, rigs, rates, neutral: tuple[int, int] | None = None,

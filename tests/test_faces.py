@@ -52,7 +52,7 @@ def test_a_take_is_solved_on_a_rig_with_its_markers_and_carried_to_one_without()
     frame = 40
     # The muscles drive's picture: the rig deformed by the contractions, the lids then kept on the eyeballs.
     np.testing.assert_array_equal(got.scene(1.5, 0, frame).vertices,
-                                  got.warps[0].guard.apply(faces.deform(rig, solved.solved.contractions[frame])))
+                                  faces.lid_guard(rig).apply(faces.deform(rig, solved.solved.contractions[frame])))
     np.testing.assert_array_equal(got.scene(1.5, 1, frame).vertices,
                                   faces.deform(waters, carried.channel_map.apply(solved.solved.contractions[frame])))
     with_markers = got.scene(1.5, 0, frame, markers=True)

@@ -1,0 +1,55 @@
+"""streamer/core/meshcheck.py: each kind of torn geometry is found, and a mesh moved rigidly or at rest is not."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from streamer.core.meshcheck import STRETCH_LIMIT, MeshChecker
+from streamer.rigs import load_rig
+
+
+def sheet():
+    """A 3 x 3 grid of vertices (two triangles a square) in the z = 0 plane, facing +z."""
+    xy = np.array([(x, y) for y in range(3) for x in range(3)], dtype=np.float64)
+    vertices = np.column_stack([xy, np.zeros(9)])
+    tris = []
+    for y in range(2):
+        for x in range(2):
+            a = 3 * y + x
+            tris += [(a, a + 1, a + 4), (a, a + 4, a + 3)]
+    return vertices, np.array(tris), np.ones(9, bool)
+
+
+def test_rest_and_a_rigid_motion_are_not_torn():
+    v, t, d = sheet()
+    check = MeshChecker(v, t, d)
+    assert not check.check(v).torn
+    turn = np.array([[0.0, -1, 0], [1, 0, 0], [0, 0, 1]])
+    assert not check.check(v @ turn.T + 5.0).torn
+
+
+def test_a_fold_a_tear_and_a_crush_are_found():
+    v, t, d = sheet()
+    check = MeshChecker(v, t, d)
+    folded = v.copy()
+    folded[4, 0] = 3.0                  # the centre vertex dragged past its neighbours: triangles turn over
+    assert check.check(folded).flipped > 0
+    torn = v.copy()
+    torn[8] = [2.0 + STRETCH_LIMIT * 1.5, 2.0, 0.0]    # a corner pulled far out: its edges stretched
+    faults = check.check(torn)
+    assert faults.stretched > 0 and faults.worst_stretch > STRETCH_LIMIT
+    crushed = v.copy()
+    crushed[1] = [0.05, 0.0, 0.0]       # an edge squeezed to a twentieth
+    assert check.check(crushed).stretched > 0
+
+
+def test_a_lid_pushed_into_its_eyeball_is_found():
+    rig = load_rig("streamer-face")
+    check = MeshChecker(rig.vertices, rig.triangles, rig.deformable)
+    assert not check.check(rig.vertices).torn
+    centre, radius, lids = check.balls[0][0], check.balls[0][1], check.balls[0][2]
+    pushed = rig.vertices.copy()
+    v = lids[0]
+    pushed[v] = centre + (pushed[v] - centre) * (radius - 1.0) / np.linalg.norm(pushed[v] - centre)
+    faults = check.check(pushed)
+    assert faults.lid_inside >= 1 and abs(faults.deepest - 1.0) < 1e-9
