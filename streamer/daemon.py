@@ -522,7 +522,7 @@ def preview_mesh(rig, calibration, solver=None) -> dict:
     similarity transform from the calibration's head frame onto the rig, so the markers can be drawn over the face:
     the similarity part of the solver's registration, or a least-squares fit over the markers both know. With a
     solver, also the marker view's warp (``warp``, for the markers ``warp_markers`` of the calibration's) and the
-    solver's whole registration (``registration``)."""
+    solver's registration (``registration``: its neutral and Jacobians carry those markers onto the rig)."""
     field = rig.mesh_field
     jaw = None
     if rig.jaw is not None:
@@ -543,7 +543,7 @@ def preview_mesh(rig, calibration, solver=None) -> dict:
     mesh["colors"] = rig_colors(rig)
     if registration is not None:
         # The marker view (streamer.core.warp): the page warps the mesh through the markers carried into the rig by
-        # the solver's registration, the same map the solve uses, so the markers sit on both faces.
+        # the solver's registration, as the solve carries them, so the markers sit on both faces.
         from streamer.core.warp import marker_warp
 
         mesh["warp"] = marker_warp(rig, solver.surface.names, solver.marker_set)

@@ -274,3 +274,46 @@ def test_the_page_gets_the_adapted_face_one_channel_a_message_after_the_hello():
         got[message["index"]] = np.reshape(message["delta"], (-1, 3))
         np.testing.assert_allclose(got, mesh["basis"][message["channel"]], atol=1e-6)
     assert sorted(m["channel"] for m in reader.of_type("basis")) == list(range(channels))
+
+
+def test_the_marker_views_warp_follows_the_basis_a_marker_a_message():
+    """The marker view's W reaches the page after the basis, one message per warp marker (each well under the
+    client's 1 MiB), and together they are the daemon's warp; the hello carries the registration that carries
+    the markers onto the rig."""
+    from streamer.daemon import build_solver
+
+    files = live_files()
+    daemon = make_daemon(rig="streamer-face")
+    reader = Reader(f"ws://{daemon.ws}/stream")
+    try:
+        wait_for(lambda: reader.of_type("hello"), 10, what="the hello")
+        hello = reader.of_type("hello")[0]["mesh"]
+        columns = len(hello["warp"]["markers"])
+        wait_for(lambda: len(reader.of_type("warp")) == columns, 20, what="every column of the warp")
+    finally:
+        reader.close()
+        daemon.stop()
+    solver, mesh = build_solver("streamer-face", files["calibration_obj"])
+    warp = mesh["warp"]
+    channels = hello["basis_channels"]
+    assert [m["type"] for m in reader.messages[:1 + channels + columns]] == \
+        ["hello"] + ["basis"] * channels + ["warp"] * columns
+    assert hello["warp"]["markers"] == np.flatnonzero(solver.used).tolist() and columns == len(warp.markers)
+    got = np.zeros_like(warp.weights)
+    for message in reader.of_type("warp"):
+        got[message["index"], message["marker"]] = message["weight"]
+    np.testing.assert_allclose(got, warp.weights, atol=1e-5)
+    # The registration as sent carries the calibration's neutral markers onto the rig's marker points, and a
+    # displaced marker as the solver does.
+    r = hello["registration"]
+    neutral, jacobians = np.reshape(r["neutral"], (-1, 3)), np.reshape(r["jacobians"], (-1, 3, 3))
+    np.testing.assert_allclose(neutral, calibration_used(files, solver), atol=1e-6)
+    moved = neutral + np.random.default_rng(0).normal(scale=3.0, size=neutral.shape)
+    full = files["calibration_obj"].neutral.copy()
+    full[solver.used] = moved
+    np.testing.assert_allclose(warp.rest_points + np.einsum("kij,kj->ki", jacobians, moved - neutral),
+                               solver.targets(full), atol=1e-5)
+
+
+def calibration_used(files, solver):
+    return files["calibration_obj"].neutral[solver.used]

@@ -18,8 +18,7 @@ Server to client:
                      "jaw": null | {"channel": j, "pivot": [3], "axis": [3], "weights": [V], "range": [2]},
                      "to_mesh": [16] | null,
                      "colors": null | [V*3],
-                     "registration": null | {"scale": s, "rotation": [9], "translation": [3],
-                                             "centres": [N*3], "weights": [N*3], "affine": [12]},
+                     "registration": null | {"neutral": [K*3], "jacobians": [K*9]},
                      "warp": null | {"markers": [K], "support": [K*3], "blend": [K*3],
                                      "eye_guard": {"lids": [L], "eye": [L], "centres": [E*3], "rest": [L],
                                                    "hold": [L], "floors": [L]}}}}
@@ -27,10 +26,11 @@ Server to client:
   ``mesh.vertices`` is the rig's rest mesh (x1, y1, z1, x2, ...), ``mesh.triangles`` vertex indices. ``to_mesh`` is a
   row-major 4 x 4 transform from the head frame (marker coordinates with the head motion taken out) to the mesh's
   space: the similarity part of ``registration``. ``colors`` are RGB in 0..1 per vertex (skin; the eyeballs white
-  with an iris and pupil). ``registration`` is the solver's whole performer -> rig map
-  (:mod:`streamer.core.registration`): a head-frame point p goes to ``x = scale * rotation p + translation``
-  (rotation row-major), then ``x + sum_j |x - centres_j|^3 weights_j + affine_xyz^T x + affine_1`` (``affine`` rows
-  x, y, z, 1, three columns each); the performer's neutral markers land exactly on the rig's marker points.
+  with an iris and pupil). ``registration`` is how the solver carries the warp's K markers into the rig
+  (:meth:`streamer.core.registration.Registration.to_rig`): head-frame marker k at m goes to ``rig_k + J_k (m -
+  neutral_k)``, ``J_k`` row-major, ``rig_k`` the marker's point on the rest mesh (its blend below), so the
+  performer's neutral lands exactly on the rig's marker points. It is the calibration's neutral: after a neutral
+  capture the solve re-registers and the page keeps the first (until it reloads).
   ``warp`` is the marker view's map (:mod:`streamer.core.warp`): its K markers (indices into ``markers``), each
   marker point's three ``support`` vertices and ``blend`` weights, and the lid guard; its W follows in ``warp``
   messages. The page draws ``jaw-turned rest + W @ (map(markers) - jaw-turned marker points)``, the jaw's angle
@@ -137,10 +137,8 @@ def encode_mesh(mesh) -> str:
         doc["colors"] = _flat(colors, 3)
     registration = mesh.get("registration")
     if registration is not None:
-        doc["registration"] = {
-            "scale": round(float(registration.scale), 12), "rotation": _flat(registration.rotation, 12),
-            "translation": _flat(registration.translation, 9), "centres": _flat(registration.centres, 9),
-            "weights": _flat(registration.weights, 12), "affine": _flat(registration.affine, 12)}
+        doc["registration"] = {"neutral": _flat(registration.neutral, 6),
+                               "jacobians": _flat(registration.jacobians, 9)}
     warp = mesh.get("warp")
     if warp is not None:
         guard = warp.guard

@@ -146,6 +146,8 @@
                     blend: new Float32Array(m.warp.blend), k, weights: new Float32Array(n * k), received: 0,
                     restPoints: new Float32Array(3 * k) };
       blendPoints(rest, mesh.warp.restPoints);
+      mesh.warp.column = {};       // hello marker index -> warp column
+      m.warp.markers.forEach((marker, j) => { mesh.warp.column[marker] = j; });
       const g = m.warp.eye_guard;
       mesh.guard = { lids: Uint32Array.from(g.lids), eye: Uint32Array.from(g.eye), centres: g.centres,
                      rest: new Float32Array(g.rest), hold: new Float32Array(g.hold), floors: new Float32Array(g.floors) };
@@ -320,22 +322,18 @@
     }
   }
 
-  // A head-frame point into the rig's frame: the solver's registration (similarity, then its smooth correction),
-  // or the similarity alone (to_mesh) where the daemon sent none.
-  function toRig(p) {
-    const r = mesh.registration;
-    if (!r) return mesh.toMesh ? apply(mesh.toMesh, p[0], p[1], p[2]) : p;
-    const R = r.rotation, s = r.scale, t = r.translation;
-    const x = [s * (R[0] * p[0] + R[1] * p[1] + R[2] * p[2]) + t[0], s * (R[3] * p[0] + R[4] * p[1] + R[5] * p[2]) + t[1],
-               s * (R[6] * p[0] + R[7] * p[1] + R[8] * p[2]) + t[2]];
-    const A = r.affine, out = [x[0] + A[9], x[1] + A[10], x[2] + A[11]];
-    for (let d = 0; d < 3; d++) out[d] += x[0] * A[d] + x[1] * A[3 + d] + x[2] * A[6 + d];
-    const c = r.centres, w = r.weights;
-    for (let j = 0; j < c.length / 3; j++) {
-      const rr = Math.hypot(x[0] - c[3 * j], x[1] - c[3 * j + 1], x[2] - c[3 * j + 2]), phi = rr * rr * rr;
-      out[0] += phi * w[3 * j]; out[1] += phi * w[3 * j + 1]; out[2] += phi * w[3 * j + 2];
-    }
-    return out;
+  // Head-frame marker i (an index into the hello's markers) into the rig's frame: as the solver carries it
+  // (rig point + J (m - neutral), streamer.core.registration), for the warp's markers; others by the similarity
+  // (to_mesh) alone.
+  function toRig(p, i) {
+    const r = mesh.registration, w = mesh.warp;
+    const j = w && r ? w.column[i] : undefined;
+    if (j === undefined) return mesh.toMesh ? apply(mesh.toMesh, p[0], p[1], p[2]) : p;
+    const J = r.jacobians, n = r.neutral, q = w.restPoints;
+    const d = [p[0] - n[3 * j], p[1] - n[3 * j + 1], p[2] - n[3 * j + 2]];
+    return [q[3 * j] + J[9 * j] * d[0] + J[9 * j + 1] * d[1] + J[9 * j + 2] * d[2],
+            q[3 * j + 1] + J[9 * j + 3] * d[0] + J[9 * j + 4] * d[1] + J[9 * j + 5] * d[2],
+            q[3 * j + 2] + J[9 * j + 6] * d[0] + J[9 * j + 7] * d[1] + J[9 * j + 8] * d[2]];
   }
 
   // Markers in the rig's frame (head frame, then the registration), K*3 with null where missing; without a mesh,
@@ -347,7 +345,7 @@
       if (values[i] === null) continue;
       let p = [values[i], values[i + 1], values[i + 2]];
       if (toHead) p = apply(toHead, p[0], p[1], p[2]);
-      if (mesh) p = toRig(p);
+      if (mesh) p = toRig(p, i / 3);
       out[i] = p[0]; out[i + 1] = p[1]; out[i + 2] = p[2];
     }
     return out;

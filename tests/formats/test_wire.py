@@ -54,6 +54,35 @@ def test_hello_layout():
 
 
 
+def test_warp_message_literal_and_the_hello_carries_the_marker_view():
+    assert wire.encode_warp(3, np.array([0.0, 0.25, 0.000001, -1.0 / 3.0])) == \
+        '{"type":"warp","marker":3,"index":[1,3],"weight":[0.25,-0.33333]}'   # sparse, at the wire's precision
+    from streamer.core.registration import register
+    from streamer.core.warp import marker_warp
+    from streamer.rigs import load_rig
+
+    rig = load_rig("streamer-face")
+    points = rig.marker_set("animface")
+    rest = points.positions(rig.vertices)
+    registration = register(rest * 1.1 + 3.0, rest)
+    warp = marker_warp(rig)
+    mesh = {"vertices": rig.vertices, "triangles": rig.triangles, "basis": None, "to_mesh": None,
+            "jaw": {"channel": 37, "pivot": np.zeros(3), "axis": np.array([1.0, 0, 0]),
+                    "weights": rig.jaw_weights, "range": (-0.08, 0.6)},
+            "colors": np.full((len(rig.vertices), 3), 0.5), "registration": registration, "warp": warp,
+            "warp_markers": np.arange(len(points.names))}
+    got = json.loads(wire.encode_mesh(mesh))
+    assert got["jaw"]["range"] == [-0.08, 0.6] and got["colors"][:3] == [0.5, 0.5, 0.5]
+    assert got["registration"]["neutral"] == pytest.approx((rest * 1.1 + 3.0).reshape(-1).tolist(), abs=1e-6)
+    assert got["registration"]["jacobians"] == pytest.approx(registration.jacobians.reshape(-1).tolist(), abs=1e-9)
+    assert got["warp"]["markers"] == list(range(len(points.names)))
+    assert got["warp"]["support"] == points.vertices.reshape(-1).tolist()
+    assert got["warp"]["blend"] == pytest.approx(points.weights.reshape(-1).tolist(), abs=1e-7)
+    guard = got["warp"]["eye_guard"]
+    assert guard["lids"] == warp.guard.lids.tolist() and len(guard["centres"]) == 6
+    assert len(guard["rest"]) == len(guard["hold"]) == len(guard["floors"]) == len(guard["lids"])
+
+
 def test_ack_carries_the_request_as_applied():
     from streamer.live.controls import SetRegionRate
 
