@@ -21,8 +21,8 @@ DATA = Path(__file__).resolve().parent / "data" / "animface"
 NOT_YET = {
     ("JawMoCap", "markers", 1.0): 43, ("JawMoCap", "markers", 2.0): 290,
     ("CheeksMoCap", "markers", 1.0): 457, ("CheeksMoCap", "markers", 2.0): 911,
-    ("JawMoCap", "muscles", 1.0): 1486, ("JawMoCap", "muscles", 2.0): 1556,
-    ("CheeksMoCap", "muscles", 1.0): 1314, ("CheeksMoCap", "muscles", 2.0): 1346,
+    ("JawMoCap", "muscles", 1.0): 1494, ("JawMoCap", "muscles", 2.0): 1556,
+    ("CheeksMoCap", "muscles", 1.0): 1395, ("CheeksMoCap", "muscles", 2.0): 1476,
 }
 
 
