@@ -58,6 +58,7 @@ EXAMPLES = """examples:
   streamer render --synth --grid --rig streamer-face --rig tests/data/waters-simpleface -o grid.png
   streamer render take.c3d -c calib.npz --grid --expression-frames smile=209,pucker=823 -o grid.png
   streamer render take.c3d -c calib.npz --rate 1.5 --frame 388 --markers -o frame.png
+  streamer render take.c3d -c calib.npz --drive muscles --grid -o grid.png   # the solved contractions' faces
   streamer render take.c3d -c calib.npz --frames 300:420 -o clip.mp4  # or clip.gif, or a folder
   streamer render --contractions contractions.csv --frames 0:120 -o frames/
   streamer render --rig tests/data/waters-simpleface --preset Happiness -o happy.png

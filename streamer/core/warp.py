@@ -11,14 +11,14 @@ weight times the angle that best explains the jaw markers' motion (least squares
 the rig's jaw turns it; the map below carries the rest.
 
 The map. ``W`` (V x K) such that the mesh's displacement from (the turned) rest is ``W @ D`` for the markers'
-displacements ``D`` (K, 3) from (the turned) marker points (all in the rig's frame and units). Each column is a biharmonic field over the
-skin: the displacement ``x`` (one coordinate, V values) minimising ``x^T Q x`` with ``Q = L^T L`` (``L`` the mesh
-graph's uniform Laplacian, as the rig adaptation uses), subject to
+displacements ``D`` (K, 3) from (the turned) marker points, all in the rig's frame and units. Each column is a
+biharmonic field over the skin: the displacement ``x`` (one coordinate, V values) minimising ``x^T Q x`` with
+``Q = L^T L`` (``L`` the mesh graph's uniform Laplacian, as the rig adaptation uses), subject to
 
 * ``B x = e_k``: the barycentric blend ``B`` (K x V) of each marker's three support vertices is 1 for marker k and
   0 for the others, so the warped marker points equal the markers (exact, to rounding);
-* ``x = 0`` on the still vertices: the eyeballs (the rig's non-deformable parts) and the skull, neck and ears:
-  the deformable vertices farther than ``reach`` over the skin from every marker point.
+* ``x = 0`` on the still vertices: the eyeballs (the rig's non-deformable parts), the skull, neck and ears (the
+  deformable vertices farther than ``reach`` over the skin from every marker point) and the lids' rims (below).
 
 Following the skin rather than space keeps the lips apart: the upper and lower lips are separate rows of
 vertices joined only at the mouth's corners (87 mm apart over the skin on streamer-face where they are 33 mm apart
@@ -29,14 +29,14 @@ follows its own markers. The solve is one sparse factorisation and K right-hand 
 The eyelids. The markers sit on the lids' skin above and below the eyes, not on their rims, so they cannot say
 where a rim is: carried by W, a smile's rising cheek marker carries the lower rim up with it, and at Θ = 2 the
 rims cross and the eyes tear open. The rims (the skin within ``LID_RIM`` of an eyeball) are therefore held still
-with the skull, and the lids' skin between rim and marker follows the markers. The lids are skin wrapped round the
-eyeballs, which stay put; a lid marker moved down (a blink,
-doubled by Θ = 2) carries lid vertices along a straight line, into the ball, and a cheek raise lifts the lower lid
-off it (a dark gap opens). :class:`EyeGuard` puts each lid-rim vertex back at its rest distance from its eyeball's
-centre, along the ball's radius (fully on the rim, fading out ``LID_HOLD`` off the ball), and keeps every vertex
-within ``LID_ZONE`` of a ball at least ``LID_CLEARANCE_KEPT`` of its rest clearance off it: the lids slide over the
-balls. The one step after the product, over
-the few hundred lid vertices only.
+with the skull, and the lids' skin between rim and marker follows the markers. The eyeballs stay put too; a lid
+marker moved down (a blink, doubled by Θ = 2) carries lid vertices along a straight line into the ball, and one
+moved up lifts the lid off it. :class:`EyeGuard`, the one step after the product (over the few hundred lid
+vertices only), puts each vertex near the rims back at its rest distance from its eyeball's centre along the
+ball's radius (fully on the ball, fading out ``LID_HOLD`` off it) and keeps every vertex within ``LID_ZONE`` of a
+ball at least ``LID_CLEARANCE_KEPT`` of its rest clearance off it: the lids slide over the balls. What this still
+leaves (the lids' skin folded between a held rim and a marker that moves far toward it) is measured in
+docs/preview.md.
 
 Pure: arrays in, arrays out, no I/O.
 """

@@ -260,8 +260,8 @@ class Performer:
         self.basis_messages = [] if basis is None else [wire.encode_basis(c, b) for c, b in enumerate(basis)]
         # The marker view's W, one message per marker column after the basis, encoded once too.
         warp = None if self.mesh is None else self.mesh.get("warp")
-        self.basis_messages += [] if warp is None else [wire.encode_warp(k, warp.weights[:, k])
-                                                        for k in range(warp.weights.shape[1])]
+        self.warp_messages = [] if warp is None else [wire.encode_warp(k, warp.weights[:, k])
+                                                       for k in range(warp.weights.shape[1])]
 
     def sender(self, key) -> _Sender:
         state = self.senders.get(key)
@@ -736,7 +736,7 @@ class LiveSession:
             markers=p.markers, channels=p.channels, units=p.units, regions=p.regions, state=p.pipeline.state(),
             control=client.control_allowed, outputs=self.outputs_described(), mesh_json=p.mesh_json,
             performer=p.name, performers=list(self.performers)))
-        client.put_bulk(p.basis_messages)
+        client.put_bulk(p.basis_messages + p.warp_messages)
         self.clients.add(client)
         return client
 

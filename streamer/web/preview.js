@@ -225,7 +225,7 @@
 
   // The jaw's angle that best explains the warp markers' points (least squares, Gauss-Newton from the rest, inside
   // the rig's jaw range), as streamer.core.warp.MarkerWarp.jaw_angle.
-  const scratch = { support: null, turnedPoints: null };
+  const scratch = { turnedPoints: null };
   function jawAngle(points, seen) {
     const jaw = mesh.jaw, w = mesh.warp;
     if (!jaw || !jaw.range) return 0;
@@ -262,26 +262,27 @@
   }
 
   // The marker view: the rest mesh turned by the jaw fitted to the markers, plus W times what the turn leaves of
-  // each marker's displacement, then the lid guard (streamer/core/warp.py). A marker not seen in this frame keeps
-  // its last seen place.
+  // each marker's displacement, then the lid guard (streamer/core/warp.py). A marker missing from this frame keeps
+  // its last seen place (the offline warp, which has no past, takes it as at rest).
   function warp(points, view) {
     const w = mesh.warp, rest = mesh.rest, out = view.vertices, n = rest.length / 3, k = w.k;
     const seen = new Uint8Array(k), target = view.held;
+    if (!view.everSeen) view.everSeen = new Uint8Array(k);
     for (let j = 0; j < k; j++) {
       const x = points[3 * j];
-      if (x === null || !isFinite(x)) { if (!view.heldSeen) target.set(w.restPoints.subarray(3 * j, 3 * j + 3), 3 * j); continue; }
-      seen[j] = 1;
+      if (x === null || !isFinite(x)) continue;
+      seen[j] = 1; view.everSeen[j] = 1;
       target[3 * j] = x; target[3 * j + 1] = points[3 * j + 1]; target[3 * j + 2] = points[3 * j + 2];
     }
-    view.heldSeen = true;
     const angle = jawAngle(target, seen);
     out.set(rest);
     if (angle && mesh.jaw) { const jw = mesh.jaw.weights; for (let v = 0; v < n; v++) if (jw[v]) turn(rest, out, v, jw[v] * angle); }
     const turnedPoints = scratch.turnedPoints && scratch.turnedPoints.length === 3 * k ? scratch.turnedPoints
       : (scratch.turnedPoints = new Float32Array(3 * k));
     blendPoints(out, turnedPoints);
+    // A marker never seen yet moves with the jaw's turn only (as streamer.core.warp does with a missing one).
     const d = new Float64Array(3 * k);
-    for (let i = 0; i < 3 * k; i++) d[i] = target[i] - turnedPoints[i];
+    for (let j = 0; j < k; j++) if (view.everSeen[j]) for (let c = 0; c < 3; c++) d[3 * j + c] = target[3 * j + c] - turnedPoints[3 * j + c];
     const W = w.weights;
     for (let v = 0; v < n; v++) {
       let x = 0, y = 0, z = 0;
