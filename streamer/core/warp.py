@@ -27,23 +27,25 @@ follows its own markers. The solve is one sparse factorisation and K right-hand 
 ``W_f = X (B_f X)^-1`` (f: the free vertices), precomputed once per rig and marker list; a frame is one product.
 
 The eyelids. The markers sit on the lids' skin above and below the eyes, not on their rims, so they cannot say
-where a rim is: carried by W, a smile's rising cheek marker carries the lower rim up with it, and at Θ = 2 the
-rims cross and the eyes tear open. The rims (the skin within ``LID_RIM`` of an eyeball) are therefore held still
-with the skull, and the lids' skin between rim and marker follows the markers. The eyeballs stay put too; a lid
-marker moved down (a blink, doubled by Θ = 2) carries lid vertices along a straight line into the ball, and one
-moved up lifts the lid off it. :class:`EyeGuard`, the one step after the product (over the few hundred lid
-vertices only), puts each vertex near the rims back at its rest distance from its eyeball's centre along the
-ball's radius (fully on the ball, fading out ``LID_HOLD`` off it) and keeps every vertex within ``LID_ZONE`` of a
-ball at least ``LID_CLEARANCE_KEPT`` of its rest clearance off it: the lids slide over the balls. What this still
-leaves (the lids' skin folded between a held rim and a marker that moves far toward it) is measured in
-docs/preview.md.
+where a rim is: carried by W, a smile's rising cheek marker carries the lower rim up with it, and the rims cross
+and the eyes tear open. The lower rims (the skin within ``LID_RIM`` of an eyeball, below its centre) are
+therefore held still with the skull, and the lower lids' skin between rim and marker follows the markers. The
+upper lid follows its markers (a blink), down to the held lower rim and no further. The eyeballs stay put too; a
+lid marker moved down carries lid vertices along a straight line into the ball, and one moved up lifts the lid
+off it. :class:`EyeGuard`, the one step after the product (over the few hundred lid vertices only), first floors
+each upper-lid vertex's elevation about its eyeball's centre a little above the lower rim's at its azimuth (a
+soft, monotone floor: the closing lid meets the lower one without crossing or folding), then puts each vertex
+near the rims back at its rest distance from the centre along the ball's radius (fully on the ball, fading out
+``LID_HOLD`` off it) and keeps every vertex within ``LID_ZONE`` of a ball at least ``LID_CLEARANCE_KEPT`` of its
+rest clearance off it: the lids slide over the balls. What this still leaves (the lower lids' skin folded between
+the held rim and a marker that moves far toward it) is measured in docs/preview.md.
 
 Pure: arrays in, arrays out, no I/O.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 import scipy.sparse as sp
@@ -57,9 +59,14 @@ from streamer.errors import UsageError
 #: it the skin is the skull's and stays. The AnimFace markers are about 15 mm apart; the jaw's markers sit 40 mm
 #: above the throat, whose skin then stretches over that distance when the jaw drops.
 DEFAULT_REACH = 45.0
-#: Skin vertices this close to an eyeball at rest (rig units) are the lids' rims: the warp holds them (the AnimFace
-#: lid markers sit on the lids' skin 2.6 mm and more off the balls on streamer-face, the rims 1 to 2 mm).
+#: Skin vertices this close to an eyeball at rest (rig units) are the lids' rims: the warp holds the lower ones (the
+#: AnimFace lid markers sit on the lids' skin 2.6 mm and more off the balls on streamer-face, the rims 1 to 2 mm).
 LID_RIM = 2.0
+#: The upper lid closes down to the held lower rim and no further: its vertices' elevation about the eyeball's
+#: centre stays this many radians above the lower rim's at their azimuth, approached softly over ``LID_SOFT``
+#: radians (a monotone floor: vertices keep their order, so the closing lid does not fold).
+LID_GAP = 0.04
+LID_SOFT = 0.05
 #: Lid vertices keep at least this fraction of their rest distance outside the eyeball.
 LID_CLEARANCE_KEPT = 0.5
 #: Vertices this far (rig units) outside an eyeball at rest are lid vertices the guard watches.
@@ -102,13 +109,24 @@ def eyeballs(vertices: np.ndarray, triangles: np.ndarray, deformable: np.ndarray
     return out
 
 
+def _elevation(offset: np.ndarray) -> np.ndarray:
+    """Elevation (radians) of points about an eyeball's centre: the angle up from its forward axis (+z) in the
+    y-z plane."""
+    return np.arctan2(offset[:, 1], offset[:, 2])
+
+
 @dataclass(frozen=True, eq=False)
 class EyeGuard:
-    """Keeps the lids on the eyeballs. Lid vertex ``lids[i]`` (one of the deformable vertices within ``LID_ZONE``
-    of eyeball ``eye[i]`` at rest) keeps its distance from the ball's centre: its moved distance is blended back
-    toward its rest distance ``rest[i]`` by ``hold[i]`` (1 on the lid's rim, which lies on the ball, falling to 0
-    ``LID_HOLD`` off it), and never below ``floors[i]``, along the ball's radius. The lids then slide over the balls
-    as real lids do, instead of lifting off them (a dark gap opens between lid and ball) or sinking into them."""
+    """Keeps the lids on the eyeballs, in two steps (module docstring).
+
+    1. Upper-lid vertex ``upper[i]`` (in front of eyeball ``upper_eye[i]``, above its centre) keeps its elevation
+       above ``upper_floor[i]`` (the held lower rim's at its rest azimuth, plus ``LID_GAP``), softly: below
+       ``floor + soft`` the height above the floor ``x`` becomes ``soft * exp(x / soft - 1)`` (monotone, smooth at
+       ``floor + soft``), turned about the ball's horizontal axis (its distance from the centre kept).
+    2. Lid vertex ``lids[i]`` (the deformable vertices within ``LID_ZONE`` of eyeball ``eye[i]`` at rest) has its
+       distance from the ball's centre blended back toward its rest distance ``rest[i]`` by ``hold[i]`` (1 on the
+       ball, 0 from ``LID_HOLD`` off it) and kept at least ``floors[i]``, along the ball's radius.
+    """
 
     lids: np.ndarray
     eye: np.ndarray
@@ -116,32 +134,60 @@ class EyeGuard:
     rest: np.ndarray
     hold: np.ndarray
     floors: np.ndarray
+    upper: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
+    upper_eye: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
+    upper_floor: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    soft: float = LID_SOFT
 
     @classmethod
     def for_mesh(cls, vertices, triangles, deformable, kept: float = LID_CLEARANCE_KEPT,
-                 zone: float = LID_ZONE, hold: float = LID_HOLD) -> "EyeGuard":
+                 zone: float = LID_ZONE, hold: float = LID_HOLD, rim: float = LID_RIM, gap: float = LID_GAP,
+                 soft: float = LID_SOFT) -> "EyeGuard":
         vertices = np.asarray(vertices, dtype=np.float64)
         deformable = np.asarray(deformable, bool)
-        parts = []
+        parts, uppers = [], []
         for i, (centre, radius, _) in enumerate(eyeballs(vertices, np.asarray(triangles), deformable)):
-            distance = np.linalg.norm(vertices - centre, axis=1)
+            offset = vertices - centre
+            distance = np.linalg.norm(offset, axis=1)
             near = np.flatnonzero(deformable & (distance < radius + zone))
             clearance = np.maximum(distance[near] - radius, 0.0)
             # Smoothstep from 1 at the ball to 0 at ``hold``: no crease where the guard lets go.
             u = np.clip(clearance / hold, 0.0, 1.0)
             parts.append((near, np.full(len(near), i), centre, distance[near], 1.0 - u * u * (3.0 - 2.0 * u),
                           radius + kept * clearance))
+            front = deformable & (offset[:, 2] > 0)
+            lower_rim = np.flatnonzero(front & (distance < radius + rim) & (offset[:, 1] < 0))
+            upper = np.flatnonzero(front & (distance < radius + zone) & (offset[:, 1] >= 0))
+            if len(lower_rim) >= 2 and len(upper):
+                azimuth = np.arctan2(offset[:, 0], offset[:, 2])
+                order = np.argsort(azimuth[lower_rim])
+                floor = np.interp(azimuth[upper], azimuth[lower_rim][order],
+                                  _elevation(offset[lower_rim])[order]) + gap
+                above = _elevation(offset[upper]) > floor + soft      # at rest the floor does not act
+                uppers.append((upper[above], np.full(int(above.sum()), i), floor[above]))
         if not parts:
             empty = np.zeros(0)
             return cls(np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros((0, 3)), empty, empty, empty)
+        extra = {} if not uppers else dict(
+            upper=np.concatenate([p[0] for p in uppers]), upper_eye=np.concatenate([p[1] for p in uppers]),
+            upper_floor=np.concatenate([p[2] for p in uppers]), soft=float(soft))
         return cls(np.concatenate([p[0] for p in parts]), np.concatenate([p[1] for p in parts]),
                    np.array([p[2] for p in parts]), np.concatenate([p[3] for p in parts]),
-                   np.concatenate([p[4] for p in parts]), np.concatenate([p[5] for p in parts]))
+                   np.concatenate([p[4] for p in parts]), np.concatenate([p[5] for p in parts]), **extra)
 
     def apply(self, vertices: np.ndarray) -> np.ndarray:
-        """``vertices`` (V, 3) with the lid vertices put back at their held distance from their eyeball, along its
-        radius (a copy; the input is left alone)."""
+        """``vertices`` (V, 3) with the upper lids floored and the lid vertices at their held distance from their
+        eyeball (a copy; the input is left alone)."""
         out = np.array(vertices, dtype=np.float64, copy=True)
+        if len(self.upper):
+            centre = self.centres[self.upper_eye]
+            offset = out[self.upper] - centre
+            height = _elevation(offset) - self.upper_floor
+            s = self.soft
+            turn = np.where(height >= s, height, s * np.exp(np.minimum(height, s) / s - 1.0)) - height
+            cos, sin = np.cos(turn), np.sin(turn)
+            out[self.upper, 1] = centre[:, 1] + offset[:, 2] * sin + offset[:, 1] * cos
+            out[self.upper, 2] = centre[:, 2] + offset[:, 2] * cos - offset[:, 1] * sin
         if not len(self.lids):
             return out
         offset = out[self.lids] - self.centres[self.eye]
@@ -258,9 +304,9 @@ def marker_warp(rig, markers=None, marker_set: str | None = None, reach: float =
     support = np.unique(points.vertices)
     over_skin = dijkstra(_edge_graph(vertices, triangles), indices=support, min_only=True)
     still = ~deformable | (over_skin > reach)
-    # The lids' rims stay on the eyeballs (module docstring): no marker says where a rim is.
+    # The lower lids' rims stay on the eyeballs (module docstring): no marker says where a rim is.
     for centre, radius, _ in eyeballs(vertices, triangles, deformable):
-        still |= deformable & (np.linalg.norm(vertices - centre, axis=1) < radius + rim)
+        still |= deformable & (np.linalg.norm(vertices - centre, axis=1) < radius + rim) & (vertices[:, 1] < centre[1])
     still[support] = False
     if not deformable[support].all():
         raise UsageError(f"rig {rig.name}: a marker of set {marker_set} sits on a non-deformable part")

@@ -21,7 +21,8 @@ Server to client:
                      "registration": null | {"neutral": [K*3], "jacobians": [K*9]},
                      "warp": null | {"markers": [K], "support": [K*3], "blend": [K*3],
                                      "eye_guard": {"lids": [L], "eye": [L], "centres": [E*3], "rest": [L],
-                                                   "hold": [L], "floors": [L]}}}}
+                                                   "hold": [L], "floors": [L], "upper": [U], "upper_eye": [U],
+                                                   "upper_floor": [U], "soft": s}}}}
 
   ``mesh.vertices`` is the rig's rest mesh (x1, y1, z1, x2, ...), ``mesh.triangles`` vertex indices. ``to_mesh`` is a
   row-major 4 x 4 transform from the head frame (marker coordinates with the head motion taken out) to the mesh's
@@ -34,9 +35,11 @@ Server to client:
   ``warp`` is the marker view's map (:mod:`streamer.core.warp`): its K markers (indices into ``markers``), each
   marker point's three ``support`` vertices and ``blend`` weights, and the lid guard; its W follows in ``warp``
   messages. The page draws ``jaw-turned rest + W @ (map(markers) - jaw-turned marker points)``, the jaw's angle
-  fitted to the markers (least squares, inside ``jaw.range``), then the lid guard: lid vertex ``lids[i]`` put at
-  ``max(hold * rest + (1 - hold) * d, floors)`` from its eyeball's centre ``centres[eye[i]]`` along the radius,
-  d its distance before.
+  fitted to the markers (least squares, inside ``jaw.range``), then the lid guard
+  (:class:`streamer.core.warp.EyeGuard`): upper-lid vertex ``upper[i]``'s elevation about ``centres[upper_eye[i]]``
+  (``atan2(y, z)`` of its offset) kept above ``upper_floor[i]``, softly over ``soft`` radians; then lid vertex
+  ``lids[i]`` put at ``max(hold * rest + (1 - hold) * d, floors)`` from its eyeball's centre ``centres[eye[i]]``
+  along the radius, d its distance before.
 
 * ``basis``, ``mesh.basis_channels`` of them right after the hello, one per muscle channel c (the first M
   channels)::
@@ -148,7 +151,9 @@ def encode_mesh(mesh) -> str:
             "blend": _flat(warp.support_weights, 7),
             "eye_guard": {"lids": guard.lids.tolist(), "eye": guard.eye.tolist(), "centres": _flat(guard.centres, 6),
                           "rest": _flat(guard.rest, 6), "hold": _flat(guard.hold, 6),
-                          "floors": _flat(guard.floors, 6)}}
+                          "floors": _flat(guard.floors, 6), "upper": guard.upper.tolist(),
+                          "upper_eye": guard.upper_eye.tolist(), "upper_floor": _flat(guard.upper_floor, 9),
+                          "soft": float(guard.soft)}}
     return _dumps(doc)
 
 

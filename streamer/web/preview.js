@@ -150,7 +150,9 @@
       m.warp.markers.forEach((marker, j) => { mesh.warp.column[marker] = j; });
       const g = m.warp.eye_guard;
       mesh.guard = { lids: Uint32Array.from(g.lids), eye: Uint32Array.from(g.eye), centres: g.centres,
-                     rest: new Float32Array(g.rest), hold: new Float32Array(g.hold), floors: new Float32Array(g.floors) };
+                     rest: new Float32Array(g.rest), hold: new Float32Array(g.hold), floors: new Float32Array(g.floors),
+                     upper: Uint32Array.from(g.upper || []), upperEye: Uint32Array.from(g.upper_eye || []),
+                     upperFloor: Float64Array.from(g.upper_floor || []), soft: g.soft || 0.05 };
     }
     for (const v of VIEWS) {
       v.vertices = new Float32Array(rest); v.normals = new Float32Array(rest.length);
@@ -296,17 +298,28 @@
     guard(out);
   }
 
-  // The lids kept on the eyeballs: each lid vertex back toward its rest distance from its ball's centre.
+  // The lids kept on the eyeballs (streamer.core.warp.EyeGuard): the upper lid's elevation about its ball floored,
+  // softly, a little above the held lower rim's; then each lid vertex back toward its rest distance from the centre.
   function guard(out) {
     const g = mesh.guard;
     if (!g) return;
+    const s = g.soft;
+    for (let i = 0; i < g.upper.length; i++) {
+      const v = 3 * g.upper[i], c = 3 * g.upperEye[i];
+      const y = out[v + 1] - g.centres[c + 1], z = out[v + 2] - g.centres[c + 2];
+      const height = Math.atan2(y, z) - g.upperFloor[i];
+      if (height >= s) continue;
+      const turn = s * Math.exp(height / s - 1) - height, cs = Math.cos(turn), sn = Math.sin(turn);
+      out[v + 1] = g.centres[c + 1] + z * sn + y * cs;
+      out[v + 2] = g.centres[c + 2] + z * cs - y * sn;
+    }
     for (let i = 0; i < g.lids.length; i++) {
       const v = 3 * g.lids[i], c = 3 * g.eye[i];
       const x = out[v] - g.centres[c], y = out[v + 1] - g.centres[c + 1], z = out[v + 2] - g.centres[c + 2];
       const dist = Math.max(Math.hypot(x, y, z), 1e-12);
       const wanted = Math.max(g.hold[i] * g.rest[i] + (1 - g.hold[i]) * dist, g.floors[i]);
-      const s = wanted / dist;
-      out[v] = g.centres[c] + x * s; out[v + 1] = g.centres[c + 1] + y * s; out[v + 2] = g.centres[c + 2] + z * s;
+      const f = wanted / dist;
+      out[v] = g.centres[c] + x * f; out[v + 1] = g.centres[c + 1] + y * f; out[v + 2] = g.centres[c + 2] + z * f;
     }
   }
 

@@ -97,6 +97,22 @@ def test_the_lid_guard_keeps_lids_outside_the_eyeballs(rig, warp):
         lid = rig.deformable & (np.linalg.norm(rig.vertices - centre, axis=1) < radius + 8.0)
         assert (np.linalg.norm(raw[lid] - centre, axis=1) < radius).any()        # unguarded, they go in
         assert (np.linalg.norm(guarded[lid] - centre, axis=1) >= radius).all()
+    # The upper lids close onto the held lower rims and no further: every upper-lid vertex stays above its floor,
+    # in the order it had (the floor is monotone), and the lower rims have not moved.
+    guard = warp.guard
+    def height(v):
+        offset = v[guard.upper] - guard.centres[guard.upper_eye]
+        return np.arctan2(offset[:, 1], offset[:, 2]) - guard.upper_floor
+    assert len(guard.upper) > 100 and (height(raw) < 0).any() and (height(guarded) > 0).all()
+    raw_h, guarded_h = height(raw), height(guarded)
+    pairs = np.random.default_rng(1).integers(0, len(raw_h), size=(2000, 2))
+    assert ((np.sign(raw_h[pairs[:, 0]] - raw_h[pairs[:, 1]]) * np.sign(guarded_h[pairs[:, 0]] -
+             guarded_h[pairs[:, 1]])) >= 0).all()
+    for centre, radius, _ in balls:
+        rim = rig.deformable & (np.linalg.norm(rig.vertices - centre, axis=1) < radius + 2.0) & \
+            (rig.vertices[:, 1] < centre[1])
+        rim[warp.support] = False          # a marker's own vertices always follow it
+        assert rim.sum() > 10 and warp.still[rim].all()
 
 
 def test_guard_leaves_a_mesh_without_eyes_alone():

@@ -81,6 +81,8 @@ def test_warp_message_literal_and_the_hello_carries_the_marker_view():
     guard = got["warp"]["eye_guard"]
     assert guard["lids"] == warp.guard.lids.tolist() and len(guard["centres"]) == 6
     assert len(guard["rest"]) == len(guard["hold"]) == len(guard["floors"]) == len(guard["lids"])
+    assert guard["upper"] == warp.guard.upper.tolist() and guard["soft"] == warp.guard.soft
+    assert len(guard["upper_eye"]) == len(guard["upper_floor"]) == len(guard["upper"]) > 0
 
 
 def test_ack_carries_the_request_as_applied():
