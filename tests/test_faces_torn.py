@@ -19,10 +19,10 @@ from streamer.rigs import load_rig
 DATA = Path(__file__).resolve().parent / "data" / "animface"
 #: (take, drive, Θ) -> torn frames counted on 2026-12-17 (of 1590 Jaw frames, 1499 Cheeks frames), not yet fixed.
 NOT_YET = {
-    ("JawMoCap", "markers", 1.0): 43, ("JawMoCap", "markers", 2.0): 290,
-    ("CheeksMoCap", "markers", 1.0): 457, ("CheeksMoCap", "markers", 2.0): 911,
-    ("JawMoCap", "muscles", 1.0): 1494, ("JawMoCap", "muscles", 2.0): 1556,
-    ("CheeksMoCap", "muscles", 1.0): 1395, ("CheeksMoCap", "muscles", 2.0): 1476,
+    ("JawMoCap", "markers", 2.0): 228,
+    ("CheeksMoCap", "markers", 1.0): 450, ("CheeksMoCap", "markers", 2.0): 846,
+    ("JawMoCap", "muscles", 1.0): 1486, ("JawMoCap", "muscles", 2.0): 1556,
+    ("CheeksMoCap", "muscles", 1.0): 1317, ("CheeksMoCap", "muscles", 2.0): 1398,
 }
 
 

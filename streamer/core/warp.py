@@ -68,7 +68,7 @@ LID_RIM = 2.0
 LID_GAP = 0.04
 LID_SOFT = 0.05
 #: Lid vertices keep at least this fraction of their rest distance outside the eyeball.
-LID_CLEARANCE_KEPT = 0.5
+LID_CLEARANCE_KEPT = 0.8
 #: Vertices this far (rig units) outside an eyeball at rest are lid vertices the guard watches.
 LID_ZONE = 8.0
 #: Lid vertices this close to their eyeball at rest (the lid's rim, which lies on the ball) are held at their rest
