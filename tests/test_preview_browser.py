@@ -172,8 +172,9 @@ def test_page_shows_marker_and_muscle_views_input_beside_exaggerated(tmp_path):
                 gaps, mesh_gaps, spreads = [], [], []
                 for _ in range(8):
                     page.wait_for_timeout(150)
-                    got = page.evaluate("({markers: preview.viewVertices('markers'), input: preview.viewVertices("
-                                        "'input'), muscles: preview.viewVertices('muscles'), frame: preview.lastDrawn})")
+                    got = page.evaluate("({markers: preview.viewVertices('markers'), "
+                                        "input: preview.viewVertices('input'), "
+                                        "muscles: preview.viewVertices('muscles'), frame: preview.lastDrawn})")
                     for view, key in (("markers", "exag"), ("input", "orig")):
                         vertices = np.asarray(got[view], dtype=np.float64).reshape(-1, 3)
                         targets = _registered(got["frame"], key, solver)
@@ -231,7 +232,8 @@ def test_page_shows_marker_and_muscle_views_input_beside_exaggerated(tmp_path):
                 page.mouse.move(box["x"] + 320, box["y"] + 230, steps=5)
                 page.mouse.up()
                 camera = page.evaluate("({yaw: preview.camera.yaw, pitch: preview.camera.pitch})")
-                assert camera["yaw"] == pytest.approx(-1.2, abs=0.05) and camera["pitch"] == pytest.approx(0.3, abs=0.05)
+                assert camera["yaw"] == pytest.approx(-1.2, abs=0.05)
+                assert camera["pitch"] == pytest.approx(0.3, abs=0.05)
                 page.wait_for_timeout(300)
                 page.screenshot(path=str(ARTIFACTS / "preview-orbit.png"))
                 turned = canvas_png(page)
