@@ -1,6 +1,7 @@
 """The daemon's WebSocket and HTTP side on a running daemon: hello then every frame, a stalled client that does not
 stop the others, control from the daemon's own page only (or a listed origin), the page and /status served."""
 
+import contextlib
 import http.client
 import json
 import socket
@@ -280,14 +281,15 @@ def test_a_flood_of_control_messages_is_answered_in_order_and_frames_keep_flowin
     """A page that sends 2,000 control messages as fast as its socket takes them, while frames stream: each message
     is handed to the frame path one at a time (the page's reader waits for each answer), so every one is answered
     in order, the last value is the one in effect, and no frame is lost meanwhile."""
-    files = live_files()
-    data = files["excerpt"].reorder(files["calibration_obj"].markers).frames
-    collector = UdpCollector()
-    daemon = make_daemon(collector)
-    tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    page = Reader(f"ws://{daemon.ws}/stream", origin=f"http://{daemon.ws}")
+    data = live_files()["excerpt"].reorder(live_files()["calibration_obj"].markers).frames
     values = [1.0 + (i % 100) / 100 for i in range(2000)]
-    try:
+    with contextlib.ExitStack() as stack:
+        collector = stack.enter_context(contextlib.closing(UdpCollector()))
+        daemon = make_daemon(collector)
+        stack.callback(daemon.stop)
+        page = stack.enter_context(contextlib.closing(Reader(f"ws://{daemon.ws}/stream",
+                                                             origin=f"http://{daemon.ws}")))
+        tx = stack.enter_context(socket.socket(socket.AF_INET, socket.SOCK_DGRAM))
         wait_for(lambda: page.of_type("hello"), 10, what="the hello")
         for i, value in enumerate(values):
             page.connection.send(json.dumps({"type": "set_rate", "value": value}))
@@ -296,11 +298,6 @@ def test_a_flood_of_control_messages_is_answered_in_order_and_frames_keep_flowin
         wait_for(lambda: len(page.of_type("ack")) == len(values), 60, what="every answer")
         wait_for(lambda: len(collector.frames()) == len(values) // 10, 20, what="every frame at the output")
         status = daemon.status()
-    finally:
-        tx.close()
-        page.close()
-        daemon.stop()
-        collector.close()
     assert [a["request"]["value"] for a in page.of_type("ack")] == pytest.approx(values)
     assert status["state"]["rate"] == pytest.approx(values[-1])
     assert sorted(collector.frames()) == list(range(len(values) // 10))

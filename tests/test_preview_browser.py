@@ -30,6 +30,17 @@ SETTLE_FRAMES = 50
 pytestmark = pytest.mark.skipif(not Path(CHROMIUM).exists(), reason=f"no Chromium at {CHROMIUM}")
 
 
+def open_page(p, tmp_path, url: str, width: int, errors: list):
+    """Headless Chromium on ``url`` in a fresh profile, the page's script errors collected in ``errors``;
+    (context, page): the caller closes the context."""
+    context = p.chromium.launch_persistent_context(str(tmp_path / "profile"), executable_path=CHROMIUM, args=FLAGS,
+                                                   headless=True, viewport={"width": width, "height": 560})
+    page = context.new_page()
+    page.on("pageerror", lambda exc: errors.append(str(exc)))
+    page.goto(url)
+    return context, page
+
+
 def canvas_png(page) -> np.ndarray:
     from PIL import Image
 
@@ -49,13 +60,8 @@ def test_page_shows_the_face_moving_and_its_slider_sets_the_rate(tmp_path):
     errors = []
     try:
         with playwright.sync_playwright() as p:
-            context = p.chromium.launch_persistent_context(
-                str(tmp_path / "profile"), executable_path=CHROMIUM, args=FLAGS, headless=True,
-                viewport={"width": 900, "height": 560})
+            context, page = open_page(p, tmp_path, f"http://{daemon.ws}/", 900, errors)
             try:
-                page = context.new_page()
-                page.on("pageerror", lambda exc: errors.append(str(exc)))
-                page.goto(f"http://{daemon.ws}/")
                 page.wait_for_function("window.preview && preview.hello && preview.drawCount > 10 && "
                                        "preview.basisReceived === preview.hello.mesh.basis_channels", timeout=30000)
                 hello = page.evaluate("({control: preview.hello.control, mesh: !!preview.hello.mesh, "
@@ -153,13 +159,8 @@ def test_page_shows_marker_and_muscle_views_input_beside_exaggerated(tmp_path):
     errors = []
     try:
         with playwright.sync_playwright() as p:
-            context = p.chromium.launch_persistent_context(
-                str(tmp_path / "profile"), executable_path=CHROMIUM, args=FLAGS, headless=True,
-                viewport={"width": 1280, "height": 560})
+            context, page = open_page(p, tmp_path, f"http://{daemon.ws}/", 1280, errors)
             try:
-                page = context.new_page()
-                page.on("pageerror", lambda exc: errors.append(str(exc)))
-                page.goto(f"http://{daemon.ws}/")
                 page.wait_for_function("window.preview && preview.hello && preview.drawCount > 10 && "
                                        "preview.basisReceived === preview.hello.mesh.basis_channels && "
                                        "preview.warpReceived === preview.hello.mesh.warp.markers.length",

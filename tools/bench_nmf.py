@@ -73,6 +73,15 @@ def time_it(fn, repeats):
 _FAST = {"reassoc", "contract"}
 
 
+@njit(fastmath=_FAST, inline="always")
+def _row_dot(b, i, e):
+    """(B E)_ij for one nonzero: row i of the basis against frame j's weights."""
+    a = 0.0
+    for k in range(b.shape[1]):
+        a += b[i, k] * e[k]
+    return a
+
+
 @njit(fastmath=_FAST)
 def _csc_sweep(indptr, rows, vals, b, et, numer_b, update_e, want_d, floor):
     n, r = b.shape
@@ -89,10 +98,7 @@ def _csc_sweep(indptr, rows, vals, b, et, numer_b, update_e, want_d, floor):
             ne[:] = 0.0
             for p in range(indptr[j], indptr[j + 1]):
                 i = rows[p]
-                a = 0.0
-                for k in range(r):
-                    a += b[i, k] * e[k]
-                q = vals[p] / a
+                q = vals[p] / _row_dot(b, i, e)
                 for k in range(r):
                     ne[k] += q * b[i, k]
             for k in range(r):
@@ -100,10 +106,7 @@ def _csc_sweep(indptr, rows, vals, b, et, numer_b, update_e, want_d, floor):
                 e[k] = v if v > floor else floor
         for p in range(indptr[j], indptr[j + 1]):
             i = rows[p]
-            a = 0.0
-            for k in range(r):
-                a += b[i, k] * e[k]
-            q = vals[p] / a
+            q = vals[p] / _row_dot(b, i, e)
             for k in range(r):
                 numer_b[i, k] += q * e[k]
             if want_d:
