@@ -41,6 +41,14 @@ def open_page(p, tmp_path, url: str, width: int, errors: list):
     return context, page
 
 
+def stop(replay, daemon) -> None:
+    """End the replay feeding the daemon, then the daemon."""
+    replay.terminate()
+    replay.wait(5)
+    daemon.stop()
+    daemon.close()
+
+
 def canvas_png(page) -> np.ndarray:
     from PIL import Image
 
@@ -100,10 +108,7 @@ def test_page_shows_the_face_moving_and_its_slider_sets_the_rate(tmp_path):
             finally:
                 context.close()
     finally:
-        replay.terminate()
-        replay.wait(5)
-        daemon.stop()
-        daemon.close()
+        stop(replay, daemon)
         collector.close()
     assert errors == []
     out = collector.frames()
@@ -247,8 +252,5 @@ def test_page_shows_marker_and_muscle_views_input_beside_exaggerated(tmp_path):
             finally:
                 context.close()
     finally:
-        replay.terminate()
-        replay.wait(5)
-        daemon.stop()
-        daemon.close()
+        stop(replay, daemon)
     assert errors == []
