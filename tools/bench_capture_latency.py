@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import argparse
 import asyncio
-import socket
 import subprocess
 import sys
 import threading
@@ -99,12 +98,12 @@ class RawReceiver(Receiver):
 
     def _run(self):
         while self._running:
-            try:
-                data = self.sock.recv(65536)
-            except (socket.timeout, OSError):
+            received = self.receive()
+            if received is None:
                 continue
+            data, _, now = received
             number = int.from_bytes(data[4:8], "little", signed=True)  # the payload starts with the frame number
-            self.frames[number] = (time.perf_counter(), None)
+            self.frames[number] = (now, None)  # the read time, as this benchmark's figures were measured
 
 
 def measure(kind: str, path, take, rate: float, seconds: float) -> tuple[float, float, int, int]:

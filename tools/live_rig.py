@@ -124,26 +124,33 @@ class Receiver:
         self.thread = threading.Thread(target=self._run, daemon=True)
         self.thread.start()
 
+    def receive(self):
+        """The next datagram: (bytes, delivery time, read time) on the perf_counter clock, or None (timeout)."""
+        try:
+            data, cmsgs, _, _ = self.sock.recvmsg(65536, socket.CMSG_SPACE(16))
+        except (socket.timeout, OSError):
+            return None
+        now = time.perf_counter()
+        delivered = now
+        for level, kind, value in cmsgs:
+            if level == socket.SOL_SOCKET and kind == SO_TIMESTAMPNS and len(value) >= 16:
+                seconds, nanoseconds = struct.unpack("qq", value[:16])
+                # The kernel's stamp is wall-clock time: moved onto perf_counter by the two clocks read now.
+                delivered = seconds + nanoseconds * 1e-9 - time.time() + time.perf_counter()
+        return data, min(delivered, now), now
+
     def _run(self):
         assembler = OutputAssembler()
-        ancillary = socket.CMSG_SPACE(16)
         while self._running:
-            try:
-                data, cmsgs, _, _ = self.sock.recvmsg(65536, ancillary)
-            except (socket.timeout, OSError):
+            received = self.receive()
+            if received is None:
                 continue
-            now = time.perf_counter()
-            delivered = now
-            for level, kind, value in cmsgs:
-                if level == socket.SOL_SOCKET and kind == SO_TIMESTAMPNS and len(value) >= 16:
-                    seconds, nanoseconds = struct.unpack("qq", value[:16])
-                    # The kernel's stamp is wall-clock time: moved onto perf_counter by the two clocks read now.
-                    delivered = seconds + nanoseconds * 1e-9 - time.time() + time.perf_counter()
+            data, delivered, now = received
             for kind, number, _, values in assembler.feed(data):
                 if kind == "markers":
                     if number in self.frames:
                         self.duplicates += 1
-                    self.frames[number] = (min(delivered, now), values)
+                    self.frames[number] = (delivered, values)
                     self.read_at[number] = now
 
     def close(self):

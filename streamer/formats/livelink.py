@@ -83,8 +83,7 @@ def frame_rate_fraction(fps: float) -> tuple[int, int]:
 
 def yaw_pitch_roll(rotation: np.ndarray) -> tuple[float, float, float]:
     """(yaw, pitch, roll) radians with R = Ry(yaw) Rx(pitch) Rz(roll) (module docstring)."""
-    (_, _, r02), (r10, r11, r12), (_, _, r22) = np.asarray(rotation, dtype=np.float64).tolist()
-    return math.atan2(r02, r22), math.asin(max(-1.0, min(1.0, -r12))), math.atan2(r10, r11)
+    return _yaw_pitch_roll(np.ascontiguousarray(rotation, dtype=np.float64))
 
 
 def _string(text: str, what: str) -> bytes:
@@ -146,6 +145,12 @@ _NO_POSE = np.zeros((0, 0))
 
 
 @njit(cache=True)
+def _yaw_pitch_roll(m):
+    """:func:`yaw_pitch_roll` of the rotation in the top-left 3 x 3 of ``m``."""
+    return math.atan2(m[0, 2], m[2, 2]), math.asin(max(-1.0, min(1.0, -m[1, 2]))), math.atan2(m[1, 0], m[1, 1])
+
+
+@njit(cache=True)
 def _packet_values(values, pose, out):
     """The packet's 61 values, native float32: the blend shapes with a non-finite value as 0, clipped to 0..1;
     the head's yaw, pitch and roll (:func:`yaw_pitch_roll`) from a (4, 4) pose whose rotation is finite, else 0;
@@ -161,6 +166,4 @@ def _packet_values(values, pose, out):
         out[i] = 0.0
     if pose.shape[0] == 4 and np.isfinite(pose[:3, :3]).all():
         head = values.shape[0]
-        out[head] = math.atan2(pose[0, 2], pose[2, 2])
-        out[head + 1] = math.asin(max(-1.0, min(1.0, -pose[1, 2])))
-        out[head + 2] = math.atan2(pose[1, 0], pose[1, 1])
+        out[head], out[head + 1], out[head + 2] = _yaw_pitch_roll(pose)
