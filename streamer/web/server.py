@@ -32,6 +32,10 @@ from pathlib import Path
 from urllib.parse import parse_qs, urlsplit
 
 from websockets.asyncio.server import broadcast, serve
+from websockets.datastructures import Headers
+from websockets.exceptions import ConnectionClosed
+from websockets.http11 import Response
+from websockets.protocol import State
 
 from streamer.errors import ClientRefused, UsageError
 from streamer.formats import wire
@@ -244,10 +248,6 @@ class WebServer:
     # ------------------------------------------------------------------------------------------ HTTP + WebSocket
 
     async def _process_request(self, connection, request):
-        from websockets.datastructures import Headers
-        from websockets.http11 import Response
-        from websockets.protocol import State
-
         def respond(status: http.HTTPStatus, body: bytes, content_type: str = "text/plain; charset=utf-8"):
             headers = Headers([("Content-Type", content_type), ("Content-Length", str(len(body))),
                                ("Cache-Control", "no-store"), ("X-Content-Type-Options", "nosniff"),
@@ -289,8 +289,6 @@ class WebServer:
         return respond(http.HTTPStatus.NOT_FOUND, b"not found\n")
 
     async def _handle(self, connection) -> None:
-        from websockets.exceptions import ConnectionClosed
-
         # A fixed, small kernel send buffer (instead of loopback's autotuned megabytes): a client that stops
         # reading then holds only a few frames in flight, and its queue drops the oldest instead of the kernel
         # keeping seconds of stale frames for it.
@@ -334,8 +332,6 @@ class WebServer:
     async def _write(self, client, writer: "_Writer") -> None:
         """The client's writer: what :meth:`_write_now` leaves (bulk, long messages, a connection that is behind),
         awaited, in lane order."""
-        from websockets.exceptions import ConnectionClosed
-
         connection, wake = writer.connection, writer.wake
         try:
             while not client.closed:
