@@ -130,7 +130,8 @@ def _muscle_from_json(entry, where):
             ring_depth=math.inf if ring.get("depth") is None else float(ring["depth"]),
             ring_anchor=float(ring.get("anchor", 0.0)))
         return SphincterMuscle(name=entry["name"], centre=entry["centre"], semi_axes=axes,
-                               push=float(entry.get("push", 0.0)), low=low, high=high, **extra)
+                               push=float(entry.get("push", 0.0)), low=low, high=high,
+                               core=float(entry.get("core", 0.0)), **extra)
     if kind == "slide":
         return JawSlide(name=entry["name"], direction=entry["direction"], low=low, high=high)
     if kind == "region":
@@ -266,6 +267,8 @@ def rig_to_json(rig: Rig) -> dict:
             axes = [None if not math.isfinite(a) else round(float(a), 4) for a in m.semi_axes]
             muscles.append({"name": m.name, "type": "sphincter", "centre": _r(m.centre), "semi_axes": axes,
                             "push": m.push, "range": [m.low, m.high]})
+            if m.core:    # absent = 0: the published squeeze
+                muscles[-1]["core"] = m.core
             if m.ring_pull:   # absent = the published sphincter
                 muscles[-1]["orbital_ring"] = {
                     "semi_axes": _r(m.ring_axes), "width": m.ring_width, "pull": m.ring_pull,

@@ -263,6 +263,12 @@ class SphincterMuscle:
         ring_anchor: signed x offset from the centre of the ring's bony anchor (0: none). The orbital fibres arise
             from the medial orbital margin and loop back to it, so the skin there stays and the pull is drawn toward
             the nose's side: the weight fades smoothly from the centre's x to zero at the anchor's x and beyond.
+        core: in-plane radius (rig units) inside which the squeeze fades linearly to nothing at the centre (0, the
+            default: the published sphincter). The published squeeze moves every point inside the ellipse by
+            ``k f lx`` whatever its distance from the centre, so points either side of the centre are pulled
+            through one another: the lips' midline, which sits on the mouth's centre, folds at any contraction.
+            Dividing by ``max(|p|, core)`` instead of ``|p|`` makes the field continuous there (a uniform squeeze
+            of the core, which the collapse guard bounds like any other).
     """
 
     name: str
@@ -276,6 +282,7 @@ class SphincterMuscle:
     ring_pull: float = 0.0
     ring_depth: float = math.inf
     ring_anchor: float = 0.0
+    core: float = 0.0
     kind = "sphincter"
 
     def __post_init__(self):
@@ -306,6 +313,10 @@ class SphincterMuscle:
         if not math.isfinite(anchor):
             raise UsageError(f"{self.name}: the orbital ring's anchor must be finite, got {self.ring_anchor}")
         object.__setattr__(self, "ring_anchor", anchor)
+        core = float(self.core)
+        if not (math.isfinite(core) and core >= 0):
+            raise UsageError(f"{self.name}: the core radius must be finite and >= 0, got {self.core}")
+        object.__setattr__(self, "core", core)
 
     def ring_weight(self, points: np.ndarray) -> np.ndarray:
         """(N,) the orbital ring's weight ``w`` at ``points`` (N, 3) (class docstring); zeros without a ring."""
@@ -338,9 +349,10 @@ class SphincterMuscle:
         inside = (f >= 0) & (rho > 0)
         f = np.where(inside, f, 0.0)
         safe_rho = np.where(inside, rho, 1.0)
+        reach = np.maximum(safe_rho, self.core)       # the published form: |p|; inside the core: the core
         v = np.zeros_like(p)
-        v[:, 0] = -f * lx * x / safe_rho
-        v[:, 1] = -f * ly * y / safe_rho
+        v[:, 0] = -f * lx * x / reach
+        v[:, 1] = -f * ly * y / reach
         v[:, 2] = f * self.push
         c = np.where(inside, (v[:, 0] * x + v[:, 1] * y) / safe_rho**2, 0.0)
         if self.ring_pull:
