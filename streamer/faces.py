@@ -20,6 +20,7 @@ import numpy as np
 from streamer import render
 from streamer.core.solve import ContractionSolver
 from streamer.core.solved import SolvedTake, solve_take
+from streamer.core.meshcheck import MeshChecker
 from streamer.core.warp import EyeGuard, marker_warp
 from streamer.errors import UsageError
 
@@ -184,10 +185,27 @@ def lid_guard(rig) -> EyeGuard:
 _LID_GUARDS: dict = {}
 
 
+def skin_checker(rig) -> MeshChecker:
+    """The rig's :class:`~streamer.core.meshcheck.MeshChecker`, made once per rig."""
+    checker = _CHECKERS.get(id(rig))
+    if checker is None or checker[0] is not rig:
+        checker = _CHECKERS[id(rig)] = (rig, MeshChecker(rig.vertices, rig.triangles, rig.deformable))
+    return checker[1]
+
+
+_CHECKERS: dict = {}
+
+
+def intact(rig, vertices) -> np.ndarray:
+    """``vertices`` of ``rig`` as every picture draws them: the lids slid over the eyeballs (the lid guard), then
+    whatever would still be torn held back toward rest (:meth:`~streamer.core.meshcheck.MeshChecker.hold_intact`)."""
+    return skin_checker(rig).hold_intact(lid_guard(rig).apply(vertices))
+
+
 def rig_scene(rig, contractions, markers: bool = False) -> Scene:
     """``rig`` deformed by ``contractions`` (C,), lids kept on the eyeballs; with ``markers`` its first marker set
     drawn on the face."""
-    vertices = lid_guard(rig).apply(deform(rig, contractions))
+    vertices = intact(rig, deform(rig, contractions))
     return Scene(vertices, rig_marker_layer(rig, vertices) if markers else ())
 
 
@@ -354,12 +372,12 @@ class TakeFaces:
         if self.drive == "markers":
             points = face.original[frame] if which == "original" else face.exaggerated[frame]
             # The warp was built on the solver's marker points, in their order: the targets' order.
-            return self.warps[i].vertices(points)
+            return intact(self.rigs[i], self.warps[i].unguarded(points))
         if which == "original":
             raise UsageError("the muscles drive has no input face (the solve sees only the exaggerated markers)")
         # The muscles move the lids through the eyeballs at the top of their ranges (the lids' sphincters): the
         # picture keeps them on the balls as the markers drive does.
-        return lid_guard(self.rigs[i]).apply(deform(self.rigs[i], face.solved.contractions[frame]))
+        return intact(self.rigs[i], deform(self.rigs[i], face.solved.contractions[frame]))
 
 
 def solve_faces(take, calibration, rigs, rates, neutral: tuple[int, int] | None = None,

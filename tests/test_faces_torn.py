@@ -1,7 +1,8 @@
 """No torn geometry: the mesh of every frame of both shared AnimFace takes (calibrated with defaults), at Θ = 1 and
-2, by both drives, checked by streamer/core/meshcheck.py (lids in the eyeballs, triangles folded over, edges torn
-or crushed beyond 4 times). What is not yet intact is marked as an expected failure with the figures measured on
-2026-12-17 (a strict one: the day it passes, the mark must go)."""
+2, by both drives, as every picture draws it (``TakeFaces.vertices``), checked by streamer/core/meshcheck.py (lids
+in the eyeballs, triangles folded over, edges torn or crushed beyond 4 times). Before the mouth's sphincter had its
+core and the pictures held torn skin back, 228 to 1556 frames of the 1590 (Jaw) and 1499 (Cheeks) tore, by case
+(docs/preview.md)."""
 
 from __future__ import annotations
 
@@ -17,13 +18,6 @@ from streamer.formats.takes import read_take
 from streamer.rigs import load_rig
 
 DATA = Path(__file__).resolve().parent / "data" / "animface"
-#: (take, drive, Θ) -> torn frames counted on 2026-12-17 (of 1590 Jaw frames, 1499 Cheeks frames), not yet fixed.
-NOT_YET = {
-    ("JawMoCap", "markers", 2.0): 228,
-    ("CheeksMoCap", "markers", 1.0): 450, ("CheeksMoCap", "markers", 2.0): 846,
-    ("JawMoCap", "muscles", 1.0): 1486, ("JawMoCap", "muscles", 2.0): 1556,
-    ("CheeksMoCap", "muscles", 1.0): 1317, ("CheeksMoCap", "muscles", 2.0): 1398,
-}
 
 
 @pytest.fixture(scope="module")
@@ -43,10 +37,7 @@ def solved(tmp_path_factory):
     return out
 
 
-CASES = [pytest.param(take, drive, rate, id=f"{take}-{drive}-{rate:g}",
-                      marks=[pytest.mark.xfail(strict=True, reason=f"{NOT_YET[take, drive, rate]} torn frames "
-                                                                   "measured")] if (take, drive, rate) in NOT_YET
-                      else [])
+CASES = [pytest.param(take, drive, rate, id=f"{take}-{drive}-{rate:g}")
          for take in ("JawMoCap", "CheeksMoCap") for drive in faces.DRIVES for rate in (1.0, 2.0)]
 
 

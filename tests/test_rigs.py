@@ -263,6 +263,9 @@ def test_project_rig_round_trips_through_the_format(tmp_path, face):
     assert again.channels == face.channels
     assert np.array_equal(again.ranges, face.ranges)
     assert [m.kind for m in again.muscles] == [m.kind for m in face.muscles]
+    sphincters = [(m.name, m.core) for m in face.muscles if m.kind == "sphincter"]
+    assert [(m.name, m.core) for m in again.muscles if m.kind == "sphincter"] == sphincters
+    assert dict(sphincters)["Orbicularis_Oris"] > 0          # the mouth's squeeze keeps its midline whole
     assert again.landmarks.names == face.landmarks.names
     assert again.marker_set("animface").regions == face.marker_set("animface").regions
     assert again.expressions == face.expressions

@@ -526,6 +526,9 @@ JAW_PIVOT = np.array([0.0, -55.0, -95.0])
 #: The mandible's other motions: protrusion (+z) and a lateral shift (+x, toward the subject's left), in mm.
 JAW_SLIDES = [("jaw_forward", (0.0, 0.0, 1.0), (-4.0, 14.0)), ("jaw_left", (1.0, 0.0, 0.0), (-10.0, 10.0))]
 ORIS_AXES, ORIS_PUSH, ORIS_HIGH = (44.0, 25.0, 35.0), 7.0, 1.0
+#: The mouth's sphincter squeezes uniformly inside this radius (SphincterMuscle.core): the lips' midline sits on
+#: its centre, where the published squeeze would pull the two sides through each other at any contraction.
+ORIS_CORE = 44.0
 OCULI_AXES, OCULI_HIGH = (25.0, 21.0, 22.0), 0.4
 #: Orbicularis oculi's orbital part (SphincterMuscle's orbital ring), on the same channel as the palpebral part
 #: above (one nerve drives both). Anatomy, not fitted to a take: an adult orbit's opening is about 40 x 35 mm, so
@@ -609,7 +612,7 @@ def make_muscles(surface):
     # Sort into the book's order: left and right of each muscle, muscles in LINEAR's order.
     mouth_centre = skin_point(surface, 0.0, MOUTH_Y, 8.0)
     oris = SphincterMuscle("Orbicularis_Oris", centre=mouth_centre, semi_axes=ORIS_AXES, push=ORIS_PUSH,
-                           low=0.0, high=ORIS_HIGH)
+                           low=0.0, high=ORIS_HIGH, core=ORIS_CORE)
     eyes = []
     for side, sgn in (("Left", 1.0), ("Right", -1.0)):
         c = np.array([sgn * EYE_CENTRE[0], EYE_CENTRE[1], CORNEA_Z - 3.0])
@@ -652,7 +655,7 @@ def set_ranges(muscles, vertices, deformable, marker_support):
                                     m.bulge, m.bulge_radius, m.outward))
         else:
             out.append(SphincterMuscle(m.name, m.centre, m.semi_axes, m.push, 0.0, high, m.ring_axes, m.ring_width,
-                                       m.ring_pull, m.ring_depth, m.ring_anchor))
+                                       m.ring_pull, m.ring_depth, m.ring_anchor, m.core))
     return out
 
 

@@ -7,7 +7,11 @@
 * **Lids in the eyeballs**: a skin vertex or edge midpoint near an eyeball (within its radius plus ``LID_ZONE``
   at rest) closer to the ball's centre than its radius: the lid behind or through the ball.
 
-Pure: arrays in, counts out.
+:meth:`MeshChecker.hold_intact` is the one remedy, the last step before a face is drawn: where a deformation
+would tear the skin it scales the displacement back toward the rest pose, locally and continuously (module
+constants ``HOLD_*``), and leaves every intact part of the face exactly as it was.
+
+Pure: arrays in, counts (or arrays) out.
 """
 
 from __future__ import annotations
@@ -15,6 +19,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+import scipy.sparse as sp
+from scipy.sparse.csgraph import dijkstra
 
 from streamer.core.warp import LID_ZONE, eyeballs
 
@@ -25,6 +31,20 @@ FLIP_DEGREES = 90.0
 STRETCH_LIMIT = 4.0
 #: A lid vertex this much (rig units) inside its eyeball counts as in it (rounding aside).
 INSIDE_TOLERANCE = 1e-6
+#: ``hold_intact`` keeps the skin inside tighter bounds than the checker's, so that the lid guard after it (which
+#: moves lid vertices by fractions of a millimetre) cannot carry it over them.
+HOLD_FLIP_DEGREES = 80.0
+HOLD_STRETCH = 3.6
+HOLD_LID_MARGIN = 0.05
+#: How fast the held-back fraction ``t`` of a displacement recovers away from a tear: along an edge, ``t`` may
+#: change by no more than what adds this strain to the edge (``HOLD_FADE`` times its rest length over the larger
+#: displacement of its two ends), so the held-back patch fades into the free skin without a crease, widely where
+#: the skin moves far (the jaw) and within a ring or two where it hardly moves.
+HOLD_FADE = 0.3
+#: Rounds of scaling back; each finds, per faulty element, the largest intact fraction of its displacement.
+HOLD_ROUNDS = 8
+#: Bisection steps for that fraction (2^-12: finer than the eye can see).
+HOLD_BISECTIONS = 12
 
 
 @dataclass(frozen=True)
@@ -68,10 +88,94 @@ class MeshChecker:
             mids = 0.5 * (self.rest[self.edges[:, 0]] + self.rest[self.edges[:, 1]])
             near_e = np.flatnonzero(np.linalg.norm(mids - centre, axis=1) < radius + LID_ZONE)
             self.balls.append((centre, radius, near_v, near_e))
+        # The hold's lid points (vertices, and edges by their midpoints) and how near each may come to its ball's
+        # centre: a point on the ball at rest may stay there, so no floor is above the point's rest distance.
+        self.lid_points = []
+        for centre, radius, near_v, near_e in self.balls:
+            for elements in (near_v[:, None], self.edges[near_e]):
+                floor = np.minimum(radius + HOLD_LID_MARGIN,
+                                   np.linalg.norm(self.rest[elements].mean(axis=1) - centre, axis=1) - 1e-9)
+                self.lid_points.append((centre, elements, floor))
 
     def _normals(self, v):
-        a, b, c = v[self.triangles[:, 0]], v[self.triangles[:, 1]], v[self.triangles[:, 2]]
-        return np.cross(b - a, c - a)
+        a = v[self.triangles[:, 0]]
+        return _cross(v[self.triangles[:, 1]] - a, v[self.triangles[:, 2]] - a)
+
+    def _fade(self, t, d):
+        """``t`` lowered where a neighbour's is lower, so that it recovers along each edge by at most ``HOLD_FADE``
+        times the edge's rest length over its ends' larger displacement ``d``: the shortest paths from every held
+        vertex (a virtual source joined to each vertex ``u`` by an edge of weight ``t[u]``)."""
+        held = np.flatnonzero(t < 1.0)
+        if not len(held):
+            return t
+        n = len(t)
+        reach = np.maximum(np.linalg.norm(d[self.edges[:, 0]], axis=1), np.linalg.norm(d[self.edges[:, 1]], axis=1))
+        step = HOLD_FADE * self.rest_lengths / np.maximum(reach, 1e-12) + 1e-12     # dijkstra skips 0 weights
+        rows = np.concatenate([self.edges[:, 0], self.edges[:, 1], np.full(len(held), n)])
+        cols = np.concatenate([self.edges[:, 1], self.edges[:, 0], held])
+        weights = np.concatenate([step, step, t[held] + 1e-12])
+        graph = sp.csr_matrix((weights, (rows, cols)), shape=(n + 1, n + 1))
+        from_held = dijkstra(graph, indices=n, limit=1.0 + 1e-9)[:n]
+        return np.minimum(t, np.maximum(from_held - 1e-12, 0.0))
+
+    def _faulty(self, v, cos_limit):
+        """The faulty elements of ``v`` by the hold's bounds: ``[(vertex ids (E, m), test, payload), ...]``, one
+        entry per kind (triangles, edges, lid points per eyeball); ``test(w, payload)`` says which of the elements
+        at positions ``w`` (E, m, 3) are still faulty."""
+        out = []
+        bad = _flipped(v[self.triangles], self.rest_normals, cos_limit)
+        if bad.any():
+            out.append((self.triangles[bad], _flipped, (self.rest_normals[bad], cos_limit)))
+        bad = _stretched(v[self.edges], self.rest_lengths, HOLD_STRETCH)
+        if bad.any():
+            out.append((self.edges[bad], _stretched, (self.rest_lengths[bad], HOLD_STRETCH)))
+        for centre, elements, floor in self.lid_points:
+            bad = _inside(v[elements], centre, floor)
+            if bad.any():
+                out.append((elements[bad], _inside, (centre, floor[bad])))
+        return out
+
+    def hold_intact(self, vertices) -> np.ndarray:
+        """``vertices`` (V, 3) with every torn part of the skin scaled back toward the rest pose (a copy).
+
+        Each vertex keeps a fraction ``t`` of its displacement from rest (1 where the skin is intact). Per round,
+        each faulty element (a triangle turned more than ``HOLD_FLIP_DEGREES``, an edge stretched or crushed
+        beyond ``HOLD_STRETCH``, a lid point within ``HOLD_LID_MARGIN`` of the inside of its eyeball) finds by
+        bisection the largest fraction of its vertices' current displacements at which it is intact (at 0 it is
+        at rest, which is); each vertex's ``t`` is scaled by the smallest fraction of its elements, and ``t`` is
+        then made to recover by at most ``HOLD_FADE`` per edge away from there. Every step is continuous in the
+        input, so a face moving smoothly into a tear is held back smoothly, with no pop between frames. After
+        ``HOLD_ROUNDS`` rounds, whatever is still torn (a tangle of several muscles) is put at rest, round by round
+        (each round puts at least one more vertex at rest, and a mesh at rest is intact), so the result is intact
+        by these bounds, always.
+        """
+        v = np.array(vertices, dtype=np.float64, copy=True)
+        d = v - self.rest
+        t = np.ones(len(v))
+        cos_limit = float(np.cos(np.radians(HOLD_FLIP_DEGREES)))
+        for round_ in range(HOLD_ROUNDS + len(v) + 1):
+            faulty = self._faulty(v, cos_limit)
+            if not faulty:
+                self.last_rounds = round_
+                return v
+            scale = np.ones(len(v))
+            moved = t[:, None] * d
+            for elements, test, payload in faulty:
+                if round_ >= HOLD_ROUNDS:        # still torn: at rest
+                    scale[elements.ravel()] = 0.0
+                    continue
+                low, high = np.zeros(len(elements)), np.ones(len(elements))
+                rest, step = self.rest[elements], moved[elements]
+                for _ in range(HOLD_BISECTIONS):
+                    mid = 0.5 * (low + high)
+                    # Each element scaled by its own fraction (a vertex two elements share takes each's in turn).
+                    torn = test(rest + mid[:, None, None] * step, *payload)
+                    high = np.where(torn, mid, high)
+                    low = np.where(torn, low, mid)
+                np.minimum.at(scale, elements.ravel(), np.repeat(low, elements.shape[1]))
+            t = self._fade(t * scale, d)
+            v = self.rest + t[:, None] * d
+        return self.rest.copy()      # not reached: each last-resort round puts one more vertex at rest
 
     def check(self, vertices) -> MeshFaults:
         v = np.asarray(vertices, dtype=np.float64)
@@ -90,3 +194,32 @@ class MeshChecker:
             deepest = max(deepest, float(depth.max(initial=0.0)))
         return MeshFaults(flipped=flipped, stretched=stretched, lid_inside=inside,
                           worst_stretch=float(ratio.max(initial=1.0)), deepest=max(deepest, 0.0))
+
+
+def _flipped(w, rest_normals, cos_limit):
+    """(E,) which triangles at ``w`` (E, 3, 3) turned further than ``cos_limit`` from ``rest_normals``."""
+    normals = _cross(w[:, 1] - w[:, 0], w[:, 2] - w[:, 0])
+    length = np.linalg.norm(normals, axis=1)
+    cos = np.einsum("ij,ij->i", normals, rest_normals) / np.maximum(length, 1e-300)
+    return (cos < cos_limit) | (length == 0)
+
+
+def _stretched(w, rest_lengths, limit):
+    """(E,) which edges at ``w`` (E, 2, 3) are longer or shorter than ``limit`` times their rest lengths."""
+    lengths = np.linalg.norm(w[:, 1] - w[:, 0], axis=1)
+    return np.maximum(lengths / rest_lengths, rest_lengths / np.maximum(lengths, 1e-300)) > limit
+
+
+def _inside(w, centre, floor):
+    """(E,) which lid points (the mean of each element's vertices, ``w`` (E, m, 3)) are closer to the eyeball's
+    centre than ``floor`` (E,)."""
+    return np.linalg.norm(w.mean(axis=1) - centre, axis=1) < floor
+
+
+def _cross(a, b):
+    """Row-wise cross products of (N, 3) arrays (np.cross's generality costs several times this)."""
+    out = np.empty_like(a)
+    out[:, 0] = a[:, 1] * b[:, 2] - a[:, 2] * b[:, 1]
+    out[:, 1] = a[:, 2] * b[:, 0] - a[:, 0] * b[:, 2]
+    out[:, 2] = a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]
+    return out

@@ -53,3 +53,46 @@ def test_a_lid_pushed_into_its_eyeball_is_found():
     pushed[v] = centre + (pushed[v] - centre) * (radius - 1.0) / np.linalg.norm(pushed[v] - centre)
     faults = check.check(pushed)
     assert faults.lid_inside >= 1 and abs(faults.deepest - 1.0) < 1e-9
+
+
+def test_hold_leaves_an_intact_mesh_exactly_as_it_was():
+    v, t, d = sheet()
+    check = MeshChecker(v, t, d)
+    moved = v + np.array([0.3, -0.2, 0.5])          # a rigid shift: intact
+    moved[4] += [0.2, 0.1, 0.0]
+    assert np.array_equal(check.hold_intact(moved), moved)
+
+
+def test_hold_unfolds_a_fold_and_keeps_the_far_skin():
+    """A strip of 2 x 20 squares whose left end is dragged across its neighbours: held, it is intact by the
+    checker, the fold is scaled back toward rest, and the far end's displacement is untouched."""
+    xy = np.array([(x, y) for y in range(3) for x in range(21)], dtype=np.float64)
+    v = np.column_stack([xy, np.zeros(len(xy))])
+    tris = []
+    for y in range(2):
+        for x in range(20):
+            a = 21 * y + x
+            tris += [(a, a + 1, a + 22), (a, a + 22, a + 21)]
+    check = MeshChecker(v, np.array(tris), np.ones(len(v), bool))
+    deformed = v.copy()
+    deformed[:, 2] += 0.01 * v[:, 0]                # a gentle tilt everywhere, which must survive
+    deformed[21, 0] = 3.5                           # the middle row's first vertex dragged past three others
+    assert check.check(deformed).torn
+    held = check.hold_intact(deformed)
+    assert not check.check(held).torn
+    assert 0.0 <= held[21, 0] < 1.0                 # pulled back toward its rest x of 0
+    far = v[:, 0] >= 15
+    assert np.array_equal(held[far], deformed[far])
+
+
+def test_hold_takes_a_lid_out_of_its_eyeball():
+    rig = load_rig("streamer-face")
+    check = MeshChecker(rig.vertices, rig.triangles, rig.deformable)
+    centre, radius, lids = check.balls[0][0], check.balls[0][1], check.balls[0][2]
+    pushed = rig.vertices.copy()
+    v = lids[0]
+    pushed[v] = centre + (pushed[v] - centre) * (radius - 1.0) / np.linalg.norm(pushed[v] - centre)
+    held = check.hold_intact(pushed)
+    faults = check.check(held)
+    assert not faults.torn
+    assert np.linalg.norm(held[v] - centre) >= radius

@@ -311,3 +311,24 @@ def test_tissue_region_moves_its_centre_one_unit_per_contraction_and_fades_to_it
         mm.TissueRegion("nothing", centre=(0.0, 0.0, 0.0), semi_axes=(1.0, 1.0, 1.0))
     with pytest.raises(UsageError, match="semi_axes"):
         mm.TissueRegion("flat", centre=(0.0, 0.0, 0.0), semi_axes=(1.0, 0.0, 1.0), outward=1.0, source=(0, 0, -1))
+
+
+def test_sphincter_core_keeps_the_centre_whole():
+    """The published squeeze moves a point beside the centre as far as one on the rim, so the two sides of a
+    mouth's midline cross at any contraction; inside ``core`` the squeeze is uniform and nothing crosses."""
+    published = SphincterMuscle("oris", centre=(0.0, 0.0, 0.0), semi_axes=(40.0, 20.0))
+    cored = SphincterMuscle("oris", centre=(0.0, 0.0, 0.0), semi_axes=(40.0, 20.0), core=40.0)
+    pair = np.array([[-1.0, 0.0, 0.0], [1.0, 0.0, 0.0]])       # either side of the centre, 2 apart
+    crossed = published.apply(pair, 0.05)                        # 0.05 * f * 40 = 1.95 each way
+    assert crossed[0, 0] > crossed[1, 0]
+    for k in (0.05, 0.3, 0.9):
+        held = cored.apply(pair, k, guard_floor=0.05)
+        assert held[0, 0] < 0.0 < held[1, 0]
+        # Uniform inside the core: both move by k f (x lx / core) = k * 0.975 * 1 toward the centre.
+        assert held[1, 0] == pytest.approx(1.0 - k * (1.0 - 1.0 / 40.0), abs=1e-12)
+    # Outside the core the two forms agree.
+    far = np.array([[0.0, 10.0, 0.0], [25.0, 5.0, 0.0]])
+    small = SphincterMuscle("oris", centre=(0.0, 0.0, 0.0), semi_axes=(40.0, 20.0), core=8.0)
+    assert np.array_equal(small.apply(far, 0.2), published.apply(far, 0.2))
+    with pytest.raises(UsageError):
+        SphincterMuscle("oris", centre=(0.0, 0.0, 0.0), semi_axes=(40.0, 20.0), core=-1.0)
