@@ -414,9 +414,10 @@ def preview_mesh(rig, calibration, solver=None) -> dict:
             "to_mesh": to_mesh}
     if jaw is not None:
         jaw["range"] = (rig.jaw.low, rig.jaw.high)
-    from streamer.faces import rig_colors
+    from streamer.faces import rig_colors, skin_checker
 
     mesh["colors"] = rig_colors(rig)
+    mesh["checker"] = skin_checker(rig)     # the page holds its faces intact as the offline pictures do
     if registration is not None:
         # The marker view (streamer.core.warp): the page warps the mesh through the markers carried into the rig by
         # the solver's registration, as the solve carries them, so the markers sit on both faces.

@@ -101,6 +101,16 @@ class MeshChecker:
         a = v[self.triangles[:, 0]]
         return _cross(v[self.triangles[:, 1]] - a, v[self.triangles[:, 2]] - a)
 
+    def hold_spec(self) -> dict:
+        """What a copy of :meth:`hold_intact` elsewhere needs (the preview page's: streamer/web/hold.js), as plain
+        lists: the skin's triangles and edges, the lid points and their floors, and the bounds."""
+        return {"triangles": self.triangles.reshape(-1).tolist(), "edges": self.edges.reshape(-1).tolist(),
+                "lid_points": [{"centre": [float(x) for x in centre], "size": int(elements.shape[1]),
+                                "elements": elements.reshape(-1).tolist(), "floor": [round(float(f), 6) for f in floor]}
+                               for centre, elements, floor in self.lid_points],
+                "flip_cos": float(np.cos(np.radians(HOLD_FLIP_DEGREES))), "stretch": HOLD_STRETCH, "fade": HOLD_FADE,
+                "rounds": HOLD_ROUNDS, "bisections": HOLD_BISECTIONS}
+
     def _fade(self, t, d):
         """``t`` lowered where a neighbour's is lower, so that it recovers along each edge by at most ``HOLD_FADE``
         times the edge's rest length over its ends' larger displacement ``d``: the shortest paths from every held

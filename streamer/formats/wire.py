@@ -22,7 +22,11 @@ Server to client:
                      "warp": null | {"markers": [K], "support": [K*3], "blend": [K*3],
                                      "eye_guard": {"lids": [L], "eye": [L], "centres": [E*3], "rest": [L],
                                                    "hold": [L], "floors": [L], "upper": [U], "upper_eye": [U],
-                                                   "upper_floor": [U], "soft": s}}}}
+                                                   "upper_floor": [U], "soft": s}},
+                     "skin_hold": null | {"triangles": [S*3], "edges": [E*2],
+                                          "lid_points": [{"centre": [3], "size": m, "elements": [n*m],
+                                                          "floor": [n]}],
+                                          "flip_cos": c, "stretch": s, "fade": f, "rounds": r, "bisections": b}}}
 
   ``mesh.vertices`` is the rig's rest mesh (x1, y1, z1, x2, ...), ``mesh.triangles`` vertex indices. ``to_mesh`` is a
   row-major 4 x 4 transform from the head frame (marker coordinates with the head motion taken out) to the mesh's
@@ -40,6 +44,13 @@ Server to client:
   (``atan2(y, z)`` of its offset) kept above ``upper_floor[i]``, softly over ``soft`` radians; then lid vertex
   ``lids[i]`` put at ``max(hold * rest + (1 - hold) * d, floors)`` from its eyeball's centre ``centres[eye[i]]``
   along the radius, d its distance before.
+
+  ``skin_hold`` is what keeps every face intact after the lid guard
+  (:meth:`streamer.core.meshcheck.MeshChecker.hold_intact`, whose steps the page repeats): the skin's
+  triangles and edges, and per eyeball its lid points (each the mean of ``size`` vertices: single vertices, then
+  edges) with the distance from the ball's centre each keeps; a triangle turned past ``acos(flip_cos)`` from
+  rest, an edge longer or shorter than ``stretch`` times its rest length, or a lid point nearer than its floor is
+  torn, and the hold scales the displacements there back toward rest.
 
 * ``basis``, ``mesh.basis_channels`` of them right after the hello, one per muscle channel c (the first M
   channels)::
@@ -158,6 +169,9 @@ def encode_mesh(mesh) -> str:
                           "floors": _flat(guard.floors, 6), "upper": guard.upper.tolist(),
                           "upper_eye": guard.upper_eye.tolist(), "upper_floor": _flat(guard.upper_floor, 9),
                           "soft": float(guard.soft)}}
+    checker = mesh.get("checker")
+    if checker is not None:
+        doc["skin_hold"] = checker.hold_spec()
     return _dumps(doc)
 
 

@@ -135,6 +135,7 @@
       basis: Array.from({ length: m.basis_channels || 0 }, () => ({ index: new Uint32Array(0), delta: new Float32Array(0) })),
       jaw: m.jaw || null, colors: new Float32Array(m.colors || []),
       triangles: new Uint16Array(m.triangles.length), warp: null, guard: null,
+      hold: m.skin_hold && typeof makeSkinHold === "function" ? makeSkinHold(m.skin_hold, rest) : null,
     };
     if (!m.colors) for (let i = 0; i < n; i++) mesh.colors.set([0.93, 0.78, 0.68], 3 * i);
     if (n > 65535) { mesh.triangles = new Uint32Array(m.triangles); gl && gl.getExtension("OES_element_index_uint"); }
@@ -223,6 +224,7 @@
       for (let v = 0; v < n / 3; v++) if (w[v]) turn(out, out, v, w[v] * angle);
     }
     guard(out);
+    if (mesh.hold) mesh.hold.apply(out);      // hold.js: no torn skin, as offline
   }
 
   // The jaw's angle that best explains the warp markers' points (least squares, Gauss-Newton from the rest, inside
@@ -296,6 +298,7 @@
       out[3 * v] += x; out[3 * v + 1] += y; out[3 * v + 2] += z;
     }
     guard(out);
+    if (mesh.hold) mesh.hold.apply(out);      // hold.js: no torn skin, as offline
   }
 
   // The lids kept on the eyeballs (streamer.core.warp.EyeGuard): the upper lid's elevation about its ball floored,

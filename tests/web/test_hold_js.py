@@ -1,0 +1,53 @@
+"""streamer/web/hold.js, the page's copy of MeshChecker.hold_intact, run in a real headless Chromium on torn faces
+of the project's rig: it gives the Python's faces, to a micrometre, and they are intact by the Python checker."""
+
+import json
+
+import numpy as np
+from playwright import sync_api as playwright
+
+from live_helpers import REPO
+from streamer import faces
+from streamer.rigs import load_rig
+from test_preview_browser import CHROMIUM, FLAGS, pytestmark  # noqa: F401  (the same browser, skipped alike)
+
+
+def torn_faces(rig):
+    """Faces the rig tears, after the lid guard: every channel at the top of its range (lids through the balls,
+    the forehead folded), and the rest with one lid vertex pushed 1 mm into its eyeball."""
+    checker = faces.skin_checker(rig)
+    everything = faces.lid_guard(rig).apply(faces.deform(rig, rig.ranges[:, 1].copy()))
+    centre, radius, lids = checker.balls[0][0], checker.balls[0][1], checker.balls[0][2]
+    pushed = rig.vertices.copy()
+    pushed[lids[0]] = centre + (pushed[lids[0]] - centre) * (radius - 1.0) / np.linalg.norm(pushed[lids[0]] - centre)
+    return [everything, pushed]
+
+
+def test_the_pages_hold_is_the_pythons(tmp_path):
+    rig = load_rig()
+    checker = faces.skin_checker(rig)
+    cases = torn_faces(rig)
+    assert all(checker.check(v).torn for v in cases)
+    script = (REPO / "streamer" / "web" / "hold.js").read_text()
+    with playwright.sync_playwright() as p:
+        context = p.chromium.launch_persistent_context(str(tmp_path / "profile"), executable_path=CHROMIUM,
+                                                       args=FLAGS, headless=True)
+        try:
+            page = context.new_page()
+            errors = []
+            page.on("pageerror", lambda exc: errors.append(str(exc)))
+            page.set_content("<html><body></body></html>")
+            page.add_script_tag(content=script)
+            page.evaluate("spec => { window.hold = makeSkinHold(spec.hold, Float64Array.from(spec.rest)); }",
+                          {"hold": json.loads(json.dumps(checker.hold_spec())), "rest": rig.vertices.ravel().tolist()})
+            for torn in cases:
+                held_js = np.array(page.evaluate("v => { const out = Float64Array.from(v); hold.apply(out); "
+                                                 "return Array.from(out); }", torn.ravel().tolist())).reshape(-1, 3)
+                held_py = checker.hold_intact(torn)
+                assert not checker.check(held_js).torn
+                assert np.abs(held_js - held_py).max() < 1e-3
+                assert np.abs(held_js - torn).max() > 0.5          # it really moved something
+            assert not errors
+        finally:
+            context.close()
+
