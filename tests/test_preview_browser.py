@@ -12,6 +12,7 @@ import pytest
 from playwright import sync_api as playwright  # a test dependency; the browser itself is a system package
 
 from live_helpers import REPO, DaemonProcess, UdpCollector, child_env, live_files, streamer_command, wait_for
+from streamer import faces
 from streamer.core.frames import MarkerFrame
 from streamer.core.pipeline import Pipeline
 from streamer.rigs import load_rig
@@ -174,7 +175,7 @@ def test_page_shows_marker_and_muscle_views_input_beside_exaggerated(tmp_path):
                 assert page.evaluate("preview.views.map(v => v.name + ':' + v.visible)") == \
                     ["input:true", "markers:true", "muscles:true"]
                 # Every view drawn, each a different face: the input's, the exaggerated markers', the muscles'.
-                not_lids = [i for i, n in enumerate(surface.names) if not n.startswith(("Leye", "Reye"))]
+                not_lids = np.array([not n.startswith(("Leye", "Reye")) for n in surface.names])
                 gaps, mesh_gaps, spreads = [], [], []
                 for _ in range(8):
                     page.wait_for_timeout(150)
@@ -184,9 +185,14 @@ def test_page_shows_marker_and_muscle_views_input_beside_exaggerated(tmp_path):
                     for view, key in (("markers", "exag"), ("input", "orig")):
                         vertices = np.asarray(got[view], dtype=np.float64).reshape(-1, 3)
                         targets = _registered(got["frame"], key, solver)
-                        gaps.append(np.nanmax(np.linalg.norm(surface.positions(vertices) - targets, axis=1)[not_lids]))
-                        # The whole mesh is the warp's, lids and all (streamer.core.warp, run here).
-                        mesh_gaps.append(np.abs(vertices - warp.vertices(targets)).max())
+                        # The whole mesh is the pictures' (streamer.core.warp and the hold, run here), lids and all.
+                        pictured = faces.intact(rig, warp.unguarded(targets))
+                        mesh_gaps.append(np.abs(vertices - pictured).max())
+                        # Markers where the hold moved the skin (a tear held back) are off it by design.
+                        kept = np.linalg.norm(surface.positions(pictured) - surface.positions(warp.vertices(targets)),
+                                              axis=1) < 1e-9
+                        gaps.append(np.nanmax(np.linalg.norm(surface.positions(vertices) - targets,
+                                                             axis=1)[not_lids & kept]))
                     spreads.append((np.abs(np.subtract(got["markers"], got["input"])).max(),
                                     np.abs(np.subtract(got["markers"], got["muscles"])).max()))
                 # The marker views' marker points sit on their markers (the registration computed here): 0.5 mm.
