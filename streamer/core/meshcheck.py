@@ -153,11 +153,12 @@ class MeshChecker:
         beyond ``HOLD_STRETCH``, a lid point within ``HOLD_LID_MARGIN`` of the inside of its eyeball) finds by
         bisection the largest fraction of its vertices' current displacements at which it is intact (at 0 it is
         at rest, which is); each vertex's ``t`` is scaled by the smallest fraction of its elements, and ``t`` is
-        then made to recover by at most ``HOLD_FADE`` per edge away from there. Every step is continuous in the
-        input, so a face moving smoothly into a tear is held back smoothly, with no pop between frames. After
-        ``HOLD_ROUNDS`` rounds, whatever is still torn (a tangle of several muscles) is put at rest, round by round
-        (each round puts at least one more vertex at rest, and a mesh at rest is intact), so the result is intact
-        by these bounds, always.
+        then lowered around it so that along each edge it recovers by no more than adds ``HOLD_FADE`` of strain
+        (:meth:`_fade`). These steps are continuous in the input (to the bisection's resolution), so a face moving
+        smoothly into a tear is held back smoothly, with no pop between frames. After ``HOLD_ROUNDS`` rounds,
+        whatever is still torn is put at rest, round by round (the one step that is not continuous; each such round
+        puts at least one more vertex at rest, and a mesh at rest is intact), so the result is intact by these
+        bounds, always. ``tools/bench_hold.py`` measures how much is held on the shared takes.
         """
         v = np.array(vertices, dtype=np.float64, copy=True)
         d = v - self.rest
@@ -166,7 +167,6 @@ class MeshChecker:
         for round_ in range(HOLD_ROUNDS + len(v) + 1):
             faulty = self._faulty(v, cos_limit)
             if not faulty:
-                self.last_rounds = round_
                 return v
             scale = np.ones(len(v))
             moved = t[:, None] * d
