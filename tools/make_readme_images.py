@@ -7,8 +7,8 @@
 Images (each is one `streamer render` command; the tool prints it before running it):
 
 * ``grid-synth.png``: the seed paper's Fig. 3 on the built-in synthetic performance: rows = the six expressions at
-  their peaks in the synth schedule, columns = Θ 1.0, 1.2, 1.5; the project's rig (solved) beside Waters' book face
-  (driven by the same contractions, by channel name). Needs tests/data/waters-simpleface for the second face;
+  their peaks in the synth schedule, columns = Θ 1.0, 1.2, 1.5; the project's rig (solved, drawn by the muscles)
+  beside Waters' book face (driven by the same contractions, by channel name). Needs tests/data/waters-simpleface for the second face;
   without it the grid has the project's rig only.
 * ``grid-cheeks.png`` and ``grid-jaw.png``: the two real AnimFace takes (tests/data/animface), each calibrated
   on itself (the paper's setting), three-quarter view with markers (blue: captured, orange: exaggerated). Rows are
@@ -68,7 +68,10 @@ def mouth_frames(take, a: str, b: str) -> tuple[int, int]:
 
 
 def synth_grid(out: Path) -> None:
-    argv = ["render", "--synth", "--grid", "--rig", "streamer-face"]
+    # Drawn by the muscles: the synthetic performance's markers are made by this rig's muscles, so the solve
+    # recovers the faces that made them (the marker warp interpolates 41 of its points), and Waters' face beside it
+    # is driven by the same contractions.
+    argv = ["render", "--synth", "--grid", "--drive", "muscles", "--rig", "streamer-face"]
     if WATERS.is_dir():
         argv += ["--rig", str(WATERS)]
     else:
