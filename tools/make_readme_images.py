@@ -8,8 +8,8 @@ Images (each is one `streamer render` command; the tool prints it before running
 
 * ``grid-synth.png``: the seed paper's Fig. 3 on the built-in synthetic performance: rows = the six expressions at
   their peaks in the synth schedule, columns = Θ 1.0, 1.2, 1.5; the project's rig (solved, drawn by the muscles)
-  beside Waters' book face (driven by the same contractions, by channel name). Needs tests/data/waters-simpleface for the second face;
-  without it the grid has the project's rig only.
+  beside Waters' book face (driven by the same contractions, by channel name). Needs tests/data/waters-simpleface
+  for the second face; without it the grid has the project's rig only.
 * ``grid-cheeks.png`` and ``grid-jaw.png``: the two real AnimFace takes (tests/data/animface), each calibrated
   on itself (the paper's setting), three-quarter view with markers (blue: captured, orange: exaggerated). Rows are
   frames chosen by a stated rule on the captured markers, not by eye: Cheeks' widest mouth (the smile: largest
