@@ -11,8 +11,10 @@
     connected: false, hello: null, control: false,
     framesReceived: 0, lastFrame: null, gaps: 0, daemonDropped: 0, rejected: 0,
     drawCount: 0, lastDrawnFrame: null, meshMotion: 0, lastError: null,
-    stats: { fps: 0, daemonMs: null, transportMs: null },
+    missedFrames: [],   // the frame numbers missing from the stream (the first MISSED_KEPT of them)
+    stats: { fps: 0, drawFps: 0, clockHz: 0, daemonMs: null, transportMs: null, renderScale: 1, phases: {} },
   };
+  const MISSED_KEPT = 1000;
   window.preview = preview;
 
   const hud = document.getElementById("hud");
@@ -65,7 +67,23 @@
   }
 
   // ------------------------------------------------------------------------------------------------ WebGL
-  const gl = canvas.getContext("webgl", { antialias: true, preserveDrawingBuffer: true });
+  // A software rasteriser (SwiftShader in a browser without a GPU, Mesa's llvmpipe) draws a multisampled canvas
+  // about 2.5 times slower than a plain one, so there the canvas is not multisampled; a GPU keeps its antialiasing.
+  // The name comes from a throwaway context: the attributes of the page's own are fixed when it is made.
+  function rendererName() {
+    const probe = document.createElement("canvas").getContext("webgl");
+    if (!probe) return "";
+    const info = probe.getExtension("WEBGL_debug_renderer_info");
+    const name = String(probe.getParameter(info ? info.UNMASKED_RENDERER_WEBGL : probe.RENDERER));
+    const lose = probe.getExtension("WEBGL_lose_context");
+    if (lose) lose.loseContext();
+    return name;
+  }
+  const renderer = rendererName();
+  const software = /swiftshader|llvmpipe|softpipe|software|basic render/i.test(renderer);
+  preview.renderer = { name: renderer, software };
+  // preserveDrawingBuffer off: the browser may hand the drawn buffer to the compositor instead of copying it.
+  const gl = canvas.getContext("webgl", { antialias: !software, preserveDrawingBuffer: false });
   let meshProgram = null, pointProgram = null;
   const buffers = {};
   function compile(vs, fs) {
@@ -102,7 +120,7 @@
       "  gl_PointSize = size; }",
       "precision mediump float; uniform vec3 color;" +
       "void main() { vec2 d = gl_PointCoord - 0.5; if (dot(d, d) > 0.25) discard; gl_FragColor = vec4(color, 1.0); }");
-    for (const name of ["mesh", "normals", "colors", "index", "orig", "exag"]) buffers[name] = gl.createBuffer();
+    for (const name of ["colors", "index", "orig", "exag"]) buffers[name] = gl.createBuffer();
     gl.enable(gl.DEPTH_TEST);
   } else {
     preview.lastError = "WebGL is not available in this browser";
@@ -142,9 +160,11 @@
     if (mesh.jaw) mesh.jaw.weights = new Float32Array(mesh.jaw.weights);
     if (m.warp) {
       const k = m.warp.markers.length;
+      // W by columns, as it arrives (one sparse column per marker): a frame's product costs its non-zeros.
       mesh.warp = { markers: Int32Array.from(m.warp.markers), support: Uint32Array.from(m.warp.support),
-                    blend: new Float32Array(m.warp.blend), k, weights: new Float32Array(n * k), received: 0,
-                    restPoints: new Float32Array(3 * k) };
+                    blend: new Float32Array(m.warp.blend), k, received: 0, restPoints: new Float32Array(3 * k),
+                    columns: Array.from({ length: k }, () => ({ index: new Uint32Array(0), weight: new Float32Array(0) })),
+                    displacement: new Float64Array(3 * k), seen: new Uint8Array(k) };
       blendPoints(rest, mesh.warp.restPoints);
       mesh.warp.column = {};       // hello marker index -> warp column
       m.warp.markers.forEach((marker, j) => { mesh.warp.column[marker] = j; });
@@ -157,8 +177,19 @@
     for (const v of VIEWS) {
       v.vertices = new Float32Array(rest); v.normals = new Float32Array(rest.length);
       v.held = mesh.warp ? new Float32Array(3 * mesh.warp.k) : null;   // a marker's last seen place
+      v.everSeen = mesh.warp ? new Uint8Array(mesh.warp.k) : null;
       v.points = new Float32Array(0);
       computeNormals(v);
+      if (gl) {
+        // Each face its own buffers, allocated once and overwritten in place every frame (bufferSubData): no
+        // reallocation, and no face's upload waits on the draw of the face before it in a shared buffer.
+        v.buffers = { pos: gl.createBuffer(), nrm: gl.createBuffer() };
+        for (const name of ["pos", "nrm"]) {
+          gl.bindBuffer(gl.ARRAY_BUFFER, v.buffers[name]);
+          gl.bufferData(gl.ARRAY_BUFFER, rest.byteLength, gl.DYNAMIC_DRAW);
+        }
+        v.uploaded = -1;
+      }
     }
     fitCamera(rest);
     if (gl) {
@@ -268,8 +299,8 @@
   // its last seen place (the offline warp, which has no past, takes it as at rest).
   function warp(points, view) {
     const w = mesh.warp, rest = mesh.rest, out = view.vertices, n = rest.length / 3, k = w.k;
-    const seen = new Uint8Array(k), target = view.held;
-    if (!view.everSeen) view.everSeen = new Uint8Array(k);
+    const seen = w.seen, target = view.held;
+    seen.fill(0);
     for (let j = 0; j < k; j++) {
       const x = points[3 * j];
       if (x === null || !isFinite(x)) continue;
@@ -283,17 +314,19 @@
       : (scratch.turnedPoints = new Float32Array(3 * k));
     blendPoints(out, turnedPoints);
     // A marker never seen yet moves with the jaw's turn only (as streamer.core.warp does with a missing one).
-    const d = new Float64Array(3 * k);
+    const d = w.displacement;
+    d.fill(0);
     for (let j = 0; j < k; j++) if (view.everSeen[j]) for (let c = 0; c < 3; c++) d[3 * j + c] = target[3 * j + c] - turnedPoints[3 * j + c];
-    const W = w.weights;
-    for (let v = 0; v < n; v++) {
-      let x = 0, y = 0, z = 0;
-      const row = v * k;
-      for (let j = 0; j < k; j++) {
-        const s = W[row + j];
-        if (s) { x += s * d[3 * j]; y += s * d[3 * j + 1]; z += s * d[3 * j + 2]; }
+    // out += W d, column by column over each column's non-zeros (W is mostly zeros: a marker moves the skin
+    // within 45 mm of it over the skin)
+    for (let j = 0; j < k; j++) {
+      const dx = d[3 * j], dy = d[3 * j + 1], dz = d[3 * j + 2];
+      if (!dx && !dy && !dz) continue;
+      const index = w.columns[j].index, weight = w.columns[j].weight;
+      for (let i = 0; i < index.length; i++) {
+        const v = 3 * index[i], s = weight[i];
+        out[v] += s * dx; out[v + 1] += s * dy; out[v + 2] += s * dz;
       }
-      out[3 * v] += x; out[3 * v + 1] += y; out[3 * v + 2] += z;
     }
     guard(out);
   }
@@ -434,30 +467,74 @@
   }
 
   // ------------------------------------------------------------------------------------------------ drawing
+  // The frame clock and the render scale. requestAnimationFrame calls draw at the display's rate (60 Hz in headless
+  // Chromium), and draw draws the newest frame received, if there is one. A software rasteriser's time per frame
+  // grows with the canvas's pixels: when drawn frames come later than the clock's period, the canvas is drawn at a
+  // lower resolution (the browser scales it up to its place), down to MIN_SCALE of its CSS size, and back up when
+  // there is time again. `?scale=S` in the page's address fixes the scale instead.
+  const MIN_SCALE = 0.7, MAX_PIXEL_RATIO = 2, ADAPT_EVERY = 15;
+  const fixedScale = Number(new URLSearchParams(location.search).get("scale")) || null;
+  let renderScale = fixedScale ? Math.min(1, Math.max(0.1, fixedScale)) : 1;
+  const clock = { last: null, period: Infinity, ticks: [], drew: false, lateness: [] };
+  function tick(now) {
+    if (clock.last !== null) {
+      const interval = now - clock.last;
+      // the period: the shortest interval seen (the page starts idle, at the clock's own rate), creeping up slowly
+      // so that a slower display (the window moved to another screen) is learnt within minutes
+      clock.period = Math.min(interval, clock.period * 1.0002);
+      if (clock.drew) clock.lateness.push(interval / clock.period);
+    }
+    clock.last = now;
+    clock.drew = false;
+    clock.ticks.push(now);
+    while (clock.ticks[0] < now - 1000) clock.ticks.shift();
+    preview.stats.clockHz = clock.ticks.length;
+    if (clock.lateness.length >= ADAPT_EVERY) {
+      const late = clock.lateness.reduce((a, b) => a + b, 0) / clock.lateness.length;
+      clock.lateness.length = 0;
+      if (!fixedScale) {
+        if (late > 1.25) renderScale = Math.max(MIN_SCALE, renderScale * 0.85);
+        else if (late < 1.08) renderScale = Math.min(1, renderScale * 1.1);
+      }
+    }
+  }
   function resize() {
-    const dpr = window.devicePixelRatio || 1;
-    const w = Math.max(1, Math.round(canvas.clientWidth * dpr)), h = Math.max(1, Math.round(canvas.clientHeight * dpr));
+    const ratio = Math.min(window.devicePixelRatio || 1, MAX_PIXEL_RATIO) * renderScale;
+    const w = Math.max(1, Math.round(canvas.clientWidth * ratio)), h = Math.max(1, Math.round(canvas.clientHeight * ratio));
     if (canvas.width !== w || canvas.height !== h) { canvas.width = w; canvas.height = h; }
+    preview.stats.renderScale = renderScale;
   }
 
-  let drawTimes = [];
-  function draw() {
+  // The page's own time per drawn frame, by step (ms, a running mean over about the last 20 drawn frames).
+  let lapStart = 0;
+  function lap(name) {
+    const now = performance.now(), phases = preview.stats.phases;
+    phases[name] = phases[name] === undefined ? now - lapStart : 0.95 * phases[name] + 0.05 * (now - lapStart);
+    lapStart = now;
+  }
+
+  let drawTimes = [], captionsShown = "";
+  function draw(now) {
     requestAnimationFrame(draw);
+    tick(now);
     if (!gl || !latest) return;
     const frame = latest;
     latest = null;
+    clock.drew = true;
+    const computeStart = lapStart = performance.now();
     resize();
     const orig = markerPoints(frame.orig, frame.head), exag = markerPoints(frame.exag, frame.head);
     if (!cameraSet) fitCamera(packed(orig));
     const shown = VIEWS.filter((v) => document.getElementById(v.show).checked && (mesh || v.name !== "muscles")
                                       && (v.drive !== "markers" || (mesh && mesh.warp) || !mesh));
+    lap("markers");
     let motion = 0;
-    const computeStart = performance.now();
     if (mesh) {
       for (const v of shown) {
-        if (v.drive === "markers" && mesh.warp) warp(warpTargets(v.source === "orig" ? orig : exag), v);
-        else if (frame.c) deform(frame.c, v.vertices);
+        if (v.drive === "markers" && mesh.warp) { warp(warpTargets(v.source === "orig" ? orig : exag), v); lap("warp"); }
+        else if (frame.c) { deform(frame.c, v.vertices); lap("deform"); }
         computeNormals(v);
+        lap("normals");
       }
       const moving = shown.find((v) => v.source === "exag") || shown[0];
       if (moving) {
@@ -466,6 +543,7 @@
         preview.meshMotion = motion / (rest.length / 3);
       }
       updateGains(orig, exag);
+      lap("gains");
     }
     preview.stats.computeMs = performance.now() - computeStart;
     gl.viewport(0, 0, canvas.width, canvas.height);
@@ -478,44 +556,57 @@
     const view = lookAt(eye, camera.center, [0, 1, 0]);
     const mvp = mul(perspective(fov, cellW / canvas.height, dist / 20, dist * 4), view);
     preview.lastMvp = Array.from(mvp);
-    captions.textContent = "";
+    // The faces: one program, its uniforms set once (every face has the same camera, each in its own viewport).
+    if (mesh) {
+      gl.useProgram(meshProgram);
+      gl.uniformMatrix4fv(uniform(meshProgram, "mvp"), false, mvp);
+      gl.uniformMatrix4fv(uniform(meshProgram, "view"), false, view);
+      gl.uniform1f(uniform(meshProgram, "alpha"), 1.0);
+      bindAttribute(meshProgram, "col", buffers.colors, null);
+      gl.bindBuffer(gl.ELEMENT_ARRAY_BUFFER, buffers.index);
+      const indexType = mesh.triangles instanceof Uint32Array ? gl.UNSIGNED_INT : gl.UNSIGNED_SHORT;
+      shown.forEach((v, i) => {
+        gl.viewport(i * cellW, 0, cellW, canvas.height);
+        bindAttribute(meshProgram, "pos", v.buffers.pos, v.vertices);
+        bindAttribute(meshProgram, "nrm", v.buffers.nrm, v.normals);
+        gl.drawElements(gl.TRIANGLES, mesh.count, indexType, 0);
+      });
+      for (const a of ["nrm", "col"]) gl.disableVertexAttribArray(gl.getAttribLocation(meshProgram, a));
+    }
+    // Markers sit on the skin: drawn over the face, each face its own (the input face the input markers, blue;
+    // the exaggerated faces the exaggerated markers, orange), so a marker off the skin shows the face missing it.
+    gl.useProgram(pointProgram);
+    gl.uniformMatrix4fv(uniform(pointProgram, "mvp"), false, mvp);
+    // a marker's size in CSS pixels, whatever the canvas's resolution
+    const pixelsPerCss = canvas.height / Math.max(1, canvas.clientHeight);
+    gl.uniform1f(uniform(pointProgram, "size"), Math.max(5, Math.min(10, canvas.clientHeight / 80)) * pixelsPerCss);
+    gl.disable(gl.DEPTH_TEST);
+    const points = { orig: packed(orig), exag: packed(exag) }, uploaded = {};
     shown.forEach((v, i) => {
+      const pts = points[v.source];
+      if (!pts.length) return;
       gl.viewport(i * cellW, 0, cellW, canvas.height);
-      if (mesh) {
-        gl.useProgram(meshProgram);
-        gl.uniformMatrix4fv(gl.getUniformLocation(meshProgram, "mvp"), false, mvp);
-        gl.uniformMatrix4fv(gl.getUniformLocation(meshProgram, "view"), false, view);
-        gl.uniform1f(gl.getUniformLocation(meshProgram, "alpha"), 1.0);
-        bindAttribute(meshProgram, "pos", buffers.mesh, v.vertices);
-        bindAttribute(meshProgram, "nrm", buffers.normals, v.normals);
-        bindAttribute(meshProgram, "col", buffers.colors, null);
-        gl.bindBuffer(gl.ELEMENT_ARRAY_BUFFER, buffers.index);
-        gl.drawElements(gl.TRIANGLES, mesh.count, mesh.triangles instanceof Uint32Array ? gl.UNSIGNED_INT : gl.UNSIGNED_SHORT, 0);
-        for (const a of ["nrm", "col"]) gl.disableVertexAttribArray(gl.getAttribLocation(meshProgram, a));
-      }
-      gl.useProgram(pointProgram);
-      gl.uniformMatrix4fv(gl.getUniformLocation(pointProgram, "mvp"), false, mvp);
-      // Markers sit on the skin: drawn over the face, each face its own (the input face the input markers, blue;
-      // the exaggerated faces the exaggerated markers, orange), so a marker off the skin shows the face missing it.
-      gl.disable(gl.DEPTH_TEST);
-      const size = Math.max(5, Math.min(10, canvas.height / 80));
-      const layers = v.source === "orig" ? [[packed(orig), [0.35, 0.63, 1.0], buffers.orig, 1.0]]
-        : [[packed(exag), [1.0, 0.54, 0.24], buffers.exag, 1.0]];
-      for (const [pts, color, buffer, scale] of layers) {
-        if (!pts.length) continue;
-        gl.uniform3fv(gl.getUniformLocation(pointProgram, "color"), color);
-        gl.uniform1f(gl.getUniformLocation(pointProgram, "size"), size * scale);
-        bindAttribute(pointProgram, "pos", buffer, pts);
-        gl.drawArrays(gl.POINTS, 0, pts.length / 3);
-      }
-      gl.enable(gl.DEPTH_TEST);
-      const label = document.createElement("div");
-      label.className = "caption";
-      label.textContent = v.caption;
-      label.style.left = (100 * i / shown.length) + "%";
-      label.style.width = (100 / shown.length) + "%";
-      captions.appendChild(label);
+      gl.uniform3fv(uniform(pointProgram, "color"), v.source === "orig" ? [0.35, 0.63, 1.0] : [1.0, 0.54, 0.24]);
+      bindAttribute(pointProgram, "pos", buffers[v.source], uploaded[v.source] ? null : pts, true);
+      uploaded[v.source] = true;
+      gl.drawArrays(gl.POINTS, 0, pts.length / 3);
     });
+    gl.enable(gl.DEPTH_TEST);
+    lap("gl");
+    // The captions under the faces, rebuilt only when the faces shown change (a DOM change costs a layout).
+    const names = shown.map((v) => v.name).join(" ");
+    if (names !== captionsShown) {
+      captionsShown = names;
+      captions.textContent = "";
+      shown.forEach((v, i) => {
+        const label = document.createElement("div");
+        label.className = "caption";
+        label.textContent = v.caption;
+        label.style.left = (100 * i / shown.length) + "%";
+        label.style.width = (100 / shown.length) + "%";
+        captions.appendChild(label);
+      });
+    }
     for (const pv of preview.views) {
       pv.visible = shown.some((v) => v.name === pv.name);
       if (pv.visible) pv.drawn += 1;
@@ -525,9 +616,9 @@
     preview.drawCount += 1;
     preview.lastDrawnFrame = frame.n;
     preview.lastDrawn = frame;
-    const now = performance.now();
-    drawTimes.push(now);
-    while (drawTimes.length && drawTimes[0] < now - 1000) drawTimes.shift();
+    const end = performance.now();
+    drawTimes.push(end);
+    while (drawTimes.length && drawTimes[0] < end - 1000) drawTimes.shift();
     preview.stats.drawFps = drawTimes.length;
   }
   // A view's current mesh, for the browser test (and the curious): a plain array of x, y, z.
@@ -535,10 +626,17 @@
     const v = VIEWS.find((x) => x.name === name);
     return v && v.vertices ? Array.from(v.vertices) : null;
   };
-  function bindAttribute(program, name, buffer, data) {
+  function uniform(program, name) {   // looked up once per program
+    const known = program.locations || (program.locations = {});
+    return name in known ? known[name] : (known[name] = gl.getUniformLocation(program, name));
+  }
+  // Attribute `name` read from `buffer`; `data`, if given, written into it first: in place (the buffer was sized
+  // for it at setup) unless `resize` says its length may change (the markers: a missing one is left out).
+  function bindAttribute(program, name, buffer, data, resize) {
     const loc = gl.getAttribLocation(program, name);
     gl.bindBuffer(gl.ARRAY_BUFFER, buffer);
-    if (data) gl.bufferData(gl.ARRAY_BUFFER, data, gl.DYNAMIC_DRAW);
+    if (data && resize) gl.bufferData(gl.ARRAY_BUFFER, data, gl.DYNAMIC_DRAW);
+    else if (data) gl.bufferSubData(gl.ARRAY_BUFFER, 0, data);
     gl.enableVertexAttribArray(loc);
     gl.vertexAttribPointer(loc, 3, gl.FLOAT, false, 0, 0);
   }
@@ -561,18 +659,19 @@
   canvas.addEventListener("dblclick", () => { camera.yaw = 0; camera.pitch = 0; camera.zoom = 1; });
 
   // ------------------------------------------------------------------------------------------------ stream
-  let socket = null;
-  const arrivals = [], daemonMs = [], transportMs = [];
+  // The WebSocket stream is read by a Worker of the page (stream.js), which parses and counts every frame as it
+  // arrives, however long a draw holds this thread, and hands over the newest frame when this side is ready.
+  const stream = new Worker("stream.js");
 
   function send(obj) {
-    if (socket && socket.readyState === WebSocket.OPEN && preview.control) socket.send(JSON.stringify(obj));
+    if (preview.connected && preview.control) stream.postMessage({ type: "send", message: obj });
   }
 
   function onWarp(m) {
     // Column m.marker of the marker view's W (sparse), sent after the basis.
     if (!mesh || !mesh.warp || !(m.marker >= 0 && m.marker < mesh.warp.k)) return;
     const w = mesh.warp;
-    for (let i = 0; i < m.index.length; i++) w.weights[m.index[i] * w.k + m.marker] = m.weight[i];
+    w.columns[m.marker] = { index: Uint32Array.from(m.index), weight: Float32Array.from(m.weight) };
     w.received += 1;
     preview.warpReceived = w.received;
   }
@@ -580,7 +679,7 @@
   function onBasis(b) {
     // One channel's displacement per unit contraction (sparse), sent after the hello.
     if (!mesh || !(b.channel >= 0 && b.channel < mesh.basis.length)) return;
-    mesh.basis[b.channel] = { index: Uint32Array.from(b.index), delta: new Float32Array(b.delta) };
+    mesh.basis[b.channel] = { index: Uint32Array.from(b.index), delta: Float32Array.from(b.delta) };
     preview.basisReceived = (preview.basisReceived || 0) + 1;
   }
 
@@ -641,22 +740,22 @@
     if (state.capturing_neutral) message.textContent = "capturing neutral: " + state.capturing_neutral + " frames left";
   }
 
-  function onFrame(f) {
-    const now = performance.now();
-    preview.framesReceived += 1;
-    if (preview.lastFrame !== null && f.n > preview.lastFrame.n + 1) preview.gaps += f.n - preview.lastFrame.n - 1;
-    preview.lastFrame = f;
-    latest = f;
-    arrivals.push(now);
-    daemonMs.push(f.end_to_end_ms);
-    transportMs.push(Date.now() - f.sent * 1000);
-    while (arrivals.length && arrivals[0] < now - 1000) { arrivals.shift(); daemonMs.shift(); transportMs.shift(); }
+  // The worker's counts: frames received, the numbers missing from the stream, rates and latency over the last
+  // second (measured where the frames arrive).
+  function onStreamStats(counts) {
+    preview.framesReceived = counts.received;
+    preview.gaps = counts.gaps;
+    for (const n of counts.missed) if (preview.missedFrames.length < MISSED_KEPT) preview.missedFrames.push(n);
+    preview.stats.fps = counts.fps;
+    preview.stats.daemonMs = counts.daemonMs;
+    preview.stats.transportMs = counts.transportMs;
   }
 
-  function median(values) {
-    if (!values.length) return null;
-    const s = values.slice().sort((a, b) => a - b);
-    return s[Math.floor(s.length / 2)];
+  function onFrame(f, counts) {
+    onStreamStats(counts);
+    preview.lastFrame = f;
+    latest = f;
+    stream.postMessage({ type: "ready" });
   }
 
   function connect() {
@@ -667,16 +766,15 @@
     if (query.get("token")) params.set("token", query.get("token"));
     if (query.get("performer")) params.set("performer", query.get("performer"));
     const suffix = params.toString() ? "?" + params.toString() : "";
-    socket = new WebSocket((location.protocol === "https:" ? "wss://" : "ws://") + location.host + "/stream" + suffix);
-    socket.onopen = () => { preview.connected = true; };
-    socket.onclose = () => {
-      preview.connected = false;
-      for (const el of [rateInput, neutralButton, neutralFrames]) el.disabled = true;
-      setTimeout(connect, 1000);
-    };
-    socket.onmessage = (event) => {
-      const m = JSON.parse(event.data);
-      if (m.type === "frame") onFrame(m);
+    stream.onmessage = (event) => {
+      const m = event.data;
+      if (m.type === "frame") onFrame(m.frame, m.stats);
+      else if (m.type === "stats") onStreamStats(m.stats);
+      else if (m.type === "open") preview.connected = true;
+      else if (m.type === "closed") {
+        preview.connected = false;
+        for (const el of [rateInput, neutralButton, neutralFrames]) el.disabled = true;
+      }
       else if (m.type === "hello") onHello(m);
       else if (m.type === "basis") onBasis(m);
       else if (m.type === "warp") onWarp(m);
@@ -685,10 +783,13 @@
         preview.daemonDropped = m.dropped;
         preview.rejected = Object.values(m.status.rejected || {}).reduce((a, b) => a + b, 0);
       } else if (m.type === "error") { message.textContent = m.problem; preview.lastError = m.problem; }
+      else if (m.type === "unreadable") { preview.lastError = "unreadable message: " + m.problem; }
       else if (m.type === "ack" && m.request && m.request.type === "capture_neutral") {
         message.textContent = "neutral capture started";
       }
     };
+    stream.postMessage({ type: "connect",
+                         address: (location.protocol === "https:" ? "wss://" : "ws://") + location.host + "/stream" + suffix });
   }
 
   rateInput.addEventListener("input", () => {
@@ -701,9 +802,6 @@
 
   setInterval(() => {
     const s = preview.stats;
-    s.fps = arrivals.length;
-    s.daemonMs = median(daemonMs);
-    s.transportMs = median(transportMs);
     const f = preview.lastFrame;
     hud.textContent = !preview.connected ? "connecting…" :
       `frame ${f ? f.n : "–"}   ${s.fps} fps in, ${s.drawFps || 0} drawn\n` +
