@@ -254,3 +254,61 @@ def test_page_shows_marker_and_muscle_views_input_beside_exaggerated(tmp_path):
     finally:
         stop(replay, daemon)
     assert errors == []
+
+
+def test_page_takes_every_frame_of_a_120_hz_stream_and_draws_the_newest_at_its_clock(tmp_path):
+    """The stream's rate on the page: every frame of a 120 Hz replay received (no frame number missing, each counted
+    once), the newest drawn at each tick of the browser's frame clock it has time for. The rates are printed, not
+    asserted: they follow the CPU the machine gives the browser (docs/preview.md has the measured figures)."""
+    files = live_files()
+    daemon = DaemonProcess("-c", files["calibration"], "--rig", "streamer-face", "--stats", "frozen", "--rate", "2.0",
+                           "--osc-in", "127.0.0.1:0", "--ws", "127.0.0.1:0", "--input-backlog", "256")
+    replay = subprocess.Popen(streamer_command("replay", files["take"], "--to", daemon.osc_in, "--loop",
+                                               "--speed", "2"), stderr=subprocess.DEVNULL, env=child_env())
+    counts = ("({received: preview.framesReceived, last: preview.lastReceivedFrame, gaps: preview.gaps, "
+              "missed: preview.missedFrames.slice(), drawn: preview.drawCount, lastDrawn: preview.lastDrawnFrame})")
+    errors = []
+    try:
+        with playwright.sync_playwright() as p:
+            context, page = open_page(p, tmp_path, f"http://{daemon.ws}/", 1280, errors)
+            try:
+                page.wait_for_function("window.preview && preview.hello && preview.drawCount > 10 && "
+                                       "preview.basisReceived === preview.hello.mesh.basis_channels && "
+                                       "preview.warpReceived === preview.hello.mesh.warp.markers.length",
+                                       timeout=60000)
+                page.wait_for_timeout(1000)   # the bulk data's backlog drained
+                before, samples = page.evaluate(counts), []
+                for _ in range(8):
+                    page.wait_for_timeout(500)
+                    samples.append(page.evaluate("[preview.stats.fps, preview.stats.drawFps, preview.stats.clockHz, "
+                                                 "preview.stats.renderScale, preview.lastFrame.n - preview.lastDrawnFrame]"))
+                after = page.evaluate(counts)
+                renderer = page.evaluate("preview.renderer")
+                status = daemon.status()
+                # a fixed render scale: the canvas at the CSS size times the scale
+                scaled = context.new_page()
+                scaled.goto(f"http://{daemon.ws}/?scale=0.5")
+                scaled.wait_for_function("window.preview && preview.drawCount > 2", timeout=60000)
+                sizes = scaled.evaluate("[canvas.width, canvas.clientWidth, canvas.height, canvas.clientHeight, "
+                                        "preview.stats.renderScale]".replace("canvas", "document.getElementById('canvas')"))
+            finally:
+                context.close()
+    finally:
+        stop(replay, daemon)
+    assert errors == []
+    print("page per half second during the 120 Hz replay (received/s, drawn/s, clock Hz, render scale, frames "
+          "received since the one drawn):", samples, renderer)
+    # Every frame the daemon sent while measuring reached the page: no number missing, none counted twice.
+    assert after["missed"] == before["missed"] and after["gaps"] == before["gaps"], after["missed"][:20]
+    assert after["last"] > before["last"] + 100
+    assert after["received"] - before["received"] == after["last"] - before["last"]
+    assert status["rejected"] == {}
+    # Drawn: the newest frames, never more draws than ticks of the frame clock; the draws went on throughout.
+    assert after["drawn"] > before["drawn"] + 8
+    assert all(0 < drawn <= clock + 1 for _, drawn, clock, _, _ in samples), samples
+    assert after["lastDrawn"] > before["last"]
+    # Headless Chromium without a GPU draws through SwiftShader: no multisampling there; the scale within its range.
+    assert renderer["software"] and renderer["antialias"] is False, renderer
+    assert all(0.7 <= scale <= 1 for _, _, _, scale, _ in samples), samples
+    width, css_width, height, css_height, scale = sizes
+    assert scale == 0.5 and width == round(css_width * 0.5) and height == round(css_height * 0.5), sizes

@@ -84,6 +84,7 @@
   preview.renderer = { name: renderer, software };
   // preserveDrawingBuffer off: the browser may hand the drawn buffer to the compositor instead of copying it.
   const gl = canvas.getContext("webgl", { antialias: !software, preserveDrawingBuffer: false });
+  if (gl) preview.renderer.antialias = gl.getContextAttributes().antialias;
   let meshProgram = null, pointProgram = null;
   const buffers = {};
   function compile(vs, fs) {
@@ -744,6 +745,7 @@
   // second (measured where the frames arrive).
   function onStreamStats(counts) {
     preview.framesReceived = counts.received;
+    preview.lastReceivedFrame = counts.last;   // the newest frame's number (the newest handed over may be older)
     preview.gaps = counts.gaps;
     for (const n of counts.missed) if (preview.missedFrames.length < MISSED_KEPT) preview.missedFrames.push(n);
     preview.stats.fps = counts.fps;

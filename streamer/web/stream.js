@@ -33,7 +33,7 @@ function stats() {
   while (arrivals.length && arrivals[0] < now - 1000) { arrivals.shift(); daemonMs.shift(); transportMs.shift(); }
   const missed = counts.missed.slice(counts.missedSent);
   counts.missedSent = counts.missed.length;
-  return { received: counts.received, gaps: counts.gaps, missed, fps: arrivals.length,
+  return { received: counts.received, last: counts.lastNumber, gaps: counts.gaps, missed, fps: arrivals.length,
            daemonMs: median(daemonMs), transportMs: median(transportMs) };
 }
 
