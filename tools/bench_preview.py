@@ -45,6 +45,13 @@ READY = ("window.preview && preview.hello && preview.drawCount > 10 && "
          "preview.basisReceived === preview.hello.mesh.basis_channels && "
          "preview.warpReceived === preview.hello.mesh.warp.markers.length")
 TICKS_PER_SECOND = os.sysconf("SC_CLK_TCK")
+#: requestAnimationFrame's rate on a page that clears a WebGL canvas each call and does nothing else.
+IDLE_CLOCK = """() => new Promise((done) => {
+  const canvas = document.createElement("canvas"); document.body.appendChild(canvas);
+  const gl = canvas.getContext("webgl"); let calls = 0; const start = performance.now();
+  function tick(now) { calls += 1; gl.clearColor(calls % 2, 0, 0, 1); gl.clear(gl.COLOR_BUFFER_BIT);
+    if (now - start < 3000) requestAnimationFrame(tick); else done(calls / ((now - start) / 1000)); }
+  requestAnimationFrame(tick); })"""
 
 
 def build_inputs(folder: Path) -> tuple[Path, Path]:
@@ -109,10 +116,12 @@ def measure(context, script: str, address: str, query: str, seconds: float) -> d
     gaps, draws, cpu, start = (page.evaluate("preview.gaps"), page.evaluate("preview.drawCount"), browser_cpu(),
                                time.monotonic())
     samples = []
+    phases = {}
     for _ in range(int(seconds * 2)):
         page.wait_for_timeout(500)
         samples.append(page.evaluate("[preview.stats.fps, preview.stats.drawFps, preview.stats.clockHz || null, "
                                      "preview.stats.drawMs, preview.stats.renderScale || 1]"))
+    phases = page.evaluate("preview.stats.phases || {}")
     elapsed, cpu_after = time.monotonic() - start, browser_cpu()
     drawn = page.evaluate("preview.drawCount") - draws
     missed = page.evaluate("preview.gaps") - gaps
@@ -124,7 +133,8 @@ def measure(context, script: str, address: str, query: str, seconds: float) -> d
             "drawn_min": min(s[1] for s in samples), "drawn_mean": drawn / elapsed,
             "clock": statistics.median(s[2] for s in samples) if samples[0][2] is not None else None,
             "missed": missed, "js_ms": statistics.median(s[3] for s in samples if s[3] is not None),
-            "scale": statistics.median(s[4] for s in samples), "cpu": per_draw, "load": os.getloadavg()[0]}
+            "scale": statistics.median(s[4] for s in samples), "cpu": per_draw, "load": os.getloadavg()[0],
+            "phases": phases}
 
 
 def main(argv=None) -> int:
@@ -164,6 +174,9 @@ def main(argv=None) -> int:
                                                                args=FLAGS, headless=True,
                                                                viewport={"width": 1280, "height": 560})
                 try:
+                    blank = context.new_page()
+                    idle_clock = blank.evaluate(IDLE_CLOCK)
+                    blank.close()
                     for round_ in range(args.rounds):
                         order = list(sides) if round_ % 2 == 0 else list(reversed(sides))   # alternating
                         for name in order:
@@ -188,6 +201,11 @@ def main(argv=None) -> int:
         print(f"| {name} | {round_} | {r['received']:.0f} | {r['drawn']:.0f} ({r['drawn_min']:.0f}) | {clock} "
               f"| {r['missed']} | {r['js_ms']:.1f} | {r['scale']:.2f} | {r['cpu']['renderer']:.1f} + "
               f"{r['cpu']['gpu']:.1f} + {r['cpu']['other']:.1f} | {r['load']:.1f} |")
+    print(f"\nThe frame clock on an idle page (a WebGL canvas cleared each call): {idle_clock:.1f} Hz")
+    print("The page's own JavaScript per drawn frame, by step (ms, running means at the end of each side's run):")
+    for name, round_, r in sorted(rows, key=lambda row: (row[0], row[1])):
+        if r["phases"]:
+            print(f"  {name}, round {round_}: " + ", ".join(f"{k} {v:.2f}" for k, v in r["phases"].items()))
     return 0
 
 

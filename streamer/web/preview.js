@@ -69,7 +69,8 @@
   // ------------------------------------------------------------------------------------------------ WebGL
   // A software rasteriser (SwiftShader in a browser without a GPU, Mesa's llvmpipe) draws a multisampled canvas
   // about 2.5 times slower than a plain one, so there the canvas is not multisampled; a GPU keeps its antialiasing.
-  // The name comes from a throwaway context: the attributes of the page's own are fixed when it is made.
+  // `?antialias=1` or `=0` in the page's address decides instead. The renderer's name comes from a throwaway
+  // context: the attributes of the page's own are fixed when it is made.
   function rendererName() {
     const probe = document.createElement("canvas").getContext("webgl");
     if (!probe) return "";
@@ -83,7 +84,9 @@
   const software = /swiftshader|llvmpipe|softpipe|software|basic render/i.test(renderer);
   preview.renderer = { name: renderer, software };
   // preserveDrawingBuffer off: the browser may hand the drawn buffer to the compositor instead of copying it.
-  const gl = canvas.getContext("webgl", { antialias: !software, preserveDrawingBuffer: false });
+  const antialiasAsked = new URLSearchParams(location.search).get("antialias");
+  const gl = canvas.getContext("webgl", { antialias: antialiasAsked === null ? !software : antialiasAsked === "1",
+                                          preserveDrawingBuffer: false });
   if (gl) preview.renderer.antialias = gl.getContextAttributes().antialias;
   let meshProgram = null, pointProgram = null;
   const buffers = {};
