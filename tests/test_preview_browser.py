@@ -259,10 +259,17 @@ def test_page_shows_marker_and_muscle_views_input_beside_exaggerated(tmp_path):
 def test_page_takes_every_frame_of_a_120_hz_stream_and_draws_the_newest_at_its_clock(tmp_path):
     """The stream's rate on the page: every frame of a 120 Hz replay received (no frame number missing, each counted
     once), the newest drawn at each tick of the browser's frame clock it has time for. The rates are printed, not
-    asserted: they follow the CPU the machine gives the browser (docs/preview.md has the measured figures)."""
+    asserted: they follow the CPU the machine gives the browser (docs/preview.md has the measured figures).
+
+    The daemon keeps two seconds of frames for the page instead of its default 32 (a quarter of a second): the
+    machine running the tests is shared, and at a load average of 10 on its two cores it held the whole browser
+    off the CPU for over half a second (the daemon dropped 101 of 7,006 frames for the page in 40 s; at a load of
+    5 to 7, 5 frames in one of eleven runs of this test). What is tested is the page: it takes in every frame it
+    is sent."""
     files = live_files()
     daemon = DaemonProcess("-c", files["calibration"], "--rig", "streamer-face", "--stats", "frozen", "--rate", "2.0",
-                           "--osc-in", "127.0.0.1:0", "--ws", "127.0.0.1:0", "--input-backlog", "256")
+                           "--osc-in", "127.0.0.1:0", "--ws", "127.0.0.1:0", "--input-backlog", "256",
+                           "--client-queue", "240")
     replay = subprocess.Popen(streamer_command("replay", files["take"], "--to", daemon.osc_in, "--loop",
                                                "--speed", "2"), stderr=subprocess.DEVNULL, env=child_env())
     counts = ("({received: preview.framesReceived, last: preview.lastReceivedFrame, gaps: preview.gaps, "
@@ -281,7 +288,8 @@ def test_page_takes_every_frame_of_a_120_hz_stream_and_draws_the_newest_at_its_c
                 for _ in range(8):
                     page.wait_for_timeout(500)
                     samples.append(page.evaluate("[preview.stats.fps, preview.stats.drawFps, preview.stats.clockHz, "
-                                                 "preview.stats.renderScale, preview.lastFrame.n - preview.lastDrawnFrame]"))
+                                                 "preview.stats.renderScale, "
+                                                 "preview.lastReceivedFrame - preview.lastDrawnFrame]"))
                 after = page.evaluate(counts)
                 renderer = page.evaluate("preview.renderer")
                 status = daemon.status()
@@ -297,12 +305,12 @@ def test_page_takes_every_frame_of_a_120_hz_stream_and_draws_the_newest_at_its_c
         stop(replay, daemon)
     assert errors == []
     print("page per half second during the 120 Hz replay (received/s, drawn/s, clock Hz, render scale, frames "
-          "received since the one drawn):", samples, renderer)
+          "received since the one drawn):", samples, renderer, "; missed before measuring:", before["gaps"])
     # Every frame the daemon sent while measuring reached the page: no number missing, none counted twice.
-    assert after["missed"] == before["missed"] and after["gaps"] == before["gaps"], after["missed"][:20]
+    assert after["missed"] == before["missed"] and after["gaps"] == before["gaps"], (after["missed"][:20], status)
     assert after["last"] > before["last"] + 100
     assert after["received"] - before["received"] == after["last"] - before["last"]
-    assert status["rejected"] == {}
+    assert status["rejected"] == {} and not any(status["dropped"].values()), status
     # Drawn: the newest frames, never more draws than ticks of the frame clock; the draws went on throughout.
     assert after["drawn"] > before["drawn"] + 8
     assert all(0 < drawn <= clock + 1 for _, drawn, clock, _, _ in samples), samples

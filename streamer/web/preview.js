@@ -192,7 +192,6 @@
           gl.bindBuffer(gl.ARRAY_BUFFER, v.buffers[name]);
           gl.bufferData(gl.ARRAY_BUFFER, rest.byteLength, gl.DYNAMIC_DRAW);
         }
-        v.uploaded = -1;
       }
     }
     fitCamera(rest);
@@ -664,18 +663,21 @@
 
   // ------------------------------------------------------------------------------------------------ stream
   // The WebSocket stream is read by a Worker of the page (stream.js), which parses and counts every frame as it
-  // arrives, however long a draw holds this thread, and hands over the newest frame when this side is ready.
+  // arrives, however long a draw holds this thread; a frame handed over here is only kept as the newest.
   const stream = new Worker("stream.js");
 
   function send(obj) {
     if (preview.connected && preview.control) stream.postMessage({ type: "send", message: obj });
   }
 
+  // The stream's worker types the bulk arrays (and hands their buffers over); anything else is copied into one.
+  function typed(Type, values) { return values instanceof Type ? values : Type.from(values); }
+
   function onWarp(m) {
     // Column m.marker of the marker view's W (sparse), sent after the basis.
     if (!mesh || !mesh.warp || !(m.marker >= 0 && m.marker < mesh.warp.k)) return;
     const w = mesh.warp;
-    w.columns[m.marker] = { index: Uint32Array.from(m.index), weight: Float32Array.from(m.weight) };
+    w.columns[m.marker] = { index: typed(Uint32Array, m.index), weight: typed(Float32Array, m.weight) };
     w.received += 1;
     preview.warpReceived = w.received;
   }
@@ -683,7 +685,7 @@
   function onBasis(b) {
     // One channel's displacement per unit contraction (sparse), sent after the hello.
     if (!mesh || !(b.channel >= 0 && b.channel < mesh.basis.length)) return;
-    mesh.basis[b.channel] = { index: Uint32Array.from(b.index), delta: Float32Array.from(b.delta) };
+    mesh.basis[b.channel] = { index: typed(Uint32Array, b.index), delta: typed(Float32Array, b.delta) };
     preview.basisReceived = (preview.basisReceived || 0) + 1;
   }
 
@@ -744,23 +746,23 @@
     if (state.capturing_neutral) message.textContent = "capturing neutral: " + state.capturing_neutral + " frames left";
   }
 
-  // The worker's counts: frames received, the numbers missing from the stream, rates and latency over the last
-  // second (measured where the frames arrive).
-  function onStreamStats(counts) {
+  // The worker's counts: frames received, the numbers missing from the stream; with its stats, rates and latency
+  // over the last second (measured where the frames arrive).
+  function onCounts(counts) {
     preview.framesReceived = counts.received;
-    preview.lastReceivedFrame = counts.last;   // the newest frame's number (the newest handed over may be older)
+    preview.lastReceivedFrame = counts.last;
     preview.gaps = counts.gaps;
     for (const n of counts.missed) if (preview.missedFrames.length < MISSED_KEPT) preview.missedFrames.push(n);
+    if (counts.fps === undefined) return;
     preview.stats.fps = counts.fps;
     preview.stats.daemonMs = counts.daemonMs;
     preview.stats.transportMs = counts.transportMs;
   }
 
   function onFrame(f, counts) {
-    onStreamStats(counts);
+    onCounts(counts);
     preview.lastFrame = f;
     latest = f;
-    stream.postMessage({ type: "ready" });
   }
 
   function connect() {
@@ -773,8 +775,8 @@
     const suffix = params.toString() ? "?" + params.toString() : "";
     stream.onmessage = (event) => {
       const m = event.data;
-      if (m.type === "frame") onFrame(m.frame, m.stats);
-      else if (m.type === "stats") onStreamStats(m.stats);
+      if (m.type === "frame") onFrame(m.frame, m.counts);
+      else if (m.type === "stats") onCounts(m.stats);
       else if (m.type === "open") preview.connected = true;
       else if (m.type === "closed") {
         preview.connected = false;

@@ -2,14 +2,14 @@
 // every message and counts every frame as it arrives (received, the numbers missing, the arrival rate, latency),
 // off the page's main thread: drawing three faces through a software rasteriser holds that thread for tens of
 // milliseconds a frame, and a stream read there waits as long, arrives late and backs up into the daemon's queue.
-// The page gets the newest frame whenever it is ready for one (frames that arrive meanwhile are counted, not
-// queued), and every other message (hello, basis, warp, state, status, error, ack) in order, the basis and warp
-// arrays already typed. The messages' layout is documented in streamer/formats/wire.py.
+// The page gets every message as it is parsed, in order (a frame with the counts so far; the basis and warp
+// arrays already typed); its handler for a frame only keeps it as the newest, so the frames that arrive while a
+// draw holds the page are taken in at once when it ends and the next draw shows the newest of them. The messages'
+// layout is documented in streamer/formats/wire.py.
 "use strict";
 
 const MISSED_KEPT = 1000;        // missing frame numbers kept (the count goes on)
 let address = null, socket = null;
-let newest = null, pageReady = true;
 const counts = { received: 0, gaps: 0, missed: [], missedSent: 0, lastNumber: null };
 const arrivals = [], daemonMs = [], transportMs = [];
 
@@ -18,7 +18,7 @@ onmessage = (event) => {
   if (m.type === "connect") { address = m.address; connect(); }
   else if (m.type === "send") {
     if (socket && socket.readyState === WebSocket.OPEN) socket.send(JSON.stringify(m.message));
-  } else if (m.type === "ready") { pageReady = true; handOver(); }
+  }
 };
 
 function median(values) {
@@ -27,21 +27,18 @@ function median(values) {
   return s[Math.floor(s.length / 2)];
 }
 
-// What the page shows of the stream: counts since the page opened, rates over the last second.
+// The counts since the page opened (the missing numbers: those not yet sent to the page).
+function tally() {
+  const missed = counts.missed.slice(counts.missedSent);
+  counts.missedSent = counts.missed.length;
+  return { received: counts.received, last: counts.lastNumber, gaps: counts.gaps, missed };
+}
+
+// ... and the rates and latency over the last second, every quarter second.
 function stats() {
   const now = performance.now();
   while (arrivals.length && arrivals[0] < now - 1000) { arrivals.shift(); daemonMs.shift(); transportMs.shift(); }
-  const missed = counts.missed.slice(counts.missedSent);
-  counts.missedSent = counts.missed.length;
-  return { received: counts.received, last: counts.lastNumber, gaps: counts.gaps, missed, fps: arrivals.length,
-           daemonMs: median(daemonMs), transportMs: median(transportMs) };
-}
-
-function handOver() {
-  if (!pageReady || !newest) return;
-  pageReady = false;
-  postMessage({ type: "frame", frame: newest, stats: stats() });
-  newest = null;
+  return Object.assign(tally(), { fps: arrivals.length, daemonMs: median(daemonMs), transportMs: median(transportMs) });
 }
 
 function onFrame(f) {
@@ -55,8 +52,7 @@ function onFrame(f) {
   arrivals.push(now);
   daemonMs.push(f.end_to_end_ms);
   transportMs.push(Date.now() - f.sent * 1000);
-  newest = f;
-  handOver();
+  postMessage({ type: "frame", frame: f, counts: tally() });
 }
 
 function connect() {
