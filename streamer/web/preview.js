@@ -485,7 +485,7 @@
       // the period: the shortest interval seen (the page starts idle, at the clock's own rate), creeping up slowly
       // so that a slower display (the window moved to another screen) is learnt within minutes
       clock.period = Math.min(interval, clock.period * 1.0002);
-      if (clock.drew) clock.lateness.push(interval / clock.period);
+      if (clock.drew && interval < 1000) clock.lateness.push(interval / clock.period);   // not a hidden tab's pause
     }
     clock.last = now;
     clock.drew = false;
@@ -508,12 +508,18 @@
     preview.stats.renderScale = renderScale;
   }
 
-  // The page's own time per drawn frame, by step (ms, a running mean over about the last 20 drawn frames).
-  let lapStart = 0;
+  // The page's own time per drawn frame, by step (ms, summed over the faces, a running mean over about the last
+  // 20 drawn frames).
+  let lapStart = 0, laps = {};
   function lap(name) {
-    const now = performance.now(), phases = preview.stats.phases;
-    phases[name] = phases[name] === undefined ? now - lapStart : 0.95 * phases[name] + 0.05 * (now - lapStart);
+    const now = performance.now();
+    laps[name] = (laps[name] || 0) + now - lapStart;
     lapStart = now;
+  }
+  function foldLaps() {
+    const phases = preview.stats.phases;
+    for (const name in laps) phases[name] = phases[name] === undefined ? laps[name] : 0.95 * phases[name] + 0.05 * laps[name];
+    laps = {};
   }
 
   let drawTimes = [], captionsShown = "";
@@ -596,6 +602,7 @@
     });
     gl.enable(gl.DEPTH_TEST);
     lap("gl");
+    foldLaps();
     // The captions under the faces, rebuilt only when the faces shown change (a DOM change costs a layout).
     const names = shown.map((v) => v.name).join(" ");
     if (names !== captionsShown) {
