@@ -297,8 +297,8 @@ def test_page_takes_every_frame_of_a_120_hz_stream_and_draws_the_newest_at_its_c
                 scaled = context.new_page()
                 scaled.goto(f"http://{daemon.ws}/?scale=0.5")
                 scaled.wait_for_function("window.preview && preview.drawCount > 2", timeout=60000)
-                sizes = scaled.evaluate("[canvas.width, canvas.clientWidth, canvas.height, canvas.clientHeight, "
-                                        "preview.stats.renderScale]".replace("canvas", "document.getElementById('canvas')"))
+                sizes = scaled.evaluate("(c => [c.width, c.clientWidth, c.height, c.clientHeight, "
+                                        "preview.stats.renderScale])(document.getElementById('canvas'))")
             finally:
                 context.close()
     finally:

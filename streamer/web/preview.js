@@ -167,7 +167,8 @@
       // W by columns, as it arrives (one sparse column per marker): a frame's product costs its non-zeros.
       mesh.warp = { markers: Int32Array.from(m.warp.markers), support: Uint32Array.from(m.warp.support),
                     blend: new Float32Array(m.warp.blend), k, received: 0, restPoints: new Float32Array(3 * k),
-                    columns: Array.from({ length: k }, () => ({ index: new Uint32Array(0), weight: new Float32Array(0) })),
+                    columns: Array.from({ length: k }, () => ({ index: new Uint32Array(0),
+                                                                weight: new Float32Array(0) })),
                     displacement: new Float64Array(3 * k), seen: new Uint8Array(k) };
       blendPoints(rest, mesh.warp.restPoints);
       mesh.warp.column = {};       // hello marker index -> warp column
@@ -503,7 +504,8 @@
   }
   function resize() {
     const ratio = Math.min(window.devicePixelRatio || 1, MAX_PIXEL_RATIO) * renderScale;
-    const w = Math.max(1, Math.round(canvas.clientWidth * ratio)), h = Math.max(1, Math.round(canvas.clientHeight * ratio));
+    const w = Math.max(1, Math.round(canvas.clientWidth * ratio));
+    const h = Math.max(1, Math.round(canvas.clientHeight * ratio));
     if (canvas.width !== w || canvas.height !== h) { canvas.width = w; canvas.height = h; }
     preview.stats.renderScale = renderScale;
   }
@@ -518,7 +520,9 @@
   }
   function foldLaps() {
     const phases = preview.stats.phases;
-    for (const name in laps) phases[name] = phases[name] === undefined ? laps[name] : 0.95 * phases[name] + 0.05 * laps[name];
+    for (const name in laps) {
+      phases[name] = phases[name] === undefined ? laps[name] : 0.95 * phases[name] + 0.05 * laps[name];
+    }
     laps = {};
   }
 
@@ -540,7 +544,10 @@
     let motion = 0;
     if (mesh) {
       for (const v of shown) {
-        if (v.drive === "markers" && mesh.warp) { warp(warpTargets(v.source === "orig" ? orig : exag), v); lap("warp"); }
+        if (v.drive === "markers" && mesh.warp) {
+          warp(warpTargets(v.source === "orig" ? orig : exag), v);
+          lap("warp");
+        }
         else if (frame.c) { deform(frame.c, v.vertices); lap("deform"); }
         computeNormals(v);
         lap("normals");
@@ -802,8 +809,8 @@
         message.textContent = "neutral capture started";
       }
     };
-    stream.postMessage({ type: "connect",
-                         address: (location.protocol === "https:" ? "wss://" : "ws://") + location.host + "/stream" + suffix });
+    const scheme = location.protocol === "https:" ? "wss://" : "ws://";
+    stream.postMessage({ type: "connect", address: scheme + location.host + "/stream" + suffix });
   }
 
   rateInput.addEventListener("input", () => {

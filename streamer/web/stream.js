@@ -64,7 +64,12 @@ function connect() {
   };
   socket.onmessage = (event) => {
     let m;
-    try { m = JSON.parse(event.data); } catch (error) { postMessage({ type: "unreadable", problem: String(error) }); return; }
+    try {
+      m = JSON.parse(event.data);
+    } catch (error) {
+      postMessage({ type: "unreadable", problem: String(error) });
+      return;
+    }
     if (m.type === "frame") { onFrame(m); return; }
     // One channel's displacement per unit contraction, one marker's column of the warp: typed here, and their
     // buffers handed to the page (moved, not copied).
