@@ -593,9 +593,9 @@
     // the exaggerated faces the exaggerated markers, orange), so a marker off the skin shows the face missing it.
     gl.useProgram(pointProgram);
     gl.uniformMatrix4fv(uniform(pointProgram, "mvp"), false, mvp);
-    // a marker's size in CSS pixels, whatever the canvas's resolution
-    const pixelsPerCss = canvas.height / Math.max(1, canvas.clientHeight);
-    gl.uniform1f(uniform(pointProgram, "size"), Math.max(5, Math.min(10, canvas.clientHeight / 80)) * pixelsPerCss);
+    // a marker's size on the screen the same at every render scale (as drawn at the full scale)
+    const fullHeight = canvas.height / renderScale;
+    gl.uniform1f(uniform(pointProgram, "size"), Math.max(5, Math.min(10, fullHeight / 80)) * renderScale);
     gl.disable(gl.DEPTH_TEST);
     const points = { orig: packed(orig), exag: packed(exag) }, uploaded = {};
     shown.forEach((v, i) => {
