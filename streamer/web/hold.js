@@ -60,60 +60,88 @@ function makeSkinHold(spec, rest) {
   };
 
   const v = new Float64Array(3 * n), d = new Float64Array(3 * n), w = new Float64Array(3 * n);
-  const t = new Float64Array(n), scale = new Float64Array(n), best = new Float64Array(n);
+  const t = new Float64Array(n), scale = new Float64Array(n), before = new Float64Array(n);
 
-  // Every faulty element as [vertex ids, test on positions].
-  function faulty(p) {
+  // Every element (triangles, then edges, then lid points) by one id; each vertex's elements, so that a round after
+  // the first tests only the elements whose vertices moved (the others keep their state: the same result, sooner).
+  const lidGroup = [], lidIndex = [];
+  lids.forEach((g, k) => { for (let i = 0; i < g.floor.length; i++) { lidGroup.push(k); lidIndex.push(i); } });
+  const nl = lidGroup.length, total = nt + ne + nl;
+  const verticesOf = (id) => {
+    if (id < nt) return [tris[3 * id], tris[3 * id + 1], tris[3 * id + 2]];
+    if (id < nt + ne) return [edges[2 * (id - nt)], edges[2 * (id - nt) + 1]];
+    const g = lids[lidGroup[id - nt - ne]], i = lidIndex[id - nt - ne];
+    return Array.from(g.elements.subarray(g.size * i, g.size * (i + 1)));
+  };
+  const torn = (p, id) => id < nt ? flipped(p, id) : id < nt + ne ? stretched(p, id - nt)
+    : inside(p, lids[lidGroup[id - nt - ne]], lidIndex[id - nt - ne]);
+  const incStart = new Uint32Array(n + 1);
+  for (let id = 0; id < total; id++) for (const u of verticesOf(id)) incStart[u + 1]++;
+  for (let u = 0; u < n; u++) incStart[u + 1] += incStart[u];
+  const incFill = incStart.slice(0, n), incident = new Uint32Array(incStart[n]);
+  for (let id = 0; id < total; id++) for (const u of verticesOf(id)) incident[incFill[u]++] = id;
+  const seen = new Uint32Array(total);
+  let stamp = 0;
+
+  // The faulty elements' ids: of every element, or of those touching a vertex in `moved`.
+  function faulty(p, moved) {
     const out = [];
-    for (let i = 0; i < nt; i++) if (flipped(p, i)) out.push([[tris[3 * i], tris[3 * i + 1], tris[3 * i + 2]], (q) => flipped(q, i)]);
-    for (let e = 0; e < ne; e++) if (stretched(p, e)) out.push([[edges[2 * e], edges[2 * e + 1]], (q) => stretched(q, e)]);
-    for (const g of lids) {
-      for (let i = 0; i < g.floor.length; i++) {
-        if (!inside(p, g, i)) continue;
-        out.push([Array.from(g.elements.subarray(g.size * i, g.size * (i + 1))), (q) => inside(q, g, i)]);
+    if (!moved) {
+      for (let id = 0; id < total; id++) if (torn(p, id)) out.push(id);
+      return out;
+    }
+    stamp++;
+    for (const u of moved) {
+      for (let k = incStart[u]; k < incStart[u + 1]; k++) {
+        const id = incident[k];
+        if (seen[id] === stamp) continue;
+        seen[id] = stamp;
+        if (torn(p, id)) out.push(id);
       }
     }
     return out;
   }
 
-  // t lowered so that it recovers along each edge by at most fade * rest length / larger displacement of its ends.
-  const heap = [];
+  // t lowered so that it recovers along each edge by at most fade * rest length / larger displacement of its ends:
+  // shortest paths from the held vertices (a binary heap in typed arrays, lazy deletion: one entry per relaxation).
+  const best = new Float64Array(n), step = new Float64Array(ne), reach = new Float64Array(n);
+  const heapKey = new Float64Array(2 * ne + n), heapId = new Int32Array(2 * ne + n);
+  let heapSize = 0;
+  function push(key, u) {
+    let i = heapSize++;
+    while (i > 0) {
+      const up = (i - 1) >> 1;
+      if (heapKey[up] <= key) break;
+      heapKey[i] = heapKey[up]; heapId[i] = heapId[up]; i = up;
+    }
+    heapKey[i] = key; heapId[i] = u;
+  }
+  function popInto(top) {          // top[0] = key, top[1] = id of the smallest entry, removed
+    top[0] = heapKey[0]; top[1] = heapId[0];
+    const key = heapKey[--heapSize], id = heapId[heapSize];
+    let i = 0;
+    for (;;) {
+      const l = 2 * i + 1;
+      if (l >= heapSize) break;
+      const m = l + 1 < heapSize && heapKey[l + 1] < heapKey[l] ? l + 1 : l;
+      if (heapKey[m] >= key) break;
+      heapKey[i] = heapKey[m]; heapId[i] = heapId[m]; i = m;
+    }
+    heapKey[i] = key; heapId[i] = id;
+  }
+  const top = [0, 0];
   function fadeOut() {
-    for (let u = 0; u < n; u++) best[u] = t[u] < 1 ? t[u] : Infinity;
-    heap.length = 0;
-    const push = (key, u) => {
-      heap.push([key, u]);
-      let i = heap.length - 1;
-      while (i > 0) {
-        const up = (i - 1) >> 1;
-        if (heap[up][0] <= heap[i][0]) break;
-        [heap[up], heap[i]] = [heap[i], heap[up]]; i = up;
-      }
-    };
-    const pop = () => {
-      const top = heap[0], last = heap.pop();
-      if (heap.length) {
-        heap[0] = last;
-        let i = 0;
-        for (;;) {
-          const l = 2 * i + 1, r = l + 1;
-          let m = i;
-          if (l < heap.length && heap[l][0] < heap[m][0]) m = l;
-          if (r < heap.length && heap[r][0] < heap[m][0]) m = r;
-          if (m === i) break;
-          [heap[m], heap[i]] = [heap[i], heap[m]]; i = m;
-        }
-      }
-      return top;
-    };
-    for (let u = 0; u < n; u++) if (best[u] < 1) push(best[u], u);
-    const reach = (u) => Math.hypot(d[3 * u], d[3 * u + 1], d[3 * u + 2]);
-    while (heap.length) {
-      const [key, u] = pop();
+    heapSize = 0;
+    for (let u = 0; u < n; u++) {
+      best[u] = t[u] < 1 ? t[u] : Infinity;
+      if (best[u] < 1) push(best[u], u);
+    }
+    while (heapSize) {
+      popInto(top);
+      const key = top[0], u = top[1];
       if (key > best[u]) continue;
       for (let k = degree[u]; k < degree[u + 1]; k++) {
-        const x = nbr[k], e = nbrEdge[k];
-        const next = key + spec.fade * restLengths[e] / Math.max(Math.max(reach(u), reach(x)), 1e-12);
+        const x = nbr[k], next = key + step[nbrEdge[k]];
         if (next < best[x] && next < 1) { best[x] = next; push(next, x); }
       }
     }
@@ -124,24 +152,39 @@ function makeSkinHold(spec, rest) {
   function apply(out) {
     for (let i = 0; i < 3 * n; i++) { v[i] = out[i]; d[i] = out[i] - rest[i]; }
     t.fill(1);
+    let first = true, moved = null;
     for (let round = 0; round <= spec.rounds + n; round++) {
-      const bad = faulty(v);
+      const bad = faulty(v, moved);
       if (!bad.length) break;
+      if (first) {                 // held somewhere: the fade's steps, once (the displacements do not change)
+        first = false;
+        for (let u = 0; u < n; u++) reach[u] = Math.hypot(d[3 * u], d[3 * u + 1], d[3 * u + 2]);
+        for (let e = 0; e < ne; e++) {
+          step[e] = spec.fade * restLengths[e] / Math.max(Math.max(reach[edges[2 * e]], reach[edges[2 * e + 1]]), 1e-12);
+        }
+      }
       scale.fill(1);
-      for (const [ids, test] of bad) {
+      for (const id of bad) {
+        const ids = verticesOf(id);
         if (round >= spec.rounds) { for (const u of ids) scale[u] = 0; continue; }     // still torn: at rest
         let low = 0, high = 1;
         for (let s = 0; s < spec.bisections; s++) {
           const mid = 0.5 * (low + high);
           // Only the element's own vertices move: each element scaled by its own fraction.
           for (const u of ids) for (let c = 0; c < 3; c++) w[3 * u + c] = rest[3 * u + c] + mid * t[u] * d[3 * u + c];
-          if (test(w)) high = mid; else low = mid;
+          if (torn(w, id)) high = mid; else low = mid;
         }
         for (const u of ids) if (low < scale[u]) scale[u] = low;
       }
+      before.set(t);
       for (let u = 0; u < n; u++) t[u] *= scale[u];
       fadeOut();
-      for (let u = 0; u < n; u++) for (let c = 0; c < 3; c++) v[3 * u + c] = rest[3 * u + c] + t[u] * d[3 * u + c];
+      moved = [];
+      for (let u = 0; u < n; u++) {
+        if (t[u] === before[u]) continue;
+        moved.push(u);
+        for (let c = 0; c < 3; c++) v[3 * u + c] = rest[3 * u + c] + t[u] * d[3 * u + c];
+      }
     }
     for (let i = 0; i < 3 * n; i++) out[i] = v[i];
   }
