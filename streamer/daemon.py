@@ -56,7 +56,13 @@ class Daemon:
     """The pump. ``session`` and ``recorders`` ({RecorderOutput: Recorder}) are built from the config by
     :func:`build_session` when not given."""
 
-    def __init__(self, config: DaemonConfig, session: LiveSession | None = None, recorders: dict | None = None):
+    def __init__(self, config: DaemonConfig, session: LiveSession | None = None, recorders: dict | None = None,
+                 *, channel=None, web_token: str | None = None, source_name: str | None = None, conversion=None):
+        """``channel``, ``web_token``, ``source_name``, ``conversion``: a worker of ``serve --workers``
+        (:mod:`streamer.workers`): it reads what the front forwards on ``channel`` (an AF_UNIX datagram socket,
+        :mod:`streamer.formats.forward`) instead of binding ``osc_in``, its capture frames come from the front's
+        source ``source_name`` in that source's units and axes (``conversion`` to the calibrations'), and its page
+        server (which only the front's relay talks to) takes control from whoever has ``web_token``."""
         self.config = config
         if session is None:
             session, recorders = build_session(config)
@@ -72,6 +78,10 @@ class Daemon:
         self.source = None          # a capture-system source (NatNet, QTM), if the input is one
         self._stopped = asyncio.Event()
         self._stopping = False
+        self._channel = channel
+        self._web_token = web_token
+        self._source_name = source_name
+        self._conversion = conversion
 
     # ---------------------------------------------------------------------------------------- life cycle
 
@@ -83,8 +93,9 @@ class Daemon:
             if output.kind is not OutputKind.RECORDER:
                 self._transports[output] = UdpTransport(*output.destination)
         host, port = parse_hostport(config.osc_in, "osc_in")
-        self._sock = open_udp(host, port)
-        self.listening["osc_in"] = format_hostport(host, self._sock.getsockname()[1])
+        if self._channel is None:
+            self._sock = open_udp(host, port)
+            self.listening["osc_in"] = format_hostport(host, self._sock.getsockname()[1])
         hosts = [host]
         if config.ws is not None:
             hosts.append(parse_hostport(config.ws, "ws")[0])
@@ -94,7 +105,11 @@ class Daemon:
             await self._start_ws()
         if config.realtime:
             self._raise_priority()  # this thread only (the web thread set its own, lower)
-        loop.add_reader(self._sock.fileno(), self._on_readable)
+        if self._channel is None:
+            loop.add_reader(self._sock.fileno(), self._on_readable)
+        else:
+            self._channel.setblocking(False)
+            loop.add_reader(self._channel.fileno(), self._on_channel)
         if config.input is not None:
             self._start_source()
         self._send_all(self.session.names())
@@ -169,22 +184,14 @@ class Daemon:
         log.info("realtime: the frame path runs at SCHED_RR priority %d", REALTIME_PRIORITY)
 
     def _token(self, hosts) -> str | None:
-        token = self.config.control_token
-        if token == "off":
-            return None
-        if token is None and all(access.is_loopback(h) for h in hosts):
-            return None
-        if token is None:
-            token = access.new_token()
-            log.warning("listening beyond loopback: control requests need the token %s (the page: add ?token=%s to "
-                        "its address)", token, token)
-        return token
+        return control_token_for(self.config, hosts)
 
     async def _start_ws(self):
         """The page and the WebSocket stream, served from a thread of their own (streamer.web.server)."""
         config = self.config
+        web_token = self.control_token if self._web_token is None else self._web_token
         self._web = WebServer(self.session, config.ws, asyncio.get_running_loop(), self.status,
-                              config.allowed_hosts, config.allowed_origins, self.control_token,
+                              config.allowed_hosts, config.allowed_origins, web_token,
                               WEB_REALTIME_PRIORITY if config.realtime else None)
         self.listening["ws"] = await asyncio.get_running_loop().run_in_executor(None, self._web.start)
         # The frame path waits for the interpreter lock while the web thread runs Python: at most this long.
@@ -208,6 +215,9 @@ class Daemon:
         if self._sock is not None:
             loop.remove_reader(self._sock.fileno())
             self._sock.close()
+        if self._channel is not None:
+            loop.remove_reader(self._channel.fileno())
+            self._channel.close()
         if self.source is not None:
             self.source.stop()
         for task in self._tasks:
@@ -288,14 +298,78 @@ class Daemon:
             self.session.kind_log("internal_error", f"a read batch: {exc!r}", logging.ERROR, exc_info=True)
 
 
+    def _on_channel(self) -> None:
+        """A worker's input: what the front forwarded (OSC datagrams with their sender and arrival time, and this
+        worker's share of each capture frame), handled in the order it was read."""
+        from streamer.formats import forward
+        from streamer.errors import ChannelError
+        from streamer.sources import Datagram
+
+        session, send = self.session, self._send
+        batch = []
+        try:
+            for _ in range(READ_BATCH):
+                try:
+                    message = self._channel.recv(65536)
+                except (BlockingIOError, InterruptedError):
+                    break
+                try:
+                    kind, payload, peer, arrival_ns = forward.decode(message)
+                except ChannelError as exc:  # the front's bug, never the sender's: loud, counted, not fatal
+                    session.rejected["internal_error"] += 1
+                    session.kind_log("internal_error", f"the front's channel: {exc}", logging.ERROR)
+                    continue
+                if kind == "osc":
+                    batch.append(Datagram(payload, peer, arrival_ns))
+                    continue
+                if batch:
+                    for item in session.receive_datagrams(batch):
+                        send(item)
+                    batch = []
+                for item in session.receive_capture(payload, arrival_ns, self._source_name, self._convert,
+                                                    counted=False):
+                    send(item)
+            if batch:
+                for item in session.receive_datagrams(batch):
+                    send(item)
+        except OSError as exc:
+            session.kind_log("socket", f"reading the front's channel failed: {exc}")
+        except Exception as exc:  # a bug: the rest of this batch is lost, counted and logged; the next is read
+            session.rejected["internal_error"] += 1
+            session.kind_log("internal_error", f"a read batch: {exc!r}", logging.ERROR, exc_info=True)
+
+    def _convert(self, positions):
+        if self._conversion is None:
+            return positions
+        from streamer.capture.convert import convert
+
+        return convert(positions, self._conversion)
+
+
+def control_token_for(config: DaemonConfig, hosts) -> str | None:
+    """The token control requests need: the configured one, none on loopback only (or ``"off"``), else a new one
+    (logged, and printed at start)."""
+    token = config.control_token
+    if token == "off":
+        return None
+    if token is None and all(access.is_loopback(h) for h in hosts):
+        return None
+    if token is None:
+        token = access.new_token()
+        log.warning("listening beyond loopback: control requests need the token %s (the page: add ?token=%s to "
+                    "its address)", token, token)
+    return token
+
+
 # ------------------------------------------------------------------------------------------------- building
 
 
-def build_session(config: DaemonConfig) -> tuple[LiveSession, dict]:
+def build_session(config: DaemonConfig, several: bool | None = None) -> tuple[LiveSession, dict]:
     """The session for a config: each performer's pipeline (with its rig's solver), the outputs, and the recorders
-    ({RecorderOutput: Recorder}) the pump writes."""
+    ({RecorderOutput: Recorder}) the pump writes. ``several``: the performers are some of several (a worker's share,
+    ``serve --workers``); default: more than one."""
     setups = [build_performer(config, p) for p in config.performer_configs()]
-    several = len(setups) > 1
+    several = len(setups) > 1 if several is None else several
     outputs = []
     for text in config.osc_out:
         destination = parse_destination(text, "osc_out")
@@ -327,7 +401,7 @@ def build_session(config: DaemonConfig) -> tuple[LiveSession, dict]:
             outputs.append(output)
     session = LiveSession(setups, outputs, input_backlog=config.input_backlog, allow_from=config.allow_from,
                           client_queue=config.client_queue, max_clients=config.max_clients,
-                          log_interval=config.log_interval)
+                          log_interval=config.log_interval, several=several)
     return session, recorders
 
 
@@ -459,9 +533,22 @@ def head_to_rig(rig, calibration) -> np.ndarray | None:
 # ------------------------------------------------------------------------------------------------- running
 
 
+def make_daemon(config: DaemonConfig):
+    """The daemon for a config: this process alone (:class:`Daemon`), or the front of several worker processes
+    (:class:`streamer.workers.FrontDaemon`) when ``workers`` asks for more than one and there are performers to
+    share."""
+    from streamer.live.config import worker_count
+
+    if worker_count(config, os.cpu_count() or 1) > 1:
+        from streamer.workers import FrontDaemon
+
+        return FrontDaemon(config)
+    return Daemon(config)
+
+
 async def serve_async(config: DaemonConfig, on_ready=None, install_signals: bool = True) -> Daemon:
     """Run the daemon until SIGINT/SIGTERM (or :meth:`Daemon.request_stop`), then stop it cleanly."""
-    daemon = Daemon(config)
+    daemon = make_daemon(config)
     loop = asyncio.get_running_loop()
     if install_signals:
         for sig in (signal.SIGINT, signal.SIGTERM):

@@ -98,6 +98,11 @@ class WireRejected(InputError):
         super().__init__(problem)
 
 
+class ChannelError(InputError):
+    """A message on the channel between the daemon's front and one of its workers (``serve --workers``) does not
+    decode (:mod:`streamer.formats.forward`)."""
+
+
 class ClientRefused(InputError):
     """The live session cannot serve a WebSocket client (``reason``: "too_many_clients" or "unknown_performer");
     the daemon answers with ``status`` (an HTTP status code) or closes the connection."""

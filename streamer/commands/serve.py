@@ -82,6 +82,9 @@ def add_arguments(parser) -> None:
     parser.add_argument("--input-backlog", type=int, metavar="N",
                         help="waiting input frames beyond which the oldest are dropped (default 32)")
     parser.add_argument("--status-interval", type=float, metavar="S", help="seconds between status log lines")
+    parser.add_argument("--workers", type=int, metavar="N",
+                        help="split the performers among N frame-path processes (default 1: this process alone; 0: "
+                             "one per core); this process stays the front: input, page, /status")
     parser.add_argument("--realtime", action="store_true", default=None,
                         help="run the frame path at a real-time priority (Linux SCHED_RR; needs CAP_SYS_NICE or an "
                              "rtprio limit), so other processes on the machine never delay a frame")
@@ -118,6 +121,7 @@ def config_from_args(args):
         "vmc_map": args.vmc_map, "allowed_origins": tuple(args.allow_origin) if args.allow_origin else None,
         "record": args.record, "client_queue": args.client_queue, "input_backlog": args.input_backlog,
         "status_interval": args.status_interval, "input": args.input, "ws": args.ws, "realtime": args.realtime,
+        "workers": args.workers,
     }
     return make_config(file_values, overrides)
 

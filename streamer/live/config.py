@@ -242,6 +242,10 @@ class DaemonConfig:
             SCHED_RR), so that no other process on the machine delays a frame; the web side runs at a lower
             real-time priority. Needs CAP_SYS_NICE or an rtprio limit; without either the daemon says so and runs
             as usual.
+        workers: frame-path processes the performers are split among (1: this process alone, as always; 0: one
+            per core). Each worker runs a session of its own for its share of the performers and sends their outputs
+            itself; this process stays the front (the input socket, the capture source, the page and /status).
+            More workers than performers are never started.
     """
 
     calibration: Path | None = None
@@ -274,12 +278,15 @@ class DaemonConfig:
     names_interval: float = 1.0
     log_interval: float = 10.0
     realtime: bool = False
+    workers: int = 1
 
     def __post_init__(self):
         if self.stats not in ("running", "frozen"):
             raise UsageError(f"stats must be 'running' or 'frozen', got {self.stats!r}")
         if not isinstance(self.realtime, bool):
             raise UsageError(f"realtime must be true or false, got {self.realtime!r}")
+        if isinstance(self.workers, bool) or not isinstance(self.workers, int) or not 0 <= self.workers <= 256:
+            raise UsageError(f"workers must be a whole number from 0 (one per core) to 256, got {self.workers!r}")
         for name in ("client_queue", "input_backlog", "max_clients"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < 1:
@@ -347,6 +354,13 @@ class DaemonConfig:
         if self.performers:
             return self.performers
         return (PerformerConfig(single_performer_name(self.calibration), Path(self.calibration), subject=None),)
+
+
+def worker_count(config: DaemonConfig, cores: int) -> int:
+    """How many frame-path processes serve ``config`` on a machine of ``cores`` cores: ``workers`` (0: one per
+    core), never more than the performers (the single-calibration form is always one)."""
+    wanted = config.workers or cores
+    return max(1, min(wanted, len(config.performers)))
 
 
 def single_performer_name(calibration) -> str:

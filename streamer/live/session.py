@@ -303,17 +303,20 @@ class LiveSession:
         control_token: required of every control request, or None.
         client_queue: frames queued per WebSocket client; max_clients: clients served at once.
         log_interval: seconds between two log lines of one kind of fault.
+        several: the performers are some of several (addresses ``/mocap/NAME/...``); default: more than one here.
         clock: ``() -> int`` nanoseconds, monotonic (arrival times come from the same clock);
         wall_clock: ``() -> float`` Unix seconds (the ``sent`` field of the page's frames).
     """
 
     def __init__(self, performers, outputs=(), *, input_backlog: int = 32, allow_from=("127.0.0.0/8", "::1/128"),
                  control_token: str | None = None, client_queue: int = 32, max_clients: int = 64,
-                 log_interval: float = 10.0, clock=time.perf_counter_ns, wall_clock=time.time):
+                 log_interval: float = 10.0, clock=time.perf_counter_ns, wall_clock=time.time,
+                 several: bool | None = None):
         performers = list(performers)
         if not performers:
             raise UsageError("a live session needs at least one performer")
-        several = len(performers) > 1
+        if several is None:  # a worker of several (serve --workers) serves one of many: it says so
+            several = len(performers) > 1
         self.performers = {p.name: Performer(p, several) for p in performers}
         self.several = several
         self.outputs = list(outputs)
@@ -475,10 +478,12 @@ class LiveSession:
 
     # -------------------------------------------------------------------------------------------- capture input
 
-    def receive_capture(self, frame, arrival_ns: int, source: str, convert=None):
+    def receive_capture(self, frame, arrival_ns: int, source: str, convert=None, counted: bool = True):
         """Handle one :class:`~streamer.core.frames.CaptureFrame` from a capture-system source; yields
-        :class:`Send` items. ``convert``: ``(N, 3) -> (N, 3)``, the source's units and axes to the calibrations'."""
-        self.frames_in += 1
+        :class:`Send` items. ``convert``: ``(N, 3) -> (N, 3)``, the source's units and axes to the calibrations'.
+        ``counted=False``: the frame was counted in ``frames_in`` already (by the front of ``serve --workers``,
+        which hands each worker its share of one frame)."""
+        self.frames_in += counted
         unbound = []
         for subject, markers in frame.subjects.items():
             performer = self._performer_for_subject(subject, markers.names)

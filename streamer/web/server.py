@@ -281,12 +281,16 @@ class WebServer:
             connection.streamer_performer = query.get("performer", [None])[0]
             return None
         if url.path == "/status":
-            body = (json.dumps(wire._jsonable(await self._ask_main(self._status)), indent=1) + "\n").encode()
+            body = (json.dumps(wire._jsonable(await self._status_document()), indent=1) + "\n").encode()
             return respond(http.HTTPStatus.OK, body, "application/json")
         if url.path in self._files:
             body, content_type = self._files[url.path]
             return respond(http.HTTPStatus.OK, body, content_type)
         return respond(http.HTTPStatus.NOT_FOUND, b"not found\n")
+
+    async def _status_document(self) -> dict:
+        """The /status document (the front of ``serve --workers`` gathers its workers' in its relay)."""
+        return await self._ask_main(self._status)
 
     async def _handle(self, connection) -> None:
         # A fixed, small kernel send buffer (instead of loopback's autotuned megabytes): a client that stops

@@ -1,0 +1,140 @@
+"""The front's page server with ``serve --workers N``: the page, ``/status`` merged from every worker, and
+``/stream`` relayed to the worker that serves the client's performer.
+
+Each worker serves its performers' WebSocket clients itself, as a single daemon does (the hello, the mesh basis,
+frames, acks, its client queue that drops a slow client's oldest frames), on a loopback port of its own that only
+this relay uses. The front keeps the rules of the user's port: the Host check, the origin and token roles and
+``max_clients`` are decided here, in the handshake (:class:`~streamer.web.server.WebServer`'s), before a worker is
+asked; a control client is relayed with the workers' own token (which only the front has), a read-only one
+without it, so a worker gives each the role the front gave it.
+
+The relay is message for message, both ways, one awaited send at a time. A client that stops reading stalls its
+relay, the relay stops reading the worker (a small receive buffer and a short queue), and the worker's client
+queue drops that client's oldest frames: the slow-client rule is the worker's, unchanged, and no frame waits in
+the front.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import socket
+from urllib.parse import urlencode
+
+from websockets.asyncio.client import connect
+from websockets.exceptions import ConnectionClosed, InvalidHandshake
+
+from streamer.live import access
+from streamer.live.router import merge_status
+from streamer.web.server import CLIENT_SNDBUF, WebServer, _ws_log, log
+
+#: The relay's receive buffer from a worker (bytes) and the messages it queues: small, so a client that stops
+#: reading backs up into the worker's client queue (which drops its oldest frames) instead of into the front.
+UPSTREAM_RCVBUF = 64 * 1024
+UPSTREAM_QUEUE = 4
+#: How long a worker's /status may take to answer (seconds); one that does not is shown as not answering.
+STATUS_TIMEOUT_S = 2.0
+
+
+class RelayWebServer(WebServer):
+    """``front`` is the :class:`streamer.workers.FrontDaemon` (it counts refusals like a session does)."""
+
+    def __init__(self, front, address: str, main_loop, allowed_hosts=(), allowed_origins=(),
+                 control_token: str | None = None, realtime_priority: int | None = None):
+        super().__init__(front, address, main_loop, front.front_status, allowed_hosts, allowed_origins,
+                         control_token, realtime_priority)
+        self._front = front
+
+    async def _status_document(self) -> dict:
+        front = await self._ask_main(self._front.front_status)
+        docs = await asyncio.gather(*(self._worker_status(ws) for ws in front["workers_ws"]))
+        return merge_status(front, docs)
+
+    async def _worker_status(self, ws: str | None) -> dict | None:
+        if ws is None:
+            return None
+        host, port = ws.rsplit(":", 1)
+        try:
+            async with asyncio.timeout(STATUS_TIMEOUT_S):
+                reader, writer = await asyncio.open_connection(host, int(port))
+                try:
+                    writer.write(f"GET /status HTTP/1.1\r\nHost: {ws}\r\nConnection: close\r\n\r\n".encode())
+                    await writer.drain()
+                    response = await reader.read()
+                finally:
+                    writer.close()
+            head, _, body = response.partition(b"\r\n\r\n")
+            if not head.startswith(b"HTTP/1.1 200"):
+                return None
+            return json.loads(body)
+        except (OSError, TimeoutError, ValueError) as exc:
+            log.warning("a worker's /status at %s did not answer: %r", ws, exc)
+            return None
+
+    async def _handle(self, connection) -> None:
+        sock = connection.transport.get_extra_info("socket")
+        if sock is not None:
+            try:
+                sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, CLIENT_SNDBUF)
+            except OSError:
+                pass
+        try:
+            await self._relay(connection)
+        finally:
+            self._admitted.discard(connection)
+
+    async def _relay(self, connection) -> None:
+        front = self._front
+        role = getattr(connection, "streamer_role", access.Role.READ)
+        performer = getattr(connection, "streamer_performer", None) or next(iter(front.router.owners))
+        if performer not in front.router.owners:
+            await connection.close(1008, f"no performer named {performer!r}; performers: "
+                                         f"{', '.join(front.router.owners)}"[:120])
+            return
+        ws = await self._ask_main(front.worker_ws, performer)
+        if ws is None:
+            await connection.close(1013, f"{performer}'s worker is starting again; retry shortly"[:120])
+            return
+        query = {"performer": performer}
+        if role is access.Role.CONTROL:
+            query["token"] = front.web_token
+        try:
+            upstream = await connect(f"ws://{ws}/stream?{urlencode(query)}", max_size=None, compression=None,
+                                     max_queue=UPSTREAM_QUEUE, open_timeout=5, close_timeout=0.2,
+                                     ping_interval=None, logger=_ws_log)
+        except (OSError, InvalidHandshake, TimeoutError) as exc:
+            log.warning("relay to %s's worker at %s failed: %r", performer, ws, exc)
+            await connection.close(1013, f"{performer}'s worker did not answer"[:120])
+            return
+        raw = upstream.transport.get_extra_info("socket")
+        if raw is not None:
+            try:
+                raw.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, UPSTREAM_RCVBUF)
+            except OSError:
+                pass
+
+        async def down():
+            while True:
+                message = await upstream.recv(decode=False)  # the worker's UTF-8 text, sent on as it is
+                await connection.send(message, text=True)
+
+        async def up():
+            async for text in connection:
+                await upstream.send(text)
+
+        tasks = [asyncio.create_task(down()), asyncio.create_task(up())]
+        try:
+            await asyncio.wait(tasks, return_when=asyncio.FIRST_COMPLETED)
+        finally:
+            for task in tasks:
+                task.cancel()
+            await asyncio.gather(*tasks, return_exceptions=True)
+            code, reason = upstream.close_code, upstream.close_reason
+            await upstream.close()
+            if code is not None and code != 1000:  # the worker refused or ended it: the client hears why
+                try:
+                    await connection.close(code if code in (1008, 1011, 1013) else 1011, (reason or "")[:120])
+                except ConnectionClosed:
+                    pass
+            else:
+                await connection.close()
