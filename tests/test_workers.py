@@ -1,0 +1,220 @@
+"""serve --workers N: the performers split among worker processes the daemon starts itself. Real UDP sockets, the
+real CLI as a child process, python-osc as the receiver: each performer's stream through the workers equals
+`streamer exaggerate` of its frames; what no worker takes is refused once, in the front; /status merges every
+worker; /stream is relayed to the performer's worker; a worker that dies is restarted; nothing is left running."""
+
+import os
+import signal
+import socket
+import time
+
+import numpy as np
+import pytest
+from pythonosc.osc_message import OscMessage as PyOscMessage
+
+from live_helpers import DaemonProcess, Reader, UdpCollector, expected_output, live_files, wait_for
+from streamer.core.frames import MarkerFrame
+from streamer.core.pipeline import Pipeline
+from streamer.formats.osc import encode_message
+from streamer.formats.takes import read_take, write_take
+from test_daemon_capture import start_replay, stop
+
+NAMES = ("alice", "bob", "carol")
+
+
+def by_performer(datagrams, kind="markers"):
+    out = {}
+    for datagram in datagrams:
+        message = PyOscMessage(datagram)
+        parts = message.address.split("/")
+        if len(parts) == 4 and parts[3] == kind:
+            out.setdefault(parts[2], {})[message.params[0]] = np.array(message.params[2:]).reshape(-1, 3)
+    return out
+
+
+def alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    # A zombie (exited, not yet reaped by its parent) is not running either.
+    with open(f"/proc/{pid}/stat") as stat:
+        return stat.read().rsplit(")", 1)[1].split()[0] != "Z"
+
+
+def start(collector, *extra):
+    files = live_files()
+    performers = [a for name in NAMES for a in ("--performer", f"{name}={files['calibration']}")]
+    return DaemonProcess(*performers, "--workers", "2", "--rig", "none", "--stats", "frozen", "--osc-in",
+                         "127.0.0.1:0", "--ws", "127.0.0.1:0", "--osc-out", collector.address,
+                         "--status-interval", "60", *extra)
+
+
+def send_frames(daemon, data, k, frames, shifts, tx):
+    host, port = daemon.osc_in.rsplit(":", 1)
+    for n in frames:
+        for name in NAMES:  # every performer of a tick at once, as a capture system delivers them
+            values = [float(v) for v in data[n + shifts[name]].reshape(-1)]
+            tx.sendto(encode_message(f"/mocap/{name}/frame", "id" + "f" * 3 * k, [n, n / 60, *values]),
+                      (host, int(port)))
+        time.sleep(0.004)
+
+
+def test_three_performers_on_two_workers_each_equal_exaggerate_and_one_status():
+    files = live_files()
+    calibration = files["calibration_obj"]
+    data = files["excerpt"].reorder(calibration.markers).frames
+    k = len(calibration.markers)
+    shifts = {"alice": 0, "bob": 60, "carol": 120}
+    collector = UdpCollector()
+    destination = collector.address
+    daemon = start(collector)
+    tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    host, port = daemon.osc_in.rsplit(":", 1)
+    target = (host, int(port))
+    page = None
+    try:
+        status = daemon.status()
+        assert [w["performers"] for w in status["workers"]] == [["alice", "carol"], ["bob"]]
+        assert all(w["state"] == "running" and w["answered"] for w in status["workers"])
+        # A rate for bob alone, through the front to his worker; then bad input the front refuses itself.
+        tx.sendto(encode_message("/streamer/bob/rate", "f", [1.0]), target)
+        tx.sendto(encode_message("/mocap/dave/frame", "idfff", [0, 0.0, 1.0, 2.0, 3.0]), target)
+        tx.sendto(b"not osc at all", target)
+        tx.sendto(encode_message("/streamer/rate", "f", [99.0]), target)
+        tx.sendto(b"/mocap/carol/frame\x00\x00,i\x00\x00", target)  # carol's, malformed: refused by her worker
+        page = Reader(f"ws://{daemon.ws}/stream?performer=bob", origin=f"http://{daemon.ws}")  # the daemon's page
+        watcher = Reader(f"ws://{daemon.ws}/stream?performer=alice")  # a tool without the origin: may only read
+        wait_for(lambda: page.of_type("hello") and watcher.of_type("hello"), 20, what="the hellos through the relay")
+        time.sleep(0.3)
+        send_frames(daemon, data, k, range(30), shifts, tx)
+        wait_for(lambda: all(len(by_performer(collector.snapshot()).get(n, {})) >= 30 for n in NAMES), 20,
+                 what="every performer's 30 frames")
+        wait_for(lambda: len(page.of_type("frame")) >= 30, 20, what="bob's frames at his page")
+        page.connection.send('{"type": "set_rate", "value": 1.25}')
+        watcher.connection.send('{"type": "set_rate", "value": 2.0}')
+        wait_for(lambda: page.of_type("ack"), 10, what="the ack of a control sent through the relay")
+        wait_for(lambda: watcher.of_type("error"), 10, what="the read-only client's refusal")
+        status = daemon.status()
+    finally:
+        tx.close()
+        if page is not None:
+            page.close()
+            watcher.close()
+        code, seconds = daemon.stop()
+        daemon.close()
+        collector.close()
+    got = by_performer(collector.snapshot())
+    for name in NAMES:
+        reference = Pipeline(calibration, rate=1.0 if name == "bob" else 1.5, stats="frozen")
+        assert sorted(got[name]) == list(range(30)), name
+        for n in range(30):
+            expected = reference.push(MarkerFrame(n, n / 60, data[n + shifts[name]])).exaggerated.astype(np.float32)
+            np.testing.assert_allclose(got[name][n], expected, atol=1e-4, err_msg=f"{name} frame {n}")
+    assert page.of_type("hello")[0]["performer"] == "bob" and page.of_type("hello")[0]["control"] is True
+    assert watcher.of_type("hello")[0]["performer"] == "alice" and watcher.of_type("hello")[0]["control"] is False
+    assert watcher.of_type("error")[0]["reason"] == "forbidden"
+    assert {f["performer"] for f in page.of_type("frame")} == {"bob"}
+    assert list(status["performers"]) == list(NAMES)
+    assert {n: p["frames_out"] for n, p in status["performers"].items()} == {n: 30 for n in NAMES}
+    assert status["performers"]["bob"]["state"]["rate"] == 1.25  # the page's control reached bob's pipeline
+    assert status["performers"]["alice"]["state"]["rate"] == 1.5   # the read-only client's did not reach alice's
+    assert status["rejected"] == {"unknown_address": 1, "malformed": 2, "bad_control": 1, "ws_forbidden": 1}
+    assert status["frames_in"] == 3 * 30 + 1   # dave's frame counted in by the front, as a single daemon counts it
+    assert status["frames_out"] == 90 and status["clients"] == 2  # the page and the watcher, one per worker
+    [output] = status["outputs"]
+    assert output["name"] == f"osc {destination}" and output["errors"] == 0 and output["sent"] >= 90
+    assert code == 0 and seconds < 10
+    assert not any(alive(w["pid"]) for w in status["workers"]), "a worker outlived the daemon"
+
+
+def test_a_worker_that_dies_is_restarted_and_its_performers_stream_again():
+    files = live_files()
+    calibration = files["calibration_obj"]
+    data = files["excerpt"].reorder(calibration.markers).frames
+    k = len(calibration.markers)
+    collector = UdpCollector()
+    daemon = start(collector)
+    tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    pids = []
+    try:
+        before = daemon.status()["workers"]
+        pids = [w["pid"] for w in before]
+        os.kill(pids[1], signal.SIGKILL)  # bob's worker
+        status = wait_for(lambda: (lambda s: s if s["workers"][1]["state"] == "running" and
+                                   s["workers"][1]["restarts"] == 1 else None)(daemon.status()), 60,
+                          what="bob's worker to be running again")
+        assert status["workers"][1]["last_exit"] == -signal.SIGKILL and status["workers"][1]["pid"] != pids[1]
+        assert status["workers"][0]["restarts"] == 0 and status["workers"][0]["pid"] == pids[0]
+        pids.append(status["workers"][1]["pid"])
+        send_frames(daemon, data, k, range(20), {"alice": 0, "bob": 0, "carol": 0}, tx)
+        wait_for(lambda: len(by_performer(collector.snapshot()).get("bob", {})) >= 20, 20,
+                 what="bob's frames after the restart")
+    finally:
+        tx.close()
+        daemon.proc.send_signal(signal.SIGKILL)  # the front dies without a word: its workers must notice
+        daemon.proc.wait()
+        daemon.close()
+        collector.close()
+    assert "worker 1 (bob) exited with status -9" in daemon_log(daemon)
+    wait_for(lambda: not any(alive(pid) for pid in pids), 15, what="the workers to stop after their front died")
+
+
+def daemon_log(daemon):
+    try:
+        return daemon.stderr()
+    except ValueError:  # closed: read what was kept
+        return daemon.kept_stderr
+
+
+@pytest.fixture(autouse=True)
+def keep_stderr(monkeypatch):
+    """DaemonProcess.close() closes its log file: keep the text for the assertions after it."""
+    original = DaemonProcess.close
+
+    def close(self):
+        self.kept_stderr = self.stderr()
+        original(self)
+
+    monkeypatch.setattr(DaemonProcess, "close", close)
+
+
+@pytest.mark.parametrize("kind", ["natnet", "qtm"])
+def test_a_capture_stream_through_two_workers_counts_a_stranger_once(kind, tmp_path):
+    files = live_files()
+    calibration = files["calibration_obj"]
+    jaw = read_take(files["take"])
+    takes = {"Alice": jaw.slice(0, 120), "Bob": jaw.slice(60, 180), "Stranger": jaw.slice(30, 150)}
+    for name, take in takes.items():
+        write_take(take, tmp_path / f"{name}.npz")
+    replay, port = start_replay(kind, [tmp_path / f"{n}.npz" for n in takes], "--speed", "2")
+    rx = UdpCollector()
+    daemon = DaemonProcess("--performer", f"Alice={files['calibration']}", "--performer",
+                           f"Bob={files['calibration']}", "--workers", "2", "--rig", "none", "--stats", "frozen",
+                           "--input", f"{kind}://127.0.0.1:{port}", "--osc-in", "127.0.0.1:0", "--ws", "127.0.0.1:0",
+                           "--osc-out", rx.address, "--input-backlog", "256")
+    try:
+        wait_for(lambda: all(len(by_performer(rx.snapshot()).get(n, {})) >= 120 for n in ("Alice", "Bob")), 40,
+                 what="both performers' frames")
+        status = daemon.status()
+    finally:
+        daemon.stop()
+        daemon.close()
+        stop(replay)
+        rx.close()
+    got = by_performer(rx.snapshot())
+    assert [w["performers"] for w in status["workers"]] == [["Alice"], ["Bob"]]
+    for name in ("Alice", "Bob"):
+        expected = expected_output(takes[name], calibration, 1.5)
+        numbers = sorted(got[name])
+        assert len(numbers) == 120, name
+        for i, n in enumerate(numbers):
+            np.testing.assert_allclose(got[name][n], expected[i], atol=2e-3, err_msg=f"{name} frame {n}")
+        assert status["performers"][name]["mapping"]["mapped"] == len(calibration.markers)
+    [source] = status["sources"].values()
+    assert source["status"] == "connected"
+    assert status["frames_in"] >= 120
+    if kind == "natnet":  # one stranger subject in every frame: counted once a frame (in the front), not per worker
+        assert status["rejected"] == {"unknown_subject": status["frames_in"]}
+    else:  # the QTM source asks only for the performers' label prefixes, as a single daemon does
+        assert status["rejected"] == {}
