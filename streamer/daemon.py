@@ -310,25 +310,26 @@ class Daemon:
         try:
             for _ in range(READ_BATCH):
                 try:
-                    message = self._channel.recv(65536)
+                    message = self._channel.recv(forward.MAX_MESSAGE)
                 except (BlockingIOError, InterruptedError):
                     break
                 try:
-                    kind, payload, peer, arrival_ns = forward.decode(message)
+                    records = forward.decode(message)
                 except ChannelError as exc:  # the front's bug, never the sender's: loud, counted, not fatal
                     session.rejected["internal_error"] += 1
                     session.kind_log("internal_error", f"the front's channel: {exc}", logging.ERROR)
                     continue
-                if kind == "osc":
-                    batch.append(Datagram(payload, peer, arrival_ns))
-                    continue
-                if batch:
-                    for item in session.receive_datagrams(batch):
+                for kind, payload, peer, arrival_ns in records:
+                    if kind == "osc":
+                        batch.append(Datagram(payload, peer, arrival_ns))
+                        continue
+                    if batch:
+                        for item in session.receive_datagrams(batch):
+                            send(item)
+                        batch = []
+                    for item in session.receive_capture(payload, arrival_ns, self._source_name, self._convert,
+                                                        counted=False):
                         send(item)
-                    batch = []
-                for item in session.receive_capture(payload, arrival_ns, self._source_name, self._convert,
-                                                    counted=False):
-                    send(item)
             if batch:
                 for item in session.receive_datagrams(batch):
                     send(item)

@@ -384,18 +384,22 @@ class FrontDaemon:
 
     # ---------------------------------------------------------------------------------------- forwarding
 
-    def _forward(self, index: int, message: bytes) -> None:
+    def _forward(self, index: int, message: bytes, records: int = 1) -> None:
+        """Send one channel message (of ``records`` records) to worker ``index``; what cannot go is counted, a
+        record each: ``worker_down`` (not running: starting again) or ``worker_busy`` (behind by more than the
+        channel holds, where its own backlog rule would drop the oldest anyway)."""
         channel = self.workers[index].channel
         if channel is None:
             self.router.reject("worker_down", f"worker {index} is not running; its performers' input is dropped "
-                                              f"until it is back")
+                                              f"until it is back", records)
             return
         try:
             channel.send(message)
         except BlockingIOError:
-            self.router.reject("worker_busy", f"worker {index} is behind by more than its channel holds; dropped")
+            self.router.reject("worker_busy", f"worker {index} is behind by more than its channel holds; dropped",
+                               records)
         except OSError as exc:
-            self.router.reject("worker_down", f"worker {index}: {exc}")
+            self.router.reject("worker_down", f"worker {index}: {exc}", records)
 
     def _on_readable(self) -> None:
         try:
@@ -403,14 +407,20 @@ class FrontDaemon:
         except OSError as exc:
             self.router.kind_log("socket", f"reading the input socket failed: {exc}")
             return
-        route, encode, send = self.router.route, forward.encode_osc, self._forward
+        route, encode = self.router.route, forward.encode_osc
+        # Everything of this read that is one worker's goes in one channel message (packed up to a size): one
+        # wake-up of the worker, and a capture tick's performers in one of its batches.
+        records: dict[int, list[bytes]] = {}
         for datagram in batch:
             try:
                 for index, data in route(datagram.data, datagram.peer):
-                    send(index, encode(data, datagram.peer, datagram.arrival_ns))
+                    records.setdefault(index, []).append(encode(data, datagram.peer, datagram.arrival_ns))
             except Exception as exc:  # a bug: this datagram is lost, counted and logged; the next is routed
                 self.router.rejected["internal_error"] += 1
                 self.router.kind_log("internal_error", f"routing a datagram: {exc!r}", logging.ERROR, exc_info=True)
+        for index, pending in records.items():
+            for message, count in forward.pack(pending):
+                self._forward(index, message, count)
 
     # ---------------------------------------------------------------------------------------- status
 

@@ -19,7 +19,8 @@ beside python-osc's, how many performers one 2-core machine sustains at 120 Hz, 
    its own). Latency = receive time - send time, one clock.
 4. Performers: one daemon with N performers (``--performer pK=CALIB``, each fed its own ``/mocap/pK/frame``
    stream and sending to its own OSC destination), at 120 and at 240 Hz; the largest N with no frame lost and an
-   end-to-end p99 under 5 ms (``--performers-at`` the counts to try).
+   end-to-end p99 under 5 ms (``--performers-at`` the counts to try). With ``--workers N``, each count runs on the
+   single-process daemon and then on ``serve --workers N`` in the same run.
 5. Stop: SIGTERM to exit, with a recorder to flush.
 """
 
@@ -231,7 +232,7 @@ asyncio.run(main())
 
 
 def start_daemon(calibration, out_port: int, rig: bool = True, extra=(), performers: int = 0,
-                 realtime: bool = False):
+                 realtime: bool = False, workers: int = 1):
     """``streamer serve`` in a process of its own: one performer from ``calibration``, or ``performers`` of them
     (p0, p1, ... each with the same calibration file and its own OSC destination, ``out_port`` + k)."""
     cmd = [sys.executable, "-m", "streamer", "-q", "serve", "--stats", "frozen", "--osc-in", "127.0.0.1:0",
@@ -245,6 +246,8 @@ def start_daemon(calibration, out_port: int, rig: bool = True, extra=(), perform
         cmd += ["--rig", "streamer-face"]
     if realtime:
         cmd += ["--realtime"]
+    if workers != 1:
+        cmd += ["--workers", str(workers)]
     proc = subprocess.Popen([*cmd, *extra], stdout=subprocess.PIPE, text=True, cwd=REPO)
     line = proc.stdout.readline()
     if not line:
@@ -434,39 +437,54 @@ def bench_latency(take, calibration: Path, seconds: float, realtime: bool = Fals
     return rows
 
 
-def bench_performers(take, calibration: Path, seconds: float, counts, rate: int, realtime: bool = False):
-    print(f"\n## Performers at {rate} Hz (one daemon, N performers, muscle solve on each, {seconds:g} s"
+def bench_performers(take, calibration: Path, seconds: float, counts, rate: int, realtime: bool = False,
+                     workers: int = 1):
+    """N performers at ``rate`` for ``seconds``, each count run on the single-process daemon (the peer) and, with
+    ``workers`` above 1, on ``serve --workers`` right after it, in the same run; a side stops at its first count
+    that loses a frame or has a p99 of 5 ms or more."""
+    sides = [("single process", 1)] + ([(f"--workers {workers}", workers)] if workers != 1 else [])
+    print(f"\n## Performers at {rate} Hz (N performers, muscle solve on each, {seconds:g} s per run"
           f"{', --realtime' if realtime else ''})\n")
-    print("| performers | frames sent | lost frames | p50 ms | p99 ms | daemon's processing p99 ms (worst performer) |")
-    print("|---|---|---|---|---|---|")
+    print("| performers | daemon | frames sent | lost frames | p50 ms | p99 ms | daemon's processing p99 ms "
+          "(worst performer) | load before |")
+    print("|---|---|---|---|---|---|---|---|")
     n = int(rate * seconds)
-    best = 0
+    best = {name: 0 for name, _ in sides}
+    failed = set()
     for count in counts:
-        # One performer is the daemon's plain case (/mocap/frame); several send /mocap/NAME/frame each.
-        streams = [frame_datagrams(take, n, "/mocap/frame" if count == 1 else f"/mocap/p{k}/frame")
-                   for k in range(count)]
-        rxs = [receiver() for _ in range(count)]
-        proc, target = start_daemon(calibration, [rx.getsockname()[1] for rx in rxs], performers=count,
-                                    realtime=realtime)
-        try:
-            time.sleep(0.5)
-            results = run_streams([target] * count, rxs, streams, rate)
-            status = daemon_status(proc)
-        finally:
-            stop(proc)
-            for rx in rxs:
-                rx.close()
-        lost = sum(n - got for _, got in results)
-        p50, p99 = percentiles(np.concatenate([lat for lat, _ in results]))
-        worst = [p["latency_ms"]["processing"]["p99"] for p in status["performers"].values()]
-        inside = max((w for w in worst if w is not None), default=None)
-        print(f"| {count} | {count * n:,} | {lost} | {p50:.3f} | {p99:.3f} | "
-              f"{'-' if inside is None else f'{inside:.3f}'} |")
-        if lost or p99 >= 5.0:
+        for name, side_workers in sides:
+            if name in failed:
+                continue
+            # One performer is the daemon's plain case (/mocap/frame); several send /mocap/NAME/frame each.
+            streams = [frame_datagrams(take, n, "/mocap/frame" if count == 1 else f"/mocap/p{k}/frame")
+                       for k in range(count)]
+            rxs = [receiver() for _ in range(count)]
+            before = load()
+            proc, target = start_daemon(calibration, [rx.getsockname()[1] for rx in rxs], performers=count,
+                                        realtime=realtime, workers=side_workers)
+            try:
+                time.sleep(0.5)
+                results = run_streams([target] * count, rxs, streams, rate)
+                status = daemon_status(proc)
+            finally:
+                stop(proc)
+                for rx in rxs:
+                    rx.close()
+            lost = sum(n - got for _, got in results)
+            p50, p99 = percentiles(np.concatenate([lat for lat, _ in results]))
+            worst = [p["latency_ms"]["processing"]["p99"] for p in status["performers"].values()]
+            inside = max((w for w in worst if w is not None), default=None)
+            print(f"| {count} | {name} | {count * n:,} | {lost} | {p50:.3f} | {p99:.3f} | "
+                  f"{'-' if inside is None else f'{inside:.3f}'} | {before} |", flush=True)
+            if lost or p99 >= 5.0:
+                failed.add(name)
+            else:
+                best[name] = count
+        if len(failed) == len(sides):
             break
-        best = count
-    print(f"\nMost performers sustained at {rate} Hz with no loss and p99 under 5 ms: {best} (load average after: "
-          f"{load()})")
+    for name, _ in sides:
+        print(f"\nMost performers sustained at {rate} Hz with no loss and p99 under 5 ms, {name}: {best[name]}")
+    print(f"(load average after: {load()})")
     return best
 
 
@@ -495,6 +513,11 @@ def main():
     parser.add_argument("--performers-at", default="1,2,4,6,8,10,12,14,16",
                         help="performer counts to try, in order, until one fails")
     parser.add_argument("--realtime", action="store_true", help="run the daemons with serve --realtime")
+    parser.add_argument("--workers", type=int, default=1,
+                        help="performers part: also run serve --workers N beside the single-process daemon")
+    parser.add_argument("--performer-seconds", type=float,
+                        help="seconds of stream per performers run (default: --seconds)")
+    parser.add_argument("--rates", default="120,240", help="performers part: the rates to try")
     parser.add_argument("--skip", default="", help="comma-separated parts to skip: processing,codec,latency,"
                                                     "performers,stop")
     parser.add_argument("--baseline", type=Path, help="peer checkout for the processing part (today's code, e.g. "
@@ -521,8 +544,9 @@ def main():
             bench_latency(take, cals[8][1], args.seconds, args.realtime)
         if "performers" not in skip:
             counts = [int(c) for c in args.performers_at.split(",")]
-            for rate in (120, 240):
-                bench_performers(take, cals[8][1], args.seconds, counts, rate, args.realtime)
+            for rate in (int(r) for r in args.rates.split(",")):
+                bench_performers(take, cals[8][1], args.performer_seconds or args.seconds, counts, rate,
+                                 args.realtime, args.workers)
         if "stop" not in skip:
             bench_stop(take, cals[8][1], folder)
 

@@ -1,16 +1,19 @@
 """The channel between the daemon's front and its workers (``serve --workers N``): what the front read, forwarded
 with who sent it and when it arrived. Pure codec.
 
-Every message on the channel (one AF_UNIX datagram) starts with a fixed 32-byte little-endian header::
+A message on the channel (one AF_UNIX datagram) is one or more records back to back (the front sends a worker
+everything of one read of the input socket that is that worker's in one message: one wake-up of the worker, and
+every performer of a capture tick in one batch). Each record is a fixed 36-byte little-endian header::
 
     offset  size  field
     0       1     kind: 1 = an OSC datagram as it came in, 2 = a capture-system frame (the worker's subjects only)
     1       1     the sender's address family: 4, 6, or 0 (none: a capture frame)
     2       2     the sender's UDP port
-    4       4     the sender's IPv6 scope id (0 for IPv4)
+    4       4     the payload's length in bytes
     8       8     arrival: time.perf_counter_ns() when the front read it (CLOCK_MONOTONIC, one clock for every
                   process of the machine, so the worker's end-to-end latency runs from the front's read)
     16      16    the sender's address (IPv4 in the first 4 bytes, the rest zero)
+    32      4     the sender's IPv6 scope id (0 for IPv4)
 
 then the payload: for kind 1 the datagram's bytes unchanged; for kind 2 the frame::
 
@@ -36,22 +39,43 @@ from streamer.errors import ChannelError
 KIND_OSC = 1
 KIND_CAPTURE = 2
 
-HEADER = struct.Struct("<BBHIQ16s")
-HEADER_SIZE = HEADER.size  # 32
+HEADER = struct.Struct("<BBHIQ16sI")
+HEADER_SIZE = HEADER.size  # 36
+
+#: The largest channel message: the front packs a worker's records into messages of about
+#: :data:`PACK_BYTES` (one record may take it past that, up to a whole UDP datagram and its header).
+PACK_BYTES = 32 * 1024
+MAX_MESSAGE = PACK_BYTES + HEADER_SIZE + 65536
 
 _FRAME = struct.Struct("<qdH")
 _U16 = struct.Struct("<H")
 
 
+def pack(records) -> list[tuple[bytes, int]]:
+    """Records joined into as few channel messages as :data:`PACK_BYTES` allows, in order: ``(message, how many
+    records it holds)`` each."""
+    messages, current, size = [], [], 0
+    for record in records:
+        if current and size + len(record) > PACK_BYTES:
+            messages.append((b"".join(current), len(current)))
+            current, size = [], 0
+        current.append(record)
+        size += len(record)
+    if current:
+        messages.append((b"".join(current), len(current)))
+    return messages
+
+
 def encode_osc(data: bytes, peer, arrival_ns: int) -> bytes:
-    """An OSC datagram ``data`` from ``peer`` (``(host, port)`` or IPv6's ``(host, port, flow, scope)``)."""
+    """The record of an OSC datagram ``data`` from ``peer`` (``(host, port)`` or IPv6's ``(host, port, flow,
+    scope)``)."""
     host, port = peer[0], peer[1]
     if ":" in host:
-        family, packed, scope = 6, socket.inet_pton(socket.AF_INET6, host.split("%", 1)[0]), \
-            (peer[3] if len(peer) > 3 else 0)
+        family, packed = 6, socket.inet_pton(socket.AF_INET6, host.split("%", 1)[0])
+        scope = peer[3] if len(peer) > 3 else 0
     else:
         family, packed, scope = 4, socket.inet_pton(socket.AF_INET, host), 0
-    return HEADER.pack(KIND_OSC, family, port, scope, arrival_ns, packed) + data
+    return HEADER.pack(KIND_OSC, family, port, len(data), arrival_ns, packed, scope) + data
 
 
 def _name(text: str) -> bytes:
@@ -61,8 +85,7 @@ def _name(text: str) -> bytes:
 
 def encode_capture(frame: CaptureFrame, arrival_ns: int) -> bytes:
     """A capture frame (already cut to one worker's subjects)."""
-    parts = [HEADER.pack(KIND_CAPTURE, 0, 0, 0, arrival_ns, bytes(16)),
-             _FRAME.pack(int(frame.number), float(frame.time), len(frame.subjects))]
+    parts = [_FRAME.pack(int(frame.number), float(frame.time), len(frame.subjects))]
     for subject, markers in frame.subjects.items():
         names = tuple(markers.names)
         positions = np.ascontiguousarray(markers.positions, dtype="<f8").reshape(len(names), 3)
@@ -70,32 +93,44 @@ def encode_capture(frame: CaptureFrame, arrival_ns: int) -> bytes:
         parts.append(_U16.pack(len(names)))
         parts.extend(_name(n) for n in names)
         parts.append(positions.tobytes())
-    return b"".join(parts)
+    body = b"".join(parts)
+    return HEADER.pack(KIND_CAPTURE, 0, 0, len(body), arrival_ns, bytes(16), 0) + body
 
 
-def decode(message: bytes):
-    """``("osc", data, peer, arrival_ns)`` or ``("capture", CaptureFrame, None, arrival_ns)``; raises
-    :class:`ChannelError`."""
-    if len(message) < HEADER_SIZE:
-        raise ChannelError(f"a channel message of {len(message)} bytes is shorter than its {HEADER_SIZE}-byte header")
-    kind, family, port, scope, arrival_ns, packed = HEADER.unpack_from(message)
-    if kind == KIND_OSC:
-        if family == 4:
-            peer = (socket.inet_ntop(socket.AF_INET, packed[:4]), port)
-        elif family == 6:
-            peer = (socket.inet_ntop(socket.AF_INET6, packed), port, 0, scope)
+def decode(message: bytes) -> list:
+    """Every record of a channel message, in order: ``("osc", data, peer, arrival_ns)`` or ``("capture",
+    CaptureFrame, None, arrival_ns)``; raises :class:`ChannelError` (then nothing of the message is used)."""
+    records = []
+    offset, total = 0, len(message)
+    while offset < total:
+        if total - offset < HEADER_SIZE:
+            raise ChannelError(f"a channel record of {total - offset} bytes is shorter than its {HEADER_SIZE}-byte "
+                               f"header")
+        kind, family, port, length, arrival_ns, packed, scope = HEADER.unpack_from(message, offset)
+        start = offset + HEADER_SIZE
+        end = start + length
+        if end > total:
+            raise ChannelError(f"a channel record's payload of {length} bytes runs past the end of the message")
+        if kind == KIND_OSC:
+            if family == 4:
+                peer = (socket.inet_ntop(socket.AF_INET, packed[:4]), port)
+            elif family == 6:
+                peer = (socket.inet_ntop(socket.AF_INET6, packed), port, 0, scope)
+            else:
+                raise ChannelError(f"an OSC datagram on the channel with address family {family}")
+            records.append(("osc", message[start:end], peer, arrival_ns))
+        elif kind == KIND_CAPTURE:
+            records.append(("capture", _decode_capture(message[start:end]), None, arrival_ns))
         else:
-            raise ChannelError(f"an OSC datagram on the channel with address family {family}")
-        return "osc", message[HEADER_SIZE:], peer, arrival_ns
-    if kind == KIND_CAPTURE:
-        return "capture", _decode_capture(message), None, arrival_ns
-    raise ChannelError(f"a channel message of unknown kind {kind}")
+            raise ChannelError(f"a channel record of unknown kind {kind}")
+        offset = end
+    return records
 
 
 def _decode_capture(message: bytes) -> CaptureFrame:
     try:
-        number, time, n_subjects = _FRAME.unpack_from(message, HEADER_SIZE)
-        offset = HEADER_SIZE + _FRAME.size
+        number, time, n_subjects = _FRAME.unpack_from(message, 0)
+        offset = _FRAME.size
         subjects = {}
 
         def read_name():

@@ -66,8 +66,8 @@ class Router:
         self.frames_in = 0
         self.rejected: collections.Counter = collections.Counter()
 
-    def reject(self, reason: str, text: str) -> None:
-        self.rejected[reason] += 1
+    def reject(self, reason: str, text: str, count: int = 1) -> None:
+        self.rejected[reason] += count
         self.kind_log(reason, text)
 
     # -------------------------------------------------------------------------------------------- OSC

@@ -387,8 +387,14 @@ class LiveSession:
                 skip[event[2]] += 1
         for sender in list(skip):
             skip[sender] -= self.input_backlog
+        # Every performer's markers of the batch go out before any of their muscle solves is paid for (a capture
+        # tick's performers arrive together, and the last one's markers need not wait for the others' solves). A
+        # performer's second frame in the batch, or a control request, first finishes what was deferred, so each
+        # pipeline sees exactly the calls it would one frame at a time.
+        deferred: list = []
         for event in events:
             if event[0] == "control":
+                yield from self._finish_deferred(deferred)
                 _, request, who = event
                 self.control(request, who)
                 continue
@@ -398,7 +404,11 @@ class LiveSession:
                 self.reject("burst", f"more than {self.input_backlog} frames waiting for {performer.name}; dropped "
                                      f"the oldest to stay current", performer)
                 continue
-            yield from self._process(performer, sender, frame.number, frame.time, frame.positions, arrival_ns)
+            if any(d[0] is performer for d in deferred):
+                yield from self._finish_deferred(deferred)
+            yield from self._process(performer, sender, frame.number, frame.time, frame.positions, arrival_ns,
+                                     deferred)
+        yield from self._finish_deferred(deferred)
 
     def _decode_batch(self, batch) -> list:
         """First pass: every datagram decoded in order; returns the frames and control requests to act on."""
@@ -485,6 +495,7 @@ class LiveSession:
         which hands each worker its share of one frame)."""
         self.frames_in += counted
         unbound = []
+        deferred: list = []
         for subject, markers in frame.subjects.items():
             performer = self._performer_for_subject(subject, markers.names)
             if performer is None:
@@ -513,7 +524,10 @@ class LiveSession:
                 continue
             full[np.isnan(full).any(axis=1)] = np.nan
             sender = performer.sender(("capture", source))
-            yield from self._process(performer, sender, int(frame.number), float(frame.time), full, arrival_ns)
+            # Each subject's markers out before the subjects' solves (see _act).
+            yield from self._process(performer, sender, int(frame.number), float(frame.time), full, arrival_ns,
+                                     deferred)
+        yield from self._finish_deferred(deferred)
         if unbound:  # once a frame, however many subjects nobody takes
             self.reject("unknown_subject", f"{source}: no performer is bound to subject(s) {', '.join(unbound)} "
                                            f"(performers: {', '.join(f'{p.name}={p.subject}' for p in self.performers.values())})")
@@ -535,7 +549,10 @@ class LiveSession:
     # -------------------------------------------------------------------------------------------- one frame
 
     def _process(self, performer: Performer, sender: _Sender, number: int, frame_time: float, positions,
-                 arrival_ns: int):
+                 arrival_ns: int, deferred: list | None = None):
+        """One frame: checks, the pipeline's push, its markers out (yielded); then its solve, muscles and page
+        message (:meth:`_finish`), at once or, with ``deferred``, appended there for the caller to finish after
+        the other performers' markers of the same batch are out."""
         arrival_s = arrival_ns * 1e-9
         if sender.key != performer.owner:
             # One sender streams a performer at a time: another is refused until the first has been silent for
@@ -590,6 +607,21 @@ class LiveSession:
         for output in targets:
             yield from self._encode(output, "markers", performer, result, number)
         sent = clock()
+        if deferred is not None:
+            deferred.append((performer, result, targets, number, processed - start, sent, arrival_ns))
+            return
+        yield from self._finish(performer, result, targets, number, processed - start, sent, arrival_ns)
+
+    def _finish_deferred(self, deferred: list):
+        """Finish the deferred frames in their order (each performer's solves stay in its frames' order)."""
+        while deferred:
+            yield from self._finish(*deferred.pop(0))
+
+    def _finish(self, performer: Performer, result, targets, number: int, push_ns: int, sent: int,
+                arrival_ns: int):
+        """A frame whose markers are out: its muscle solve and muscles, its counters, its page message."""
+        clock = self.clock
+        pipeline = performer.pipeline
         solve_ns = 0
         if pipeline.solver is not None:
             solve_start = clock()
@@ -605,7 +637,7 @@ class LiveSession:
                 yield from self._encode(output, "muscles", performer, result, number)
         performer.frames_out += 1
         # Processing: the pipeline's work on this frame (exaggeration and solve); end to end: arrival to markers out.
-        performer.processing.add(processed - start + solve_ns)
+        performer.processing.add(push_ns + solve_ns)
         performer.end_to_end.add(sent - arrival_ns)
         clients = [c for c in self.clients if c.performer == performer.name]
         if clients:

@@ -461,3 +461,59 @@ def test_another_senders_flood_never_trims_the_streams_own_frames():
         rig.collect(rig.session.receive_datagrams(batch))
     assert_equal_to_reference(rig, list(range(20)))
     assert rig.rejected == {"burst": 19 * 68, "other_sender": 19 * 32}
+
+
+def test_every_performers_markers_of_a_batch_go_out_before_their_solves_and_the_results_are_unchanged():
+    """A capture tick's performers arrive in one batch: the last one's markers must not wait for the others' muscle
+    solves. A performer's second frame in the batch first finishes the deferred ones, so each pipeline gets the
+    calls it would get one frame at a time: markers and contractions equal a frame-by-frame reference."""
+    from pythonosc.osc_message import OscMessage as PyOscMessage
+
+    from live_helpers import live_files
+    from streamer.core.frames import MarkerFrame
+    from streamer.core.pipeline import Pipeline
+    from streamer.daemon import build_solver
+    from streamer.live.outputs import OscOutput
+    from streamer.live.session import LiveSession, PerformerSetup
+    from streamer.sources import Datagram
+
+    calibration = live_files()["calibration_obj"]
+    data = live_files()["excerpt"].reorder(calibration.markers).frames
+    k = len(calibration.markers)
+
+    def pipeline():
+        return Pipeline(calibration, rate=1.5, stats="frozen", solver=build_solver("streamer-face", calibration)[0])
+
+    setups = [PerformerSetup(name, pipeline()) for name in ("alice", "bob", "carol")]
+    session = LiveSession(setups, [OscOutput("osc 127.0.0.1:9", ("127.0.0.1", 9), setups, several=True)])
+    shifts = {"alice": 0, "bob": 40, "carol": 80}
+
+    def datagram(name, n):
+        values = [float(v) for v in data[n + shifts[name]].reshape(-1)]
+        return Datagram(encode_message(f"/mocap/{name}/frame", "id" + "f" * 3 * k, [n, n / 60, *values]), SENDER,
+                        n * 16_666_667)
+
+    order, got = [], {}
+    # One tick of all three, then alice's next frame in the same batch (a burst), bob's, and carol's alone.
+    batches = [[datagram("alice", 0), datagram("bob", 0), datagram("carol", 0), datagram("alice", 1),
+                datagram("bob", 1)], [datagram("carol", 1)]]
+    for batch in batches:
+        for send in session.receive_datagrams(batch):
+            message = PyOscMessage(send.payload)
+            _, _, name, kind = message.address.split("/")
+            if kind in ("markers", "muscles"):
+                order.append((name, kind, message.params[0]))
+                got[name, kind, message.params[0]] = np.array(message.params[2:])
+    assert order == [("alice", "markers", 0), ("bob", "markers", 0), ("carol", "markers", 0),
+                     ("alice", "muscles", 0), ("bob", "muscles", 0), ("carol", "muscles", 0),
+                     ("alice", "markers", 1), ("bob", "markers", 1), ("alice", "muscles", 1), ("bob", "muscles", 1),
+                     ("carol", "markers", 1), ("carol", "muscles", 1)]
+    for name, shift in shifts.items():
+        reference = pipeline()
+        for n in (0, 1):
+            expected = reference.push(MarkerFrame(n, n / 60, data[n + shift]))
+            np.testing.assert_allclose(got[name, "markers", n], expected.exaggerated.astype(np.float32).reshape(-1),
+                                       atol=1e-4, err_msg=f"{name} frame {n}")
+            np.testing.assert_allclose(got[name, "muscles", n], expected.contractions.astype(np.float32), atol=1e-6,
+                                       err_msg=f"{name} frame {n} contractions")
+    assert all(p.processing.summary()["count"] == 2 for p in session.performers.values())
