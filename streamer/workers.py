@@ -164,7 +164,10 @@ class FrontDaemon:
         if config.ws is not None:
             await self._start_ws()
         if config.realtime:
-            self._raise_priority(REALTIME_PRIORITY)
+            # One step above the workers' frame paths: the front's work per datagram is a few microseconds, and a
+            # worker busy with its batch must not hold back the datagrams of every other worker (at equal SCHED_RR
+            # priority a waking process waits for the running one to block).
+            self._raise_priority(REALTIME_PRIORITY + 1)
         loop = asyncio.get_running_loop()
         loop.add_reader(self._sock.fileno(), self._on_readable)
         if config.input is not None:

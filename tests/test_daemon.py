@@ -402,6 +402,31 @@ def test_config_file_forms_of_the_input_and_the_page(tmp_path):
         make_config(load_config(config), {})
 
 
+def test_workers_in_the_config_file_and_the_flag(tmp_path):
+    from streamer.commands.serve import add_arguments, config_from_args
+    from streamer.errors import UsageError
+    from streamer.live.config import load_config, make_config, worker_count
+
+    files = live_files()
+    config = tmp_path / "c.toml"
+    performers = "".join(f'[performers.{n}]\ncalibration = "{files["calibration"]}"\n' for n in "abc")
+    config.write_text("workers = 0\n" + performers)
+    made = make_config(load_config(config), {"workers": None})
+    assert made.workers == 0 and worker_count(made, cores=2) == 2 and worker_count(made, cores=8) == 3
+    import argparse
+
+    parser = argparse.ArgumentParser()
+    add_arguments(parser)
+    assert config_from_args(parser.parse_args(["--config", str(config), "--workers", "1"])).workers == 1
+    single = make_config({}, {"calibration": files["calibration"], "workers": 4})
+    assert worker_count(single, cores=2) == 1  # one performer: one process, whatever was asked
+    assert make_config({}, {"calibration": files["calibration"]}).workers == 1  # the default: today's daemon
+    for bad in ('"2"', "-1", "true", "1.5", "1000"):
+        config.write_text(f"workers = {bad}\n" + performers)
+        with pytest.raises(UsageError, match="workers must be a whole number"):
+            make_config(load_config(config), {})
+
+
 def _scheduling_policies(pid: int) -> dict[int, tuple[int, int]]:
     """{thread id: (scheduling policy, real-time priority)} of a process's threads, from /proc (fields 41 and 40 of
     each task's stat)."""

@@ -141,13 +141,19 @@ def test_a_worker_that_dies_is_restarted_and_its_performers_stream_again():
         before = daemon.status()["workers"]
         pids = [w["pid"] for w in before]
         os.kill(pids[1], signal.SIGKILL)  # bob's worker
+        time.sleep(0.2)  # it is down for longer than this (a restart waits 0.5 s, then the worker builds its pipeline)
+        send_frames(daemon, data, k, range(5), {"alice": 0, "bob": 0, "carol": 0}, tx)
+        wait_for(lambda: daemon.status()["rejected"].get("worker_down") == 5, 10, what="bob's frames counted")
         status = wait_for(lambda: (lambda s: s if s["workers"][1]["state"] == "running" and
                                    s["workers"][1]["restarts"] == 1 else None)(daemon.status()), 60,
                           what="bob's worker to be running again")
         assert status["workers"][1]["last_exit"] == -signal.SIGKILL and status["workers"][1]["pid"] != pids[1]
         assert status["workers"][0]["restarts"] == 0 and status["workers"][0]["pid"] == pids[0]
         pids.append(status["workers"][1]["pid"])
-        send_frames(daemon, data, k, range(20), {"alice": 0, "bob": 0, "carol": 0}, tx)
+        assert status["rejected"] == {"worker_down": 5}  # alice's and carol's frames went on meanwhile
+        assert status["performers"]["alice"]["frames_out"] == 5 and status["performers"]["bob"]["frames_out"] == 0
+        send_frames(daemon, data, k, range(5, 25), {"alice": 0, "bob": 0, "carol": 0}, tx)
+        # The restarted worker's pipeline is new: bob's stream starts afresh (a new run), alice's goes on.
         wait_for(lambda: len(by_performer(collector.snapshot()).get("bob", {})) >= 20, 20,
                  what="bob's frames after the restart")
     finally:
@@ -218,3 +224,24 @@ def test_a_capture_stream_through_two_workers_counts_a_stranger_once(kind, tmp_p
         assert status["rejected"] == {"unknown_subject": status["frames_in"]}
     else:  # the QTM source asks only for the performers' label prefixes, as a single daemon does
         assert status["rejected"] == {}
+
+
+def test_each_worker_gets_its_performers_and_the_outputs_that_serve_them():
+    from streamer.errors import UsageError
+    from streamer.live.config import PerformerConfig, make_config
+    from streamer.workers import worker_configs
+
+    calibration = live_files()["calibration"]
+    performers = {"performers": tuple(PerformerConfig(n, calibration) for n in NAMES)}
+    config = make_config({}, {**performers, "workers": 2, "osc_out": ("127.0.0.1:9001", "127.0.0.1:9002?performer=bob"),
+                              "vmc_out": ("127.0.0.1:39539?performer=carol",), "input": "natnet://10.0.0.5",
+                              "ws": "0.0.0.0:8765", "allowed_hosts": ("stage.local",)})
+    first, second = worker_configs(config, 2)
+    assert [p.name for p in first.performers] == ["alice", "carol"] and [p.name for p in second.performers] == ["bob"]
+    assert first.osc_out == ("127.0.0.1:9001",) and second.osc_out == ("127.0.0.1:9001", "127.0.0.1:9002?performer=bob")
+    assert first.vmc_out == ("127.0.0.1:39539?performer=carol",) and second.vmc_out == ()
+    # The capture source and the user's page are the front's; a worker's page is on loopback for the relay only.
+    assert {c.input for c in (first, second)} == {None} and {c.ws for c in (first, second)} == {"127.0.0.1:0"}
+    whose = make_config({}, {**performers, "workers": 2, "vmc_out": ("127.0.0.1:39539",)})
+    with pytest.raises(UsageError, match="say whose face it drives"):
+        worker_configs(whose, 2)
