@@ -446,8 +446,8 @@ def bench_performers(take, calibration: Path, seconds: float, counts, rate: int,
     print(f"\n## Performers at {rate} Hz (N performers, muscle solve on each, {seconds:g} s per run"
           f"{', --realtime' if realtime else ''})\n")
     print("| performers | daemon | frames sent | lost frames | p50 ms | p99 ms | daemon's processing p99 ms "
-          "(worst performer) | load before |")
-    print("|---|---|---|---|---|---|---|---|")
+          "(worst performer) | daemon's read to markers sent p99 ms (worst) | load before |")
+    print("|---|---|---|---|---|---|---|---|---|")
     n = int(rate * seconds)
     best = {name: 0 for name, _ in sides}
     failed = set()
@@ -472,10 +472,13 @@ def bench_performers(take, calibration: Path, seconds: float, counts, rate: int,
                     rx.close()
             lost = sum(n - got for _, got in results)
             p50, p99 = percentiles(np.concatenate([lat for lat, _ in results]))
-            worst = [p["latency_ms"]["processing"]["p99"] for p in status["performers"].values()]
-            inside = max((w for w in worst if w is not None), default=None)
-            print(f"| {count} | {name} | {count * n:,} | {lost} | {p50:.3f} | {p99:.3f} | "
-                  f"{'-' if inside is None else f'{inside:.3f}'} | {before} |", flush=True)
+            def worst(kind):
+                values = [p["latency_ms"][kind]["p99"] for p in status["performers"].values()]
+                value = max((v for v in values if v is not None), default=None)
+                return "-" if value is None else f"{value:.3f}"
+
+            print(f"| {count} | {name} | {count * n:,} | {lost} | {p50:.3f} | {p99:.3f} | {worst('processing')} | "
+                  f"{worst('end_to_end')} | {before} |", flush=True)
             if lost or p99 >= 5.0:
                 failed.add(name)
             else:
