@@ -144,7 +144,11 @@ class FrontDaemon:
     async def start(self) -> dict:
         from streamer.daemon import REALTIME_PRIORITY, control_token_for
 
+        from streamer.formats.calibration import load_calibration
+
         config = self.config
+        # Every calibration read here first: a bad file is the same one-line error, before any worker is started.
+        self._units = {load_calibration(p.calibration).units for p in config.performers}
         host, port = parse_hostport(config.osc_in, "osc_in")
         self._sock = open_udp(host, port)
         self.listening["osc_in"] = format_hostport(host, self._sock.getsockname()[1])
@@ -158,6 +162,7 @@ class FrontDaemon:
         except BaseException:
             await self._stop_workers()
             self._sock.close()
+            self._sock = None
             raise
         for worker in self.workers:
             self._tasks.append(asyncio.create_task(self._watch(worker)))
@@ -193,10 +198,9 @@ class FrontDaemon:
     def _source_conversion(self):
         from streamer.capture.convert import default_conversion
         from streamer.capture.spec import parse_input
-        from streamer.formats.calibration import load_calibration
 
         spec = parse_input(self.config.input)
-        units = {load_calibration(p.calibration).units for p in self.config.performers}
+        units = set(self._units)
         if len(units) > 1:
             raise UsageError(f"the performers' calibrations are in different units ({', '.join(sorted(units))}); "
                              f"one capture source needs them in one")

@@ -245,3 +245,28 @@ def test_each_worker_gets_its_performers_and_the_outputs_that_serve_them():
     whose = make_config({}, {**performers, "workers": 2, "vmc_out": ("127.0.0.1:39539",)})
     with pytest.raises(UsageError, match="say whose face it drives"):
         worker_configs(whose, 2)
+
+
+def test_errors_at_start_are_one_line_and_leave_nothing_running(tmp_path):
+    import subprocess
+
+    from live_helpers import child_env, streamer_command
+
+    files = live_files()
+
+    def serve(*args):
+        return subprocess.run(streamer_command("serve", "--performer", f"a={files['calibration']}", *args,
+                                               "--workers", "2", "--osc-in", "127.0.0.1:0", "--ws", "off"),
+                              capture_output=True, text=True, env=child_env(), timeout=120)
+
+    before = set(os.listdir("/proc"))
+    result = serve("--performer", f"b={tmp_path / 'absent.npz'}")
+    assert result.returncode == 1 and "absent.npz" in result.stderr and "[worker" not in result.stderr  # no worker was started
+    # A worker that cannot build its share says why, and the front says which worker.
+    result = serve("--performer", f"b={files['calibration']}", "--rig", "none", "--vmc-out",
+                   "127.0.0.1:9?performer=b")
+    assert result.returncode == 2 and "VMC needs muscle channels" in result.stderr
+    assert "worker 1 (b) exited with status 2 before it was ready" in result.stderr
+    leftovers = [pid for pid in set(os.listdir("/proc")) - before if pid.isdigit() and alive(int(pid))
+                 and b"streamer.workers" in open(f"/proc/{pid}/cmdline", "rb").read()]
+    assert leftovers == []
