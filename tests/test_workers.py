@@ -270,3 +270,48 @@ def test_errors_at_start_are_one_line_and_leave_nothing_running(tmp_path):
     leftovers = [pid for pid in set(os.listdir("/proc")) - before if pid.isdigit() and alive(int(pid))
                  and b"streamer.workers" in open(f"/proc/{pid}/cmdline", "rb").read()]
     assert leftovers == []
+
+
+def test_a_stalled_page_through_the_relay_loses_its_oldest_frames_and_stops_no_one():
+    """The slow-client rule through the front: a client that never reads stalls its relay, the relay stops reading
+    the worker, and the worker's queue drops that client's oldest frames; a reading client on the same worker,
+    and the OSC outputs, get every frame."""
+    from live_helpers import stalled_client
+
+    files = live_files()
+    calibration = files["calibration_obj"]
+    data = files["excerpt"].reorder(calibration.markers).frames
+    k = len(calibration.markers)
+    collector = UdpCollector()
+    daemon = start(collector, "--client-queue", "16")
+    tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    host, port = daemon.osc_in.rsplit(":", 1)
+    stalled = stalled_client(daemon.ws)  # alice's (the first performer), like the reader
+    reader = Reader(f"ws://{daemon.ws}/stream?performer=alice")
+    n_frames = 540  # ~3 kB each: far more than the stalled client's buffers and queue hold
+    try:
+        wait_for(lambda: reader.of_type("hello"), 20, what="the hello")
+        for n in range(n_frames):
+            values = [float(v) for v in data[n % len(data)].reshape(-1)]
+            tx.sendto(encode_message("/mocap/alice/frame", "id" + "f" * 3 * k, [n, n / 360, *values]),
+                      (host, int(port)))
+            time.sleep(1 / 360)
+        wait_for(lambda: reader.of_type("frame") and reader.of_type("frame")[-1]["n"] == n_frames - 1, 20,
+                 what="the last frame at the reading client")
+        status = daemon.status()
+    finally:
+        tx.close()
+        stalled.close()
+        reader.close()
+        daemon.stop()
+        daemon.close()
+        collector.close()
+    numbers = [f["n"] for f in reader.of_type("frame")]
+    drops = sorted(status["dropped"].values())
+    # In order, and every frame but those the worker counted as dropped for the reader (a reading test thread on a
+    # loaded 2-core machine can fall behind for a moment: the drop-oldest queue's job).
+    assert numbers == sorted(set(numbers)) and numbers[-1] == n_frames - 1
+    assert n_frames - len(numbers) == drops[0], (len(numbers), drops)
+    assert drops[-1] > 100 and drops[-1] > 2 * drops[0]  # the stalled client's, dropped by alice's worker
+    assert len(by_performer(collector.snapshot())["alice"]) == n_frames
+    assert status["performers"]["alice"]["frames_out"] == n_frames and status["rejected"] == {}
