@@ -13,8 +13,6 @@ import pytest
 from pythonosc.osc_message import OscMessage as PyOscMessage
 
 from live_helpers import DaemonProcess, Reader, UdpCollector, expected_output, live_files, wait_for
-from streamer.core.frames import MarkerFrame
-from streamer.core.pipeline import Pipeline
 from streamer.formats.osc import encode_message
 from streamer.formats.takes import read_take, write_take
 from test_daemon_capture import start_replay, stop
@@ -106,11 +104,12 @@ def test_three_performers_on_two_workers_each_equal_exaggerate_and_one_status():
         collector.close()
     got = by_performer(collector.snapshot())
     for name in NAMES:
-        reference = Pipeline(calibration, rate=1.0 if name == "bob" else 1.5, stats="frozen")
+        # `streamer exaggerate` of the 30 frames this performer was sent (bob at his own rate).
+        expected = expected_output(files["excerpt"].slice(shifts[name], shifts[name] + 30), calibration,
+                                   1.0 if name == "bob" else 1.5)
         assert sorted(got[name]) == list(range(30)), name
         for n in range(30):
-            expected = reference.push(MarkerFrame(n, n / 60, data[n + shifts[name]])).exaggerated.astype(np.float32)
-            np.testing.assert_allclose(got[name][n], expected, atol=1e-4, err_msg=f"{name} frame {n}")
+            np.testing.assert_allclose(got[name][n], expected[n], atol=1e-4, err_msg=f"{name} frame {n}")
     assert page.of_type("hello")[0]["performer"] == "bob" and page.of_type("hello")[0]["control"] is True
     assert watcher.of_type("hello")[0]["performer"] == "alice" and watcher.of_type("hello")[0]["control"] is False
     assert watcher.of_type("error")[0]["reason"] == "forbidden"

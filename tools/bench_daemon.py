@@ -437,6 +437,26 @@ def bench_latency(take, calibration: Path, seconds: float, realtime: bool = Fals
     return rows
 
 
+def process_cpu_seconds(pid: int) -> float:
+    """User + system CPU seconds of a process so far (Linux /proc; NaN elsewhere)."""
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    except OSError:
+        return float("nan")
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def daemon_processes(pid: int) -> list[int]:
+    """The daemon's process and its children (serve --workers' workers), from /proc."""
+    children = []
+    for task in Path(f"/proc/{pid}/task").glob("*"):
+        try:
+            children += [int(c) for c in (task / "children").read_text().split()]
+        except OSError:
+            pass
+    return [pid, *children]
+
+
 def bench_performers(take, calibration: Path, seconds: float, counts, rate: int, realtime: bool = False,
                      workers: int = 1):
     """N performers at ``rate`` for ``seconds``, each count run on the single-process daemon (the peer) and, with
@@ -446,8 +466,9 @@ def bench_performers(take, calibration: Path, seconds: float, counts, rate: int,
     print(f"\n## Performers at {rate} Hz (N performers, muscle solve on each, {seconds:g} s per run"
           f"{', --realtime' if realtime else ''})\n")
     print("| performers | daemon | frames sent | lost frames | p50 ms | p99 ms | daemon's processing p99 ms "
-          "(worst performer) | daemon's read to markers sent p99 ms (worst) | load before |")
-    print("|---|---|---|---|---|---|---|---|---|")
+          "(worst performer) | daemon's read to markers sent p99 ms (worst) | CPU, cores busy (front; each worker) "
+          "| load before |")
+    print("|---|---|---|---|---|---|---|---|---|---|")
     n = int(rate * seconds)
     best = {name: 0 for name, _ in sides}
     failed = set()
@@ -464,7 +485,11 @@ def bench_performers(take, calibration: Path, seconds: float, counts, rate: int,
                                         realtime=realtime, workers=side_workers)
             try:
                 time.sleep(0.5)
+                pids = daemon_processes(proc.pid)
+                cpu_before, wall_before = [process_cpu_seconds(p) for p in pids], time.perf_counter()
                 results = run_streams([target] * count, rxs, streams, rate)
+                wall = time.perf_counter() - wall_before
+                busy = [(process_cpu_seconds(p) - b) / wall for p, b in zip(pids, cpu_before)]
                 status = daemon_status(proc)
             finally:
                 stop(proc)
@@ -478,7 +503,8 @@ def bench_performers(take, calibration: Path, seconds: float, counts, rate: int,
                 return "-" if value is None else f"{value:.3f}"
 
             print(f"| {count} | {name} | {count * n:,} | {lost} | {p50:.3f} | {p99:.3f} | {worst('processing')} | "
-                  f"{worst('end_to_end')} | {before} |", flush=True)
+                  f"{worst('end_to_end')} | {busy[0]:.2f}{''.join(f'; {b:.2f}' for b in busy[1:])} | {before} |",
+                  flush=True)
             if lost or p99 >= 5.0:
                 failed.add(name)
             else:
