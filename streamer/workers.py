@@ -39,7 +39,8 @@ import time
 from streamer.errors import UsageError
 from streamer.formats import forward
 from streamer.live import access
-from streamer.live.config import DaemonConfig, format_hostport, parse_destination, parse_hostport, worker_count
+from streamer.live.config import (DaemonConfig, format_hostport, parse_destination, parse_hostport, usable_cores,
+                                  worker_count)
 from streamer.live.router import Router, merge_status, split_performers
 from streamer.sources import drain, open_udp
 
@@ -110,7 +111,7 @@ class FrontDaemon:
 
     def __init__(self, config: DaemonConfig, cores: int | None = None):
         self.config = config
-        count = worker_count(config, cores or os.cpu_count() or 1)
+        count = worker_count(config, cores or usable_cores())
         configs = worker_configs(config, count)
         self.workers = [Worker(k, [p.name for p in c.performers], c) for k, c in enumerate(configs)]
         owners = {name: w.index for w in self.workers for name in w.performers}
