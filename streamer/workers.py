@@ -319,6 +319,7 @@ class FrontDaemon:
             front_end.setblocking(False)
             spec = {"config": worker.config, "index": worker.index, "channel_fd": worker_end.fileno(),
                     "web_token": self.web_token, "control_token": self.control_token,
+                    "performers": list(self.config.performer_names),
                     "source": _source_url(self.config.input) if self.config.input else None,
                     "conversion": self._conversion, "log_level": logging.getLogger().getEffectiveLevel()}
             env = dict(os.environ)
@@ -489,6 +490,7 @@ async def _run_worker(spec: dict, channel: socket.socket) -> None:
 
     config = dataclasses.replace(spec["config"], control_token=spec["control_token"] or "off")
     session, recorders = build_session(config, several=True)
+    session.performer_names = list(spec["performers"])  # the page's picker lists every performer of the daemon
     daemon = Daemon(config, session, recorders, channel=channel, web_token=spec["web_token"],
                     source_name=spec["source"], conversion=spec["conversion"])
     loop = asyncio.get_running_loop()

@@ -111,6 +111,7 @@ def test_three_performers_on_two_workers_each_equal_exaggerate_and_one_status():
         for n in range(30):
             np.testing.assert_allclose(got[name][n], expected[n], atol=1e-4, err_msg=f"{name} frame {n}")
     assert page.of_type("hello")[0]["performer"] == "bob" and page.of_type("hello")[0]["control"] is True
+    assert page.of_type("hello")[0]["performers"] == list(NAMES)  # the page can pick any, whichever worker has it
     assert watcher.of_type("hello")[0]["performer"] == "alice" and watcher.of_type("hello")[0]["control"] is False
     assert watcher.of_type("error")[0]["reason"] == "forbidden"
     assert {f["performer"] for f in page.of_type("frame")} == {"bob"}

@@ -319,6 +319,8 @@ class LiveSession:
             several = len(performers) > 1
         self.performers = {p.name: Performer(p, several) for p in performers}
         self.several = several
+        # The names a page may pick from: this session's, or (a worker of serve --workers) the whole daemon's.
+        self.performer_names = list(self.performers)
         self.outputs = list(outputs)
         names = [o.name for o in self.outputs]
         if len(set(names)) != len(names):
@@ -777,7 +779,7 @@ class LiveSession:
         client.put_control(wire.encode_hello(
             markers=p.markers, channels=p.channels, units=p.units, regions=p.regions, state=p.pipeline.state(),
             control=client.control_allowed, outputs=self.outputs_described(), mesh_json=p.mesh_json,
-            performer=p.name, performers=list(self.performers)))
+            performer=p.name, performers=list(self.performer_names)))
         client.put_bulk(p.basis_messages + p.warp_messages)
         self.clients.add(client)
         return client
