@@ -450,8 +450,8 @@ class FrontDaemon:
     def log_status(self) -> None:
         s = self.front_status()
         states = ", ".join(f"{w['index']}: {w['state']} ({w['restarts']} restarts)" for w in s["workers"])
-        log.info("front: in %d refused here, rejected %s; workers %s", s["frames_in"], json.dumps(s["rejected"]),
-                 states)
+        log.info("front: %d frames for no performer; refused here %s; workers %s", s["frames_in"],
+                 json.dumps(s["rejected"]), states)
 
 
 def _source_url(text: str) -> str:
