@@ -17,7 +17,6 @@ import gc
 import logging
 import os
 import signal
-import sys
 import uuid
 from pathlib import Path
 
@@ -31,7 +30,7 @@ from streamer.live.session import LiveSession, PerformerSetup
 from streamer.formats.blendmap import ARKIT_52, BlendMap, load_vmc_map
 from streamer.sinks import Recorder, UdpTransport
 from streamer.sources import drain, open_udp
-from streamer.web.server import SWITCH_INTERVAL_S, WebServer
+from streamer.web.server import WebServer, start_web, stop_web
 
 log = logging.getLogger("streamer.daemon")
 
@@ -193,12 +192,7 @@ class Daemon:
         self._web = WebServer(self.session, config.ws, asyncio.get_running_loop(), self.status,
                               config.allowed_hosts, config.allowed_origins, web_token,
                               WEB_REALTIME_PRIORITY if config.realtime else None)
-        self.listening["ws"] = await asyncio.get_running_loop().run_in_executor(None, self._web.start)
-        # The frame path waits for the interpreter lock while the web thread runs Python: at most this long.
-        self._switch_interval = sys.getswitchinterval()
-        sys.setswitchinterval(min(self._switch_interval, SWITCH_INTERVAL_S))
-        if self._web.any_host:
-            log.warning("the page is served on every interface to any Host name; list allowed_hosts to restrict it")
+        self.listening["ws"], self._switch_interval = await start_web(self._web)
 
     def request_stop(self) -> None:
         self._stopped.set()
@@ -225,10 +219,7 @@ class Daemon:
         for client in list(self.session.clients):
             client.close()
         if self._web is not None:
-            # In an executor: the web thread may still hand calls to this loop while it closes its connections.
-            await loop.run_in_executor(None, self._web.stop)
-            if self._switch_interval is not None:
-                sys.setswitchinterval(self._switch_interval)
+            await stop_web(self._web, self._switch_interval)
         for transport in self._transports.values():
             transport.close()
         for output, recorder in self.recorders.items():

@@ -240,17 +240,13 @@ class FrontDaemon:
     async def _start_ws(self) -> None:
         from streamer.daemon import WEB_REALTIME_PRIORITY
         from streamer.web.relay import RelayWebServer
-        from streamer.web.server import SWITCH_INTERVAL_S
+        from streamer.web.server import start_web
 
         config = self.config
         loop = asyncio.get_running_loop()
         self._web = RelayWebServer(self, config.ws, loop, config.allowed_hosts, config.allowed_origins,
                                    self.control_token, WEB_REALTIME_PRIORITY if config.realtime else None)
-        self.listening["ws"] = await loop.run_in_executor(None, self._web.start)
-        self._switch_interval = sys.getswitchinterval()
-        sys.setswitchinterval(min(self._switch_interval, SWITCH_INTERVAL_S))
-        if self._web.any_host:
-            log.warning("the page is served on every interface to any Host name; list allowed_hosts to restrict it")
+        self.listening["ws"], self._switch_interval = await start_web(self._web)
 
     def request_stop(self) -> None:
         self._stopped.set()
@@ -271,9 +267,9 @@ class FrontDaemon:
         for task in self._tasks:
             task.cancel()
         if self._web is not None:
-            await loop.run_in_executor(None, self._web.stop)
-            if self._switch_interval is not None:
-                sys.setswitchinterval(self._switch_interval)
+            from streamer.web.server import stop_web
+
+            await stop_web(self._web, self._switch_interval)
         await self._stop_workers()
         self.log_status()
         self._stopped.set()

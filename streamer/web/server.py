@@ -26,6 +26,7 @@ import json
 import logging
 import os
 import socket
+import sys
 import threading
 from importlib import resources
 from pathlib import Path
@@ -86,6 +87,26 @@ def load_web_files() -> dict[str, tuple[bytes, str]]:
     if "/index.html" in files:
         files["/"] = files["/index.html"]
     return files
+
+
+async def start_web(web) -> tuple[str, float]:
+    """Start ``web`` (a :class:`WebServer` or the workers' relay) from the daemon's loop: its "HOST:PORT", and the
+    interpreter's switch interval as it was, for :func:`stop_web`. While the page is served the interval is at most
+    ``SWITCH_INTERVAL_S``: the frame path waits for the interpreter lock while the web thread runs Python."""
+    address = await asyncio.get_running_loop().run_in_executor(None, web.start)
+    previous = sys.getswitchinterval()
+    sys.setswitchinterval(min(previous, SWITCH_INTERVAL_S))
+    if web.any_host:
+        log.warning("the page is served on every interface to any Host name; list allowed_hosts to restrict it")
+    return address, previous
+
+
+async def stop_web(web, switch_interval: float | None) -> None:
+    """Stop ``web`` (in an executor: its thread may still hand calls to the daemon's loop while it closes its
+    connections) and put the switch interval back (None: :func:`start_web` did not get that far)."""
+    await asyncio.get_running_loop().run_in_executor(None, web.stop)
+    if switch_interval is not None:
+        sys.setswitchinterval(switch_interval)
 
 
 class WebServer:
