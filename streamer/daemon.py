@@ -288,7 +288,6 @@ class Daemon:
             self.session.rejected["internal_error"] += 1
             self.session.kind_log("internal_error", f"a read batch: {exc!r}", logging.ERROR, exc_info=True)
 
-
     def _on_channel(self) -> None:
         """A worker's input: what the front forwarded (OSC datagrams with their sender and arrival time, and this
         worker's share of each capture frame), handled in the order it was read."""

@@ -203,8 +203,8 @@ def intact(rig, vertices) -> np.ndarray:
 
 
 def rig_scene(rig, contractions, markers: bool = False) -> Scene:
-    """``rig`` deformed by ``contractions`` (C,), lids kept on the eyeballs; with ``markers`` its first marker set
-    drawn on the face."""
+    """``rig`` deformed by ``contractions`` (C,) as every picture draws it (:func:`intact`); with ``markers`` its
+    first marker set drawn on the face."""
     vertices = intact(rig, deform(rig, contractions))
     return Scene(vertices, rig_marker_layer(rig, vertices) if markers else ())
 
