@@ -176,18 +176,22 @@ def test_page_shows_marker_and_muscle_views_input_beside_exaggerated(tmp_path):
                     ["input:true", "markers:true", "muscles:true"]
                 # Every view drawn, each a different face: the input's, the exaggerated markers', the muscles'.
                 not_lids = np.array([not n.startswith(("Leye", "Reye")) for n in surface.names])
-                gaps, mesh_gaps, spreads = [], [], []
+                gaps, mesh_gaps, held_gaps, spreads = [], [], [], []
                 for _ in range(8):
                     page.wait_for_timeout(150)
                     got = page.evaluate("({markers: preview.viewVertices('markers'), "
                                         "input: preview.viewVertices('input'), "
-                                        "muscles: preview.viewVertices('muscles'), frame: preview.lastDrawn})")
+                                        "muscles: preview.viewVertices('muscles'), frame: preview.lastDrawn, "
+                                        "held: Object.fromEntries(preview.views.map(v => [v.name, v.heldMm]))})")
                     for view, key in (("markers", "exag"), ("input", "orig")):
                         vertices = np.asarray(got[view], dtype=np.float64).reshape(-1, 3)
                         targets = _registered(got["frame"], key, solver)
                         # The whole mesh is the pictures' (streamer.core.warp and the hold, run here), lids and all.
                         pictured = faces.intact(rig, warp.unguarded(targets))
                         mesh_gaps.append(np.abs(vertices - pictured).max())
+                        # What the page reports as held back on this face (its HUD names faces over 0.5 mm).
+                        held_gaps.append(abs(got["held"][view] - np.linalg.norm(
+                            pictured - warp.vertices(targets), axis=1).max()))
                         # Markers where the hold moved the skin (a tear held back) are off it by design.
                         kept = np.linalg.norm(surface.positions(pictured) - surface.positions(warp.vertices(targets)),
                                               axis=1) < 1e-9
@@ -198,6 +202,7 @@ def test_page_shows_marker_and_muscle_views_input_beside_exaggerated(tmp_path):
                 # The marker views' marker points sit on their markers (the registration computed here): 0.5 mm.
                 assert max(gaps) < 0.5, gaps
                 assert max(mesh_gaps) < 0.5, mesh_gaps
+                assert max(held_gaps) < 0.5, held_gaps
                 assert max(s[0] for s in spreads) > 1.0 and max(s[1] for s in spreads) > 1.0, spreads
                 ARTIFACTS.mkdir(exist_ok=True)
                 page.screenshot(path=str(ARTIFACTS / "preview-views.png"))

@@ -148,7 +148,8 @@ function makeSkinHold(spec, rest) {
     for (let u = 0; u < n; u++) if (best[u] < t[u]) t[u] = best[u];
   }
 
-  // out (V*3, the view's vertices after the lid guard) held intact, in place.
+  // out (V*3, the view's vertices after the lid guard) held intact, in place; returns the largest distance it
+  // moved a vertex (0: the face was intact).
   function apply(out) {
     for (let i = 0; i < 3 * n; i++) { v[i] = out[i]; d[i] = out[i] - rest[i]; }
     t.fill(1);
@@ -186,7 +187,13 @@ function makeSkinHold(spec, rest) {
         for (let c = 0; c < 3; c++) v[3 * u + c] = rest[3 * u + c] + t[u] * d[3 * u + c];
       }
     }
+    let largest = 0;      // how far it moved a vertex (what the page reports as held back)
+    for (let u = 0; u < n; u++) {
+      if (t[u] === 1) continue;
+      largest = Math.max(largest, Math.hypot(v[3 * u] - out[3 * u], v[3 * u + 1] - out[3 * u + 1], v[3 * u + 2] - out[3 * u + 2]));
+    }
     for (let i = 0; i < 3 * n; i++) out[i] = v[i];
+    return largest;
   }
 
   return { apply };

@@ -259,7 +259,7 @@
       for (let v = 0; v < n / 3; v++) if (w[v]) turn(out, out, v, w[v] * angle);
     }
     guard(out);
-    if (mesh.hold) mesh.hold.apply(out);      // hold.js: no torn skin, as offline
+    return mesh.hold ? mesh.hold.apply(out) : 0;      // hold.js: no torn skin, as offline; how much it held back
   }
 
   // The jaw's angle that best explains the warp markers' points (least squares, Gauss-Newton from the rest, inside
@@ -335,7 +335,7 @@
       }
     }
     guard(out);
-    if (mesh.hold) mesh.hold.apply(out);      // hold.js: no torn skin, as offline
+    return mesh.hold ? mesh.hold.apply(out) : 0;      // hold.js: no torn skin, as offline; how much it held back
   }
 
   // The lids kept on the eyeballs (streamer.core.warp.EyeGuard): the upper lid's elevation about its ball floored,
@@ -548,10 +548,10 @@
     if (mesh) {
       for (const v of shown) {
         if (v.drive === "markers" && mesh.warp) {
-          warp(warpTargets(v.source === "orig" ? orig : exag), v);
+          v.heldMm = warp(warpTargets(v.source === "orig" ? orig : exag), v);
           lap("warp");
         }
-        else if (frame.c) { deform(frame.c, v.vertices); lap("deform"); }
+        else if (frame.c) { v.heldMm = deform(frame.c, v.vertices); lap("deform"); }
         computeNormals(v);
         lap("normals");
       }
@@ -628,8 +628,10 @@
       });
     }
     for (const pv of preview.views) {
-      pv.visible = shown.some((v) => v.name === pv.name);
+      const v = shown.find((x) => x.name === pv.name);
+      pv.visible = !!v;
       if (pv.visible) pv.drawn += 1;
+      pv.heldMm = v ? v.heldMm || 0 : 0;     // torn skin held back on this face, the largest vertex move
     }
     preview.stats.drawMs = performance.now() - computeStart;    // the page's own work: compute and GL calls
     preview.rigMarkers = { orig, exag };
@@ -824,6 +826,12 @@
     send({ type: "capture_neutral", frames: Math.max(1, Math.round(Number(neutralFrames.value) || 30)) });
   });
 
+  // Faces the hold keeps from tearing now (more than half a millimetre): the picture is not all the markers say.
+  function held() {
+    const faces = preview.views.filter((v) => v.visible && v.heldMm > 0.5);
+    return faces.length ? "\nheld back (torn skin): " + faces.map((v) => `${v.name} ${v.heldMm.toFixed(1)} mm`).join(", ") : "";
+  }
+
   setInterval(() => {
     const s = preview.stats;
     const f = preview.lastFrame;
@@ -832,6 +840,7 @@
       `latency: daemon ${s.daemonMs === null ? "–" : s.daemonMs.toFixed(2)} ms, ` +
       `to page ${s.transportMs === null ? "–" : s.transportMs.toFixed(1)} ms\n` +
       `drops: ${preview.gaps} missed, ${preview.daemonDropped} queue, ${preview.rejected} rejected input` +
+      held() +
       (preview.lastError ? "\n" + preview.lastError : "");
   }, 250);
 

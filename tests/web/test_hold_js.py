@@ -1,5 +1,6 @@
 """streamer/web/hold.js, the page's copy of MeshChecker.hold_intact, run in a real headless Chromium on torn faces
-of the project's rig: it gives the Python's faces, to a micrometre, and they are intact by the Python checker."""
+of the project's rig: it gives the Python's faces, to a micrometre, and they are intact by the Python checker; what
+it reports as held back is how far it moved a vertex."""
 
 import json
 
@@ -41,9 +42,12 @@ def test_the_pages_hold_is_the_pythons(tmp_path):
             page.evaluate("spec => { window.hold = makeSkinHold(spec.hold, Float64Array.from(spec.rest)); }",
                           {"hold": json.loads(json.dumps(checker.hold_spec())), "rest": rig.vertices.ravel().tolist()})
             for torn in cases:
-                held_js = np.array(page.evaluate("v => { const out = Float64Array.from(v); hold.apply(out); "
-                                                 "return Array.from(out); }", torn.ravel().tolist())).reshape(-1, 3)
+                got = page.evaluate("v => { const out = Float64Array.from(v); const moved = hold.apply(out); "
+                                    "return {out: Array.from(out), moved}; }", torn.ravel().tolist())
+                held_js = np.array(got["out"]).reshape(-1, 3)
                 held_py = checker.hold_intact(torn)
+                # What the page reports as held back: the largest distance the hold moved a vertex.
+                assert abs(got["moved"] - np.linalg.norm(held_py - torn, axis=1).max()) < 1e-3
                 assert not checker.check(held_js).torn
                 assert np.abs(held_js - held_py).max() < 1e-3
                 assert np.abs(held_js - torn).max() > 0.5          # it really moved something
