@@ -172,27 +172,27 @@ def rig_marker_layer(rig, vertices) -> tuple:
     return (render.MarkerLayer(points, render.EXAGGERATED_MARKER_COLOR),)
 
 
+def _made_once(cache: dict, rig, make):
+    """``make(rig)``, made once per rig and kept in ``cache`` (keyed by identity: rigs are not hashable)."""
+    entry = cache.get(id(rig))
+    if entry is None or entry[0] is not rig:
+        entry = cache[id(rig)] = (rig, make(rig))
+    return entry[1]
+
+
 def lid_guard(rig) -> EyeGuard:
     """The rig's lid guard (:class:`~streamer.core.warp.EyeGuard`), made once per rig: every picture of a face
     deformed by contractions keeps its lids on its eyeballs (the lids' sphincters push them through at the top of
     their ranges), whichever source the contractions come from."""
-    guard = _LID_GUARDS.get(id(rig))
-    if guard is None or guard[0] is not rig:
-        guard = _LID_GUARDS[id(rig)] = (rig, EyeGuard.for_mesh(rig.vertices, rig.triangles, rig.deformable))
-    return guard[1]
-
-
-_LID_GUARDS: dict = {}
+    return _made_once(_LID_GUARDS, rig, lambda r: EyeGuard.for_mesh(r.vertices, r.triangles, r.deformable))
 
 
 def skin_checker(rig) -> MeshChecker:
     """The rig's :class:`~streamer.core.meshcheck.MeshChecker`, made once per rig."""
-    checker = _CHECKERS.get(id(rig))
-    if checker is None or checker[0] is not rig:
-        checker = _CHECKERS[id(rig)] = (rig, MeshChecker(rig.vertices, rig.triangles, rig.deformable))
-    return checker[1]
+    return _made_once(_CHECKERS, rig, lambda r: MeshChecker(r.vertices, r.triangles, r.deformable))
 
 
+_LID_GUARDS: dict = {}
 _CHECKERS: dict = {}
 
 

@@ -42,6 +42,24 @@ def open_page(p, tmp_path, url: str, width: int, errors: list):
     return context, page
 
 
+def serve_replayed(files, rate: str, *daemon_args: str, speed: float | None = None):
+    """A daemon on the live tests' calibration (rig streamer-face, frozen statistics, Θ = ``rate``, a page on
+    127.0.0.1) with the take replayed into it in a loop (``speed``: replay's --speed); (daemon, replay), for
+    :func:`stop`."""
+    daemon = DaemonProcess("-c", files["calibration"], "--rig", "streamer-face", "--stats", "frozen", "--rate", rate,
+                           "--osc-in", "127.0.0.1:0", "--ws", "127.0.0.1:0", "--input-backlog", "256", *daemon_args)
+    faster = () if speed is None else ("--speed", f"{speed:g}")
+    replay = subprocess.Popen(streamer_command("replay", files["take"], "--to", daemon.osc_in, "--loop", *faster),
+                              stderr=subprocess.DEVNULL, env=child_env())
+    return daemon, replay
+
+
+#: The page has drawn, and has the mesh's bulk data: every channel's basis and every marker's warp column.
+BULK_RECEIVED = ("window.preview && preview.hello && preview.drawCount > 10 && "
+                 "preview.basisReceived === preview.hello.mesh.basis_channels && "
+                 "preview.warpReceived === preview.hello.mesh.warp.markers.length")
+
+
 def stop(replay, daemon) -> None:
     """End the replay feeding the daemon, then the daemon."""
     replay.terminate()
@@ -61,11 +79,7 @@ def test_page_shows_the_face_moving_and_its_slider_sets_the_rate(tmp_path):
     take, calibration = files["excerpt"], files["calibration_obj"]
     inputs = take.reorder(calibration.markers).frames
     collector = UdpCollector()
-    daemon = DaemonProcess("-c", files["calibration"], "--rig", "streamer-face", "--stats", "frozen", "--rate", "1.5",
-                           "--osc-in", "127.0.0.1:0", "--ws", "127.0.0.1:0", "--osc-out", collector.address,
-                           "--input-backlog", "256")
-    replay = subprocess.Popen(streamer_command("replay", files["take"], "--to", daemon.osc_in, "--loop"),
-                              stderr=subprocess.DEVNULL, env=child_env())
+    daemon, replay = serve_replayed(files, "1.5", "--osc-out", collector.address)
     errors = []
     try:
         with playwright.sync_playwright() as p:
@@ -157,20 +171,14 @@ def test_page_shows_marker_and_muscle_views_input_beside_exaggerated(tmp_path):
     solver = ContractionSolver(rig, calibration.markers, calibration.neutral)
     surface = solver.surface
     warp = marker_warp(rig, surface.names, solver.marker_set)
-    daemon = DaemonProcess("-c", files["calibration"], "--rig", "streamer-face", "--stats", "frozen", "--rate", "2.0",
-                           "--osc-in", "127.0.0.1:0", "--ws", "127.0.0.1:0", "--input-backlog", "256")
     # The 60 Hz take replayed at twice its speed: a 120 Hz stream.
-    replay = subprocess.Popen(streamer_command("replay", files["take"], "--to", daemon.osc_in, "--loop",
-                                               "--speed", "2"), stderr=subprocess.DEVNULL, env=child_env())
+    daemon, replay = serve_replayed(files, "2.0", speed=2)
     errors = []
     try:
         with playwright.sync_playwright() as p:
             context, page = open_page(p, tmp_path, f"http://{daemon.ws}/", 1280, errors)
             try:
-                page.wait_for_function("window.preview && preview.hello && preview.drawCount > 10 && "
-                                       "preview.basisReceived === preview.hello.mesh.basis_channels && "
-                                       "preview.warpReceived === preview.hello.mesh.warp.markers.length",
-                                       timeout=60000)
+                page.wait_for_function(BULK_RECEIVED, timeout=60000)
                 page.wait_for_timeout(500)
                 assert page.evaluate("preview.views.map(v => v.name + ':' + v.visible)") == \
                     ["input:true", "markers:true", "muscles:true"]
@@ -278,11 +286,7 @@ def test_page_takes_every_frame_of_a_120_hz_stream_and_draws_the_newest_at_its_c
     5 to 7, 5 frames in one of eleven runs of this test). What is tested is the page: it takes in every frame it
     is sent."""
     files = live_files()
-    daemon = DaemonProcess("-c", files["calibration"], "--rig", "streamer-face", "--stats", "frozen", "--rate", "2.0",
-                           "--osc-in", "127.0.0.1:0", "--ws", "127.0.0.1:0", "--input-backlog", "256",
-                           "--client-queue", "240")
-    replay = subprocess.Popen(streamer_command("replay", files["take"], "--to", daemon.osc_in, "--loop",
-                                               "--speed", "2"), stderr=subprocess.DEVNULL, env=child_env())
+    daemon, replay = serve_replayed(files, "2.0", "--client-queue", "240", speed=2)
     counts = ("({received: preview.framesReceived, last: preview.lastReceivedFrame, gaps: preview.gaps, "
               "missed: preview.missedFrames.slice(), drawn: preview.drawCount, lastDrawn: preview.lastDrawnFrame})")
     errors = []
@@ -290,10 +294,7 @@ def test_page_takes_every_frame_of_a_120_hz_stream_and_draws_the_newest_at_its_c
         with playwright.sync_playwright() as p:
             context, page = open_page(p, tmp_path, f"http://{daemon.ws}/", 1280, errors)
             try:
-                page.wait_for_function("window.preview && preview.hello && preview.drawCount > 10 && "
-                                       "preview.basisReceived === preview.hello.mesh.basis_channels && "
-                                       "preview.warpReceived === preview.hello.mesh.warp.markers.length",
-                                       timeout=60000)
+                page.wait_for_function(BULK_RECEIVED, timeout=60000)
                 page.wait_for_timeout(1000)   # the bulk data's backlog drained
                 before, samples = page.evaluate(counts), []
                 for _ in range(8):

@@ -26,7 +26,7 @@ from websockets.exceptions import ConnectionClosed, InvalidHandshake
 
 from streamer.live import access
 from streamer.live.router import merge_status
-from streamer.web.server import CLIENT_SNDBUF, WebServer, _ws_log, log
+from streamer.web.server import CLIENT_SNDBUF, WebServer, _ws_log, log, set_buffer
 
 #: The relay's receive buffer from a worker (bytes) and the messages it queues: small, so a client that stops
 #: reading backs up into the worker's client queue (which drops its oldest frames) instead of into the front.
@@ -72,12 +72,7 @@ class RelayWebServer(WebServer):
             return None
 
     async def _handle(self, connection) -> None:
-        sock = connection.transport.get_extra_info("socket")
-        if sock is not None:
-            try:
-                sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, CLIENT_SNDBUF)
-            except OSError:
-                pass
+        set_buffer(connection.transport, socket.SO_SNDBUF, CLIENT_SNDBUF)
         try:
             await self._relay(connection)
         finally:
@@ -106,12 +101,7 @@ class RelayWebServer(WebServer):
             log.warning("relay to %s's worker at %s failed: %r", performer, ws, exc)
             await connection.close(1013, f"{performer}'s worker did not answer"[:120])
             return
-        raw = upstream.transport.get_extra_info("socket")
-        if raw is not None:
-            try:
-                raw.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, UPSTREAM_RCVBUF)
-            except OSError:
-                pass
+        set_buffer(upstream.transport, socket.SO_RCVBUF, UPSTREAM_RCVBUF)
 
         async def down():
             while True:

@@ -89,6 +89,17 @@ def load_web_files() -> dict[str, tuple[bytes, str]]:
     return files
 
 
+def set_buffer(transport, option: int, size: int) -> None:
+    """A fixed kernel buffer (``socket.SO_SNDBUF`` or ``SO_RCVBUF``) on a connection's socket; a platform that
+    refuses it keeps its own (the connection works either way)."""
+    sock = transport.get_extra_info("socket")
+    if sock is not None:
+        try:
+            sock.setsockopt(socket.SOL_SOCKET, option, size)
+        except OSError:
+            pass
+
+
 async def start_web(web) -> tuple[str, float]:
     """Start ``web`` (a :class:`WebServer` or the workers' relay) from the daemon's loop: its "HOST:PORT", and the
     interpreter's switch interval as it was, for :func:`stop_web`. While the page is served the interval is at most
@@ -317,12 +328,7 @@ class WebServer:
         # A fixed, small kernel send buffer (instead of loopback's autotuned megabytes): a client that stops
         # reading then holds only a few frames in flight, and its queue drops the oldest instead of the kernel
         # keeping seconds of stale frames for it.
-        sock = connection.transport.get_extra_info("socket")
-        if sock is not None:
-            try:
-                sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, CLIENT_SNDBUF)
-            except OSError:
-                pass
+        set_buffer(connection.transport, socket.SO_SNDBUF, CLIENT_SNDBUF)
         role = getattr(connection, "streamer_role", access.Role.READ)
         self._serial += 1
         peer = connection.remote_address
