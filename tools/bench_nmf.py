@@ -7,6 +7,10 @@ Prints wall time and the final divergence D(M || BE) (evaluated in float64 by on
 fit as ``calibrate`` runs it (the selective method's rows, tol 1e-6, the divergence every 10 sweeps) beside
 scikit-learn running the same number of sweeps from the same start, and the 1-minute load average.
 
+``--sections calibrate-long`` runs the calibrate section on the matrix ``calibrate`` learns the basis from on the
+half-hour take of ``tools/bench_calibrate.py`` (its 16,000 spanning frames); ``--sections overrelax`` prints
+the over-relaxed step's sweeps and divergence at the stop beside Lee & Seung's own step on both shared takes.
+
 ``--sections sparse`` times one sweep of the blocked dense sweep ``fit_nmf`` runs beside two compiled sweeps
 over the matrix's nonzeros only (defined below), on the Jaw selective matrix and on the half-hour take of
 ``tools/bench_calibrate.py`` (246 x 216,000).
@@ -254,13 +258,13 @@ def sparse_rows(delta: np.ndarray, rank: int, sweeps: int) -> list[tuple[str, fl
     return out
 
 
-def selective_delta(data_dir: Path):
-    """The Jaw take's displacements from neutral (3K, m), as ``calibrate`` (neutral 0:30) makes them."""
+def selective_delta(data_dir: Path, name: str = "JawMoCap"):
+    """A shared take's displacements from neutral (3K, m), as ``calibrate`` (neutral 0:30) makes them."""
     from streamer.core.calibration import calibrate
     from streamer.core.stabilise import stabilise_frames
     from streamer.formats.takes import read_take
 
-    take = read_take(data_dir / "JawMoCap.c3d")
+    take = read_take(data_dir / f"{name}.c3d")
     cal = calibrate(take, neutral=(0, 30), max_iter=1)
     head, _ = stabilise_frames(take.frames, cal.stabiliser())
     return (head - cal.neutral).reshape(take.n_frames, -1).T
@@ -307,18 +311,29 @@ def section_fixed(args, NMF):
     print(f"Load average: {os.getloadavg()[0]:.2f}")
 
 
-def section_calibrate(args, NMF):
+def section_calibrate(args, NMF, long_take=False):
     """As ``calibrate`` runs it: the selective method's sign-split rows, tol 1e-6 with the divergence every
     NMF_CHECK_EVERY sweeps, at most 400 sweeps; the peer runs as many sweeps from the same start, on the same
-    dense matrix and (a second peer) on it as a CSR matrix. ``--runs`` runs, each side once per run, alternating."""
+    dense matrix and (a second peer, the Jaw take only) on it as a CSR matrix. ``--runs`` runs, each side once per
+    run, alternating. With ``long_take`` the matrix is what ``calibrate`` learns the basis from on the half-hour
+    take of ``tools/bench_calibrate.py``: its spanning subset of NMF_MAX_FRAMES frames."""
     import scipy.sparse
 
-    from streamer.core.methods import NMF_CHECK_EVERY, NMFOptions, split_signs
+    from streamer.core.methods import NMF_CHECK_EVERY, NMF_MAX_FRAMES, NMFOptions, split_signs
+    from streamer.core.spanning import spanning_frames
 
-    m = split_signs(selective_delta(args.data))
-    m_csr = scipy.sparse.csr_matrix(m)
+    if long_take:
+        delta = long_delta(args.long_minutes, args.data)
+        delta = delta[:, spanning_frames(delta.T, NMF_MAX_FRAMES)]
+        label = f"{args.long_minutes:g}-minute take's basis frames"
+    else:
+        delta = selective_delta(args.data)
+        label = "Jaw selective rows"
+    m = split_signs(delta)
+    del delta
+    m_csr = None if long_take else scipy.sparse.csr_matrix(m)
     options = NMFOptions()
-    print(f"\nAs calibrate runs it: Jaw selective rows {m.shape[0]} x {m.shape[1]} ({np.mean(m == 0):.0%} zeros), "
+    print(f"\nAs calibrate runs it: {label} {m.shape[0]} x {m.shape[1]} ({np.mean(m == 0):.0%} zeros), "
           f"tol {options.tol}, D every {NMF_CHECK_EVERY} sweeps, at most {options.max_iter}; the peers run as many "
           "sweeps from the same start")
     print(f"{'rank':>4s} {'run':>3s} {'sweeps':>6s} {'ours s':>7s} {'sklearn s':>9s} {'sklearn CSR s':>13s} "
@@ -340,10 +355,33 @@ def section_calibrate(args, NMF):
                 return time.perf_counter() - t, w @ model.components_
 
             t_peer, approx = peer(m)
-            t_csr, _ = peer(m_csr)
+            t_csr = peer(m_csr)[0] if m_csr is not None else float("nan")
             print(f"{rank:4d} {run:3d} {res.n_iter:6d} {t_ours:7.3f} {t_peer:9.3f} {t_csr:13.3f} "
                   f"{t_peer / t_ours:5.2f}x {t_csr / t_ours:5.2f}x {kl_divergence(m, res.basis @ res.weights):12.6g} "
                   f"{kl_divergence(m, approx):12.6g} {load:5.2f}")
+
+
+def section_overrelax(args):
+    """The over-relaxed step (``fit_nmf(..., overrelax=w)``) as ``calibrate`` would run it, on both shared takes'
+    selective rows at several ranks: sweeps to the stop and D there, against Lee & Seung's own step (w = 1)."""
+    from streamer.core.methods import NMF_CHECK_EVERY, NMFOptions, split_signs
+
+    options = NMFOptions()
+    ws = (1.0, 1.5, 1.9)
+    print(f"\nOver-relaxed step, as calibrate would run it (tol {options.tol}, at most {options.max_iter} sweeps): "
+          "sweeps run, D at the stop, seconds")
+    print(f"{'take':8s} {'rank':>4s} " + " ".join(f"{f'w = {w:g}':>28s}" for w in ws) + f" {'load':>5s}")
+    for take in ("JawMoCap", "CheeksMoCap"):
+        m = split_signs(np.nan_to_num(selective_delta(args.data, take)))   # missing markers as no motion
+        for rank in (4, 8, 12, 16):
+            b0, e0 = nndsvda_init(m, rank)
+            cells = []
+            for w in ws:
+                t = time.perf_counter()
+                res = fit_nmf(m, rank, init=(b0, e0), max_iter=options.max_iter, tol=options.tol,
+                              check_every=NMF_CHECK_EVERY, overrelax=w)
+                cells.append(f"{res.n_iter:4d} {res.divergence[-1]:12.1f} {time.perf_counter() - t:6.3f} s")
+            print(f"{take[:-5]:8s} {rank:4d} " + " ".join(f"{c:>28s}" for c in cells) + f" {os.getloadavg()[0]:5.2f}")
 
 
 def section_sparse(args):
@@ -405,9 +443,10 @@ def main(argv=None) -> int:
     ap.add_argument("--runs", type=int, default=3, help="runs of the calibrate section (each side once per run)")
     ap.add_argument("--sweeps", type=int, default=5, help="sweeps timed per row of the sparse section")
     ap.add_argument("--long-minutes", type=float, default=30.0,
-                    help="the sparse section's long take in minutes at 120 Hz (0: the Jaw take only)")
+                    help="the long take of the sparse and calibrate-long sections, in minutes at 120 Hz (0: the "
+                         "sparse section on the Jaw take only)")
     ap.add_argument("--sections", default="fixed,calibrate,projection",
-                    help="comma-separated: fixed, calibrate, sparse, projection")
+                    help="comma-separated: fixed, calibrate, calibrate-long, overrelax, sparse, projection")
     args = ap.parse_args(argv)
     args.ranks = [int(r) for r in args.ranks.split(",") if r.strip()]
     sections = {x.strip() for x in args.sections.split(",") if x.strip()}
@@ -421,6 +460,10 @@ def main(argv=None) -> int:
         section_fixed(args, NMF)
     if "calibrate" in sections:
         section_calibrate(args, NMF)
+    if "calibrate-long" in sections:
+        section_calibrate(args, NMF, long_take=True)
+    if "overrelax" in sections:
+        section_overrelax(args)
     if "sparse" in sections:
         section_sparse(args)
     if "projection" in sections:

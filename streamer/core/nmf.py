@@ -14,7 +14,9 @@ start.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
+from functools import lru_cache
 from typing import Callable
 
 import numpy as np
@@ -154,6 +156,7 @@ def fit_nmf(
     check_every: int = 1,
     progress: Callable[[int, float], None] | None = None,
     block_bytes: int = 1 << 19,
+    overrelax: float = 1.0,
 ) -> NMFResult:
     """Factorise M ~ B E under the KL divergence (Lee & Seung multiplicative updates, NIPS-2000 form).
 
@@ -163,7 +166,9 @@ def fit_nmf(
         E <- E * (B^T (W*M / BE)) / (B^T W)
 
     where W is the 0/1 mask of observed entries (all ones without a mask; then the denominators are the row sums
-    of E and the column sums of B). In named steps, as scikit-learn splits its own: :func:`_check_data`,
+    of E and the column sums of B). With ``overrelax`` = w > 1 each entry's factor f above becomes f^w wherever
+    that still lowers Lee & Seung's auxiliary function (:func:`_overrelaxed`), so every sweep still never
+    increases D, and the same divergence is reached in fewer sweeps. In named steps, as scikit-learn splits its own: :func:`_check_data`,
     :func:`_initial_factors`, the sweep and its divergence (:class:`_Sweep`), :func:`_finish`. The work is done in
     ``dtype`` (float32 by default: half the memory traffic, and these products are memory-bound); the divergence
     is accumulated in float64.
@@ -182,11 +187,14 @@ def fit_nmf(
             (scikit-learn checks every 10). The history holds D at sweep 0, every ``check_every``-th and the last
             (``NMFResult.divergence_sweeps``).
         progress: called as progress(sweep, divergence) after each sweep whose divergence is evaluated.
+        overrelax: the exponent w of the over-relaxed step, in [1, 2) (1: Lee & Seung's own update).
     """
     observed, mask = _check_data(m, rank, mask)
     b0, e0 = _initial_factors(observed, mask, rank, init)
     check_every = max(1, int(check_every))
-    sweep = _Sweep(observed, mask, b0, e0, np.dtype(dtype), block_bytes)
+    if not 1.0 <= overrelax < 2.0:
+        raise UsageError(f"overrelax must be in [1, 2), got {overrelax}")
+    sweep = _Sweep(observed, mask, b0, e0, np.dtype(dtype), block_bytes, overrelax)
     history = [sweep.first_divergence()]
     sweeps_at = [0]
     converged = False
@@ -231,8 +239,9 @@ class _Sweep:
     BLAS writes into it directly (a strided view of one big array makes matmul go through a copy, twice as slow).
     """
 
-    def __init__(self, observed, mask, b0, e0, dt, block_bytes):
+    def __init__(self, observed, mask, b0, e0, dt, block_bytes, overrelax=1.0):
         n_rows, n_cols = observed.shape
+        self.overrelax = overrelax
         data = observed.astype(dt)
         self.w = w = None if mask is None else mask.astype(dt)
         self.b = b0.astype(dt)
@@ -263,7 +272,8 @@ class _Sweep:
         # Step 3, B: with a mask, a row (marker) or column (frame) that is never observed has a zero denominator
         # (and a zero numerator): floored, its factor goes to the floor instead of 0 / 0 = NaN spreading.
         e_row_sums = sum(k.e.sum(axis=1) for k in self.blocks)
-        b *= self.numer_b / (e_row_sums if w is None else np.maximum(self.denom_b, floor))
+        factor = self.numer_b / (e_row_sums if w is None else np.maximum(self.denom_b, floor))
+        b *= _overrelaxed(factor, self.overrelax)
         np.maximum(b, floor, out=b)
         self.numer_b[:] = 0
         if w is not None:
@@ -279,7 +289,7 @@ class _Sweep:
                 np.multiply(k.ratio, k.w, out=k.ratio)
             np.matmul(b_t, k.ratio, out=k.numer_e)
             k.numer_e /= col_sums if k.w is None else np.maximum(b_t @ k.w, floor)
-            k.e *= k.numer_e
+            k.e *= _overrelaxed(k.numer_e, self.overrelax)
             np.maximum(k.e, floor, out=k.e)
             m_log_ratio += self._accumulate_b(k, want_d)
         # Step 5, D = sum M log(M / BE) - sum M + sum W BE.
@@ -315,6 +325,46 @@ class _Sweep:
 
     def weights(self) -> np.ndarray:
         return np.concatenate([k.e for k in self.blocks], axis=1)
+
+
+def _overrelaxed(factor: np.ndarray, w: float) -> np.ndarray:
+    """Lee & Seung's multiplicative factors raised to the power ``w`` wherever that is still a descent step
+    (in place; ``factor`` returned).
+
+    For either update, Lee & Seung's auxiliary function G(x | x0), whose value at x0 is D and which bounds D from
+    above, is separable by entry: each entry's term is c x - p log x, with its minimum at x0 f (f = p / (c x0), the
+    factor of the textbook update). Scaled by f^w instead, the term changes by c x0 g(f), g(f) = f^w - 1 - w f log f,
+    which for 1 <= w < 2 is not positive from f = 0 up to a bound f* (:func:`descent_bound`) and positive beyond it.
+    Entries with f above f* take the textbook factor, so G, and with it D, never increases: the step overshoots
+    each entry's minimum by (w - 1) of the way in log x and still lands lower.
+    """
+    if w == 1.0:
+        return factor
+    bound = factor.dtype.type(descent_bound(w))
+    with np.errstate(divide="ignore"):
+        power = np.log(factor)
+    power *= factor.dtype.type(w)
+    np.exp(power, out=power)
+    np.copyto(factor, power, where=factor <= bound)
+    return factor
+
+
+@lru_cache(maxsize=None)
+def descent_bound(w: float) -> float:
+    """The f* of :func:`_overrelaxed`: the root above 1 of g(f) = f^w - 1 - w f log f (inf for w = 1, where g
+    is never positive). g is negative on (0, 1) and (1, f*) and its root is simple, so bisection on log f finds it;
+    the bound is taken a relative 1e-6 below the root (float32 rounding), on the descent side."""
+    if w == 1.0:
+        return math.inf
+    def g(log_f):
+        return math.expm1(w * log_f) - w * math.exp(log_f) * log_f
+    lo, hi = 1e-6, 1.0
+    while g(hi) <= 0:
+        lo, hi = hi, 2 * hi
+    for _ in range(200):
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if g(mid) <= 0 else (lo, mid)
+    return math.exp(lo) * (1 - 1e-6)
 
 
 class _Block:

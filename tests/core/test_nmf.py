@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from conftest import kl_objective, lbfgsb_projection
-from streamer.core.nmf import KLProjector, fit_nmf, kl_divergence
+from streamer.core.nmf import KLProjector, _overrelaxed, descent_bound, fit_nmf, kl_divergence
 from streamer.errors import UsageError
 
 
@@ -512,3 +512,47 @@ def test_project_frames_in_chunks_is_one_pass_over_the_frames():
     for j in range(0, 30, 7):
         reference = lbfgsb_projection(basis[present[j]], frames[j, present[j]])
         np.testing.assert_allclose(whole[j], reference, atol=1e-6 * max(1.0, reference.max()))
+
+
+# ---------------------------------------------------------------------------------------- fit: over-relaxed step
+@pytest.mark.parametrize("w", [1.3, 1.5, 1.9, 1.99])
+def test_descent_bound_is_where_the_over_relaxed_term_stops_decreasing(w):
+    # g(f) = f^w - 1 - w f log f: each entry's change of Lee & Seung's auxiliary function, over c x0.
+    bound = descent_bound(w)
+    f = np.exp(np.linspace(-30.0, 30.0, 400_001))
+    g = f ** w - 1 - w * f * np.log(f)
+    assert np.all(g[f <= bound] <= 1e-12 * np.maximum(1.0, f[f <= bound] ** w))
+    assert np.all(g[f >= bound * (1 + 1e-4)] > 0)
+    assert descent_bound(1.0) == np.inf
+
+
+@pytest.mark.parametrize("masked", [False, True], ids=["full", "masked"])
+@pytest.mark.parametrize("w", [1.5, 1.9])
+def test_over_relaxed_sweeps_never_increase_the_divergence(masked, w):
+    # As the textbook test above: D of each result after 0, 1, 2, ... sweeps, computed here, never goes up.
+    m = noisy_matrix(n=20, m=60, seed=9)
+    mask = random_mask(m.shape, 0.2) if masked else np.ones(m.shape, dtype=bool)
+    rng = np.random.default_rng(2)
+    init = (rng.uniform(0.1, 1.0, (20, 4)), rng.uniform(0.1, 1.0, (4, 60)))
+    values = [masked_kl(m, init[0] @ init[1], mask)]
+    for sweeps in range(1, 16):
+        r = fit_nmf(m, 4, mask=mask if masked else None, init=init, max_iter=sweeps, tol=0, dtype=np.float64,
+                    overrelax=w)
+        values.append(masked_kl(m, r.basis @ r.weights, mask))
+    assert np.all(np.diff(values) <= 1e-12 * values[0])
+    # And it is a different step from Lee & Seung's own (else this test would pass for the textbook update).
+    plain = fit_nmf(m, 4, mask=mask if masked else None, init=init, max_iter=15, tol=0, dtype=np.float64)
+    assert masked_kl(m, plain.basis @ plain.weights, mask) > values[-1]
+
+
+def test_over_relaxed_step_takes_the_textbook_factor_beyond_the_bound():
+    factor = np.array([0.5, 1.0, descent_bound(1.9) * 0.99, descent_bound(1.9) * 1.01, 10.0])
+    out = _overrelaxed(factor.copy(), 1.9)
+    np.testing.assert_allclose(out[:3], factor[:3] ** 1.9, rtol=1e-12)
+    np.testing.assert_array_equal(out[3:], factor[3:])
+
+
+@pytest.mark.parametrize("w", [0.9, 2.0])
+def test_over_relaxation_outside_one_to_two_is_a_usage_error(w):
+    with pytest.raises(UsageError):
+        fit_nmf(noisy_matrix(), 3, max_iter=2, overrelax=w)
