@@ -131,7 +131,8 @@ def _muscle_from_json(entry, where):
             ring_anchor=float(ring.get("anchor", 0.0)))
         return SphincterMuscle(name=entry["name"], centre=entry["centre"], semi_axes=axes,
                                push=float(entry.get("push", 0.0)), low=low, high=high,
-                               core=float(entry.get("core", 0.0)), **extra)
+                               core=float(entry.get("core", 0.0)), x_squeeze=float(entry.get("x_squeeze", 1.0)),
+                               **extra)
     if kind == "slide":
         return JawSlide(name=entry["name"], direction=entry["direction"], low=low, high=high)
     if kind == "region":
@@ -269,6 +270,8 @@ def rig_to_json(rig: Rig) -> dict:
                             "push": m.push, "range": [m.low, m.high]})
             if m.core:    # absent = 0: the published squeeze
                 muscles[-1]["core"] = m.core
+            if m.x_squeeze != 1.0:    # absent = 1: the published squeeze
+                muscles[-1]["x_squeeze"] = m.x_squeeze
             if m.ring_pull:   # absent = the published sphincter
                 muscles[-1]["orbital_ring"] = {
                     "semi_axes": _r(m.ring_axes), "width": m.ring_width, "pull": m.ring_pull,

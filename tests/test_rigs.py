@@ -245,6 +245,27 @@ def test_expression_presets_are_the_six_and_in_range(face):
         assert np.linalg.norm(markers.positions(face.deform(q)) - rest, axis=1).max() > 4, name
 
 
+def test_every_channel_alone_at_either_end_of_its_range_leaves_the_face_intact(face):
+    # What tools/build_rig.py's ranges promise, checked here by the torn-geometry checker on the shipped rig, with
+    # the lid guard every picture applies first: each channel at its low and its high end, the others at rest.
+    from streamer import faces
+
+    checker, guard = faces.skin_checker(face), faces.lid_guard(face)
+    torn = []
+    for i, name in enumerate(face.channels):
+        for end in face.ranges[i]:
+            if end:
+                q = np.zeros(len(face.channels))
+                q[i] = end
+                faults = checker.check(guard.apply(face.deform(q)))
+                if faults.torn:
+                    torn.append((name, float(end), faults))
+    assert not torn
+    # And the check can see a tear: the lids' channel past its end folds the lid.
+    q = face.contraction_vector({"Left_Orbicularis_Oculi": 0.6})
+    assert checker.check(guard.apply(face.deform(q))).torn
+
+
 def test_committed_rig_is_what_the_build_script_makes(tmp_path, face):
     import subprocess
     import sys
@@ -263,9 +284,10 @@ def test_project_rig_round_trips_through_the_format(tmp_path, face):
     assert again.channels == face.channels
     assert np.array_equal(again.ranges, face.ranges)
     assert [m.kind for m in again.muscles] == [m.kind for m in face.muscles]
-    sphincters = [(m.name, m.core) for m in face.muscles if m.kind == "sphincter"]
-    assert [(m.name, m.core) for m in again.muscles if m.kind == "sphincter"] == sphincters
-    assert dict(sphincters)["Orbicularis_Oris"] > 0          # the mouth's squeeze keeps its midline whole
+    sphincters = [(m.name, m.core, m.x_squeeze) for m in face.muscles if m.kind == "sphincter"]
+    assert [(m.name, m.core, m.x_squeeze) for m in again.muscles if m.kind == "sphincter"] == sphincters
+    assert dict((n, c) for n, c, _ in sphincters)["Orbicularis_Oris"] > 0   # the mouth's midline kept whole
+    assert dict((n, x) for n, _, x in sphincters)["Left_Orbicularis_Oculi"] == 0.0   # lids close along y
     assert again.landmarks.names == face.landmarks.names
     assert again.marker_set("animface").regions == face.marker_set("animface").regions
     assert again.expressions == face.expressions

@@ -530,6 +530,8 @@ ORIS_AXES, ORIS_PUSH, ORIS_HIGH = (44.0, 25.0, 35.0), 7.0, 1.0
 #: its centre, where the published squeeze would pull the two sides through each other at any contraction.
 ORIS_CORE = 44.0
 OCULI_AXES, OCULI_HIGH = (25.0, 21.0, 22.0), 0.4
+#: The lids close along y only (SphincterMuscle.x_squeeze): the eye's corners stay, as a real blink leaves them.
+OCULI_X_SQUEEZE = 0.0
 #: Orbicularis oculi's orbital part (SphincterMuscle's orbital ring), on the same channel as the palpebral part
 #: above (one nerve drives both). Anatomy, not fitted to a take: an adult orbit's opening is about 40 x 35 mm, so
 #: its rim has semi-axes 20 x 17.5 about the eye; the orbital part starts just inside the rim and spreads about
@@ -628,7 +630,7 @@ def make_muscles(surface):
             reach = float((unit.ring_weight(skin) * np.linalg.norm(skin - c, axis=1)).max())
             ring["ring_pull"] = float(f"{ORBITAL_PEAK_MM / (OCULI_HIGH * reach):.3g}")
         eyes.append(SphincterMuscle(f"{side}_Orbicularis_Oculi", centre=c, semi_axes=OCULI_AXES, push=0.0,
-                                    low=0.0, high=OCULI_HIGH, **ring))
+                                    low=0.0, high=OCULI_HIGH, x_squeeze=OCULI_X_SQUEEZE, **ring))
     return linear, [oris] + eyes
 
 
@@ -655,7 +657,7 @@ def set_ranges(muscles, vertices, deformable, marker_support):
                                     m.bulge, m.bulge_radius, m.outward))
         else:
             out.append(SphincterMuscle(m.name, m.centre, m.semi_axes, m.push, 0.0, high, m.ring_axes, m.ring_width,
-                                       m.ring_pull, m.ring_depth, m.ring_anchor, m.core))
+                                       m.ring_pull, m.ring_depth, m.ring_anchor, m.core, m.x_squeeze))
     return out
 
 
@@ -773,6 +775,51 @@ def build() -> Rig:
     return rig
 
 
+#: Bisection steps for each channel's intact end (2^-10 of its range: finer than the ranges' two digits).
+INTACT_BISECTIONS = 10
+
+
+def intact_ranges(rig: Rig) -> Rig:
+    """``rig`` with each channel's range ends pulled in to where that channel alone, the others at rest, still
+    leaves the face intact as every picture draws it (the lid guard, then ``MeshChecker.check``: no triangle turned
+    over, no edge stretched or crushed past its bound, no lid point inside its eyeball). The solve keeps its
+    contractions in the ranges, so no channel alone can tear the face; the skin hold in the pictures covers what
+    several at once still could. Found by bisection, rounded down to two significant digits; a channel intact at
+    its end keeps it. The expressions keep their values (fractions of the ranges as designed), clipped to the
+    ranges."""
+    from dataclasses import replace
+
+    from streamer.core.meshcheck import MeshChecker
+    from streamer.core.warp import EyeGuard
+
+    checker = MeshChecker(rig.vertices, rig.triangles, rig.deformable)
+    guard = EyeGuard.for_mesh(rig.vertices, rig.triangles, rig.deformable)
+    ranges = rig.ranges.copy()
+
+    def torn(i, value):
+        q = np.zeros(len(rig.channels))
+        q[i] = value
+        return checker.check(guard.apply(rig.deform(q))).torn
+
+    for i in range(len(rig.channels)):
+        for end in (0, 1):
+            value = ranges[i, end]
+            if value == 0 or not torn(i, value):
+                continue
+            lo, hi = 0.0, 1.0
+            for _ in range(INTACT_BISECTIONS):
+                mid = 0.5 * (lo + hi)
+                lo, hi = (lo, mid) if torn(i, mid * value) else (mid, hi)
+            digits = 10 ** (math.floor(math.log10(abs(lo * value))) - 1)
+            ranges[i, end] = float(f"{math.copysign(math.floor(abs(lo * value) / digits) * digits, value):.12g}")
+    muscles = tuple(replace(m, low=float(lo), high=float(hi)) for m, (lo, hi) in zip(rig.muscles, ranges))
+    jaw = None if rig.jaw is None else replace(rig.jaw, low=float(ranges[-1, 0]), high=float(ranges[-1, 1]))
+    index = {name: i for i, name in enumerate(rig.channels)}
+    expressions = {name: {ch: float(np.clip(value, *ranges[index[ch]])) for ch, value in values.items()}
+                   for name, values in rig.expressions.items()}
+    return replace(rig, muscles=muscles, jaw=jaw, expressions=expressions)
+
+
 def check(rig: Rig):
     """Sanity checks that the build is what the docstring promises; raises AssertionError otherwise."""
     skin = rig.deformable
@@ -825,7 +872,7 @@ def main(argv=None):
     parser.add_argument("--out", default=str(REPO / "rigs" / NAME), help="rig folder to write")
     parser.add_argument("--preview", help="also render the six expressions to this PNG")
     args = parser.parse_args(argv)
-    rig = build()
+    rig = intact_ranges(build())
     check(rig)
     write_rig(rig, args.out)
     print(f"wrote {args.out}: {len(rig.vertices)} vertices, {len(rig.triangles)} triangles, "

@@ -269,6 +269,11 @@ class SphincterMuscle:
             through one another: the lips' midline, which sits on the mouth's centre, folds at any contraction.
             Dividing by ``max(|p|, core)`` instead of ``|p|`` makes the field continuous there (a uniform squeeze
             of the core, which the collapse guard bounds like any other).
+        x_squeeze: the share of the squeeze's in-plane part along the ellipse's x axis kept (1, the default: the
+            published sphincter). A lid closes by the upper lid coming down and the lower one up, the eye's corners
+            staying where they are; the published squeeze also draws the corners toward the centre (by ``k f lx``,
+            as far as the lids move), which crushes the skin between them and the centre, and the lids fold there.
+            At 0 the points move only along y, toward the line through the centre along x, where the lids meet.
     """
 
     name: str
@@ -283,6 +288,7 @@ class SphincterMuscle:
     ring_depth: float = math.inf
     ring_anchor: float = 0.0
     core: float = 0.0
+    x_squeeze: float = 1.0
     kind = "sphincter"
 
     def __post_init__(self):
@@ -317,6 +323,10 @@ class SphincterMuscle:
         if not (math.isfinite(core) and core >= 0):
             raise UsageError(f"{self.name}: the core radius must be finite and >= 0, got {self.core}")
         object.__setattr__(self, "core", core)
+        x_squeeze = float(self.x_squeeze)
+        if not 0.0 <= x_squeeze <= 1.0:
+            raise UsageError(f"{self.name}: the squeeze's x share must be between 0 and 1, got {self.x_squeeze}")
+        object.__setattr__(self, "x_squeeze", x_squeeze)
 
     def ring_weight(self, points: np.ndarray) -> np.ndarray:
         """(N,) the orbital ring's weight ``w`` at ``points`` (N, 3) (class docstring); zeros without a ring."""
@@ -351,7 +361,7 @@ class SphincterMuscle:
         safe_rho = np.where(inside, rho, 1.0)
         reach = np.maximum(safe_rho, self.core)       # the published form: |p|; inside the core: the core
         v = np.zeros_like(p)
-        v[:, 0] = -f * lx * x / reach
+        v[:, 0] = -f * lx * x / reach * self.x_squeeze
         v[:, 1] = -f * ly * y / reach
         v[:, 2] = f * self.push
         c = np.where(inside, (v[:, 0] * x + v[:, 1] * y) / safe_rho**2, 0.0)

@@ -267,7 +267,8 @@ def test_the_jaw_calibration_is_the_one_the_code_before_the_caps_learnt(animface
     """A take below the caps (the Jaw take, 1,590 frames) is calibrated as before they existed: the result that
     commit d2d453d itself recorded (tools/record_calibration.py, tests/core/data), to float64 rounding. The rig
     adaptation's corrections depend on the rig too: they are the ones recorded (same tool, same take) when the
-    rig's mouth sphincter got its core (docs/design.md), which changed only them."""
+    rig last changed (its ranges pulled in to where each channel alone leaves the face intact, and the lids closing
+    along y; docs/design.md), which changed only them."""
     from pathlib import Path
 
     from streamer.formats.takes import read_take
@@ -284,6 +285,6 @@ def test_the_jaw_calibration_is_the_one_the_code_before_the_caps_learnt(animface
         np.testing.assert_allclose(getattr(m, key), recorded[key], rtol=1e-10)
     for key in ("marker_scale", "stats_scale_ratio", "noise"):
         np.testing.assert_allclose(m.extra[key], recorded[key], rtol=1e-10)
-    with_core = np.load(Path(__file__).parent / "data" / "jaw-oris-core-calibration.npz")
-    np.testing.assert_allclose(cal.rig_adaptation.corrections, with_core["corrections"], rtol=0, atol=1e-9)
+    rig_now = np.load(Path(__file__).parent / "data" / "jaw-intact-ranges-calibration.npz")
+    np.testing.assert_allclose(cal.rig_adaptation.corrections, rig_now["corrections"], rtol=0, atol=1e-9)
     assert cal.info["rig_adaptation"]["frames"] == cal.info["frames"] == 1590

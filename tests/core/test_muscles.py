@@ -332,3 +332,22 @@ def test_sphincter_core_keeps_the_centre_whole():
     assert np.array_equal(small.apply(far, 0.2), published.apply(far, 0.2))
     with pytest.raises(UsageError):
         SphincterMuscle("oris", centre=(0.0, 0.0, 0.0), semi_axes=(40.0, 20.0), core=-1.0)
+
+
+def test_sphincter_without_its_x_squeeze_closes_toward_its_line_and_leaves_the_corners():
+    """``x_squeeze = 0``: points move only along y, by the published squeeze's y part; the corners (on the line
+    y = 0) stay, where the published squeeze draws them toward the centre by k f lx."""
+    published = SphincterMuscle("eye", centre=(0.0, 0.0, 0.0), semi_axes=(25.0, 21.0))
+    lids = SphincterMuscle("eye", centre=(0.0, 0.0, 0.0), semi_axes=(25.0, 21.0), x_squeeze=0.0)
+    corners = np.array([[-15.0, 0.0, 0.0], [15.0, 0.0, 0.0]])
+    np.testing.assert_array_equal(lids.apply(corners, 0.3), corners)
+    # The published form: 0.3 * (1 - 15/25) * 25 = 3 toward the centre.
+    np.testing.assert_allclose(published.apply(corners, 0.3)[:, 0], [-12.0, 12.0], atol=1e-12)
+    lid = np.array([[3.0, 4.0, 0.0]])                            # |p| = 5, f = 1 - sqrt(0.0144 + 0.0363)
+    f = 1.0 - np.hypot(3.0 / 25.0, 4.0 / 21.0)
+    moved = lids.apply(lid, 0.3)
+    np.testing.assert_allclose(moved, [[3.0, 4.0 - 0.3 * f * 21.0 * 4.0 / 5.0, 0.0]], atol=1e-12)
+    np.testing.assert_allclose(moved[0, 1], published.apply(lid, 0.3)[0, 1], atol=1e-12)
+    for bad in (-0.1, 1.5):
+        with pytest.raises(UsageError):
+            SphincterMuscle("eye", centre=(0.0, 0.0, 0.0), semi_axes=(25.0, 21.0), x_squeeze=bad)

@@ -8,14 +8,14 @@ solver (statistics running, the daemon's default) against the outputs of the num
     python tools/process_frames.py --root ../perf-baseline --calibration tests/core/data/jaw-7475aeb-calibration.npz \\
         --take tests/data/animface/JawMoCap.c3d --solve --frames 400 --save tests/core/data/jaw-7475aeb-push.npz
 
-(The calibration is the old code's too, so only the per-frame code differs; the rig is the one 7475aeb had, the
-mouth's sphincter without the core it got later, docs/design.md.) Equal to float64 round-off: the kernels sum in
-another order than numpy's, nothing else.
+(The calibration is the old code's too, so only the per-frame code differs; the rig is the one 7475aeb had, kept
+in tests/core/data/streamer-face-7475aeb: before the mouth's core, the lids' closing along y and the ranges pulled
+in to where each channel alone leaves the face intact, docs/design.md.) Equal to float64 round-off: the kernels
+sum in another order than numpy's, nothing else.
 """
 
 from __future__ import annotations
 
-from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -41,10 +41,7 @@ def replayed(animface, recorded):
 
     cal = load_calibration(DATA / "jaw-7475aeb-calibration.npz")
     take = read_take(animface / "JawMoCap.c3d")
-    built = load_rig("streamer-face")
-    as_recorded = replace(built, muscles=tuple(replace(m, core=0.0) if m.kind == "sphincter" else m
-                                               for m in built.muscles))
-    rig, _ = performer_rig(as_recorded, cal.rig_adaptation)
+    rig, _ = performer_rig(load_rig(DATA / "streamer-face-7475aeb"), cal.rig_adaptation)
     solver = ContractionSolver(rig, cal.markers, cal.neutral)
     pipeline = Pipeline(cal, rate=1.5, stats="running", solver=solver)
     frames = take.reorder(cal.markers).frames[: len(recorded["exaggerated"])]
