@@ -311,11 +311,13 @@ class FrameDecoder:
         self._fast = None  # byte layouts of the fast path, for the current marker count
 
     def _fast_layouts(self, n_floats: int) -> dict:
-        """{(prefix bytes, total length): time format} of a plain /mocap/frame for ``n_floats`` coordinates."""
+        """{total length: (prefix bytes, number and time struct, offset of the coordinates)} of a plain
+        /mocap/frame for ``n_floats`` coordinates (a ``d`` time and an ``f`` time give different lengths)."""
         layouts = {}
-        for time_tag, fmt, size in (("d", ">d", 8), ("f", ">f", 4)):
+        for time_tag in ("d", "f"):
             head = message_header(self.address, "i" + time_tag + "f" * n_floats)
-            layouts[head] = (len(head) + 4 + size + 4 * n_floats, fmt, size)
+            stamp = struct.Struct(">i" + time_tag)
+            layouts[len(head) + stamp.size + 4 * n_floats] = (head, stamp, len(head) + stamp.size)
         return layouts
 
     def decode_datagram(self, data: bytes) -> DecodedFrame | None:
@@ -323,21 +325,20 @@ class FrameDecoder:
         frame, or None when the datagram is anything else (then parse it with :func:`parse_datagram` and
         :meth:`decode`, which accept or reject it by the same rules). Raises :class:`OscRejected` for a bad time or
         an infinite coordinate."""
-        if self._fast is None:
-            self._fast = self._fast_layouts(self._n_floats)
-        for head, (total, fmt, size) in self._fast.items():
-            if len(data) == total and data.startswith(head):
-                break
-        else:
+        fast = self._fast
+        if fast is None:
+            fast = self._fast = self._fast_layouts(self._n_floats)
+        layout = fast.get(len(data))
+        if layout is None:
             return None
-        pos = len(head)
-        (number,) = struct.unpack_from(">i", data, pos)
-        (time,) = struct.unpack_from(fmt, data, pos + 4)
+        head, stamp, at = layout
+        if not data.startswith(head):
+            return None
+        number, time = stamp.unpack_from(data, len(head))
         if not math.isfinite(time):
             raise OscRejected("non_finite", f"frame {number}: time is {time}", self.address)
-        coords = np.frombuffer(data, dtype=">f4", count=self._n_floats, offset=pos + 4 + size)
-        coords = coords.astype(np.float64).reshape(-1, 3)
-        return self._finish(number, time, coords)
+        coords = np.frombuffer(data, dtype=">f4", count=self._n_floats, offset=at).astype(np.float64)
+        return self._finish(number, time, coords.reshape(-1, 3))
 
     def declare(self, message: OscMessage) -> tuple[str, ...]:
         """Apply a ``/mocap/markers`` message; returns the calibration markers the sender does not send."""

@@ -142,7 +142,8 @@ def _header_size(address: str, n_tags: int) -> int:
 class _FrameMessages:
     """One per-frame message (``i`` frame, time as ``time_tag``, ``width`` floats per element), chunked to fit.
 
-    Headers are built once; a frame costs one ``struct.pack`` and one ``tobytes`` per datagram.
+    Headers are built once; a whole message is one buffer written in place (:meth:`_encode_whole`), a chunk
+    costs one ``struct.pack`` and one ``tobytes``.
     """
 
     def __init__(self, address: str, n_elements: int, width: int, time_tag: str, max_datagram: int):
@@ -154,6 +155,16 @@ class _FrameMessages:
         if whole <= max_datagram:
             self.chunks = None
             self._head = message_header(address, "i" + time_tag + "f" * n_floats)
+            # The whole message as one buffer, its header written once: a frame writes its number and time with
+            # one precompiled struct and its values through a big-endian float32 view (the same cast as
+            # ``astype(">f4")``), then copies the buffer out. A few calls instead of a dozen: at 240 Hz a worker
+            # encodes thousands of these a second, each with cold caches.
+            self._stamp = struct.Struct(self._time_format)
+            self._stamp_at = len(self._head)
+            self._buffer = bytearray(whole)
+            self._buffer[:len(self._head)] = self._head
+            self._values = np.frombuffer(self._buffer, dtype=">f4", count=n_floats,
+                                         offset=len(self._head) + self._stamp.size)
             return
         chunk_address = address + CHUNK_SUFFIX
         self._time_format = ">i" + time_tag + "ii"
@@ -174,17 +185,28 @@ class _FrameMessages:
                                 message_header(chunk_address, "i" + time_tag + "ii" + "f" * (count * width))))
 
     def encode(self, number: int, time: float, values) -> list[bytes]:
+        if self.chunks is None:
+            return [self._encode_whole(number, time, values)]
         flat = np.asarray(values, dtype=">f4").reshape(-1)
         if flat.size != self.n_elements * self.width:
             raise UsageError(f"{self.address}: expected {self.n_elements * self.width} values, got {flat.size}")
         number = int32(number)
         if self._time_format[2] == "f":
             time = float32(time)
-        if self.chunks is None:
-            return [self._head + struct.pack(self._time_format, number, time) + flat.tobytes()]
         w, fmt, total = self.width, self._time_format, self.n_elements
         return [head + struct.pack(fmt, number, time, first, total) + flat[first * w:(first + count) * w].tobytes()
                 for first, count, head in self.chunks]
+
+    def _encode_whole(self, number: int, time: float, values) -> bytes:
+        if type(values) is not np.ndarray:
+            values = np.asarray(values)
+        if values.size != self._values.size:
+            raise UsageError(f"{self.address}: expected {self.n_elements * self.width} values, got {values.size}")
+        if self._stamp.format[2] == "f":
+            time = float32(time)
+        self._stamp.pack_into(self._buffer, self._stamp_at, int32(number), time)
+        self._values[:] = values.reshape(-1)
+        return bytes(self._buffer)
 
 
 class TypedLayout:

@@ -209,13 +209,18 @@ class PerformerSetup:
         return tuple(self.pipeline.channels)
 
 
-@dataclass(frozen=True)
 class Send:
     """A payload for one output: bytes for the UDP outputs, a ``(number, time, exaggerated)`` record for the
-    recorder."""
+    recorder. (A plain class with slots: one is made for every datagram sent.)"""
 
-    output: object
-    payload: object
+    __slots__ = ("output", "payload")
+
+    def __init__(self, output, payload):
+        self.output = output
+        self.payload = payload
+
+    def __repr__(self) -> str:
+        return f"Send({self.output!r}, {self.payload!r})"
 
 
 class _Sender:
@@ -246,6 +251,7 @@ class Performer:
         self.last_number: int | None = None
         self.runs = 0                  # runs of frames taken (a sender's first frames, or a restart), only rising
         self.owner = None              # the sender whose frames this performer takes (see LiveSession._process)
+        self.outputs: list = []        # the session's outputs that serve this performer (set by the session)
         self.owner_arrival = 0.0
         self.processing = LatencyWindow()
         self.end_to_end = LatencyWindow()
@@ -341,6 +347,8 @@ class LiveSession:
         self.clients: set[ClientQueue] = set()
         self.client_dropped: dict[str, int] = {}
         self.sources: dict[str, dict] = {}   # capture sources' own status, set by the pump
+        for p in self.performers.values():  # the outputs that serve each performer (fixed once built)
+            p.outputs = [o for o in self.outputs if o.serves(p.name)]
         self._by_frame_address = {p.frame_address: p for p in self.performers.values()}
         self._by_markers_address = {p.markers_address: p for p in self.performers.values()}
         self._by_subject = {p.subject: p for p in self.performers.values() if p.subject is not None}
@@ -394,9 +402,11 @@ class LiveSession:
         # performer's second frame in the batch, or a control request, first finishes what was deferred, so each
         # pipeline sees exactly the calls it would one frame at a time.
         deferred: list = []
+        waiting = set()  # the performers with a frame in deferred
         for event in events:
             if event[0] == "control":
                 yield from self._finish_deferred(deferred)
+                waiting.clear()
                 _, request, who = event
                 self.control(request, who)
                 continue
@@ -406,10 +416,13 @@ class LiveSession:
                 self.reject("burst", f"more than {self.input_backlog} frames waiting for {performer.name}; dropped "
                                      f"the oldest to stay current", performer)
                 continue
-            if any(d[0] is performer for d in deferred):
+            if performer in waiting:
                 yield from self._finish_deferred(deferred)
+                waiting.clear()
             yield from self._process(performer, sender, frame.number, frame.time, frame.positions, arrival_ns,
                                      deferred)
+            if deferred and deferred[-1][0] is performer:
+                waiting.add(performer)
         yield from self._finish_deferred(deferred)
 
     def _decode_batch(self, batch) -> list:
@@ -604,10 +617,11 @@ class LiveSession:
         order.accept(number, frame_time, arrival_s, kind)
         performer.last_number = number
         performer.owner_arrival = arrival_s
-        now_s = arrival_s
-        targets = [o for o in self.outputs if o.enabled and o.serves(performer.name) and o.admit(performer.name, now_s)]
+        name = performer.name
+        targets = [o for o in performer.outputs if o.enabled and o.admit(name, arrival_s)]
         for output in targets:
-            yield from self._encode(output, "markers", performer, result, number)
+            for payload in self._payloads(output, output.markers, "markers", performer, result, number):
+                yield Send(output, payload)
         sent = clock()
         if deferred is not None:
             deferred.append((performer, result, targets, number, processed - start, sent, arrival_ns))
@@ -636,12 +650,13 @@ class LiveSession:
                               exc_info=True)
             solve_ns = clock() - solve_start
             for output in targets:
-                yield from self._encode(output, "muscles", performer, result, number)
+                for payload in self._payloads(output, output.muscles, "muscles", performer, result, number):
+                    yield Send(output, payload)
         performer.frames_out += 1
         # Processing: the pipeline's work on this frame (exaggeration and solve); end to end: arrival to markers out.
         performer.processing.add(push_ns + solve_ns)
         performer.end_to_end.add(sent - arrival_ns)
-        clients = [c for c in self.clients if c.performer == performer.name]
+        clients = [c for c in self.clients if c.performer == performer.name] if self.clients else None
         if clients:
             try:
                 # Encoded once, as UTF-8 bytes: each client's writer sends them as a text frame without re-encoding.
@@ -656,18 +671,19 @@ class LiveSession:
             for client in clients:
                 client.put_frame(text)
 
-    def _encode(self, output, what: str, performer: Performer, result, number: int):
+    def _payloads(self, output, encode, what: str, performer: Performer, result, number: int) -> list:
+        """``encode(performer, result)`` (an output's ``markers`` or ``muscles``), counted; an encoder that fails
+        (a bug) is counted and logged and gives nothing."""
         try:
-            payloads = getattr(output, what)(performer, result)
+            payloads = encode(performer, result)
         except Exception as exc:
             output.encode_errors += 1
             self.output_errors[output.name] += 1
             self.kind_log(f"output_error {output.name}", f"frame {number} {what}: encoding failed: {exc!r}",
                           logging.ERROR, exc_info=True)
-            return
+            return []
         output.produced += len(payloads)
-        for payload in payloads:
-            yield Send(output, payload)
+        return payloads
 
     def names(self) -> list:
         """The marker and channel names for every OSC output (sent at start and every ``names_interval``)."""
