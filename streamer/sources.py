@@ -10,7 +10,7 @@ import logging
 import socket
 import struct
 import time as _time
-from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 
@@ -44,9 +44,9 @@ def open_udp(host: str, port: int, *, rcvbuf: int | None = INPUT_RCVBUF) -> sock
     return sock
 
 
-@dataclass(frozen=True)
-class Datagram:
-    """A received datagram: ``arrival_ns`` is :func:`time.perf_counter_ns` right after it was read."""
+class Datagram(NamedTuple):
+    """A received datagram: ``arrival_ns`` is :func:`time.perf_counter_ns` right after it was read. (A named tuple:
+    one is made for every datagram read, and a tuple is the cheapest object to make.)"""
 
     data: bytes
     peer: tuple

@@ -12,8 +12,6 @@ Nothing here reads a clock or touches a socket.
 
 from __future__ import annotations
 
-import dataclasses
-
 import numpy as np
 
 from streamer.core.calibration import Calibration
@@ -272,7 +270,11 @@ class Pipeline:
         """``result`` (from ``push(frame, solve=False)``) with its muscle contractions."""
         if self.solver is None or result.exaggerated_head is None:
             return result
-        return dataclasses.replace(result, contractions=self.solver.solve(result.exaggerated_head))
+        # Built field by field rather than with dataclasses.replace (which looks the fields up on every call): a
+        # live worker does this thousands of times a second.
+        r = result
+        return FrameResult(r.number, r.time, r.original, r.exaggerated, r.weights,
+                           self.solver.solve(r.exaggerated_head), r.head_pose, r.exaggerated_head, r.neutral_captured)
 
     def _collect_neutral(self, head: np.ndarray) -> bool:
         """Add one frame to the neutral capture (a running sum: constant memory); True when the capture is done."""

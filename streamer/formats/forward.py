@@ -112,12 +112,13 @@ def decode(message: bytes) -> list:
         if end > total:
             raise ChannelError(f"a channel record's payload of {length} bytes runs past the end of the message")
         if kind == KIND_OSC:
-            if family == 4:
-                peer = (socket.inet_ntop(socket.AF_INET, packed[:4]), port)
-            elif family == 6:
-                peer = (socket.inet_ntop(socket.AF_INET6, packed), port, 0, scope)
-            else:
-                raise ChannelError(f"an OSC datagram on the channel with address family {family}")
+            key = (family, port, packed, scope)
+            peer = _peers.get(key)
+            if peer is None:
+                peer = _peer(family, port, packed, scope)
+                if len(_peers) >= MAX_PEERS:
+                    _peers.clear()
+                _peers[key] = peer
             records.append(("osc", message[start:end], peer, arrival_ns))
         elif kind == KIND_CAPTURE:
             records.append(("capture", _decode_capture(message[start:end]), None, arrival_ns))
@@ -125,6 +126,20 @@ def decode(message: bytes) -> list:
             raise ChannelError(f"a channel record of unknown kind {kind}")
         offset = end
     return records
+
+
+#: The senders' addresses decoded so far (a stream's records all carry the same few): a dict lookup instead of an
+#: ``inet_ntop`` per record. Cleared when it reaches :data:`MAX_PEERS` (a flood of source ports).
+MAX_PEERS = 256
+_peers: dict = {}
+
+
+def _peer(family: int, port: int, packed: bytes, scope: int) -> tuple:
+    if family == 4:
+        return (socket.inet_ntop(socket.AF_INET, packed[:4]), port)
+    if family == 6:
+        return (socket.inet_ntop(socket.AF_INET6, packed), port, 0, scope)
+    raise ChannelError(f"an OSC datagram on the channel with address family {family}")
 
 
 def _decode_capture(message: bytes) -> CaptureFrame:

@@ -380,7 +380,9 @@ class FrameDecoder:
 
     def _finish(self, number: int, time: float, coords: np.ndarray) -> DecodedFrame:
         """Missing markers as whole rows, Inf refused, mapped to the calibration's order. ``coords`` is owned."""
-        if not np.isfinite(coords).all():  # the common case costs one check
+        # The common case costs one reduction: the sum of float32-range values cannot overflow float64, so it is
+        # finite exactly when every coordinate is (a NaN or an Inf makes it NaN or Inf).
+        if not math.isfinite(coords.sum()):
             if np.isinf(coords).any():
                 raise OscRejected("non_finite", f"frame {number}: infinite coordinate", self.address)
             coords[np.isnan(coords).any(axis=1)] = np.nan  # a marker is missing as a whole

@@ -205,7 +205,7 @@ class _FrameMessages:
         if self._stamp.format[2] == "f":
             time = float32(time)
         self._stamp.pack_into(self._buffer, self._stamp_at, int32(number), time)
-        self._values[:] = values.reshape(-1)
+        self._values[...] = values.reshape(-1)
         return bytes(self._buffer)
 
 
@@ -229,6 +229,8 @@ class TypedLayout:
 
     def markers(self, number: int, time: float, exaggerated) -> list[bytes]:
         """Datagrams of one frame's markers; ``exaggerated``: (K, 3), NaN rows missing."""
+        if self._markers.chunks is None:
+            return [self._markers._encode_whole(number, time, exaggerated)]
         return self._markers.encode(number, time, exaggerated)
 
     def muscles(self, number: int, time: float, contractions) -> list[bytes]:
@@ -236,6 +238,8 @@ class TypedLayout:
         None (no rig attached)."""
         if self._muscles is None or contractions is None:
             return []
+        if self._muscles.chunks is None:
+            return [self._muscles._encode_whole(number, time, contractions)]
         return self._muscles.encode(number, time, contractions)
 
     def names(self) -> list[bytes]:

@@ -98,6 +98,10 @@ class Arrival(enum.Enum):
         return self in (Arrival.OK, Arrival.NEW_RUN)
 
 
+#: :attr:`Arrival.accepted` as a set, for the per-frame check.
+_ACCEPTED = frozenset(kind for kind in Arrival if kind.accepted)
+
+
 class FrameOrder:
     """One sender's frame order (see the module docstring)."""
 
@@ -583,7 +587,7 @@ class LiveSession:
             performer.owner = sender.key
         order = sender.order
         kind = order.classify(number, frame_time, arrival_s)
-        if not kind.accepted:
+        if kind not in _ACCEPTED:
             order.refuse(number, frame_time, kind)
             self.reject(kind.value, f"{performer.name}: frame {number} (time {frame_time:.6g}) after frame "
                                     f"{order.last_number}", performer)

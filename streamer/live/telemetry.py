@@ -70,18 +70,22 @@ class LatencyWindow:
     """The last :data:`LATENCY_WINDOW` durations (ns) and their percentiles in ms."""
 
     def __init__(self, size: int = LATENCY_WINDOW):
-        self._values = np.zeros(size, dtype=np.int64)
+        # A Python list as the ring: adding (twice a frame) is a list store, not a numpy item assignment; the
+        # percentiles (once a second at most) convert it.
+        self._values = [0] * size
+        self._size = size
         self._count = 0
 
     def add(self, ns: int) -> None:
-        self._values[self._count % len(self._values)] = ns
-        self._count += 1
+        count = self._count
+        self._values[count % self._size] = ns
+        self._count = count + 1
 
     def summary(self) -> dict:
         n = min(self._count, len(self._values))
         if n == 0:
             return {"count": 0, "p50": None, "p99": None, "max": None}
-        values = self._values[:n] / 1e6
+        values = np.array(self._values[:n], dtype=np.int64) / 1e6
         p50, p99 = np.percentile(values, [50, 99])
         return {"count": int(self._count), "p50": round(float(p50), 4), "p99": round(float(p99), 4),
                 "max": round(float(values.max()), 4)}
