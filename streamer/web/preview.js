@@ -1,8 +1,9 @@
 // streamer preview page: the rig's face warped through the input markers and through the exaggerated markers (the
 // marker views) beside the face the muscle solve makes of the exaggerated markers (the muscle view), one camera for
 // all, the markers over each, how much each region is exaggerated now, live controls, and the stream's frame rate,
-// latency and drops. Plain WebGL 1, no build step, no libraries.
-// The stream's layout is documented in streamer/formats/wire.py.
+// latency and drops. Plain WebGL 1, no build step, no libraries. Two Workers do the rest: stream.js reads the stream,
+// face.js makes the faces' shapes; this thread draws them. The stream's layout is documented in
+// streamer/formats/wire.py.
 "use strict";
 
 (function () {
@@ -12,7 +13,8 @@
     framesReceived: 0, lastFrame: null, gaps: 0, daemonDropped: 0, rejected: 0,
     drawCount: 0, lastDrawnFrame: null, meshMotion: 0, lastError: null,
     missedFrames: [],   // the frame numbers missing from the stream (the first MISSED_KEPT of them)
-    stats: { fps: 0, drawFps: 0, clockHz: 0, daemonMs: null, transportMs: null, renderScale: 1, phases: {} },
+    stats: { fps: 0, drawFps: 0, clockHz: 0, daemonMs: null, transportMs: null, renderScale: 1, drawMs: null,
+             computeMs: null, phases: {} },
   };
   const MISSED_KEPT = 1000;
   window.preview = preview;
@@ -52,20 +54,6 @@
     }
     return o;
   }
-  // Row-major 4x4 (as on the wire) applied to a point.
-  function apply(m, x, y, z) {
-    return [m[0] * x + m[1] * y + m[2] * z + m[3], m[4] * x + m[5] * y + m[6] * z + m[7],
-            m[8] * x + m[9] * y + m[10] * z + m[11]];
-  }
-  // Inverse of a rigid row-major pose: [R t] -> [R^T, -R^T t].
-  function invertRigid(m) {
-    const r = [m[0], m[4], m[8], m[1], m[5], m[9], m[2], m[6], m[10]];
-    const t = [m[3], m[7], m[11]];
-    return [r[0], r[1], r[2], -(r[0] * t[0] + r[1] * t[1] + r[2] * t[2]),
-            r[3], r[4], r[5], -(r[3] * t[0] + r[4] * t[1] + r[5] * t[2]),
-            r[6], r[7], r[8], -(r[6] * t[0] + r[7] * t[1] + r[8] * t[2]), 0, 0, 0, 1];
-  }
-
   // ------------------------------------------------------------------------------------------------ WebGL
   // A software rasteriser (SwiftShader in a browser without a GPU, Mesa's llvmpipe) draws a multisampled canvas
   // about 2.5 times slower than a plain one, so there the canvas is not multisampled; a GPU keeps its antialiasing.
@@ -131,13 +119,13 @@
   }
 
   // ------------------------------------------------------------------------------------------------ scene
-  // mesh: {rest, colors, basis, jaw, triangles, count, toMesh, registration, warp, guard}
+  // mesh: {rest, colors, triangles, count, warp}: what the page needs to draw the faces; their shapes are made by
+  // the faces' worker (face.js) from the hello's mesh, the basis and the warp.
   let mesh = null;
   // One camera for every view: orbit by dragging, zoom with the wheel, double-click to face the head again.
   let camera = { center: [0, 0, 0], radius: 100, yaw: 0, pitch: 0, zoom: 1 };
   let cameraSet = false;
-  let latest = null;      // the newest frame message not drawn yet
-  let markerCount = 0;
+  let latest = null;      // the newest frame message not handed to the faces' worker yet
   // The faces side by side: the input and the exaggerated markers warping the mesh (the marker views), and the
   // exaggerated markers as the muscle solve reproduces them (the muscle view).
   const VIEWS = [
@@ -151,41 +139,12 @@
   function setupMesh(m) {
     const rest = new Float32Array(m.vertices);
     const n = rest.length / 3;
-    mesh = {
-      rest, count: m.triangles.length, toMesh: m.to_mesh, registration: m.registration || null,
-      // filled by the "basis" messages that follow the hello, one per channel (until then a channel moves nothing)
-      basis: Array.from({ length: m.basis_channels || 0 }, () => ({ index: new Uint32Array(0), delta: new Float32Array(0) })),
-      jaw: m.jaw || null, colors: new Float32Array(m.colors || []),
-      triangles: new Uint16Array(m.triangles.length), warp: null, guard: null,
-      hold: m.skin_hold && typeof makeSkinHold === "function" ? makeSkinHold(m.skin_hold, rest) : null,
-    };
+    mesh = { rest, count: m.triangles.length, colors: new Float32Array(m.colors || []), warp: !!m.warp,
+             triangles: new Uint16Array(m.triangles.length) };
     if (!m.colors) for (let i = 0; i < n; i++) mesh.colors.set([0.93, 0.78, 0.68], 3 * i);
     if (n > 65535) { mesh.triangles = new Uint32Array(m.triangles); gl && gl.getExtension("OES_element_index_uint"); }
     mesh.triangles.set(m.triangles);
-    if (mesh.jaw) mesh.jaw.weights = new Float32Array(mesh.jaw.weights);
-    if (m.warp) {
-      const k = m.warp.markers.length;
-      // W by columns, as it arrives (one sparse column per marker): a frame's product costs its non-zeros.
-      mesh.warp = { markers: Int32Array.from(m.warp.markers), support: Uint32Array.from(m.warp.support),
-                    blend: new Float32Array(m.warp.blend), k, received: 0, restPoints: new Float32Array(3 * k),
-                    columns: Array.from({ length: k }, () => ({ index: new Uint32Array(0),
-                                                                weight: new Float32Array(0) })),
-                    displacement: new Float64Array(3 * k), seen: new Uint8Array(k) };
-      blendPoints(rest, mesh.warp.restPoints);
-      mesh.warp.column = {};       // hello marker index -> warp column
-      m.warp.markers.forEach((marker, j) => { mesh.warp.column[marker] = j; });
-      const g = m.warp.eye_guard;
-      mesh.guard = { lids: Uint32Array.from(g.lids), eye: Uint32Array.from(g.eye), centres: g.centres,
-                     rest: new Float32Array(g.rest), hold: new Float32Array(g.hold), floors: new Float32Array(g.floors),
-                     upper: Uint32Array.from(g.upper || []), upperEye: Uint32Array.from(g.upper_eye || []),
-                     upperFloor: Float64Array.from(g.upper_floor || []), soft: g.soft || 0.05 };
-    }
     for (const v of VIEWS) {
-      v.vertices = new Float32Array(rest); v.normals = new Float32Array(rest.length);
-      v.held = mesh.warp ? new Float32Array(3 * mesh.warp.k) : null;   // a marker's last seen place
-      v.everSeen = mesh.warp ? new Uint8Array(mesh.warp.k) : null;
-      v.points = new Float32Array(0);
-      computeNormals(v);
       if (gl) {
         // Each face its own buffers, allocated once and overwritten in place every frame (bufferSubData): no
         // reallocation, and no face's upload waits on the draw of the face before it in a shared buffer.
@@ -194,6 +153,13 @@
           gl.bindBuffer(gl.ARRAY_BUFFER, v.buffers[name]);
           gl.bufferData(gl.ARRAY_BUFFER, rest.byteLength, gl.DYNAMIC_DRAW);
         }
+        // the rest face until its first shape comes (normals pointing at the camera)
+        gl.bindBuffer(gl.ARRAY_BUFFER, v.buffers.pos);
+        gl.bufferSubData(gl.ARRAY_BUFFER, 0, rest);
+        const normals = new Float32Array(rest.length);
+        for (let i = 2; i < normals.length; i += 3) normals[i] = 1;
+        gl.bindBuffer(gl.ARRAY_BUFFER, v.buffers.nrm);
+        gl.bufferSubData(gl.ARRAY_BUFFER, 0, normals);
       }
     }
     fitCamera(rest);
@@ -218,226 +184,75 @@
     cameraSet = true;
   }
 
-  // The warp markers' points on a mesh (each the blend of its three support vertices).
-  function blendPoints(vertices, out) {
-    const w = mesh.warp;
-    for (let k = 0; k < w.k; k++) {
-      let x = 0, y = 0, z = 0;
-      for (let j = 0; j < 3; j++) {
-        const v = 3 * w.support[3 * k + j], b = w.blend[3 * k + j];
-        x += b * vertices[v]; y += b * vertices[v + 1]; z += b * vertices[v + 2];
-      }
-      out[3 * k] = x; out[3 * k + 1] = y; out[3 * k + 2] = z;
-    }
-  }
-
-  // Vertex v of src turned about the jaw's hinge by angle th into out (Rodrigues).
-  function turn(src, out, v, th) {
-    const a = mesh.jaw.axis, p = mesh.jaw.pivot;
-    const x = src[3 * v] - p[0], y = src[3 * v + 1] - p[1], z = src[3 * v + 2] - p[2];
-    const cs = Math.cos(th), sn = Math.sin(th), dot = (a[0] * x + a[1] * y + a[2] * z) * (1 - cs);
-    out[3 * v] = p[0] + x * cs + (a[1] * z - a[2] * y) * sn + a[0] * dot;
-    out[3 * v + 1] = p[1] + y * cs + (a[2] * x - a[0] * z) * sn + a[1] * dot;
-    out[3 * v + 2] = p[2] + z * cs + (a[0] * y - a[1] * x) * sn + a[2] * dot;
-  }
-
-  function deform(c, out) {
-    const rest = mesh.rest, n = rest.length;
-    out.set(rest);
-    for (let k = 0; k < mesh.basis.length; k++) {
-      const q = c[k];
-      if (!q) continue;
-      const index = mesh.basis[k].index, delta = mesh.basis[k].delta;
-      for (let i = 0; i < index.length; i++) {
-        const v = 3 * index[i];
-        out[v] += q * delta[3 * i]; out[v + 1] += q * delta[3 * i + 1]; out[v + 2] += q * delta[3 * i + 2];
-      }
-    }
-    const jaw = mesh.jaw;
-    if (jaw && c[jaw.channel]) {
-      const w = jaw.weights, angle = c[jaw.channel];
-      for (let v = 0; v < n / 3; v++) if (w[v]) turn(out, out, v, w[v] * angle);
-    }
-    guard(out);
-    return mesh.hold ? mesh.hold.apply(out) : 0;      // hold.js: no torn skin, as offline; how much it held back
-  }
-
-  // The jaw's angle that best explains the warp markers' points (least squares, Gauss-Newton from the rest, inside
-  // the rig's jaw range), as streamer.core.warp.MarkerWarp.jaw_angle.
-  const scratch = { turnedPoints: null };
-  function jawAngle(points, seen) {
-    const jaw = mesh.jaw, w = mesh.warp;
-    if (!jaw || !jaw.range) return 0;
-    const weights = jaw.weights, a = jaw.axis, p = jaw.pivot;
-    let any = false;
-    for (let k = 0; k < w.k; k++) if (seen[k]) for (let j = 0; j < 3; j++) if (weights[w.support[3 * k + j]] > 0) any = true;
-    if (!any) return 0;
-    const tv = new Float32Array(3);
-    let angle = 0;
-    for (let it = 0; it < 6; it++) {
-      let num = 0, den = 0;
-      for (let k = 0; k < w.k; k++) {
-        if (!seen[k]) continue;
-        let px = 0, py = 0, pz = 0, tx = 0, ty = 0, tz = 0;
-        for (let j = 0; j < 3; j++) {
-          const v = w.support[3 * k + j], b = w.blend[3 * k + j], wt = weights[v];
-          const x = mesh.rest[3 * v] - p[0], y = mesh.rest[3 * v + 1] - p[1], z = mesh.rest[3 * v + 2] - p[2];
-          const th = wt * angle, cs = Math.cos(th), sn = Math.sin(th), dot = (a[0] * x + a[1] * y + a[2] * z) * (1 - cs);
-          tv[0] = x * cs + (a[1] * z - a[2] * y) * sn + a[0] * dot;
-          tv[1] = y * cs + (a[2] * x - a[0] * z) * sn + a[1] * dot;
-          tv[2] = z * cs + (a[0] * y - a[1] * x) * sn + a[2] * dot;
-          px += b * (p[0] + tv[0]); py += b * (p[1] + tv[1]); pz += b * (p[2] + tv[2]);
-          tx += b * wt * (a[1] * tv[2] - a[2] * tv[1]); ty += b * wt * (a[2] * tv[0] - a[0] * tv[2]);
-          tz += b * wt * (a[0] * tv[1] - a[1] * tv[0]);
-        }
-        num += tx * (points[3 * k] - px) + ty * (points[3 * k + 1] - py) + tz * (points[3 * k + 2] - pz);
-        den += tx * tx + ty * ty + tz * tz;
-      }
-      const step = num / Math.max(den, 1e-12);
-      angle = Math.min(Math.max(angle + step, jaw.range[0]), jaw.range[1]);
-      if (Math.abs(step) < 1e-9) break;
-    }
-    return angle;
-  }
-
-  // The marker view: the rest mesh turned by the jaw fitted to the markers, plus W times what the turn leaves of
-  // each marker's displacement, then the lid guard (streamer/core/warp.py). A marker missing from this frame keeps
-  // its last seen place (the offline warp, which has no past, takes it as at rest).
-  function warp(points, view) {
-    const w = mesh.warp, rest = mesh.rest, out = view.vertices, n = rest.length / 3, k = w.k;
-    const seen = w.seen, target = view.held;
-    seen.fill(0);
-    for (let j = 0; j < k; j++) {
-      const x = points[3 * j];
-      if (x === null || !isFinite(x)) continue;
-      seen[j] = 1; view.everSeen[j] = 1;
-      target[3 * j] = x; target[3 * j + 1] = points[3 * j + 1]; target[3 * j + 2] = points[3 * j + 2];
-    }
-    const angle = jawAngle(target, seen);
-    out.set(rest);
-    if (angle && mesh.jaw) { const jw = mesh.jaw.weights; for (let v = 0; v < n; v++) if (jw[v]) turn(rest, out, v, jw[v] * angle); }
-    const turnedPoints = scratch.turnedPoints && scratch.turnedPoints.length === 3 * k ? scratch.turnedPoints
-      : (scratch.turnedPoints = new Float32Array(3 * k));
-    blendPoints(out, turnedPoints);
-    // A marker never seen yet moves with the jaw's turn only (as streamer.core.warp does with a missing one).
-    const d = w.displacement;
-    d.fill(0);
-    for (let j = 0; j < k; j++) if (view.everSeen[j]) for (let c = 0; c < 3; c++) d[3 * j + c] = target[3 * j + c] - turnedPoints[3 * j + c];
-    // out += W d, column by column over each column's non-zeros (W is mostly zeros: a marker moves the skin
-    // within 45 mm of it over the skin)
-    for (let j = 0; j < k; j++) {
-      const dx = d[3 * j], dy = d[3 * j + 1], dz = d[3 * j + 2];
-      if (!dx && !dy && !dz) continue;
-      const index = w.columns[j].index, weight = w.columns[j].weight;
-      for (let i = 0; i < index.length; i++) {
-        const v = 3 * index[i], s = weight[i];
-        out[v] += s * dx; out[v + 1] += s * dy; out[v + 2] += s * dz;
-      }
-    }
-    guard(out);
-    return mesh.hold ? mesh.hold.apply(out) : 0;      // hold.js: no torn skin, as offline; how much it held back
-  }
-
-  // The lids kept on the eyeballs (streamer.core.warp.EyeGuard): the upper lid's elevation about its ball floored,
-  // softly, a little above the held lower rim's; then each lid vertex back toward its rest distance from the centre.
-  function guard(out) {
-    const g = mesh.guard;
-    if (!g) return;
-    const s = g.soft;
-    for (let i = 0; i < g.upper.length; i++) {
-      const v = 3 * g.upper[i], c = 3 * g.upperEye[i];
-      const y = out[v + 1] - g.centres[c + 1], z = out[v + 2] - g.centres[c + 2];
-      const height = Math.atan2(y, z) - g.upperFloor[i];
-      if (height >= s) continue;
-      const turn = s * Math.exp(height / s - 1) - height, cs = Math.cos(turn), sn = Math.sin(turn);
-      out[v + 1] = g.centres[c + 1] + z * sn + y * cs;
-      out[v + 2] = g.centres[c + 2] + z * cs - y * sn;
-    }
-    for (let i = 0; i < g.lids.length; i++) {
-      const v = 3 * g.lids[i], c = 3 * g.eye[i];
-      const x = out[v] - g.centres[c], y = out[v + 1] - g.centres[c + 1], z = out[v + 2] - g.centres[c + 2];
-      const dist = Math.max(Math.hypot(x, y, z), 1e-12);
-      const wanted = Math.max(g.hold[i] * g.rest[i] + (1 - g.hold[i]) * dist, g.floors[i]);
-      const f = wanted / dist;
-      out[v] = g.centres[c] + x * f; out[v + 1] = g.centres[c + 1] + y * f; out[v + 2] = g.centres[c + 2] + z * f;
-    }
-  }
-
-  function computeNormals(view) {
-    const out = view.vertices, nr = view.normals, t = mesh.triangles;
-    nr.fill(0);
-    for (let f = 0; f < mesh.count; f += 3) {
-      const i = 3 * t[f], j = 3 * t[f + 1], k = 3 * t[f + 2];
-      const ux = out[j] - out[i], uy = out[j + 1] - out[i + 1], uz = out[j + 2] - out[i + 2];
-      const vx = out[k] - out[i], vy = out[k + 1] - out[i + 1], vz = out[k + 2] - out[i + 2];
-      const nx = uy * vz - uz * vy, ny = uz * vx - ux * vz, nz = ux * vy - uy * vx;
-      nr[i] += nx; nr[i + 1] += ny; nr[i + 2] += nz; nr[j] += nx; nr[j + 1] += ny; nr[j + 2] += nz;
-      nr[k] += nx; nr[k + 1] += ny; nr[k + 2] += nz;
-    }
-  }
-
-  // Head-frame marker i (an index into the hello's markers) into the rig's frame: as the solver carries it
-  // (rig point + J (m - neutral), streamer.core.registration), for the warp's markers; others by the similarity
-  // (to_mesh) alone.
-  function toRig(p, i) {
-    const r = mesh.registration, w = mesh.warp;
-    const j = w && r ? w.column[i] : undefined;
-    if (j === undefined) return mesh.toMesh ? apply(mesh.toMesh, p[0], p[1], p[2]) : p;
-    const J = r.jacobians, n = r.neutral, q = w.restPoints;
-    const d = [p[0] - n[3 * j], p[1] - n[3 * j + 1], p[2] - n[3 * j + 2]];
-    return [q[3 * j] + J[9 * j] * d[0] + J[9 * j + 1] * d[1] + J[9 * j + 2] * d[2],
-            q[3 * j + 1] + J[9 * j + 3] * d[0] + J[9 * j + 4] * d[1] + J[9 * j + 5] * d[2],
-            q[3 * j + 2] + J[9 * j + 6] * d[0] + J[9 * j + 7] * d[1] + J[9 * j + 8] * d[2]];
-  }
-
-  // Markers in the rig's frame (head frame, then the registration), K*3 with null where missing; without a mesh,
-  // capture space.
-  function markerPoints(values, head) {
-    const out = new Array(values.length).fill(null);
-    const toHead = mesh && head ? invertRigid(head) : null;
-    for (let i = 0; i + 2 < values.length; i += 3) {
-      if (values[i] === null) continue;
-      let p = [values[i], values[i + 1], values[i + 2]];
-      if (toHead) p = apply(toHead, p[0], p[1], p[2]);
-      if (mesh) p = toRig(p, i / 3);
-      out[i] = p[0]; out[i + 1] = p[1]; out[i + 2] = p[2];
-    }
-    return out;
-  }
+  // Markers K*3 (NaN where missing) packed without the missing ones, for drawing.
   function packed(points) {
     const pts = [];
-    for (let i = 0; i + 2 < points.length; i += 3) if (points[i] !== null) pts.push(points[i], points[i + 1], points[i + 2]);
+    for (let i = 0; i + 2 < points.length; i += 3) if (isFinite(points[i])) pts.push(points[i], points[i + 1], points[i + 2]);
     return new Float32Array(pts);
   }
-  function warpTargets(points) {
-    const w = mesh.warp, out = new Array(3 * w.k);
-    for (let j = 0; j < w.k; j++) for (let d = 0; d < 3; d++) out[3 * j + d] = points[3 * w.markers[j] + d];
-    return out;
+
+  // ------------------------------------------------------------------------------------------------ the faces' worker
+  // The faces' shapes are made in a Worker (face.js): the page hands it the newest frame whenever it is idle, it
+  // answers with each face's vertices and normals (moved, not copied), which the next tick of the frame clock
+  // uploads and draws; the arrays go back to the worker for reuse once the next answer is drawn (the last drawn
+  // are kept for viewVertices). So frame n + 1's shapes are made while this thread draws frame n, and the worker
+  // never works through a backlog: what it is handed is always the newest frame received.
+  const faceWorker = new Worker("face.js");
+  const faceWork = { generation: 0, ready: false, busy: false, sentAt: 0, frame: null, shown: null, estimateMs: 0 };
+  let answer = null;     // the newest answer not drawn yet
+  let drawn = null;      // the answer drawn last
+  faceWorker.onmessage = (event) => {
+    const m = event.data;
+    if (m.type !== "faces") return;
+    faceWork.busy = false;
+    if (m.generation === faceWork.generation) {
+      const took = performance.now() - faceWork.sentAt;
+      faceWork.estimateMs = faceWork.estimateMs ? 0.8 * faceWork.estimateMs + 0.2 * took : took;
+      m.frame = faceWork.frame;
+      m.shown = faceWork.shown;
+      if (answer) giveBack(answer);          // never drawn: a newer one came first
+      answer = m;
+    }
+    feedFaces();
+  };
+  // An error in the worker is the page's: raised here too (the browser tests collect the page's errors).
+  faceWorker.onerror = (event) => {
+    preview.lastError = "faces' worker: " + event.message;
+    setTimeout(() => { throw new Error(preview.lastError); });
+  };
+  function giveBack(done) {
+    const arrays = [];
+    for (const v of done.views) arrays.push(v.vertices, v.normals);
+    faceWorker.postMessage({ type: "spare", arrays }, arrays.map((a) => a.buffer));
+  }
+  function shownViews() {
+    return VIEWS.filter((v) => document.getElementById(v.show).checked && (mesh || v.name !== "muscles")
+                               && (v.drive !== "markers" || (mesh && mesh.warp) || !mesh));
+  }
+  // The newest frame to the worker if it is idle. While an answer waits for the next tick, the next frame starts
+  // only if it could not be ready before that tick anyway (the worker's time is learnt as it goes): a frame the
+  // worker shapes is a frame drawn.
+  function feedFaces() {
+    if (!faceWork.ready || faceWork.busy || !latest) return;
+    if (answer) {
+      const untilTick = clock.last === null ? Infinity : clock.last + clock.period - performance.now();
+      if (!(untilTick < faceWork.estimateMs)) return;
+    }
+    const frame = latest;
+    latest = null;
+    Object.assign(faceWork, { busy: true, frame, shown: shownViews().map((v) => v.name), sentAt: performance.now() });
+    faceWorker.postMessage({ type: "frame", generation: faceWork.generation, frame, views: faceWork.shown });
   }
 
   // ------------------------------------------------------------------------------------------------ gains
-  // How much each region is exaggerated now: the exaggerated markers' distance from the rest marker points over
-  // the input's, summed over the region's markers (rig frame); "still" below half a millimetre of input motion.
+  // How much each region is exaggerated now (the faces' worker's figure: the exaggerated markers' distance from the
+  // rest marker points over the input's, summed over the region's markers, in the rig's frame; "still" below half a
+  // millimetre of input motion), with the last few seconds of it.
   const GAIN_HISTORY = 240;
   const gainHistory = {};
   preview.gains = {};
-  function updateGains(orig, exag) {
-    if (!mesh || !mesh.warp || !preview.hello) return;
-    const w = mesh.warp, index = {};
-    for (let j = 0; j < w.k; j++) index[preview.hello.markers[w.markers[j]]] = j;
-    for (const [region, names] of Object.entries(preview.hello.regions || {})) {
-      let din = 0, dout = 0;
-      for (const name of names) {
-        const j = index[name];
-        if (j === undefined) continue;
-        const m = w.markers[j];
-        if (orig[3 * m] === null || exag[3 * m] === null) continue;
-        din += Math.hypot(orig[3 * m] - w.restPoints[3 * j], orig[3 * m + 1] - w.restPoints[3 * j + 1],
-                          orig[3 * m + 2] - w.restPoints[3 * j + 2]);
-        dout += Math.hypot(exag[3 * m] - w.restPoints[3 * j], exag[3 * m + 1] - w.restPoints[3 * j + 1],
-                           exag[3 * m + 2] - w.restPoints[3 * j + 2]);
-      }
-      const gain = din / Math.max(1, names.length) < 0.5 ? null : dout / din;
+  function updateGains(gains) {
+    for (const [region, gain] of Object.entries(gains)) {
       preview.gains[region] = gain;
       const h = gainHistory[region] || (gainHistory[region] = []);
       h.push(gain);
@@ -513,16 +328,17 @@
     preview.stats.renderScale = renderScale;
   }
 
-  // The page's own time per drawn frame, by step (ms, summed over the faces, a running mean over about the last
-  // 20 drawn frames).
+  // The time per drawn frame, by step (ms, summed over the faces, a running mean over about the last 20 drawn
+  // frames): the faces' worker's steps as it reports them, this thread's own ("upload", "gl").
   let lapStart = 0, laps = {};
   function lap(name) {
     const now = performance.now();
     laps[name] = (laps[name] || 0) + now - lapStart;
     lapStart = now;
   }
-  function foldLaps() {
+  function foldLaps(more) {
     const phases = preview.stats.phases;
+    Object.assign(laps, more);
     for (const name in laps) {
       phases[name] = phases[name] === undefined ? laps[name] : 0.95 * phases[name] + 0.05 * laps[name];
     }
@@ -530,41 +346,33 @@
   }
 
   let drawTimes = [], captionsShown = "";
+  // At each tick of the frame clock: the worker's newest answer, if one came since the last tick, uploaded and
+  // drawn.
   function draw(now) {
     requestAnimationFrame(draw);
     tick(now);
-    if (!gl || !latest) return;
-    const frame = latest;
-    latest = null;
+    if (!gl || !answer) { feedFaces(); return; }
+    const done = answer, frame = done.frame;
+    answer = null;
     clock.drew = true;
-    const computeStart = lapStart = performance.now();
+    const drawStart = lapStart = performance.now();
     resize();
-    const orig = markerPoints(frame.orig, frame.head), exag = markerPoints(frame.exag, frame.head);
-    if (!cameraSet) fitCamera(packed(orig));
-    const shown = VIEWS.filter((v) => document.getElementById(v.show).checked && (mesh || v.name !== "muscles")
-                                      && (v.drive !== "markers" || (mesh && mesh.warp) || !mesh));
-    lap("markers");
-    let motion = 0;
+    const orig = done.orig, exag = done.exag;
+    if (!cameraSet) fitCamera(orig);
+    const shown = VIEWS.filter((v) => done.shown.includes(v.name));
     if (mesh) {
-      for (const v of shown) {
-        if (v.drive === "markers" && mesh.warp) {
-          v.heldMm = warp(warpTargets(v.source === "orig" ? orig : exag), v);
-          lap("warp");
-        }
-        else if (frame.c) { v.heldMm = deform(frame.c, v.vertices); lap("deform"); }
-        computeNormals(v);
-        lap("normals");
+      for (const face of done.views) {
+        const v = VIEWS.find((x) => x.name === face.name);
+        v.heldMm = face.heldMm;
+        gl.bindBuffer(gl.ARRAY_BUFFER, v.buffers.pos);
+        gl.bufferSubData(gl.ARRAY_BUFFER, 0, face.vertices);
+        gl.bindBuffer(gl.ARRAY_BUFFER, v.buffers.nrm);
+        gl.bufferSubData(gl.ARRAY_BUFFER, 0, face.normals);
       }
-      const moving = shown.find((v) => v.source === "exag") || shown[0];
-      if (moving) {
-        const out = moving.vertices, rest = mesh.rest;
-        for (let i = 0; i < rest.length; i++) motion += Math.abs(out[i] - rest[i]);
-        preview.meshMotion = motion / (rest.length / 3);
-      }
-      updateGains(orig, exag);
-      lap("gains");
+      if (done.motion !== null) preview.meshMotion = done.motion;
+      if (mesh.warp && preview.hello) updateGains(done.gains);
     }
-    preview.stats.computeMs = performance.now() - computeStart;
+    lap("upload");
     gl.viewport(0, 0, canvas.width, canvas.height);
     gl.clearColor(0.086, 0.094, 0.114, 1);
     gl.clear(gl.COLOR_BUFFER_BIT | gl.DEPTH_BUFFER_BIT);
@@ -586,8 +394,8 @@
       const indexType = mesh.triangles instanceof Uint32Array ? gl.UNSIGNED_INT : gl.UNSIGNED_SHORT;
       shown.forEach((v, i) => {
         gl.viewport(i * cellW, 0, cellW, canvas.height);
-        bindAttribute(meshProgram, "pos", v.buffers.pos, v.vertices);
-        bindAttribute(meshProgram, "nrm", v.buffers.nrm, v.normals);
+        bindAttribute(meshProgram, "pos", v.buffers.pos, null);
+        bindAttribute(meshProgram, "nrm", v.buffers.nrm, null);
         gl.drawElements(gl.TRIANGLES, mesh.count, indexType, 0);
       });
       for (const a of ["nrm", "col"]) gl.disableVertexAttribArray(gl.getAttribLocation(meshProgram, a));
@@ -612,7 +420,7 @@
     });
     gl.enable(gl.DEPTH_TEST);
     lap("gl");
-    foldLaps();
+    foldLaps(done.phases);
     // The captions under the faces, rebuilt only when the faces shown change (a DOM change costs a layout).
     const names = shown.map((v) => v.name).join(" ");
     if (names !== captionsShown) {
@@ -633,8 +441,10 @@
       if (pv.visible) pv.drawn += 1;
       pv.heldMm = v ? v.heldMm || 0 : 0;     // torn skin held back on this face, the largest vertex move
     }
-    preview.stats.drawMs = performance.now() - computeStart;    // the page's own work: compute and GL calls
-    preview.rigMarkers = { orig, exag };
+    preview.stats.drawMs = performance.now() - drawStart;   // this thread's work for a drawn frame: upload, GL calls
+    preview.stats.computeMs = done.ms;                        // the faces' worker's for it: the shapes
+    preview.rigMarkers = { orig: Array.from(orig, (x) => isFinite(x) ? x : null),
+                           exag: Array.from(exag, (x) => isFinite(x) ? x : null) };
     preview.drawCount += 1;
     preview.lastDrawnFrame = frame.n;
     preview.lastDrawn = frame;
@@ -642,11 +452,15 @@
     drawTimes.push(end);
     while (drawTimes.length && drawTimes[0] < end - 1000) drawTimes.shift();
     preview.stats.drawFps = drawTimes.length;
+    if (drawn) giveBack(drawn);
+    drawn = done;
+    feedFaces();
   }
-  // A view's current mesh, for the browser test (and the curious): a plain array of x, y, z.
+  // A view's mesh as last drawn, for the browser test (and the curious): a plain array of x, y, z (null if the
+  // last frame drawn did not shape it).
   preview.viewVertices = (name) => {
-    const v = VIEWS.find((x) => x.name === name);
-    return v && v.vertices ? Array.from(v.vertices) : null;
+    const face = drawn && drawn.views.find((x) => x.name === name);
+    return face ? Array.from(face.vertices) : null;
   };
   function uniform(program, name) {   // looked up once per program
     const known = program.locations || (program.locations = {});
@@ -689,23 +503,21 @@
     if (preview.connected && preview.control) stream.postMessage({ type: "send", message: obj });
   }
 
-  // The stream's worker types the bulk arrays (and hands their buffers over); anything else is copied into one.
-  function typed(Type, values) { return values instanceof Type ? values : Type.from(values); }
-
-  function onWarp(m) {
-    // Column m.marker of the marker view's W (sparse), sent after the basis.
-    if (!mesh || !mesh.warp || !(m.marker >= 0 && m.marker < mesh.warp.k)) return;
-    const w = mesh.warp;
-    w.columns[m.marker] = { index: typed(Uint32Array, m.index), weight: typed(Float32Array, m.weight) };
-    w.received += 1;
-    preview.warpReceived = w.received;
+  // The hello's bulk data, one channel's basis or one marker's column of the warp at a time (already typed by the
+  // stream's worker), handed on to the faces' worker (moved, not copied); counted here.
+  function onBulk(m, key, count, arrays) {
+    if (!mesh || !(m[key] >= 0 && m[key] < count)) return false;
+    faceWorker.postMessage(Object.assign(m, { generation: faceWork.generation }),
+                           arrays.filter((a) => ArrayBuffer.isView(a)).map((a) => a.buffer));
+    return true;
   }
-
   function onBasis(b) {
-    // One channel's displacement per unit contraction (sparse), sent after the hello.
-    if (!mesh || !(b.channel >= 0 && b.channel < mesh.basis.length)) return;
-    mesh.basis[b.channel] = { index: typed(Uint32Array, b.index), delta: typed(Float32Array, b.delta) };
-    preview.basisReceived = (preview.basisReceived || 0) + 1;
+    const hello = preview.hello.mesh;
+    if (onBulk(b, "channel", hello.basis_channels || 0, [b.index, b.delta])) preview.basisReceived += 1;
+  }
+  function onWarp(m) {
+    const hello = preview.hello.mesh;
+    if (onBulk(m, "marker", hello.warp ? hello.warp.markers.length : 0, [m.index, m.weight])) preview.warpReceived += 1;
   }
 
   function onHello(h) {
@@ -714,7 +526,15 @@
     cameraSet = false;
     mesh = null;
     if (h.mesh) setupMesh(h.mesh);
-    markerCount = h.markers.length;
+    preview.basisReceived = preview.warpReceived = 0;
+    // The faces' worker starts again on this mesh; what it was doing, and what it answered, was for the last one.
+    faceWork.generation += 1;
+    faceWork.ready = true;
+    answer = drawn = null;
+    latest = null;
+    faceWorker.postMessage({ type: "mesh", generation: faceWork.generation, mesh: h.mesh || null, markers: h.markers,
+                             regions: h.regions || {},
+                             views: VIEWS.map((v) => ({ name: v.name, drive: v.drive, source: v.source })) });
     for (const el of [rateInput, neutralButton, neutralFrames]) el.disabled = !h.control;
     message.textContent = h.control ? "" : "read only: this page may watch but not control the daemon";
     regionsBox.textContent = "";
@@ -782,6 +602,7 @@
     onCounts(counts);
     preview.lastFrame = f;
     latest = f;
+    feedFaces();
   }
 
   function connect() {
