@@ -36,17 +36,38 @@ function makeSkinHold(spec, rest) {
                                              floor: Float64Array.from(g.floor) }));
   const cosLimit = spec.flip_cos, stretch = spec.stretch;
 
-  // Element tests on positions p (a V*3 array): true where still torn.
-  const normal = new Float64Array(3);
+  // Element tests on positions p (a V*3 array): true where still torn. Each first compares squares (no square root,
+  // no Math.hypot, which costs several times a multiply-add), and only an element within a relative 1e-9 of its
+  // bound takes the exact test, the Python's formula: the same decisions as the Python's, for a fraction of the time.
+  const NEAR = 1e-9;
+  const cos2 = cosLimit * cosLimit;
+  const lengthLow = new Float64Array(ne), lengthHigh = new Float64Array(ne);   // squared lengths surely intact
+  for (let e = 0; e < ne; e++) {
+    lengthHigh[e] = (stretch * restLengths[e]) ** 2 * (1 - NEAR);
+    lengthLow[e] = (restLengths[e] / stretch) ** 2 * (1 + NEAR);
+  }
   const flipped = (p, i) => {
-    cross(p, tris[3 * i], tris[3 * i + 1], tris[3 * i + 2], normal, 0);
-    const l = Math.hypot(normal[0], normal[1], normal[2]);
+    const a = 3 * tris[3 * i], b = 3 * tris[3 * i + 1], c = 3 * tris[3 * i + 2];
+    const ux = p[b] - p[a], uy = p[b + 1] - p[a + 1], uz = p[b + 2] - p[a + 2];
+    const vx = p[c] - p[a], vy = p[c + 1] - p[a + 1], vz = p[c + 2] - p[a + 2];
+    const nx = uy * vz - uz * vy, ny = uz * vx - ux * vz, nz = ux * vy - uy * vx;
+    const dot = nx * restNormals[3 * i] + ny * restNormals[3 * i + 1] + nz * restNormals[3 * i + 2];
+    const l2 = nx * nx + ny * ny + nz * nz;
+    if (cosLimit > 0 && l2 > 0) {                       // cos < limit: dot <= 0, or dot^2 < limit^2 |n|^2
+      if (dot <= 0) return true;
+      const margin = dot * dot - cos2 * l2;
+      if (Math.abs(margin) > NEAR * cos2 * l2) return margin < 0;
+    }
+    const l = Math.hypot(nx, ny, nz);
     if (l === 0) return true;
-    return (normal[0] * restNormals[3 * i] + normal[1] * restNormals[3 * i + 1] + normal[2] * restNormals[3 * i + 2]) / l
-      < cosLimit;
+    return dot / l < cosLimit;
   };
   const stretched = (p, e) => {
-    const l = dist(p, edges[2 * e], edges[2 * e + 1]), r = restLengths[e];
+    const a = 3 * edges[2 * e], b = 3 * edges[2 * e + 1];
+    const x = p[a] - p[b], y = p[a + 1] - p[b + 1], z = p[a + 2] - p[b + 2];
+    const l2 = x * x + y * y + z * z;
+    if (l2 > lengthLow[e] && l2 < lengthHigh[e]) return false;
+    const l = Math.hypot(x, y, z), r = restLengths[e];
     return Math.max(l / r, r / Math.max(l, 1e-300)) > stretch;
   };
   const inside = (p, g, i) => {
@@ -56,7 +77,9 @@ function makeSkinHold(spec, rest) {
       x += p[v]; y += p[v + 1]; z += p[v + 2];
     }
     x = x / g.size - g.centre[0]; y = y / g.size - g.centre[1]; z = z / g.size - g.centre[2];
-    return Math.hypot(x, y, z) < g.floor[i];
+    const f = g.floor[i];
+    if (x * x + y * y + z * z > f * f * (1 + NEAR)) return false;
+    return Math.hypot(x, y, z) < f;
   };
 
   const v = new Float64Array(3 * n), d = new Float64Array(3 * n), w = new Float64Array(3 * n);
@@ -159,7 +182,7 @@ function makeSkinHold(spec, rest) {
       if (!bad.length) break;
       if (first) {                 // held somewhere: the fade's steps, once (the displacements do not change)
         first = false;
-        for (let u = 0; u < n; u++) reach[u] = Math.hypot(d[3 * u], d[3 * u + 1], d[3 * u + 2]);
+        for (let u = 0; u < n; u++) reach[u] = Math.sqrt(d[3 * u] ** 2 + d[3 * u + 1] ** 2 + d[3 * u + 2] ** 2);
         for (let e = 0; e < ne; e++) {
           step[e] = spec.fade * restLengths[e] / Math.max(Math.max(reach[edges[2 * e]], reach[edges[2 * e + 1]]), 1e-12);
         }
