@@ -10,17 +10,19 @@
 // documented in streamer/formats/wire.py.
 "use strict";
 
-importScripts("hold.js");
+importScripts("hold.js", "lighter.js");
 
 // Messages from the page:
 //   {type: "mesh", generation, mesh: the hello's mesh or null, markers: the hello's marker names, regions,
-//    views: [{name, drive: "markers" | "muscles", source: "orig" | "exag"}]}
+//    views: [{name, drive: "markers" | "muscles", source: "orig" | "exag"}], lighter: the share of the triangles
+//    to draw (lighter.js), or null for all}
 //   {type: "basis" | "warp", generation, ...}: the hello's bulk messages, as the stream's worker typed them
 //   {type: "frame", generation, frame, views: [the names of the views shown]}
 //   {type: "spare", arrays: [Float32Array]}: arrays of an earlier answer, handed back for reuse
 // and the answer to each frame:
 //   {type: "faces", generation, n, views: [{name, vertices, normals, heldMm}], orig, exag (the markers in the rig's
 //    frame, K*3, NaN where missing), gains: {region: gain | null}, motion, ms, phases}
+// and, once after a mesh asked for it, {type: "lighter", generation, triangles: Uint32Array, ms}.
 let mesh = null, generation = -1, markerNames = [], regions = {};
 const views = {};          // name -> {drive, source, held, everSeen}
 const spare = [];          // Float32Arrays of 3V the page handed back
@@ -63,6 +65,25 @@ function setup(m) {
                       held: mesh && mesh.warp ? new Float32Array(3 * mesh.warp.k) : null,   // a marker's last seen place
                       everSeen: mesh && mesh.warp ? new Uint8Array(mesh.warp.k) : null };
   }
+  if (m.mesh && m.lighter) {
+    const start = performance.now();
+    const triangles = lighterTriangles(mesh.rest, m.mesh.triangles, m.mesh.colors ? new Float32Array(m.mesh.colors) : null,
+                                       lockedVertices(m.mesh), m.lighter);
+    postMessage({ type: "lighter", generation, triangles, ms: performance.now() - start }, [triangles.buffer]);
+  }
+}
+
+// The vertices the lighter mesh keeps where they are: each warp marker's three support vertices (the markers sit
+// on the drawn skin as on the full one) and the lids the guard keeps off the eyeballs (a lid drawn coarser would
+// cut into its ball). lighter.js keeps the outline and the openings itself.
+function lockedVertices(m) {
+  const locked = new Uint8Array(m.vertices.length / 3);
+  if (m.warp) {
+    for (const v of m.warp.support) locked[v] = 1;
+    for (const v of m.warp.eye_guard.lids) locked[v] = 1;
+    for (const v of m.warp.eye_guard.upper || []) locked[v] = 1;
+  }
+  return locked;
 }
 
 function makeMesh(m) {

@@ -141,6 +141,7 @@
     const n = rest.length / 3;
     mesh = { rest, count: m.triangles.length, colors: new Float32Array(m.colors || []), warp: !!m.warp,
              triangles: new Uint16Array(m.triangles.length) };
+    preview.renderer.triangles = { drawn: m.triangles.length / 3, full: m.triangles.length / 3 };
     if (!m.colors) for (let i = 0; i < n; i++) mesh.colors.set([0.93, 0.78, 0.68], 3 * i);
     if (n > 65535) { mesh.triangles = new Uint32Array(m.triangles); gl && gl.getExtension("OES_element_index_uint"); }
     mesh.triangles.set(m.triangles);
@@ -169,6 +170,22 @@
       gl.bindBuffer(gl.ARRAY_BUFFER, buffers.colors);
       gl.bufferData(gl.ARRAY_BUFFER, mesh.colors, gl.STATIC_DRAW);
     }
+  }
+
+  // A lighter mesh on a software rasteriser (lighter.js: about a third of the triangles, over the same vertices),
+  // where each triangle costs about a microsecond whatever its pixels; a GPU draws the full mesh. `?mesh=full` or
+  // `?mesh=light` decides instead. The full mesh is drawn until the lighter one is made (once, in the faces' worker).
+  const LIGHTER_SHARE = 1 / 3;
+  const meshAsked = new URLSearchParams(location.search).get("mesh");
+  const LIGHTER = meshAsked === null ? software : meshAsked === "light";
+  function useTriangles(triangles, ms) {
+    if (!mesh || !gl) return;
+    mesh.triangles = mesh.triangles instanceof Uint32Array ? triangles : Uint16Array.from(triangles);
+    mesh.count = triangles.length;
+    gl.bindBuffer(gl.ELEMENT_ARRAY_BUFFER, buffers.index);
+    gl.bufferData(gl.ELEMENT_ARRAY_BUFFER, mesh.triangles, gl.STATIC_DRAW);
+    preview.renderer.triangles.drawn = triangles.length / 3;
+    preview.renderer.triangles.madeMs = ms;
   }
 
   function fitCamera(points) {
@@ -203,6 +220,7 @@
   let drawn = null;      // the answer drawn last
   faceWorker.onmessage = (event) => {
     const m = event.data;
+    if (m.type === "lighter") { if (m.generation === faceWork.generation) useTriangles(m.triangles, m.ms); return; }
     if (m.type !== "faces") return;
     faceWork.busy = false;
     if (m.generation === faceWork.generation) {
@@ -533,7 +551,7 @@
     answer = drawn = null;
     latest = null;
     faceWorker.postMessage({ type: "mesh", generation: faceWork.generation, mesh: h.mesh || null, markers: h.markers,
-                             regions: h.regions || {},
+                             regions: h.regions || {}, lighter: LIGHTER ? LIGHTER_SHARE : null,
                              views: VIEWS.map((v) => ({ name: v.name, drive: v.drive, source: v.source })) });
     for (const el of [rateInput, neutralButton, neutralFrames]) el.disabled = !h.control;
     message.textContent = h.control ? "" : "read only: this page may watch but not control the daemon";
@@ -653,6 +671,13 @@
     return faces.length ? "\nheld back (torn skin): " + faces.map((v) => `${v.name} ${v.heldMm.toFixed(1)} mm`).join(", ") : "";
   }
 
+  // The page says when it draws the lighter mesh: the faces are not drawn with all the rig's triangles.
+  function lighter() {
+    const t = preview.renderer.triangles;
+    return t && t.drawn < t.full ? `\nmesh: ${t.drawn.toLocaleString("en")} of ${t.full.toLocaleString("en")} ` +
+      "triangles drawn (software WebGL; ?mesh=full for all)" : "";
+  }
+
   setInterval(() => {
     const s = preview.stats;
     const f = preview.lastFrame;
@@ -661,7 +686,7 @@
       `latency: daemon ${s.daemonMs === null ? "–" : s.daemonMs.toFixed(2)} ms, ` +
       `to page ${s.transportMs === null ? "–" : s.transportMs.toFixed(1)} ms\n` +
       `drops: ${preview.gaps} missed, ${preview.daemonDropped} queue, ${preview.rejected} rejected input` +
-      held() +
+      held() + lighter() +
       (preview.lastError ? "\n" + preview.lastError : "");
   }, 250);
 
