@@ -126,15 +126,16 @@ def _both(name, value):
     return {f"Left_{name}": value, f"Right_{name}": value}
 
 
-#: (expression, contractions, shapes it must drive). Sides are the subject's own, as in ARKit and the rig.
+#: (expression, contractions within the rig's ranges, shapes it must drive). Sides are the subject's own, as in ARKit
+#: and the rig.
 CASES = [
     ("smile", _both("Zygomatic_Major", 2.0), ["mouthSmileLeft", "mouthSmileRight"]),
     ("jaw opening", {"jaw": 0.4}, ["jawOpen"]),
     ("brow raise", {**_both("Frontalis_Inner", 3.0), **_both("Frontalis_Major", 4.0),
                     **_both("Frontalis_Outer", 3.5), **_both("Secondary_Frontalis", 3.0)},
      ["browInnerUp", "browOuterUpLeft", "browOuterUpRight"]),
-    ("blink", _both("Orbicularis_Oculi", 0.35), ["eyeBlinkLeft", "eyeBlinkRight"]),
-    ("left blink", {"Left_Orbicularis_Oculi": 0.35}, ["eyeBlinkLeft"]),
+    ("blink", _both("Orbicularis_Oculi", 0.3), ["eyeBlinkLeft", "eyeBlinkRight"]),
+    ("left blink", {"Left_Orbicularis_Oculi": 0.3}, ["eyeBlinkLeft"]),
     ("squint", _both("Orbicularis_Oculi_Orbital", 1.5), ["eyeSquintLeft", "eyeSquintRight"]),
     ("frown", _both("Angular_Depressor", 0.45), ["mouthFrownLeft", "mouthFrownRight"]),
     ("jaw forward", {"jaw_forward": 10.0}, ["jawForward"]),
@@ -148,7 +149,7 @@ CASES = [
     ("stretch", _both("Risorius", 1.8), ["mouthStretchLeft", "mouthStretchRight", "mouthDimpleLeft",
                                           "mouthDimpleRight"]),
     ("lower lip down", _both("Platysma", 0.6), ["mouthLowerDownLeft", "mouthLowerDownRight"]),
-    ("upper lip up", _both("Labi_Nasi", 3.5), ["mouthUpperUpLeft", "mouthUpperUpRight"]),
+    ("upper lip up", _both("Labi_Nasi", 3.0), ["mouthUpperUpLeft", "mouthUpperUpRight"]),
     ("sneer", _both("Inner_Labi_Nasi", 3.3), ["noseSneerLeft", "noseSneerRight"]),
     ("brow down", _both("Lateral_Corigator", 2.0), ["browDownLeft", "browDownRight"]),
     ("cheeks blown", _both("Cheek_Puff", 10.0), ["cheekPuff"]),
