@@ -8,7 +8,8 @@
 //
 // The method: half-edge collapses (a vertex merged into a neighbour, which keeps its place), cheapest first by the
 // quadric error of the planes of the triangles round both (Garland and Heckbert), refused where the collapse
-// would fold a triangle (its normal turned by more than 30 degrees), make a sliver, stretch an edge past three
+// would fold a triangle (its normal turned by more than 30 degrees, or facing away from the full mesh's normal at
+// any of its corners), make a sliver, stretch an edge past three
 // times the local mean edge length, break the surface's topology (the link condition), or merge two colours (the
 // eyes' iris and pupil keep their rims).
 "use strict";
@@ -56,6 +57,26 @@ function lighterTriangles(positions, triangles, colors, locked, keep) {
     }
   }
   for (let v = 0; v < n; v++) meanEdge[v] = edges[v] ? meanEdge[v] / edges[v] : 0;
+  // The full mesh's vertex normals at rest (area-weighted): the page shades every vertex with the full mesh's
+  // normal, so a lighter triangle must face the same side as the normals at its three corners, or it is drawn
+  // lit from behind.
+  const restNormal = new Float64Array(3 * n);
+  for (let t = 0; t < m; t++) {
+    const a = tri[3 * t], b = tri[3 * t + 1], c = tri[3 * t + 2];
+    const ux = P(b, 0) - P(a, 0), uy = P(b, 1) - P(a, 1), uz = P(b, 2) - P(a, 2);
+    const vx = P(c, 0) - P(a, 0), vy = P(c, 1) - P(a, 1), vz = P(c, 2) - P(a, 2);
+    const nx = uy * vz - uz * vy, ny = uz * vx - ux * vz, nz = ux * vy - uy * vx;
+    for (const v of [a, b, c]) { restNormal[3 * v] += nx; restNormal[3 * v + 1] += ny; restNormal[3 * v + 2] += nz; }
+  }
+  for (let v = 0; v < n; v++) {
+    const l = Math.hypot(restNormal[3 * v], restNormal[3 * v + 1], restNormal[3 * v + 2]) || 1;
+    for (let c = 0; c < 3; c++) restNormal[3 * v + c] /= l;
+  }
+  // after (a triangle's normal, length la) against the rest normals of its corners x, y, z: within about 78 degrees
+  // of each (cos 0.2), a margin for the face's motion, which turns the corners' normals and the triangle alike.
+  const FACING = 0.2;
+  const faces = (x, y, z, la) => [x, y, z].every((w) =>
+    after[0] * restNormal[3 * w] + after[1] * restNormal[3 * w + 1] + after[2] * restNormal[3 * w + 2] > FACING * la);
   const maxEdge = new Float64Array(n);
   for (let v = 0; v < n; v++) maxEdge[v] = 3 * meanEdge[v];
 
@@ -133,6 +154,7 @@ function lighterTriangles(positions, triangles, colors, locked, keep) {
       normal(v, p, q, P(v, 0), P(v, 1), P(v, 2), after);
       const lb = Math.hypot(before[0], before[1], before[2]), la = Math.hypot(after[0], after[1], after[2]);
       if (la === 0 || before[0] * after[0] + before[1] * after[1] + before[2] * after[2] < COS_TURN * la * lb) return false;
+      if (!faces(v, p, q, la)) return false;
       const e1 = (P(p, 0) - P(v, 0)) ** 2 + (P(p, 1) - P(v, 1)) ** 2 + (P(p, 2) - P(v, 2)) ** 2;
       const e2 = (P(q, 0) - P(v, 0)) ** 2 + (P(q, 1) - P(v, 1)) ** 2 + (P(q, 2) - P(v, 2)) ** 2;
       const e3 = (P(p, 0) - P(q, 0)) ** 2 + (P(p, 1) - P(q, 1)) ** 2 + (P(p, 2) - P(q, 2)) ** 2;

@@ -28,7 +28,7 @@ def reference():
 def write_contractions(path, channels, rows, rate=30.0):
     lines = [",".join(["frame", "time", *channels])]
     for i, q in enumerate(rows):
-        lines.append(",".join([str(i), f"{i / rate:.6f}", *(f"{v:.6f}" for v in q)]))
+        lines.append(",".join([str(i), f"{i / rate:.6f}", *(repr(float(v)) for v in q)]))  # exact: pictures compared
     path.write_text("\n".join(lines) + "\n")
     return path
 

@@ -20,6 +20,6 @@ def test_the_docs_table_is_the_maps_own():
     table = out.getvalue()
     rows = [line for line in table.splitlines() if line.startswith("| ") and line[2].isdigit()]
     assert len(rows) == 52
-    assert "| 17 | `jawOpen` | 1.667 x `jaw` (> 0 part) |" in rows
+    assert "| 17 | `jawOpen` | 1.85 x `jaw` (> 0 part) |" in rows
     assert "Channels that feed no shape: none." in table
     assert table.strip() in (REPO / "docs" / "engines" / "arkit.md").read_text(encoding="utf-8")

@@ -33,11 +33,20 @@ def vertex_normals(vertices: np.ndarray, triangles: np.ndarray) -> np.ndarray:
     return normals / np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-12)
 
 
-def folded(vertices: np.ndarray, full: np.ndarray, light: np.ndarray) -> int:
-    """Light triangles whose normal faces away from the full mesh's shading at any of their corners."""
+def facing_away(vertices: np.ndarray, full: np.ndarray, light: np.ndarray) -> np.ndarray:
+    """Which light triangles face away from the full mesh's shading at any of their corners."""
     normals = vertex_normals(vertices, full)
     cross = np.cross(vertices[light[:, 1]] - vertices[light[:, 0]], vertices[light[:, 2]] - vertices[light[:, 0]])
-    return int(np.sum((np.einsum("ij,kij->ki", cross, normals[light.T]) < 0).any(axis=0)))
+    return (np.einsum("ij,kij->ki", cross, normals[light.T]) < 0).any(axis=0)
+
+
+def folded(vertices: np.ndarray, full: np.ndarray, light: np.ndarray) -> int:
+    return int(facing_away(vertices, full, light).sum())
+
+
+def folded_triangles(vertices: np.ndarray, full: np.ndarray, light: np.ndarray) -> set:
+    """The light triangles facing away, each as the sorted triple of its vertices."""
+    return {tuple(sorted(t)) for t in light[facing_away(vertices, full, light)]}
 
 
 def test_the_lighter_mesh_is_a_third_of_the_triangles_over_the_same_surface(tmp_path):
@@ -75,7 +84,14 @@ def test_the_lighter_mesh_is_a_third_of_the_triangles_over_the_same_surface(tmp_
     locked = np.flatnonzero(got["locked"])
     assert set(np.asarray(mesh["warp"]["support"])) <= set(locked)
     assert set(locked) <= set(light.ravel())
-    # No triangle folded against the full mesh's shading, at rest and on a face deformed as far as the rig goes.
-    assert folded(rig.vertices, full, light) == 0
+    # No triangle folded against the full mesh's shading, at rest and on a face deformed as far as the rig goes,
+    # but those the full mesh has itself (18 at rest, in the creases where a corner's normal averages two sides),
+    # kept as they are.
+    folded_full = folded_triangles(rig.vertices, full, full)
+    assert 0 < len(folded_full) < 50
+    assert folded_triangles(rig.vertices, full, light) <= folded_full
     deformed = faces.intact(rig, faces.deform(rig, rig.ranges[:, 1].copy()))
-    assert folded(deformed, full, light) <= len(light) // 200, folded(deformed, full, light)
+    new_folds = folded_triangles(deformed, full, light) - folded_triangles(deformed, full, full)
+    print(f"deformed: full mesh {folded(deformed, full, full)} facing away, lighter {folded(deformed, full, light)}, "
+          f"{len(new_folds)} of them new")
+    assert len(new_folds) <= len(light) // 200, len(new_folds)
