@@ -295,55 +295,75 @@ def run_streams(targets, rx_socks, datagrams, rate, sinks=()):
     """Send ``datagrams[j]`` to ``targets[j]`` at ``rate`` Hz (all streams in step) while receiving each stream's
     markers on ``rx_socks[j]``; ``sinks`` are other outputs' sockets, drained and otherwise ignored.
 
+    Arrival is the kernel's receive timestamp of each datagram (``SO_TIMESTAMPNS``, taken when the datagram reaches
+    the receiving socket), and the send time is read from the same clock (``CLOCK_REALTIME``) just before each
+    ``sendto``. So the benchmark does not wake for every datagram: it wakes at each tick, sends, drains what has
+    arrived, and sleeps to the next; what it measures is the daemon's delivery, not how soon this process was
+    scheduled to read it. (Woken per datagram, at 16 performers and 240 Hz this process took 7,680 wake-ups a second
+    at a priority above the daemon's, each preempting a worker on its core.)
+
     Returns per stream (latencies in ms, frames received)."""
     n = len(datagrams[0])
     interval = 1.0 / rate
     tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    sent_at = [np.zeros(n) for _ in targets]
-    got_at = [np.full(n, np.nan) for _ in targets]
-    index = {s.fileno(): j for j, s in enumerate(rx_socks)}
-    every = list(rx_socks) + list(sinks)
-    clock = time.perf_counter
+    sent_at = [np.zeros(n, dtype=np.int64) for _ in targets]
+    got_at = [np.full(n, -1, dtype=np.int64) for _ in targets]
+    for sock in rx_socks:
+        sock.setsockopt(socket.SOL_SOCKET, SO_TIMESTAMPNS, 1)
+    streams = [(sock, j) for j, sock in enumerate(rx_socks)] + [(sock, None) for sock in sinks]
+    clock, wall_ns = time.perf_counter, time.time_ns
+    ancillary = socket.CMSG_SPACE(16)
     start = clock() + 0.05
     k = 0
     drain_until = None
+
+    def drain():
+        for sock, j in streams:
+            while True:
+                try:
+                    data, cmsgs, _, _ = sock.recvmsg(65536, ancillary)
+                except BlockingIOError:
+                    break
+                if j is None:
+                    continue
+                number = _markers_frame_number(data)
+                if number is None or not 0 <= number < n or got_at[j][number] >= 0:
+                    continue
+                for level, kind, payload in cmsgs:
+                    if level == socket.SOL_SOCKET and kind == SO_TIMESTAMPNS:
+                        seconds, nanoseconds = struct.unpack("qq", payload[:16])
+                        got_at[j][number] = seconds * 1_000_000_000 + nanoseconds
+
     while True:
         now = clock()
         if k < n:
             due = start + k * interval
             if now >= due:
                 for j, target in enumerate(targets):
-                    sent_at[j][k] = clock()
+                    sent_at[j][k] = wall_ns()
                     tx.sendto(datagrams[j][k], target)
                 k += 1
+                drain()
                 continue
-            timeout = due - now
+            time.sleep(due - now)
         else:
             if drain_until is None:
                 drain_until = now + 0.5
             if now >= drain_until:
+                drain()
                 break
-            timeout = drain_until - now
-        ready, _, _ = select.select(every, [], [], timeout)
-        for sock in ready:
-            j = index.get(sock.fileno())
-            while True:
-                try:
-                    data = sock.recv(65536)
-                except BlockingIOError:
-                    break
-                if j is None:
-                    continue
-                t = clock()
-                number = _markers_frame_number(data)
-                if number is not None and 0 <= number < n and np.isnan(got_at[j][number]):
-                    got_at[j][number] = t
+            time.sleep(min(interval, drain_until - now))
+            drain()
     tx.close()
     out = []
     for j in range(len(targets)):
-        ok = np.isfinite(got_at[j])
-        out.append(((got_at[j][ok] - sent_at[j][ok]) * 1e3, int(ok.sum())))
+        ok = got_at[j] >= 0
+        out.append(((got_at[j][ok] - sent_at[j][ok]) / 1e6, int(ok.sum())))
     return out
+
+
+#: ``SO_TIMESTAMPNS`` (Linux; Python's socket module does not name it).
+SO_TIMESTAMPNS = getattr(socket, "SO_TIMESTAMPNS", 35)
 
 
 def _markers_frame_number(datagram: bytes) -> int | None:
