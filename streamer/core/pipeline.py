@@ -271,10 +271,13 @@ class Pipeline:
         if self.solver is None or result.exaggerated_head is None:
             return result
         # Built field by field rather than with dataclasses.replace (which looks the fields up on every call): a
-        # live worker does this thousands of times a second.
+        # live worker does this thousands of times a second. Keywords, so a field added later is not dropped
+        # silently (tests/core/test_pipeline.py compares every field with the one-call push).
         r = result
-        return FrameResult(r.number, r.time, r.original, r.exaggerated, r.weights,
-                           self.solver.solve(r.exaggerated_head), r.head_pose, r.exaggerated_head, r.neutral_captured)
+        return FrameResult(number=r.number, time=r.time, original=r.original, exaggerated=r.exaggerated,
+                           weights=r.weights, contractions=self.solver.solve(r.exaggerated_head),
+                           head_pose=r.head_pose, exaggerated_head=r.exaggerated_head,
+                           neutral_captured=r.neutral_captured)
 
     def _collect_neutral(self, head: np.ndarray) -> bool:
         """Add one frame to the neutral capture (a running sum: constant memory); True when the capture is done."""

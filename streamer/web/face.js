@@ -21,7 +21,8 @@ importScripts("hold.js", "lighter.js");
 //   {type: "spare", arrays: [Float32Array]}: arrays of an earlier answer, handed back for reuse
 // and the answer to each frame:
 //   {type: "faces", generation, n, views: [{name, vertices, normals, heldMm}], orig, exag (the markers in the rig's
-//    frame, K*3, NaN where missing), gains: {region: gain | null}, motion, ms, phases}
+//    frame, K*3, NaN where missing), gains: {region: gain | null}, motion, ms, phases}, or, where shaping the
+//    frame failed, {type: "faces", generation, error, views: []}
 // and, once after a mesh asked for it, {type: "lighter", generation, triangles: Uint32Array, ms}.
 let mesh = null, generation = -1, markerNames = [], regions = {};
 const views = {};          // name -> {drive, source, held, everSeen}
@@ -34,7 +35,17 @@ onmessage = (event) => {
   if (m.generation !== generation) return;                     // for a mesh since replaced
   if (m.type === "basis") onBasis(m);
   else if (m.type === "warp") onWarp(m);
-  else if (m.type === "frame") postFaces(m.frame, m.views);
+  else if (m.type === "frame") {
+    // A frame always gets an answer: the page hands over the next frame only once this one is answered, so a
+    // frame that failed unanswered would freeze the faces until the page is reloaded. The error is the page's
+    // too (raised again here, it reaches the page's onerror).
+    try {
+      postFaces(m.frame, m.views);
+    } catch (error) {
+      postMessage({ type: "faces", generation, error: String(error), views: [] });
+      setTimeout(() => { throw error; });
+    }
+  }
 };
 
 // ------------------------------------------------------------------------------------------------ maths
@@ -59,6 +70,7 @@ function setup(m) {
   regions = m.regions || {};
   spare.length = 0;
   for (const name of Object.keys(views)) delete views[name];
+  mesh = null;                                // not the last mesh's, should this one fail to build
   mesh = m.mesh ? makeMesh(m.mesh) : null;
   for (const v of m.views) {
     views[v.name] = { drive: v.drive, source: v.source,

@@ -3,8 +3,9 @@
 // (the rig's three faces: 28,812 triangles, most of a frame's time), whatever their pixels; the faces' triangles
 // are a few pixels each at the page's size, so fewer of them look the same. Only the triangles change: every
 // vertex is still shaped every frame (positions and normals from the full mesh), and the lighter list is made of
-// the same vertices, a subset of them, so the markers' support vertices, the lids, the mask's outline and the
-// openings of the eyes and mouth (kept: see lockedVertices in face.js) stay exactly where the full mesh has them.
+// the same vertices, a subset of them, so the markers' support vertices and the lids (locked: see lockedVertices
+// in face.js) and the mask's outline and the openings of the eyes and mouth (boundary vertices, which never move
+// here) stay exactly where the full mesh has them.
 //
 // The method: half-edge collapses (a vertex merged into a neighbour, which keeps its place), cheapest first by the
 // quadric error of the planes of the triangles round both (Garland and Heckbert), refused where the collapse
@@ -91,7 +92,7 @@ function lighterTriangles(positions, triangles, colors, locked, keep) {
       + 2 * q(6) * y + q(7) * z * z + 2 * q(8) * z + q(9);
   }
 
-  // A binary heap of [cost, u, v, version of v when pushed].
+  // A binary heap of [cost, u, v, version of u, version of v when pushed].
   const heap = [];
   const version = new Uint32Array(n), dead = new Uint8Array(n);
   function push(entry) {

@@ -223,7 +223,8 @@
     if (m.type === "lighter") { if (m.generation === faceWork.generation) useTriangles(m.triangles, m.ms); return; }
     if (m.type !== "faces") return;
     faceWork.busy = false;
-    if (m.generation === faceWork.generation) {
+    if (m.error) preview.lastError = "faces' worker: " + m.error;   // that frame is not drawn; the next one is
+    else if (m.generation === faceWork.generation) {
       const took = performance.now() - faceWork.sentAt;
       faceWork.estimateMs = faceWork.estimateMs ? 0.8 * faceWork.estimateMs + 0.2 * took : took;
       m.frame = faceWork.frame;
@@ -236,6 +237,7 @@
   // An error in the worker is the page's: raised here too (the browser tests collect the page's errors).
   faceWorker.onerror = (event) => {
     preview.lastError = "faces' worker: " + event.message;
+    faceWork.busy = false;              // whatever it was shaping is not coming: hand it the next frame
     setTimeout(() => { throw new Error(preview.lastError); });
   };
   function giveBack(done) {
@@ -548,6 +550,7 @@
     // The faces' worker starts again on this mesh; what it was doing, and what it answered, was for the last one.
     faceWork.generation += 1;
     faceWork.ready = true;
+    faceWork.busy = false;
     answer = drawn = null;
     latest = null;
     faceWorker.postMessage({ type: "mesh", generation: faceWork.generation, mesh: h.mesh || null, markers: h.markers,

@@ -4,6 +4,8 @@ the calibration, and takes keep their own order, units and timing."""
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -379,5 +381,9 @@ def test_push_without_solve_then_solve_equals_one_push_across_a_neutral_capture(
         b = split.push(frame, solve=False)
         assert b.contractions is None
         b = split.solve(b)
-        np.testing.assert_array_equal(a.exaggerated, b.exaggerated)
         np.testing.assert_allclose(a.contractions, b.contractions, rtol=0, atol=1e-12)
+        # Every other field as one push gives it (solve builds the result field by field).
+        for field in dataclasses.fields(a):
+            if field.name != "contractions":
+                x, y = getattr(a, field.name), getattr(b, field.name)
+                assert (np.array_equal(x, y) if isinstance(x, np.ndarray) else x == y), field.name

@@ -73,3 +73,19 @@ def test_records_are_packed_in_order_into_messages_of_bounded_size():
 def test_a_message_that_does_not_decode_is_a_channel_error(message, problem):
     with pytest.raises(ChannelError, match=problem):
         forward.decode(message)
+
+
+def test_senders_addresses_are_decoded_once_and_the_cache_stays_bounded():
+    # Each record's sender comes from a cache keyed by the packed address: distinct ports stay distinct, a flood
+    # of source ports cannot grow the cache past MAX_PEERS, and an unknown family is still refused.
+    ports = range(1000, 1000 + forward.MAX_PEERS * 3)
+    for port in ports:
+        [(_, _, peer, _)] = forward.decode(forward.encode_osc(b"x", ("10.0.0.5", port), 1))
+        assert peer == ("10.0.0.5", port)
+        assert len(forward._peers) <= forward.MAX_PEERS
+    [(_, _, peer, _)] = forward.decode(forward.encode_osc(b"x", ("10.0.0.6", 1000), 1))
+    assert peer == ("10.0.0.6", 1000)
+    record = bytearray(forward.encode_osc(b"x", ("10.0.0.5", 1000), 1))
+    record[1] = 5                                     # address family 5: neither IPv4 nor IPv6
+    with pytest.raises(ChannelError, match="address family 5"):
+        forward.decode(bytes(record))

@@ -341,3 +341,15 @@ def test_frame_numbers_and_times_beyond_their_types_do_not_fail_the_frame(name):
             assert message[1][0] == ((number + 2**31) % 2**32) - 2**31      # wrapped into int32
             if name != "typed":
                 assert np.isinf(message[1][1]) or np.isnan(message[1][1])    # float32: +-inf beyond its range
+
+
+def test_each_encoded_frame_is_its_own_bytes_though_one_buffer_is_written_in_place():
+    # The whole-message encoder writes every frame into one prebuilt buffer: what it returned for an earlier frame
+    # must not change when the next is encoded (a sender may still hold it), and each must be the written-out layout.
+    layout = TypedLayout(["a"])
+    [first] = layout.markers(5, 0.25, np.array([[1.0, -2.0, np.nan]]))
+    [second] = layout.markers(6, 0.5, [[3.0, 4.0, 5.0]])     # a list, as a caller may pass
+    assert first == (b"/streamer/markers\x00\x00\x00,idfff\x00\x00\x00\x00\x00\x05"
+                     b"\x3f\xd0\x00\x00\x00\x00\x00\x00\x3f\x80\x00\x00\xc0\x00\x00\x00\x7f\xc0\x00\x00")
+    assert second == (b"/streamer/markers\x00\x00\x00,idfff\x00\x00\x00\x00\x00\x06"
+                      b"\x3f\xe0\x00\x00\x00\x00\x00\x00\x40\x40\x00\x00\x40\x80\x00\x00\x40\xa0\x00\x00")

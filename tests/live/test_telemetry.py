@@ -50,3 +50,14 @@ def test_a_change_after_the_interval_is_logged_at_once_and_supersedes_the_held_o
     changes("k", "d")   # held back
     changes.flush(force=True)  # at stop: whatever is held goes out
     assert records(caplog) == ["a", "c", "d"]
+
+
+def test_the_latency_window_keeps_the_last_durations_once_it_wraps():
+    from streamer.live.telemetry import LatencyWindow
+
+    window = LatencyWindow(size=4)
+    assert window.summary() == {"count": 0, "p50": None, "p99": None, "max": None}
+    for ns in (9_000_000, 9_000_000, 1_000_000, 2_000_000, 3_000_000, 4_000_000):   # the two 9 ms ones drop out
+        window.add(ns)
+    summary = window.summary()
+    assert summary["count"] == 6 and summary["max"] == 4.0 and summary["p50"] == 2.5
