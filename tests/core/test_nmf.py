@@ -149,17 +149,23 @@ def test_divergence_never_increases_sweep_to_sweep(masked, dtype):
     assert d[-1] < 0.5 * d[0]
 
 
-@pytest.mark.parametrize("masked", [False, True], ids=["full", "masked"])
-def test_divergence_of_each_sweeps_result_computed_independently_never_increases(masked):
-    # Runs of 0, 1, 2, ... sweeps from one start: D of each result, computed here, must not go up.
+def divergence_after_each_sweep(masked: bool, overrelax: float = 1.0) -> list:
+    """D of the results of 0, 1, 2, ... 15 sweeps from one start, each computed here (not by fit_nmf)."""
     m = noisy_matrix(n=20, m=60, seed=9)
     mask = random_mask(m.shape, 0.2) if masked else np.ones(m.shape, dtype=bool)
     rng = np.random.default_rng(2)
     init = (rng.uniform(0.1, 1.0, (20, 4)), rng.uniform(0.1, 1.0, (4, 60)))
     values = [masked_kl(m, init[0] @ init[1], mask)]
     for sweeps in range(1, 16):
-        r = fit_nmf(m, 4, mask=mask if masked else None, init=init, max_iter=sweeps, tol=0, dtype=np.float64)
+        r = fit_nmf(m, 4, mask=mask if masked else None, init=init, max_iter=sweeps, tol=0, dtype=np.float64,
+                    overrelax=overrelax)
         values.append(masked_kl(m, r.basis @ r.weights, mask))
+    return values
+
+
+@pytest.mark.parametrize("masked", [False, True], ids=["full", "masked"])
+def test_divergence_of_each_sweeps_result_computed_independently_never_increases(masked):
+    values = divergence_after_each_sweep(masked)
     assert np.all(np.diff(values) <= 1e-12 * values[0])
     assert values[-1] < values[0]
 
@@ -529,20 +535,10 @@ def test_descent_bound_is_where_the_over_relaxed_term_stops_decreasing(w):
 @pytest.mark.parametrize("masked", [False, True], ids=["full", "masked"])
 @pytest.mark.parametrize("w", [1.5, 1.9])
 def test_over_relaxed_sweeps_never_increase_the_divergence(masked, w):
-    # As the textbook test above: D of each result after 0, 1, 2, ... sweeps, computed here, never goes up.
-    m = noisy_matrix(n=20, m=60, seed=9)
-    mask = random_mask(m.shape, 0.2) if masked else np.ones(m.shape, dtype=bool)
-    rng = np.random.default_rng(2)
-    init = (rng.uniform(0.1, 1.0, (20, 4)), rng.uniform(0.1, 1.0, (4, 60)))
-    values = [masked_kl(m, init[0] @ init[1], mask)]
-    for sweeps in range(1, 16):
-        r = fit_nmf(m, 4, mask=mask if masked else None, init=init, max_iter=sweeps, tol=0, dtype=np.float64,
-                    overrelax=w)
-        values.append(masked_kl(m, r.basis @ r.weights, mask))
+    values = divergence_after_each_sweep(masked, overrelax=w)
     assert np.all(np.diff(values) <= 1e-12 * values[0])
     # And it is a different step from Lee & Seung's own (else this test would pass for the textbook update).
-    plain = fit_nmf(m, 4, mask=mask if masked else None, init=init, max_iter=15, tol=0, dtype=np.float64)
-    assert masked_kl(m, plain.basis @ plain.weights, mask) > values[-1]
+    assert divergence_after_each_sweep(masked)[-1] > values[-1]
 
 
 def test_over_relaxed_step_takes_the_textbook_factor_beyond_the_bound():

@@ -5,12 +5,11 @@ it reports as held back is how far it moved a vertex."""
 import json
 
 import numpy as np
-from playwright import sync_api as playwright
-
+from blank_page import page_with_script
 from live_helpers import REPO
 from streamer import faces
 from streamer.rigs import load_rig
-from test_preview_browser import CHROMIUM, FLAGS, pytestmark  # noqa: F401  (the same browser, skipped alike)
+from test_preview_browser import pytestmark  # noqa: F401  (the same browser, skipped alike)
 
 
 def torn_faces(rig):
@@ -30,28 +29,19 @@ def test_the_pages_hold_is_the_pythons(tmp_path):
     cases = torn_faces(rig)
     assert all(checker.check(v).torn for v in cases)
     script = (REPO / "streamer" / "web" / "hold.js").read_text()
-    with playwright.sync_playwright() as p:
-        context = p.chromium.launch_persistent_context(str(tmp_path / "profile"), executable_path=CHROMIUM,
-                                                       args=FLAGS, headless=True)
-        try:
-            page = context.new_page()
-            errors = []
-            page.on("pageerror", lambda exc: errors.append(str(exc)))
-            page.set_content("<html><body></body></html>")
-            page.add_script_tag(content=script)
-            page.evaluate("spec => { window.hold = makeSkinHold(spec.hold, Float64Array.from(spec.rest)); }",
-                          {"hold": json.loads(json.dumps(checker.hold_spec())), "rest": rig.vertices.ravel().tolist()})
-            for torn in cases:
-                got = page.evaluate("v => { const out = Float64Array.from(v); const moved = hold.apply(out); "
-                                    "return {out: Array.from(out), moved}; }", torn.ravel().tolist())
-                held_js = np.array(got["out"]).reshape(-1, 3)
-                held_py = checker.hold_intact(torn)
-                # What the page reports as held back: the largest distance the hold moved a vertex.
-                assert abs(got["moved"] - np.linalg.norm(held_py - torn, axis=1).max()) < 1e-3
-                assert not checker.check(held_js).torn
-                assert np.abs(held_js - held_py).max() < 1e-3
-                assert np.abs(held_js - torn).max() > 0.5          # it really moved something
-            assert not errors
-        finally:
-            context.close()
+    with page_with_script(tmp_path, script) as (page, errors):
+        page.evaluate("spec => { window.hold = makeSkinHold(spec.hold, Float64Array.from(spec.rest)); }",
+                      {"hold": json.loads(json.dumps(checker.hold_spec())), "rest": rig.vertices.ravel().tolist()})
+        for torn in cases:
+            got = page.evaluate("v => { const out = Float64Array.from(v); const moved = hold.apply(out); "
+                                "return {out: Array.from(out), moved}; }", torn.ravel().tolist())
+            held_js = np.array(got["out"]).reshape(-1, 3)
+            held_py = checker.hold_intact(torn)
+            # What the page reports as held back: the largest distance the hold moved a vertex.
+            assert abs(got["moved"] - np.linalg.norm(held_py - torn, axis=1).max()) < 1e-3
+            assert not checker.check(held_js).torn
+            assert np.abs(held_js - held_py).max() < 1e-3
+            assert np.abs(held_js - torn).max() > 0.5          # it really moved something
+        assert not errors
+
 

@@ -6,15 +6,15 @@ folded against the full mesh's shading, at rest and on a face deformed to the to
 
 import numpy as np
 import orjson
-from playwright import sync_api as playwright
 
+from blank_page import page_with_script
 from live_helpers import REPO, live_files
 from streamer import daemon, faces
 from streamer.core.adaptation import performer_rig
 from streamer.core.solve import ContractionSolver
 from streamer.formats import wire
 from streamer.rigs import load_rig
-from test_preview_browser import CHROMIUM, FLAGS, pytestmark  # noqa: F401  (the same browser, skipped alike)
+from test_preview_browser import pytestmark  # noqa: F401  (the same browser, skipped alike)
 
 
 def boundary_edges(triangles: np.ndarray) -> set:
@@ -58,22 +58,12 @@ def test_the_lighter_mesh_is_a_third_of_the_triangles_over_the_same_surface(tmp_
     face_worker = (REPO / "streamer" / "web" / "face.js").read_text()
     locked_source = face_worker[face_worker.index("function lockedVertices"):]
     locked_source = locked_source[:locked_source.index("\n}\n") + 3]
-    with playwright.sync_playwright() as p:
-        context = p.chromium.launch_persistent_context(str(tmp_path / "profile"), executable_path=CHROMIUM,
-                                                       args=FLAGS, headless=True)
-        try:
-            page = context.new_page()
-            errors = []
-            page.on("pageerror", lambda exc: errors.append(str(exc)))
-            page.set_content("<html><body></body></html>")
-            page.add_script_tag(content=scripts + locked_source)   # face.js's own choice of the locked vertices
-            got = page.evaluate("m => { const locked = lockedVertices(m); "
-                                "const t = lighterTriangles(new Float32Array(m.vertices), m.triangles, "
-                                "new Float32Array(m.colors), locked, 1 / 3); "
-                                "return {triangles: Array.from(t), locked: Array.from(locked)}; }", mesh)
-            assert not errors
-        finally:
-            context.close()
+    with page_with_script(tmp_path, scripts + locked_source) as (page, errors):   # face.js's own locked vertices
+        got = page.evaluate("m => { const locked = lockedVertices(m); "
+                            "const t = lighterTriangles(new Float32Array(m.vertices), m.triangles, "
+                            "new Float32Array(m.colors), locked, 1 / 3); "
+                            "return {triangles: Array.from(t), locked: Array.from(locked)}; }", mesh)
+        assert not errors
     full = np.asarray(mesh["triangles"]).reshape(-1, 3)
     light = np.asarray(got["triangles"]).reshape(-1, 3)
     assert len(full) / 4 < len(light) < len(full) / 2.5, len(light)
