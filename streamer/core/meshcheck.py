@@ -150,12 +150,15 @@ class MeshChecker:
 
         Each vertex keeps a fraction ``t`` of its displacement from rest (1 where the skin is intact). Per round,
         each faulty element (a triangle turned more than ``HOLD_FLIP_DEGREES``, an edge stretched or crushed
-        beyond ``HOLD_STRETCH``, a lid point within ``HOLD_LID_MARGIN`` of the inside of its eyeball) finds by
-        bisection the largest fraction of its vertices' current displacements at which it is intact (at 0 it is
-        at rest, which is); each vertex's ``t`` is scaled by the smallest fraction of its elements, and ``t`` is
+        beyond ``HOLD_STRETCH``, a lid point within ``HOLD_LID_MARGIN`` of the inside of its eyeball) finds the
+        fraction of its vertices' current displacements nearest to 1 at which it is intact (at 0 it is at rest,
+        which is): first the largest intact one of 1 - 2^-k, then bisection up to the next
+        (:func:`_nearest_intact_bracket`); each vertex's ``t`` is scaled by the smallest fraction of its elements, and ``t`` is
         then lowered around it so that along each edge it recovers by no more than adds ``HOLD_FADE`` of strain
-        (:meth:`_fade`). These steps are continuous in the input (to the bisection's resolution), so a face moving
-        smoothly into a tear is held back smoothly, with no pop between frames. After ``HOLD_ROUNDS`` rounds,
+        (:meth:`_fade`). Within a round these steps are continuous in the input (to the bisection's resolution); a
+        round can make a new fault where a held element meets one that is not, and whether it does can turn on a
+        micrometre of input, so a face moving through such a pose can be held back by millimetres more from one
+        frame to the next (measured on the Jaw excerpt at Θ = 2: 1.6 or 16 mm for a 1 µm difference). After ``HOLD_ROUNDS`` rounds,
         whatever is still torn is put at rest, round by round (the one step that is not continuous; each such round
         puts at least one more vertex at rest, and a mesh at rest is intact), so the result is intact by these
         bounds, always. ``tools/bench_hold.py`` measures how much is held on the shared takes.
@@ -174,8 +177,8 @@ class MeshChecker:
                 if round_ >= HOLD_ROUNDS:        # still torn: at rest
                     scale[elements.ravel()] = 0.0
                     continue
-                low, high = np.zeros(len(elements)), np.ones(len(elements))
                 rest, step = self.rest[elements], moved[elements]
+                low, high = _nearest_intact_bracket(test, rest, step, payload)
                 for _ in range(HOLD_BISECTIONS):
                     mid = 0.5 * (low + high)
                     # Each element scaled by its own fraction (a vertex two elements share takes each's in turn).
@@ -204,6 +207,27 @@ class MeshChecker:
             deepest = max(deepest, float(depth.max(initial=0.0)))
         return MeshFaults(flipped=flipped, stretched=stretched, lid_inside=inside,
                           worst_stretch=float(ratio.max(initial=1.0)), deepest=max(deepest, 0.0))
+
+
+def _nearest_intact_bracket(test, rest, step, payload):
+    """(low, high) per element: low the largest of 1 - 2^-k (k = HOLD_BISECTIONS down to 1) at which the element,
+    at ``rest + f step``, is intact (0 if none is), high the grid point above it (1 above the top one).
+
+    The bisection that follows looks only between them. Searched from 1 down because a fault need not be monotone
+    along the path: an element torn by a hair at 1 but also in the middle of the way (a triangle turning through
+    80 degrees and back) would, bisected on [0, 1] from 0.5, be held back to a small fraction or not depending on a
+    micrometre of input, a jump of millimetres between two frames that differ by nothing visible."""
+    n = len(rest)
+    low, high, found = np.zeros(n), np.full(n, 0.5), np.zeros(n, dtype=bool)
+    for k in range(HOLD_BISECTIONS, 0, -1):
+        f = 1.0 - 2.0 ** -k
+        new = ~found & ~test(rest + f * step, *payload)
+        low[new] = f
+        high[new] = 1.0 if k == HOLD_BISECTIONS else 1.0 - 2.0 ** -(k + 1)
+        found |= new
+        if found.all():
+            break
+    return low, high
 
 
 def _flipped(w, rest_normals, cos_limit):

@@ -191,7 +191,15 @@ function makeSkinHold(spec, rest) {
       for (const id of bad) {
         const ids = verticesOf(id);
         if (round >= spec.rounds) { for (const u of ids) scale[u] = 0; continue; }     // still torn: at rest
-        let low = 0, high = 1;
+        // The intact fraction nearest to 1 first, down the grid 1 - 2^-k (meshcheck._nearest_intact_bracket: a
+        // fault need not be monotone along the path, and bisecting from 0.5 would jump between its intervals on a
+        // micrometre of input), then bisection between it and the grid point above.
+        let low = 0, high = 0.5;
+        for (let k = spec.bisections; k >= 1; k--) {
+          const f = 1 - 2 ** -k;
+          for (const u of ids) for (let c = 0; c < 3; c++) w[3 * u + c] = rest[3 * u + c] + f * t[u] * d[3 * u + c];
+          if (!torn(w, id)) { low = f; high = k === spec.bisections ? 1 : 1 - 2 ** -(k + 1); break; }
+        }
         for (let s = 0; s < spec.bisections; s++) {
           const mid = 0.5 * (low + high);
           // Only the element's own vertices move: each element scaled by its own fraction.
