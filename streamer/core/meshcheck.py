@@ -149,19 +149,19 @@ class MeshChecker:
         """``vertices`` (V, 3) with every torn part of the skin scaled back toward the rest pose (a copy).
 
         Each vertex keeps a fraction ``t`` of its displacement from rest (1 where the skin is intact). Per round,
-        each faulty element (a triangle turned more than ``HOLD_FLIP_DEGREES``, an edge stretched or crushed
-        beyond ``HOLD_STRETCH``, a lid point within ``HOLD_LID_MARGIN`` of the inside of its eyeball) finds the
-        fraction of its vertices' current displacements nearest to 1 at which it is intact (at 0 it is at rest,
-        which is): first the largest intact one of 1 - 2^-k, then bisection up to the next
-        (:func:`_nearest_intact_bracket`); each vertex's ``t`` is scaled by the smallest fraction of its elements, and ``t`` is
-        then lowered around it so that along each edge it recovers by no more than adds ``HOLD_FADE`` of strain
-        (:meth:`_fade`). Within a round these steps are continuous in the input (to the bisection's resolution); a
-        round can make a new fault where a held element meets one that is not, and whether it does can turn on a
-        micrometre of input, so a face moving through such a pose can be held back by millimetres more from one
-        frame to the next (measured on the Jaw excerpt at Θ = 2: 1.6 or 16 mm for a 1 µm difference). After ``HOLD_ROUNDS`` rounds,
-        whatever is still torn is put at rest, round by round (the one step that is not continuous; each such round
-        puts at least one more vertex at rest, and a mesh at rest is intact), so the result is intact by these
-        bounds, always. ``tools/bench_hold.py`` measures how much is held on the shared takes.
+        each faulty element (a triangle turned more than ``HOLD_FLIP_DEGREES``, an edge stretched or crushed beyond
+        ``HOLD_STRETCH``, a lid point within ``HOLD_LID_MARGIN`` of the inside of its eyeball) finds the fraction of
+        its vertices' current displacements nearest to 1 at which it is intact (at 0 it is at rest, which is): first
+        the largest intact one of 1 - 2^-k, then bisection up to the next (:func:`_nearest_intact_bracket`); each
+        vertex's ``t`` is scaled by the smallest fraction of its elements, and ``t`` is then lowered around it so
+        that along each edge it recovers by no more than adds ``HOLD_FADE`` of strain (:meth:`_fade`). Within a
+        round these steps are continuous in the input (to the bisection's resolution); a round can make a new fault
+        where a held element meets one that is not, and whether it does can turn on a micrometre of input, so a face
+        moving through such a pose can be held back by millimetres more from one frame to the next (measured on the
+        Jaw excerpt at Θ = 2: 1.6 or 16 mm for a 1 µm difference). After ``HOLD_ROUNDS`` rounds, whatever is still
+        torn is put at rest, round by round (the one step that is not continuous; each such round puts at least one
+        more vertex at rest, and a mesh at rest is intact), so the result is intact by these bounds, always.
+        ``tools/bench_hold.py`` measures how much is held on the shared takes.
         """
         v = np.array(vertices, dtype=np.float64, copy=True)
         d = v - self.rest
