@@ -227,3 +227,22 @@ def test_forward_of_many_frames_is_the_rigs_own_deformation_of_each(face):
             np.testing.assert_array_equal(many[t], solver.forward_rig(qq))
         else:
             np.testing.assert_allclose(many[t], solver.forward_rig(qq), rtol=0, atol=1e-12)
+
+
+def test_frames_alternating_between_two_sets_of_seen_markers_solve_as_a_fresh_solver_does(face):
+    # The normal matrix's constant share is kept for the last set of seen markers and looked up by its bytes: a
+    # stream whose missing markers come and go must get, on every frame, what a solver that never saw the other
+    # set gets.
+    markers = face.marker_set("animface")
+    rest = markers.positions(face.vertices)
+    rng = np.random.default_rng(5)
+    frames = [markers.positions(face.deform(_random_contractions(face, rng, active=0.4))) for _ in range(6)]
+    # Markers no jaw-moved vertex carries (their share is the constant one) that the muscles move.
+    gone = [markers.names.index(n) for n in ("Leyebrow_Inside", "NoseHead_L", "Leye_Down")]
+    for i in (1, 3, 4):
+        frames[i][gone] = np.nan
+    alternating = ContractionSolver(face, markers.names, rest)
+    for frame in frames:
+        fresh = ContractionSolver(face, markers.names, rest)
+        start = np.zeros(len(face.channels))
+        np.testing.assert_array_equal(alternating.solve(frame, start=start), fresh.solve(frame, start=start))
