@@ -43,8 +43,10 @@ READ_BATCH = 512
 GC_THRESHOLDS = (50_000, 50, 100)
 
 #: The frame path's scheduling priority with ``realtime`` (SCHED_RR, 1 to 99): above every ordinary process, below
-#: the kernel's interrupt threads (50) and the audio servers' (70 and up). The kernel keeps 5% of each second for
-#: ordinary processes whatever the priority (sched_rt_runtime_us), so a flood cannot freeze the machine.
+#: the kernel's interrupt threads (50) and the audio servers' (70 and up). Linux by default keeps 5% of each second
+#: for ordinary processes whatever the priority (kernel.sched_rt_runtime_us 950000 of sched_rt_period_us
+#: 1000000), so a flood cannot freeze the machine; where that is set to the whole period (as on the team's test
+#: VM) or -1 there is no such guard.
 REALTIME_PRIORITY = 20
 #: The web thread's with ``realtime``: below the frame path's, so it never delays a frame, and above ordinary
 #: processes, so it is never preempted by them while it holds the interpreter lock the frame path waits for.
