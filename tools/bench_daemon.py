@@ -12,11 +12,11 @@ beside python-osc's, how many performers one 2-core machine sustains at 120 Hz, 
    compared.
 2. Codec: decoding a ``/mocap/frame`` and encoding ``/streamer/markers`` with ours and with python-osc.
 3. End-to-end latency: one process sends ``/mocap/frame`` at 60, 120 and 240 Hz and receives ``/streamer/markers``
-   (a single-threaded select loop: no GIL hand-offs between a sender and a receiver thread); the same sender and
-   receiver measure, in the same run, a bare relay (python-osc parses each datagram and sends it on as
+   (one thread that wakes once a tick to send and drain; arrival is each datagram's kernel receive timestamp,
+   see ``run_streams``); the same sender and receiver measure, in the same run, a bare relay (python-osc parses each datagram and sends it on as
    /streamer/markers, in a process of its own like the daemon), the daemon with OSC out only, and the daemon with
    every output on (OSC, VMC with the head, Live Link, and a WebSocket client reading the stream from a process of
-   its own). Latency = receive time - send time, one clock.
+   its own). Latency = kernel receive time - send time, one clock (``CLOCK_REALTIME``).
 4. Performers: one daemon with N performers (``--performer pK=CALIB``, each fed its own ``/mocap/pK/frame``
    stream and sending to its own OSC destination), at 120 and at 240 Hz; the largest N with no frame lost and an
    end-to-end p99 under 5 ms (``--performers-at`` the counts to try). With ``--workers N``, each count runs on the
@@ -29,7 +29,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import select
 import signal
 import socket
 import struct

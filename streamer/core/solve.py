@@ -498,7 +498,7 @@ class ContractionSolver:
         self._normal_each = np.einsum("kdi,kdj->kij", self._jac0, self._jac0)
         self._normal_all = self._normal_each.sum(axis=0)
         self.linearised = bool(linearised)
-        self._static_seen = self._static_value = self._static_key = None
+        self._static_value = self._static_key = None
         self._zero01 = np.zeros(len(self.channels))
         self._one01 = np.ones(len(self.channels))
         self.reset()
@@ -551,12 +551,11 @@ class ContractionSolver:
         # The seen markers compared as bytes (one small copy and a memcmp; np.array_equal is a dozen numpy calls,
         # paid on every frame).
         key = seen.tobytes()
-        if self._static_seen is None or key != self._static_key:
+        if key != self._static_key:
             model = self._model
             rows = seen & model.static_markers
             a = np.zeros((int(rows.sum()) * 3, len(self.channels)))
             a[:, : model.m] = model.still_jac[rows].reshape(-1, model.m)
-            self._static_seen = seen.copy()
             self._static_key = key
             self._static_value = np.ascontiguousarray(np.triu(a.T @ a))
         return self._static_value

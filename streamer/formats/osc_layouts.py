@@ -229,8 +229,6 @@ class TypedLayout:
 
     def markers(self, number: int, time: float, exaggerated) -> list[bytes]:
         """Datagrams of one frame's markers; ``exaggerated``: (K, 3), NaN rows missing."""
-        if self._markers.chunks is None:
-            return [self._markers._encode_whole(number, time, exaggerated)]
         return self._markers.encode(number, time, exaggerated)
 
     def muscles(self, number: int, time: float, contractions) -> list[bytes]:
@@ -238,8 +236,6 @@ class TypedLayout:
         None (no rig attached)."""
         if self._muscles is None or contractions is None:
             return []
-        if self._muscles.chunks is None:
-            return [self._muscles._encode_whole(number, time, contractions)]
         return self._muscles.encode(number, time, contractions)
 
     def names(self) -> list[bytes]:

@@ -624,7 +624,7 @@ class LiveSession:
         name = performer.name
         targets = [o for o in performer.outputs if o.enabled and o.admit(name, arrival_s)]
         for output in targets:
-            for payload in self._payloads(output, output.markers, "markers", performer, result, number):
+            for payload in self._payloads(output, "markers", performer, result, number):
                 yield Send(output, payload)
         sent = clock()
         if deferred is not None:
@@ -654,7 +654,7 @@ class LiveSession:
                               exc_info=True)
             solve_ns = clock() - solve_start
             for output in targets:
-                for payload in self._payloads(output, output.muscles, "muscles", performer, result, number):
+                for payload in self._payloads(output, "muscles", performer, result, number):
                     yield Send(output, payload)
         performer.frames_out += 1
         # Processing: the pipeline's work on this frame (exaggeration and solve); end to end: arrival to markers out.
@@ -675,11 +675,11 @@ class LiveSession:
             for client in clients:
                 client.put_frame(text)
 
-    def _payloads(self, output, encode, what: str, performer: Performer, result, number: int) -> list:
-        """``encode(performer, result)`` (an output's ``markers`` or ``muscles``), counted; an encoder that fails
+    def _payloads(self, output, what: str, performer: Performer, result, number: int) -> list:
+        """The output's ``what`` payloads (its ``markers`` or ``muscles`` encoder), counted; an encoder that fails
         (a bug) is counted and logged and gives nothing."""
         try:
-            payloads = encode(performer, result)
+            payloads = getattr(output, what)(performer, result)
         except Exception as exc:
             output.encode_errors += 1
             self.output_errors[output.name] += 1
