@@ -531,7 +531,8 @@ def make_daemon(config: DaemonConfig):
     """The daemon for a config: this process alone (:class:`Daemon`), or the front of several worker processes
     (:class:`streamer.workers.FrontDaemon`) when ``workers`` asks for more than one and there are performers to
     share."""
-    from streamer.live.config import usable_cores, worker_count
+    from streamer.core.cores import usable_cores
+    from streamer.live.config import worker_count
 
     if worker_count(config, usable_cores()) > 1:
         from streamer.workers import FrontDaemon

@@ -36,11 +36,11 @@ import socket
 import sys
 import time
 
+from streamer.core.cores import usable_cores
 from streamer.errors import UsageError
 from streamer.formats import forward
 from streamer.live import access
-from streamer.live.config import (DaemonConfig, format_hostport, parse_destination, parse_hostport, usable_cores,
-                                  worker_count)
+from streamer.live.config import DaemonConfig, format_hostport, parse_destination, parse_hostport, worker_count
 from streamer.live.router import Router, merge_status, split_performers
 from streamer.sources import drain, open_udp
 

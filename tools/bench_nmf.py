@@ -7,6 +7,10 @@ Prints wall time and the final divergence D(M || BE) (evaluated in float64 by on
 fit as ``calibrate`` runs it (the selective method's rows, tol 1e-6, the divergence every 10 sweeps) beside
 scikit-learn running the same number of sweeps from the same start, and the 1-minute load average.
 
+The calibrate sections run both sides on ``--threads`` threads (default: one per CPU, as ``calibrate`` runs
+``fit_nmf``; scikit-learn gets as many BLAS threads, its element-wise steps run on one); ``--threads 1`` is the
+single-thread comparison.
+
 ``--sections calibrate-long`` runs the calibrate section on the matrix ``calibrate`` learns the basis from on the
 half-hour take of ``tools/bench_calibrate.py`` (its 16,000 spanning frames); ``--sections overrelax`` prints
 the over-relaxed step's sweeps and divergence at the stop beside Lee & Seung's own step on both shared takes.
@@ -32,6 +36,9 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 import numpy as np  # noqa: E402
 from numba import njit  # noqa: E402
 
+from threadpoolctl import threadpool_limits  # noqa: E402
+
+from streamer.core.cores import usable_cores  # noqa: E402
 from streamer.core.nmf import KLProjector, fit_nmf, kl_divergence, nndsvda_init  # noqa: E402
 
 
@@ -333,9 +340,10 @@ def section_calibrate(args, NMF, long_take=False):
     del delta
     m_csr = None if long_take else scipy.sparse.csr_matrix(m)
     options = NMFOptions()
+    threads = args.threads or usable_cores()
     print(f"\nAs calibrate runs it: {label} {m.shape[0]} x {m.shape[1]} ({np.mean(m == 0):.0%} zeros), "
           f"tol {options.tol}, D every {NMF_CHECK_EVERY} sweeps, at most {options.max_iter}; the peers run as many "
-          "sweeps from the same start")
+          f"sweeps from the same start; {threads} thread(s) each (ours its own, scikit-learn's through BLAS)")
     print(f"{'rank':>4s} {'run':>3s} {'sweeps':>6s} {'ours s':>7s} {'sklearn s':>9s} {'sklearn CSR s':>13s} "
           f"{'ratio':>6s} {'vs CSR':>6s} {'D ours':>12s} {'D sklearn':>12s} {'load':>5s}")
     for rank in args.ranks:
@@ -344,15 +352,16 @@ def section_calibrate(args, NMF, long_take=False):
             load = os.getloadavg()[0]
             t0 = time.perf_counter()
             res = fit_nmf(m, rank, init=(b0, e0), max_iter=options.max_iter, tol=options.tol,
-                          check_every=NMF_CHECK_EVERY)
+                          check_every=NMF_CHECK_EVERY, threads=threads)
             t_ours = time.perf_counter() - t0
 
             def peer(matrix):
                 model = NMF(n_components=rank, beta_loss="kullback-leibler", solver="mu", init="custom", tol=0,
                             max_iter=res.n_iter)
-                t = time.perf_counter()
-                w = model.fit_transform(matrix, W=b0.copy(), H=e0.copy())
-                return time.perf_counter() - t, w @ model.components_
+                with threadpool_limits(threads, user_api="blas"):
+                    t = time.perf_counter()
+                    w = model.fit_transform(matrix, W=b0.copy(), H=e0.copy())
+                    return time.perf_counter() - t, w @ model.components_
 
             t_peer, approx = peer(m)
             t_csr = peer(m_csr)[0] if m_csr is not None else float("nan")
@@ -445,6 +454,9 @@ def main(argv=None) -> int:
     ap.add_argument("--long-minutes", type=float, default=30.0,
                     help="the long take of the sparse and calibrate-long sections, in minutes at 120 Hz (0: the "
                          "sparse section on the Jaw take only)")
+    ap.add_argument("--threads", type=int, default=0,
+                    help="threads of the calibrate sections, for both sides (ours: fit_nmf's own; scikit-learn: "
+                         "its BLAS's); 0: one per CPU, as calibrate runs it")
     ap.add_argument("--sections", default="fixed,calibrate,projection",
                     help="comma-separated: fixed, calibrate, calibrate-long, overrelax, sparse, projection")
     args = ap.parse_args(argv)

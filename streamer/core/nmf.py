@@ -15,6 +15,7 @@ start.
 from __future__ import annotations
 
 import math
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from functools import lru_cache
 from typing import Callable
@@ -22,7 +23,9 @@ from typing import Callable
 import numpy as np
 from numba import njit
 from scipy.linalg.lapack import dposv as _dposv
+from threadpoolctl import threadpool_limits
 
+from streamer.core.cores import usable_cores
 from streamer.core.dense import cholesky, cholesky_substitute
 from streamer.errors import UsageError
 
@@ -157,6 +160,7 @@ def fit_nmf(
     progress: Callable[[int, float], None] | None = None,
     block_bytes: int = 1 << 19,
     overrelax: float = 1.0,
+    threads: int | None = None,
 ) -> NMFResult:
     """Factorise M ~ B E under the KL divergence (Lee & Seung multiplicative updates, NIPS-2000 form).
 
@@ -188,6 +192,9 @@ def fit_nmf(
             (``NMFResult.divergence_sweeps``).
         progress: called as progress(sweep, divergence) after each sweep whose divergence is evaluated.
         overrelax: the exponent w of the over-relaxed step, in [1, 2) (1: Lee & Seung's own update).
+        threads: threads that share a sweep's column blocks (None: one per CPU this process may run on, at most
+            one per block). The result does not depend on it: every block's share of the next B update is kept
+            apart and the shares are added in block order, as one thread adds them.
     """
     observed, mask = _check_data(m, rank, mask)
     b0, e0 = _initial_factors(observed, mask, rank, init)
@@ -195,6 +202,18 @@ def fit_nmf(
     if not 1.0 <= overrelax < 2.0:
         raise UsageError(f"overrelax must be in [1, 2), got {overrelax}")
     sweep = _Sweep(observed, mask, b0, e0, np.dtype(dtype), block_bytes, overrelax)
+    n_threads = min(usable_cores() if threads is None else max(1, int(threads)), len(sweep.blocks))
+    if n_threads == 1:
+        return _run_sweeps(sweep, max_iter, tol, track_divergence, check_every, progress)
+    # Each thread's products are one BLAS call on one block: a BLAS that also threaded them would put two of
+    # its threads on each core (the blocks' products are just above OpenBLAS's threshold for threading).
+    with ThreadPoolExecutor(n_threads - 1) as pool, threadpool_limits(1, user_api="blas"):
+        sweep.share(pool, n_threads)
+        return _run_sweeps(sweep, max_iter, tol, track_divergence, check_every, progress)
+
+
+def _run_sweeps(sweep: "_Sweep", max_iter, tol, track_divergence, check_every, progress) -> NMFResult:
+    """Step 3 to 5 repeated: sweeps until the divergence stops falling or ``max_iter``."""
     history = [sweep.first_divergence()]
     sweeps_at = [0]
     converged = False
@@ -237,6 +256,11 @@ class _Sweep:
     column, and the next B update's numerator (ratio E^T) is a sum over columns, so one pass per sweep after the B
     update does both halves. Same arithmetic as the textbook order. Each block is stored C-contiguous on its own:
     BLAS writes into it directly (a strided view of one big array makes matmul go through a copy, twice as slow).
+
+    Blocks are independent within a pass, so threads share them (:meth:`share`: contiguous runs of blocks, one
+    per thread; numpy's products and element-wise loops let go of the interpreter lock). Each block keeps its
+    own share of the next B update's sums, and they are added in block order afterwards, so the sums, and the
+    factorisation, are the same bits whatever the number of threads.
     """
 
     def __init__(self, observed, mask, b0, e0, dt, block_bytes, overrelax=1.0):
@@ -261,10 +285,36 @@ class _Sweep:
                               None if log_pad is None else log_pad[:, j], e[:, j]) for j in spans]
         self.numer_b = np.zeros_like(self.b)
         self.denom_b = np.zeros_like(self.b) if w is not None else None
+        self.pool = None
+        self.runs = [self.blocks]
+
+    def share(self, pool: ThreadPoolExecutor | None, n_threads: int) -> None:
+        """Splits the blocks into ``n_threads`` contiguous runs, the first for the calling thread, the rest for
+        ``pool``."""
+        self.pool = pool
+        edges = np.linspace(0, len(self.blocks), max(1, n_threads) + 1).round().astype(int)
+        self.runs = [self.blocks[a:b] for a, b in zip(edges[:-1], edges[1:]) if b > a]
 
     def first_divergence(self) -> float:
         """D at the start (and the first B update's numerators)."""
-        return sum(self._accumulate_b(k, True) for k in self.blocks) - self.m_sum + self._approx_sum()
+        m_log_ratio = self._over_blocks(lambda run: [self._accumulate_b(k, True) for k in run])
+        return m_log_ratio - self.m_sum + self._approx_sum()
+
+    def _over_blocks(self, work) -> float:
+        """``work(run)`` (a list of its blocks' shares of sum M log ratio) on every run of blocks, the first in
+        this thread; then the blocks' shares of the next B update added in block order, and sum M log ratio."""
+        others = [self.pool.submit(work, run) for run in self.runs[1:]]
+        shares = work(self.runs[0])
+        for future in others:
+            shares.extend(future.result())
+        self.numer_b[:] = 0
+        for k in self.blocks:
+            self.numer_b += k.numer_b
+        if self.denom_b is not None:
+            self.denom_b[:] = 0
+            for k in self.blocks:
+                self.denom_b += k.denom_b
+        return sum(shares)
 
     def run(self, want_d: bool) -> float:
         """One sweep, B then E; D after it when ``want_d`` (else 0)."""
@@ -275,34 +325,37 @@ class _Sweep:
         factor = self.numer_b / (e_row_sums if w is None else np.maximum(self.denom_b, floor))
         b *= _overrelaxed(factor, self.overrelax)
         np.maximum(b, floor, out=b)
-        self.numer_b[:] = 0
-        if w is not None:
-            self.denom_b[:] = 0
         b_t = np.ascontiguousarray(b.T)
         col_sums = b.sum(axis=0)[:, None]
+
         # Step 4, E, block by block, and the next B update's numerators from the new E.
-        m_log_ratio = 0.0
-        for k in self.blocks:
-            np.matmul(b, k.e, out=k.approx)
-            np.divide(k.data, k.approx, out=k.ratio)
-            if k.w is not None:
-                np.multiply(k.ratio, k.w, out=k.ratio)
-            np.matmul(b_t, k.ratio, out=k.numer_e)
-            k.numer_e /= col_sums if k.w is None else np.maximum(b_t @ k.w, floor)
-            k.e *= _overrelaxed(k.numer_e, self.overrelax)
-            np.maximum(k.e, floor, out=k.e)
-            m_log_ratio += self._accumulate_b(k, want_d)
+        def update_e(run):
+            shares = []
+            for k in run:
+                np.matmul(b, k.e, out=k.approx)
+                np.divide(k.data, k.approx, out=k.ratio)
+                if k.w is not None:
+                    np.multiply(k.ratio, k.w, out=k.ratio)
+                np.matmul(b_t, k.ratio, out=k.numer_e)
+                k.numer_e /= col_sums if k.w is None else np.maximum(b_t @ k.w, floor)
+                k.e *= _overrelaxed(k.numer_e, self.overrelax)
+                np.maximum(k.e, floor, out=k.e)
+                shares.append(self._accumulate_b(k, want_d))
+            return shares
+
+        m_log_ratio = self._over_blocks(update_e)
         # Step 5, D = sum M log(M / BE) - sum M + sum W BE.
         return m_log_ratio - self.m_sum + self._approx_sum() if want_d else 0.0
 
     def _accumulate_b(self, k: "_Block", want_d: bool) -> float:
-        """Adds block k's share of ratio E^T (and W E^T) for the next B update; returns its part of sum M log ratio."""
+        """Block k's share of ratio E^T (and W E^T) for the next B update, kept on the block; returns its part of
+        sum M log ratio."""
         np.matmul(self.b, k.e, out=k.approx)
         np.divide(k.data, k.approx, out=k.ratio)
         if k.w is not None:
             np.multiply(k.ratio, k.w, out=k.ratio)
-            self.denom_b.__iadd__(k.w @ k.e.T)
-        self.numer_b.__iadd__(k.ratio @ k.e.T)
+            k.denom_b = k.w @ k.e.T
+        k.numer_b = k.ratio @ k.e.T
         if not want_d:
             return 0.0
         sc = k.scratch
@@ -371,7 +424,7 @@ class _Block:
     """One column block of the NMF sweep: its slices of M, W, the log padding and E, and its work arrays, all
     C-contiguous."""
 
-    __slots__ = ("data", "w", "log_pad", "e", "approx", "ratio", "scratch", "numer_e")
+    __slots__ = ("data", "w", "log_pad", "e", "approx", "ratio", "scratch", "numer_e", "numer_b", "denom_b")
 
     def __init__(self, data, w, log_pad, e):
         self.data = np.ascontiguousarray(data)
@@ -382,6 +435,7 @@ class _Block:
         self.ratio = np.empty_like(self.data)
         self.scratch = np.empty_like(self.data)
         self.numer_e = np.empty_like(self.e)
+        self.numer_b = self.denom_b = None
 
 
 def _solve(h: np.ndarray, g: np.ndarray, diag: np.ndarray) -> np.ndarray:

@@ -356,17 +356,6 @@ class DaemonConfig:
         return (PerformerConfig(single_performer_name(self.calibration), Path(self.calibration), subject=None),)
 
 
-def usable_cores() -> int:
-    """The cores this process may run on (its CPU affinity, which taskset and container limits narrow), else the
-    machine's."""
-    import os
-
-    try:
-        return len(os.sched_getaffinity(0))
-    except (AttributeError, OSError):
-        return os.cpu_count() or 1
-
-
 def worker_count(config: DaemonConfig, cores: int) -> int:
     """How many frame-path processes serve ``config`` on a machine of ``cores`` cores: ``workers`` (0: one per
     core), never more than the performers (the single-calibration form is always one)."""

@@ -235,6 +235,30 @@ def test_fit_is_deterministic():
     np.testing.assert_array_equal(a.divergence, b.divergence)
 
 
+
+@pytest.mark.parametrize("masked", [False, True])
+def test_threads_share_the_blocks_and_give_the_same_bits(masked):
+    """Threads take contiguous runs of the column blocks; each block keeps its share of the next B update and
+    the shares are added in block order, so any number of threads gives the single thread's factorisation bit
+    for bit (a sum in the order the threads finish, or per thread, would differ in the last float32 bits)."""
+    from streamer.core import nmf
+
+    m = noisy_matrix(n=40, m=900)
+    mask = random_mask(m.shape) if masked else None
+    data = np.where(mask, m, np.nan) if masked else m
+    # 64-column blocks (the smallest): 15 of them, so 2 and 4 threads split them unevenly.
+    fits = [fit_nmf(data, 5, mask=mask, max_iter=40, tol=0, block_bytes=1, threads=t) for t in (1, 2, 4)]
+    for other in fits[1:]:
+        np.testing.assert_array_equal(other.basis, fits[0].basis)
+        np.testing.assert_array_equal(other.weights, fits[0].weights)
+        np.testing.assert_array_equal(other.divergence, fits[0].divergence)
+    sweep = nmf._Sweep(m, None, *nmf.nndsvda_init(m, 5), np.dtype(np.float32), 1)
+    assert len(sweep.blocks) == 15
+    sweep.share(None, 4)
+    assert [len(run) for run in sweep.runs] == [4, 4, 3, 4]
+    assert [k for run in sweep.runs for k in run] == sweep.blocks
+
+
 # ------------------------------------------------------------------------------------------- fit: bad input
 @pytest.mark.parametrize("problem", ["negative", "nan", "inf", "rank0", "rank_high", "vector", "mask_shape",
                                      "init_shape", "init_negative"])
