@@ -425,7 +425,7 @@ def build_performer(config: DaemonConfig, performer) -> PerformerSetup:
         rig_name = None
     solver = mesh = None
     if rig_name is not None:
-        solver, mesh = build_solver(rig_name, calibration)
+        solver, mesh = build_solver(rig_name, calibration, intact=config.intact)
     rate = config.rate if performer.rate is None else performer.rate
     region_rates = {**config.region_rates, **performer.region_rates}
     pipeline = Pipeline(calibration, rate=rate, region_rates=region_rates or None, stats=config.stats,
@@ -446,9 +446,10 @@ def build_pipeline(config: DaemonConfig):
     return setup.pipeline, setup.mesh, setup.regions, setup.units
 
 
-def build_solver(rig_name: str, calibration):
+def build_solver(rig_name: str, calibration, intact: bool = False):
     """The rig's contraction solver for this calibration (the rig adapted to the performer when the calibration
-    holds an adaptation for it), and the preview mesh (see :mod:`formats.wire`)."""
+    holds an adaptation for it; with ``intact``, its results scaled back where they would tear the face), and the
+    preview mesh (see :mod:`formats.wire`)."""
     from streamer.core.adaptation import performer_rig
     from streamer.core.solve import ContractionSolver
     from streamer.rigs import load_rig
@@ -456,7 +457,13 @@ def build_solver(rig_name: str, calibration):
     rig, status = performer_rig(load_rig(rig_name), calibration.rig_adaptation)
     log.info("rig %s: %s", rig.name, status)
     solver = ContractionSolver(rig, calibration.markers, calibration.neutral)
-    return solver, preview_mesh(rig, calibration, solver)
+    mesh = preview_mesh(rig, calibration, solver)
+    if intact:
+        from streamer.core.intact import IntactSolver
+        from streamer.faces import intact_limiter
+
+        solver = IntactSolver(solver, intact_limiter(rig))
+    return solver, mesh
 
 
 def preview_mesh(rig, calibration, solver=None) -> dict:

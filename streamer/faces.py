@@ -20,6 +20,7 @@ import numpy as np
 from streamer import render
 from streamer.core.solve import ContractionSolver
 from streamer.core.solved import SolvedTake, solve_take
+from streamer.core.intact import IntactLimiter, IntactSolver
 from streamer.core.meshcheck import MeshChecker
 from streamer.core.warp import EyeGuard, marker_warp
 from streamer.errors import UsageError
@@ -202,6 +203,33 @@ def intact(rig, vertices) -> np.ndarray:
     return skin_checker(rig).hold_intact(lid_guard(rig).apply(vertices))
 
 
+def intact_limiter(rig) -> IntactLimiter:
+    """The rig's :class:`~streamer.core.intact.IntactLimiter`, made once per rig: it checks the face as the
+    pictures deform it (:func:`deform`, then the lid guard), and a channel's influence on a vertex is how far it
+    moves it over the larger end of its range (the jaw's rotation: its weight there times its distance from the
+    hinge's axis)."""
+    return _made_once(_LIMITERS, rig, _make_limiter)
+
+
+def _make_limiter(rig) -> IntactLimiter:
+    field = rig.mesh_field
+    ranges = rig.ranges
+    reach = np.maximum(np.abs(ranges[:, 0]), np.abs(ranges[:, 1]))
+    n_muscles = len(field.muscles)
+    influence = np.zeros((len(rig.channels), len(rig.vertices)))
+    influence[:n_muscles] = np.linalg.norm(field.directions, axis=2) * reach[:n_muscles, None]
+    if field.jaw is not None:
+        rel = rig.vertices - field.jaw.pivot
+        from_axis = np.linalg.norm(rel - (rel @ field.jaw.axis)[:, None] * field.jaw.axis, axis=1)
+        influence[-1] = field.jaw_weights * reach[-1] * from_axis
+    guard = lid_guard(rig)
+    rest = np.clip(0.0, ranges[:, 0], ranges[:, 1])
+    return IntactLimiter(skin_checker(rig), lambda q: guard.apply(deform(rig, q)), rest, influence)
+
+
+_LIMITERS: dict = {}
+
+
 def rig_scene(rig, contractions, markers: bool = False) -> Scene:
     """``rig`` deformed by ``contractions`` (C,) as every picture draws it (:func:`intact`); with ``markers`` its
     first marker set drawn on the face."""
@@ -381,10 +409,11 @@ class TakeFaces:
 
 
 def solve_faces(take, calibration, rigs, rates, neutral: tuple[int, int] | None = None,
-                drive: str = "muscles") -> TakeFaces:
+                drive: str = "muscles", intact: bool = False) -> TakeFaces:
     """``take`` exaggerated at each of ``rates`` with ``calibration`` and solved on each of ``rigs`` that has a
     marker set for it; the first rig must have one (``neutral``: frames to re-capture the neutral pose from).
-    ``drive``: how solved rigs are drawn (:data:`DRIVES`)."""
+    ``drive``: how solved rigs are drawn (:data:`DRIVES`); ``intact``: every frame's contractions scaled back
+    where they would tear the rig's face (:func:`intact_limiter`)."""
     if drive not in DRIVES:
         raise UsageError(f"drive must be one of {', '.join(DRIVES)}, got {drive!r}")
     solvable = [can_solve(rig, calibration.markers) for rig in rigs]
@@ -400,6 +429,8 @@ def solve_faces(take, calibration, rigs, rates, neutral: tuple[int, int] | None 
                 row.append(RigFaces(channel_map=channel_map(rigs[0].channels, rig, rigs[0].ranges)))
                 continue
             solver = ContractionSolver(rig, calibration.markers, calibration.neutral)
+            if intact:
+                solver = IntactSolver(solver, intact_limiter(rig))
             solved = solve_take(take, calibration, solver, rate, neutral)
             row.append(RigFaces(solved=solved,
                                 original=np.array([solver.targets(f) for f in solved.original_head]),

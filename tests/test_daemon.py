@@ -190,6 +190,43 @@ def test_replay_through_the_daemon_equals_exaggerate(tmp_path):
     assert np.nanmax(np.abs(expected - take.reorder(calibration.markers).frames)) > 1.0
 
 
+def test_intact_contractions_live_equal_the_offline_limited_solve(tmp_path):
+    """``serve --intact``: the muscles the daemon sends are the offline solve's through the same limiter, frame for
+    frame, on an excerpt where the limiter acts (at Θ 2 the jaw's widest openings tear the face as solved)."""
+    from streamer.core.adaptation import performer_rig
+    from streamer.core.intact import IntactSolver
+    from streamer.core.solve import ContractionSolver
+    from streamer.faces import intact_limiter
+    from streamer.rigs import load_rig
+
+    files = live_files()
+    take, calibration = files["excerpt"], files["calibration_obj"]
+    rig, _ = performer_rig(load_rig("streamer-face"), calibration.rig_adaptation)
+    solver = IntactSolver(ContractionSolver(rig, calibration.markers, calibration.neutral), intact_limiter(rig))
+    results = []
+    expected_output(take, calibration, 2.0, results=results, solver=solver)
+    expected = np.array([r.contractions for r in results])
+    assert solver.limited > 0              # the limiter acts on this excerpt, so the comparison means something
+    receiver = PythonOscReceiver()
+    daemon = DaemonProcess("-c", files["calibration"], "--stats", "frozen", "--rate", "2", "--intact",
+                           "--osc-in", "127.0.0.1:0", "--ws", "127.0.0.1:0", "--osc-out", receiver.address,
+                           "--input-backlog", "256")
+    try:
+        replay(files["take"], daemon.osc_in)
+        wait_for(lambda: len(receiver.markers()) >= take.n_frames, 30, what="every frame")
+        status = daemon.status()
+    finally:
+        code, _ = daemon.stop()
+        receiver.close()
+        daemon.close()
+    assert code == 0 and status["rejected"] == {}
+    (performer,) = status["performers"].values()
+    assert performer["intact_limited"] == solver.limited
+    muscles = {args[0]: np.array(args[2:]) for address, args in receiver.messages if address == "/streamer/muscles"}
+    assert sorted(muscles) == list(take.frame_numbers)
+    np.testing.assert_allclose(np.array([muscles[n] for n in take.frame_numbers]), expected, atol=1e-5)
+
+
 def test_sigint_and_sigterm_stop_cleanly_and_flush_the_recorder(tmp_path):
     files = live_files()
     take = files["excerpt"].slice(0, 60)

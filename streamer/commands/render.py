@@ -101,6 +101,9 @@ def add_arguments(parser):
     take.add_argument("--drive", choices=faces.DRIVES, default=faces.DEFAULT_DRIVE,
                       help="markers (default): the mesh warped through the exaggerated markers, exact at each; "
                            "muscles: the mesh deformed by the solved contractions")
+    take.add_argument("--intact", action="store_true",
+                      help="--drive muscles: each frame's contractions scaled back where they would tear the "
+                           "face, so the picture needs no hold (as `streamer solve --intact`)")
     take.add_argument("--rate", type=float, default=1.5, metavar="THETA",
                       help="exaggeration rate for --frame/--frames (default 1.5)")
     take.add_argument("--rates", type=rate_list, default=list(DEFAULT_RATES), metavar="T1,T2,...",
@@ -199,8 +202,10 @@ def render_take(args, rigs, mode, out, view, platform) -> int:
     take, calibration, label, expression_frames = load_source_take(args, rigs)
     rigs = [adapted_to(rig, calibration) for rig in rigs]
     rates = list(args.rates) if mode == "grid" else [args.rate]
-    take_faces = faces.solve_faces(take, calibration, rigs, rates, args.neutral, drive=args.drive)
+    take_faces = faces.solve_faces(take, calibration, rigs, rates, args.neutral, drive=args.drive,
+                                   intact=args.intact)
     report = {"output": str(out), "source": label, "method": calibration.method, "drive": args.drive,
+              "intact": bool(args.intact),
               "rates": rates,
               "rigs": [r.name for r in rigs],
               "carried_by_channel_name": [r.name for r, f in zip(rigs, take_faces.faces[rates[0]]) if not f.solved]}

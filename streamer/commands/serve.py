@@ -33,6 +33,9 @@ def add_arguments(parser) -> None:
     parser.add_argument("--rig", help="rig for the muscle solve and the preview's face (built-in name or folder; "
                                       "default: the rig the calibration was adapted for; 'none' for markers only)")
     parser.add_argument("--rate", type=float, metavar="THETA", help="exaggeration rate (default 1.5)")
+    parser.add_argument("--intact", action="store_true", default=None,
+                        help="scale each frame's muscle contractions back where they would tear the rig's face, so "
+                             "engines receive an intact face (costs milliseconds on the frames it limits)")
     parser.add_argument("--region-rate", action="append", metavar="REGION=THETA", help="rate of one region")
     parser.add_argument("--param", action="append", metavar="NAME=VALUE", help="a method parameter")
     parser.add_argument("--stats", choices=("running", "frozen"),
@@ -121,7 +124,7 @@ def config_from_args(args):
         "vmc_map": args.vmc_map, "allowed_origins": tuple(args.allow_origin) if args.allow_origin else None,
         "record": args.record, "client_queue": args.client_queue, "input_backlog": args.input_backlog,
         "status_interval": args.status_interval, "input": args.input, "ws": args.ws, "realtime": args.realtime,
-        "workers": args.workers,
+        "workers": args.workers, "intact": args.intact,
     }
     return make_config(file_values, overrides)
 

@@ -1,6 +1,6 @@
 """The compiled per-frame kernels' warm-up.
 
-The per-frame kernels (projection, selective step, head fit, lip guard, muscle solve) are compiled by numba on
+The per-frame kernels (projection, selective step, head fit, lip guard, muscle solve, torn-skin test) are compiled by numba on
 first use and cached beside their modules (``__pycache__``; ``NUMBA_CACHE_DIR`` moves the cache, e.g. for a
 read-only install). Compiling them all takes about a minute of CPU; loading them from the cache about a second.
 A live daemon must not pay either on its first frame: :func:`warm_up` runs every kernel once, through the real
@@ -21,6 +21,7 @@ def warm_up() -> float:
 
     from streamer.core.calibration import calibrate
     from streamer.core.frames import MarkerFrame
+    from streamer.core.meshcheck import MeshChecker
     from streamer.core.pipeline import Pipeline
     from streamer.core.solve import ContractionSolver
     from streamer.core.synth import SynthConfig, synthesize
@@ -38,4 +39,6 @@ def warm_up() -> float:
         pipeline = Pipeline(cal, rate=1.5, stats=stats, solver=solver, fill_gaps=fill_gaps)
         for i, positions in enumerate(frames):
             pipeline.push(MarkerFrame(i, i / take.rate, positions))
+    # The torn-skin test of the contraction limiter (``serve --intact``).
+    MeshChecker(rig.vertices, rig.triangles, rig.deformable).faulty_vertices(rig.vertices)
     return time.perf_counter() - started

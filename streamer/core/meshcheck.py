@@ -20,6 +20,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import scipy.sparse as sp
+from numba import njit
 from scipy.sparse.csgraph import dijkstra
 
 from streamer.core.warp import LID_ZONE, eyeballs
@@ -145,6 +146,21 @@ class MeshChecker:
                 out.append((elements[bad], _inside, (centre, floor[bad])))
         return out
 
+    def faulty_vertices(self, vertices) -> np.ndarray:
+        """(V,) bool: the vertices of every element that is faulty by the hold's bounds (the elements
+        :meth:`hold_intact` would scale back). The triangles and edges in one compiled pass (a few per cent of
+        the time numpy's whole-array form takes on a rig's mesh: this runs many times a frame in
+        :class:`~streamer.core.intact.IntactLimiter`); the same decisions as :meth:`_faulty`, tested."""
+        v = np.ascontiguousarray(vertices, dtype=np.float64)
+        bad = np.zeros(len(v), dtype=np.bool_)
+        _mark_faulty_skin(v, self.triangles, self.rest_normals, float(np.cos(np.radians(HOLD_FLIP_DEGREES))),
+                          self.edges, self.rest_lengths, HOLD_STRETCH, bad)
+        for centre, elements, floor in self.lid_points:
+            inside = _inside(v[elements], centre, floor)
+            if inside.any():
+                bad[elements[inside].ravel()] = True
+        return bad
+
     def hold_intact(self, vertices) -> np.ndarray:
         """``vertices`` (V, 3) with every torn part of the skin scaled back toward the rest pose (a copy).
 
@@ -228,6 +244,28 @@ def _nearest_intact_bracket(test, rest, step, payload):
         if found.all():
             break
     return low, high
+
+
+@njit(cache=True)
+def _mark_faulty_skin(v, triangles, rest_normals, cos_limit, edges, rest_lengths, stretch, bad):
+    """Marks in ``bad`` the vertices of the triangles :func:`_flipped` and the edges :func:`_stretched` finds
+    (the same tests, written out element by element)."""
+    for i in range(triangles.shape[0]):
+        a, b, c = triangles[i, 0], triangles[i, 1], triangles[i, 2]
+        ux, uy, uz = v[b, 0] - v[a, 0], v[b, 1] - v[a, 1], v[b, 2] - v[a, 2]
+        wx, wy, wz = v[c, 0] - v[a, 0], v[c, 1] - v[a, 1], v[c, 2] - v[a, 2]
+        nx, ny, nz = uy * wz - uz * wy, uz * wx - ux * wz, ux * wy - uy * wx
+        length = np.sqrt(nx * nx + ny * ny + nz * nz)
+        dot = nx * rest_normals[i, 0] + ny * rest_normals[i, 1] + nz * rest_normals[i, 2]
+        if length == 0.0 or dot / max(length, 1e-300) < cos_limit:
+            bad[a] = bad[b] = bad[c] = True
+    for i in range(edges.shape[0]):
+        a, b = edges[i, 0], edges[i, 1]
+        dx, dy, dz = v[b, 0] - v[a, 0], v[b, 1] - v[a, 1], v[b, 2] - v[a, 2]
+        length = np.sqrt(dx * dx + dy * dy + dz * dz)
+        rest = rest_lengths[i]
+        if max(length / rest, rest / max(length, 1e-300)) > stretch:
+            bad[a] = bad[b] = True
 
 
 def _flipped(w, rest_normals, cos_limit):

@@ -233,10 +233,11 @@ def _evaluate_model(x, m, jawed, still_pos, still_jac, blend_ptr, blend_vertex, 
 
 
 @njit(cache=True)
-def _gauss_newton(targets, seen, x, ridge, tolerance, jaw_tolerance, max_rounds, static_normal, m, has_jaw, jawed,
-                  still_pos, still_jac, blend_ptr, blend_vertex, blend_weight, base_moving, dir_moving, weights_moving,
-                  jaw_low, jaw_span):
-    """The solve's Gauss-Newton rounds on the fast model (hinge frame), compiled; x (C,) is updated in place.
+def _gauss_newton(targets, seen, x, lower, upper, ridge, tolerance, jaw_tolerance, max_rounds, static_normal, m,
+                  has_jaw, jawed, still_pos, still_jac, blend_ptr, blend_vertex, blend_weight, base_moving, dir_moving,
+                  weights_moving, jaw_low, jaw_span):
+    """The solve's Gauss-Newton rounds on the fast model (hinge frame), compiled; x (C,) is updated in place, kept
+    within ``lower`` and ``upper`` (C,) (in the solve's units: 0 and 1 are each channel's range ends).
     Returns (rounds, steps). The same subproblem and stopping rule as :meth:`ContractionSolver.solve`. ``has_jaw``:
     the last channel is the jaw; ``jawed``: it moves some of the support vertices.
 
@@ -247,8 +248,6 @@ def _gauss_newton(targets, seen, x, ridge, tolerance, jaw_tolerance, max_rounds,
     c = x.size
     pos = np.empty((k, 3))
     jac = np.zeros((k, 3, c))
-    lower = np.zeros(c)
-    upper = np.ones(c)
     z = np.empty(c)
     hessian = np.empty((c, c))
     gradient0 = np.empty(c)
@@ -257,8 +256,8 @@ def _gauss_newton(targets, seen, x, ridge, tolerance, jaw_tolerance, max_rounds,
     for rounds in range(1, max_rounds + 1):
         _evaluate_model(x, m, jawed, still_pos, still_jac, blend_ptr, blend_vertex, blend_weight, base_moving,
                         dir_moving, weights_moving, jaw_low, jaw_span, pos, jac)
-        # Subproblem in the step d: min |a d + r|^2 + ridge |x + d|^2, 0 <= x + d <= 1; solved for z = x + d:
-        # hessian = a^T a + ridge I, gradient0 = a^T (r - a x).
+        # Subproblem in the step d: min |a d + r|^2 + ridge |x + d|^2, lower <= x + d <= upper; solved for
+        # z = x + d: hessian = a^T a + ridge I, gradient0 = a^T (r - a x).
         hessian[:, :] = static_normal
         gradient0[:] = 0.0
         for i in range(k):
@@ -539,8 +538,9 @@ class ContractionSolver:
                           y, seen) < 3:
             return self._low + self._span * self._x
         x = self._x.copy()
-        rounds, steps = _gauss_newton(y, seen, x, self._ridge, self._tolerance, self._jaw_tolerance,
-                                      self._max_rounds, self._static_normal(seen), *model.kernel_args)
+        rounds, steps = _gauss_newton(y, seen, x, self._zero01, self._one01, self._ridge, self._tolerance,
+                                      self._jaw_tolerance, self._max_rounds, self._static_normal(seen),
+                                      *model.kernel_args)
         self._x = x
         self.last_rounds, self.last_steps = rounds, steps
         return self._low + self._span * x
@@ -637,6 +637,21 @@ class ContractionSolver:
         self._x, self._working = x, working
         self.last_rounds, self.last_steps = rounds, steps
         return self._low + self._span * x
+
+    def solve_within(self, markers, low, high, start) -> np.ndarray:
+        """(C,) contractions for one frame as :meth:`solve` finds them, but each channel kept within ``low`` and
+        ``high`` (C,) (inside its range), starting from ``start`` (C,); the warm start of the next :meth:`solve`
+        stays what it was. For a caller that narrows the box after a solve
+        (:class:`~streamer.core.intact.IntactSolver`)."""
+        keep = (self._x, self._working, self._zero01, self._one01)
+        try:
+            self._zero01 = np.clip((np.asarray(low, dtype=np.float64) - self._low) / self._span, 0.0, 1.0)
+            self._one01 = np.clip((np.asarray(high, dtype=np.float64) - self._low) / self._span, self._zero01, 1.0)
+            start = np.clip(np.asarray(start, dtype=np.float64), self._low + self._span * self._zero01,
+                            self._low + self._span * self._one01)
+            return self.solve(markers, start=start)
+        finally:
+            self._x, self._working, self._zero01, self._one01 = keep
 
     @property
     def working_frame(self) -> np.ndarray:

@@ -242,6 +242,9 @@ class DaemonConfig:
             SCHED_RR), so that no other process on the machine delays a frame; the web side runs at a lower
             real-time priority. Needs CAP_SYS_NICE or an rtprio limit; without either the daemon says so and runs
             as usual.
+        intact: every frame's contractions scaled back where they would tear the rig's face
+            (:class:`~streamer.core.intact.IntactLimiter`), so what the engines receive describes an intact face.
+            Off by default: a frame it limits costs milliseconds (docs/performance.md).
         workers: frame-path processes the performers are split among (1: this process alone, as always; 0: one
             per core). Each worker runs a session of its own for its share of the performers and sends their outputs
             itself; this process stays the front (the input socket, the capture source, the page and /status).
@@ -279,12 +282,14 @@ class DaemonConfig:
     log_interval: float = 10.0
     realtime: bool = False
     workers: int = 1
+    intact: bool = False
 
     def __post_init__(self):
         if self.stats not in ("running", "frozen"):
             raise UsageError(f"stats must be 'running' or 'frozen', got {self.stats!r}")
-        if not isinstance(self.realtime, bool):
-            raise UsageError(f"realtime must be true or false, got {self.realtime!r}")
+        for name in ("realtime", "intact"):
+            if not isinstance(getattr(self, name), bool):
+                raise UsageError(f"{name} must be true or false, got {getattr(self, name)!r}")
         if isinstance(self.workers, bool) or not isinstance(self.workers, int) or not 0 <= self.workers <= 256:
             raise UsageError(f"workers must be a whole number from 0 (one per core) to 256, got {self.workers!r}")
         for name in ("client_queue", "input_backlog", "max_clients"):

@@ -847,6 +847,8 @@ class LiveSession:
                 "last_frame": p.last_number, "runs": p.runs, "senders": len(p.senders),
                 "latency_ms": {"processing": p.processing.summary(), "end_to_end": p.end_to_end.summary()},
                 "subject": p.subject, "mapping": p.mapping_status or None, "state": p.pipeline.state(),
+                # Frames whose contractions were cut back to keep the face intact (None: --intact is off).
+                "intact_limited": getattr(p.pipeline.solver, "limited", None),
             }
         first = next(iter(performers.values()))
         status = {

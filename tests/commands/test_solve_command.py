@@ -108,3 +108,34 @@ def test_animface_takes_at_rate_1_5_meet_the_fit_figure(name, frames, tmp_path, 
         ratios[fit] = summary["fit_rms_mm"] / summary["displacement_rms_mm"]
     assert ratios["adapted"] <= 0.35, ratios
     assert ratios["adapted"] < 0.8 * ratios["as built"], ratios
+
+
+def test_intact_contractions_describe_an_intact_face_and_are_counted(animface, tmp_path, capsys):
+    """The Jaw take's widest openings at Θ 2 (frames 300 to 420, as a C3D of their own): solved as they are, some
+    frames' contractions tear the adapted rig's face; with --intact none do, and the summary counts those limited."""
+    from streamer import faces
+    from streamer.core.adaptation import performer_rig
+    from streamer.formats.calibration import load_calibration
+    from streamer.formats.takes import read_take, write_take
+    from streamer.rigs import load_rig
+
+    whole = animface / "JawMoCap.c3d"
+    excerpt = tmp_path / "jaw-wide.c3d"
+    write_take(read_take(whole).slice(300, 420), excerpt)
+    cal = tmp_path / "cal.npz"
+    assert cli.main(["-q", "calibrate", str(whole), "-o", str(cal), "--neutral", "0:30",
+                     "--stable", "ForeHead_M,ForeHead_L,ForeHead_R,NoseTop"]) == 0
+    rig, _ = performer_rig(load_rig(), load_calibration(cal).rig_adaptation)
+    checker, guard = faces.skin_checker(rig), faces.lid_guard(rig)
+    torn, summaries = {}, {}
+    for side, flags in (("as solved", []), ("intact", ["--intact"])):
+        capsys.readouterr()
+        out = tmp_path / f"{side}.csv"
+        assert cli.main(["solve", str(excerpt), "-c", str(cal), "--rate", "2", *flags, "-o", str(out)]) == 0
+        summaries[side] = _last_json(capsys)
+        q = _read_csv(out)[1][:, 2:]
+        torn[side] = sum(checker.check(guard.apply(faces.deform(rig, row))).torn for row in q)
+    assert torn["as solved"] > 0 and torn["intact"] == 0, torn
+    assert summaries["as solved"]["intact_limited_frames"] is None
+    assert summaries["intact"]["intact_limited_frames"] >= torn["as solved"]
+    assert summaries["intact"]["frames"] == 120

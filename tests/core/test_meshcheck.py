@@ -96,3 +96,26 @@ def test_hold_takes_a_lid_out_of_its_eyeball():
     faults = check.check(held)
     assert not faults.torn
     assert np.linalg.norm(held[v] - centre) >= radius
+
+
+def test_faulty_vertices_are_the_holds_faulty_elements_vertices():
+    """The compiled pass decides as the hold's numpy tests do, on the rig's face torn in every way at once (many
+    channels at the top of their ranges) and at rest."""
+    import math
+
+    from streamer import faces
+    from streamer.core.meshcheck import HOLD_FLIP_DEGREES
+
+    rig = load_rig("streamer-face")
+    check = faces.skin_checker(rig)
+    lo, hi = rig.ranges[:, 0], rig.ranges[:, 1]
+    rng = np.random.default_rng(5)
+    torn_faces = 0
+    for q in [np.clip(0.0, lo, hi)] + [lo + np.sqrt(rng.random(len(lo))) * (hi - lo) for _ in range(3)]:
+        v = faces.lid_guard(rig).apply(faces.deform(rig, q))
+        expected = np.zeros(len(v), dtype=bool)
+        for elements, _, _ in check._faulty(v, math.cos(math.radians(HOLD_FLIP_DEGREES))):
+            expected[elements.ravel()] = True
+        np.testing.assert_array_equal(check.faulty_vertices(v), expected)
+        torn_faces += bool(expected.any())
+    assert torn_faces == 3

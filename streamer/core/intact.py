@@ -1,0 +1,169 @@
+"""Contractions that describe an intact face: the solve's result scaled back where the rig would tear.
+
+The rig's ranges keep each channel alone inside what leaves the face intact (``tools/build_rig.py``), but several
+channels together can still fold or tear the skin where none alone does. A picture holds such a face back vertex by
+vertex (:meth:`~streamer.core.meshcheck.MeshChecker.hold_intact`); an engine that receives the contractions has
+no such hold, so :class:`IntactLimiter` makes the contractions themselves intact: where the rig deformed by them
+(and the lid guard after it) has a faulty element by the hold's bounds, the channels that move the faulty part are
+cut back toward rest, each in proportion to how far it moves that part, by the one fraction nearest to 1 that
+leaves the face intact, and the channels that do not reach it are left as solved; :class:`IntactSolver` then
+solves the frame again within the narrowed box, so the other channels make up on the markers for what the cut took.
+Intact contractions pass through unchanged (the same array), so a take that never tears is solved exactly as
+without the limiter.
+
+Pure: arrays in, arrays out; the rig's deformation is a function handed in (the pictures' own, so that what is
+checked is what is drawn).
+"""
+
+from __future__ import annotations
+
+from typing import Callable
+
+import numpy as np
+
+from streamer.core.meshcheck import MeshChecker
+
+#: Rounds of scaling back: each cuts the channels that move the faulty part of the face in that round, each by
+#: its share. After them, whatever is still torn is scaled back with every moving channel alike (rest is intact).
+LIMIT_ROUNDS = 3
+#: The fraction's search: the largest intact of 1 - 2^-k (k from this down to 1), then bisection up to the next
+#: grid point; 2^-6 of a contraction's way is below what a face shows, and each test is a whole deformation.
+LIMIT_GRID = 6
+LIMIT_BISECTIONS = 4
+#: Solves again within the narrowed box after a cut (each followed by the limiter again).
+RESOLVE_ROUNDS = 2
+#: A channel whose reach over the faulty vertices is below this share of the farthest-reaching channel's is left
+#: as solved in that round.
+INFLUENCE_SHARE = 0.05
+
+
+class IntactLimiter:
+    """Scales solved contractions back to where the rig's face is intact (see the module's docstring).
+
+    Args:
+        checker: the rig's skin checker (its rest mesh, triangles, edges and eyeballs).
+        deform: contractions (C,) -> vertices (V, 3) as the pictures draw them before the hold (the rig's
+            deformation, then the lid guard).
+        rest: (C,) the contractions of the rest face (which is intact).
+        influence: (C, V) how far each channel moves each vertex over its range (any consistent unit).
+    """
+
+    def __init__(self, checker: MeshChecker, deform: Callable[[np.ndarray], np.ndarray], rest, influence):
+        self.checker = checker
+        self.deform = deform
+        self.rest = np.asarray(rest, dtype=np.float64)
+        #: (C, V) how far each channel moves each vertex over its range.
+        self.influence = np.asarray(influence, dtype=np.float64)
+        #: Frames (calls of :meth:`limit`) whose contractions were scaled back, and deformations evaluated.
+        self.limited = 0
+        self.deformations = 0
+
+    def faulty_vertices(self, contractions) -> np.ndarray:
+        """(V,) bool: the vertices of the elements that are faulty by the hold's bounds at ``contractions``."""
+        self.deformations += 1
+        return self.checker.faulty_vertices(self.deform(np.asarray(contractions, dtype=np.float64)))
+
+    def shares(self, faulty: np.ndarray, moving: np.ndarray) -> np.ndarray:
+        """(C,) in [0, 1]: how much each moving channel moves the ``faulty`` vertices, against the one that moves
+        them most (its largest displacement over them); below ``INFLUENCE_SHARE``, 0."""
+        reach = np.where(moving, self.influence[:, faulty].max(axis=1, initial=0.0), 0.0)
+        top = reach.max(initial=0.0)
+        if top <= 0.0:
+            return moving.astype(np.float64)
+        share = reach / top
+        return np.where(share > INFLUENCE_SHARE, share, 0.0)
+
+    def limit(self, contractions) -> np.ndarray:
+        """``contractions`` (C,), or a copy scaled back toward rest where they would tear the face.
+
+        Per round, each channel's way from rest is cut in proportion to how much it moves the faulty vertices
+        (:meth:`shares`): by ``(1 - f)`` times its share, ``f`` the fraction nearest to 1 that leaves the face
+        intact; so the channel that moves the torn part most gives up the most, one that barely reaches it
+        little, and one that does not reach it nothing. After ``LIMIT_ROUNDS`` rounds, every moving channel is
+        cut alike (at ``f = 0`` the face is at rest, which is intact)."""
+        q = np.asarray(contractions, dtype=np.float64)
+        bad = self.faulty_vertices(q)
+        if not bad.any():
+            return q
+        self.limited += 1
+        for round_ in range(LIMIT_ROUNDS + 1):
+            moving = q != self.rest
+            share = self.shares(bad, moving) if round_ < LIMIT_ROUNDS else moving.astype(np.float64)
+            q, bad = self._scaled_back(q, share)
+            if not bad.any():
+                return q
+        return self.rest.copy()      # not reached: the last round's search ends at an intact fraction or at rest
+
+    def _scaled_back(self, q: np.ndarray, share: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``q`` with each channel's way from rest cut by ``(1 - f) share``, ``f`` the intact fraction nearest to
+        1 the search finds (``LIMIT_*``; from the top, because a fault need not be monotone along the way), and
+        the faulty vertices there (none if ``f`` was found)."""
+        way = q - self.rest
+
+        def at(f: float) -> np.ndarray:
+            return self.rest + (1.0 - (1.0 - f) * share) * way
+
+        low, high, bad_low = 0.0, 0.5, None
+        for k in range(LIMIT_GRID, 0, -1):
+            f = 1.0 - 2.0 ** -k
+            bad = self.faulty_vertices(at(f))
+            if not bad.any():
+                low, high, bad_low = f, (1.0 if k == LIMIT_GRID else 1.0 - 2.0 ** -(k + 1)), bad
+                break
+        for _ in range(LIMIT_BISECTIONS):
+            mid = 0.5 * (low + high)
+            bad = self.faulty_vertices(at(mid))
+            if bad.any():
+                high = mid
+            else:
+                low, bad_low = mid, bad
+        if bad_low is None:
+            bad_low = self.faulty_vertices(at(low))
+        return at(low), bad_low
+
+
+class IntactSolver:
+    """A contraction solver whose every result describes an intact face.
+
+    Each frame is solved as usual; where the result would tear the face, the :class:`IntactLimiter` cuts the
+    channels back, and the frame is solved again with each cut channel's box narrowed to where it was cut (the
+    others free to make up for it on the markers), then limited again; ``RESOLVE_ROUNDS`` times at most, so the
+    markers lose no more of the fit than the cut takes. The solver's own warm start stays its unlimited solution
+    (the next frame is solved from where the markers put it). Everything but :meth:`solve` and
+    :meth:`solve_take` is the solver's."""
+
+    def __init__(self, solver, limiter: IntactLimiter):
+        self.solver = solver
+        self.limiter = limiter
+        #: Frames whose contractions were cut back.
+        self.limited = 0
+
+    def __getattr__(self, name):
+        return getattr(self.solver, name)
+
+    def solve(self, markers, start=None) -> np.ndarray:
+        solved = self.solver.solve(markers, start)
+        out = self.limiter.limit(solved)
+        if out is solved:
+            return solved
+        self.limited += 1
+        rest = self.limiter.rest
+        low, high = self.solver.ranges[:, 0].copy(), self.solver.ranges[:, 1].copy()
+        for _ in range(RESOLVE_ROUNDS):
+            cut = out != solved
+            above = cut & (solved > rest)
+            below = cut & (solved < rest)
+            high[above] = np.minimum(high[above], out[above])
+            low[below] = np.maximum(low[below], out[below])
+            solved = self.solver.solve_within(markers, low, high, start=out)
+            out = self.limiter.limit(solved)
+            if out is solved:
+                break
+        return out
+
+    def solve_take(self, frames) -> np.ndarray:
+        frames = np.asarray(frames, dtype=np.float64)
+        out = np.empty((len(frames), len(self.solver.channels)))
+        for t, frame in enumerate(frames):
+            out[t] = self.solve(frame)
+        return out

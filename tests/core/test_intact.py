@@ -1,0 +1,126 @@
+"""streamer/core/intact.py: contractions that would tear the face are scaled back, only where they tear, to
+nearly as far as the face stays intact; intact ones pass through untouched."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from streamer.core.intact import LIMIT_BISECTIONS, IntactLimiter, IntactSolver
+from streamer.core.meshcheck import MeshChecker
+
+
+def two_sheets():
+    """Two 3 x 3 grids (two triangles a square, facing +z), the second 10 units along x: channel 0 drags the
+    first grid's centre vertex along +x (past its neighbours it folds the grid), channel 1 lifts the second's
+    centre along z (harmless)."""
+    xy = np.array([(x, y) for y in range(3) for x in range(3)], dtype=np.float64)
+    grid = np.column_stack([xy, np.zeros(9)])
+    vertices = np.concatenate([grid, grid + [10.0, 0.0, 0.0]])
+    tris = []
+    for base in (0, 9):
+        for y in range(2):
+            for x in range(2):
+                a = base + 3 * y + x
+                tris += [(a, a + 1, a + 4), (a, a + 4, a + 3)]
+    directions = np.zeros((2, 18, 3))
+    directions[0, 4, 0] = 1.0
+    directions[1, 13, 2] = 1.0
+
+    def deform(q):
+        return vertices + np.einsum("c,cvd->vd", q, directions)
+
+    checker = MeshChecker(vertices, np.array(tris), np.ones(18, bool))
+    influence = np.linalg.norm(directions, axis=2)
+    return IntactLimiter(checker, deform, np.zeros(2), influence), deform, checker
+
+
+def largest_intact_drag(limiter):
+    """The largest drag of channel 0 (channel 1 at rest) that no element is faulty at, by a fine scan."""
+    scan = np.linspace(0.0, 2.0, 2001)
+    intact = [not limiter.faulty_vertices(np.array([x, 0.0])).any() for x in scan]
+    return scan[np.argmin(intact) - 1]
+
+
+def test_intact_contractions_pass_through_with_one_deformation():
+    limiter, _, _ = two_sheets()
+    q = np.array([0.3, 0.5])
+    before = limiter.deformations
+    np.testing.assert_array_equal(limiter.limit(q), q)
+    assert limiter.deformations == before + 1 and limiter.limited == 0
+
+
+def test_only_the_channel_that_tears_is_scaled_back_and_nearly_as_far_as_it_can_go():
+    limiter, deform, checker = two_sheets()
+    q = np.array([2.0, 0.5])                      # the drag folds the first grid; the lift is harmless
+    assert checker.check(deform(q)).torn
+    out = limiter.limit(q)
+    assert out[1] == 0.5                          # the second grid's channel moves nothing that tears: untouched
+    assert 0.0 < out[0] < 2.0
+    assert not limiter.faulty_vertices(out).any()
+    assert not checker.check(deform(out)).torn
+    # Within the search's resolution of the largest intact drag: the bracket below 1/2 of the way, halved
+    # LIMIT_BISECTIONS times.
+    best = largest_intact_drag(limiter)
+    assert best - 2.0 * 0.5 / 2 ** LIMIT_BISECTIONS - 1e-3 <= out[0] <= best + 1e-3
+    assert limiter.limited == 1
+    # The pictures' hold has nothing left to do on the limited face.
+    np.testing.assert_array_equal(checker.hold_intact(deform(out)), deform(out))
+
+
+def test_a_drag_far_past_the_fold_is_still_scaled_back_to_an_intact_face():
+    limiter, deform, checker = two_sheets()
+    # Twenty units: every grid point of the search (down to half the way) folds the sheet, so the bisection
+    # below half the way finds the fraction, coarser than near the top.
+    out = limiter.limit(np.array([20.0, 0.0]))
+    assert not checker.check(deform(out)).torn
+    assert 0.0 < out[0] <= largest_intact_drag(limiter) + 1e-3
+    assert out[1] == 0.0
+
+
+@pytest.fixture(scope="module")
+def rig_limiter():
+    from streamer.faces import intact_limiter, lid_guard, skin_checker, deform
+    from streamer.rigs import load_rig
+
+    rig = load_rig("streamer-face")
+    return rig, intact_limiter(rig), (lambda q: lid_guard(rig).apply(deform(rig, q))), skin_checker(rig)
+
+
+def test_on_the_rig_combinations_that_tear_come_back_intact_and_between_rest_and_the_solve(rig_limiter):
+    rig, limiter, drawn, checker = rig_limiter
+    lo, hi = rig.ranges[:, 0], rig.ranges[:, 1]
+    rest = np.clip(0.0, lo, hi)
+    rng = np.random.default_rng(1)
+    torn_inputs = 0
+    for _ in range(4):
+        q = rest + np.sqrt(rng.random(len(lo))) * (hi - rest)      # many channels high at once: tears
+        torn_inputs += checker.check(drawn(q)).torn
+        out = limiter.limit(q)
+        assert not checker.check(drawn(out)).torn
+        np.testing.assert_array_equal(checker.hold_intact(drawn(out)), drawn(out))
+        # Each channel kept on its way from rest to the solve, never pushed past it or the other way.
+        assert np.all((out - rest) * (q - rest) >= 0) and np.all(np.abs(out - rest) <= np.abs(q - rest))
+    assert torn_inputs == 4
+
+
+def test_the_solver_keeps_its_own_warm_start_and_every_frame_comes_back_intact(rig_limiter, animface):
+    """The Jaw take's widest openings at Θ 2 (frames 300 to 420), solved with and without the limiter: the
+    limited frames are intact, the others are the plain solve's exactly (the warm start is the solver's own)."""
+    from streamer.core.calibration import calibrate
+    from streamer.core.solve import ContractionSolver
+    from streamer.core.solved import solve_take
+    from streamer.formats.takes import read_take
+
+    rig, limiter, drawn, checker = rig_limiter
+    take = read_take(animface / "JawMoCap.c3d")
+    cal = calibrate(take, stable="ForeHead_M,ForeHead_L,ForeHead_R,NoseTop", neutral=(0, 30))
+    excerpt = take.slice(300, 420)
+    plain = solve_take(excerpt, cal, ContractionSolver(rig, cal.markers, cal.neutral), 2.0).contractions
+    limited = solve_take(excerpt, cal, IntactSolver(ContractionSolver(rig, cal.markers, cal.neutral), limiter),
+                         2.0).contractions
+    torn = np.array([checker.check(drawn(q)).torn for q in plain])
+    assert torn.any()                                  # the test means something: some frames tear
+    assert not any(checker.check(drawn(q)).torn for q in limited)
+    intact_by_hold = np.array([not limiter.faulty_vertices(q).any() for q in plain])
+    np.testing.assert_array_equal(limited[intact_by_hold], plain[intact_by_hold])

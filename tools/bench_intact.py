@@ -1,0 +1,93 @@
+#!/usr/bin/env python3
+"""What making the solved contractions intact costs and changes: every frame of both shared takes, Θ 1 and 2.
+
+    OPENBLAS_NUM_THREADS=1 .venv/bin/python tools/bench_intact.py [--every 1]
+
+Each AnimFace take is calibrated here with defaults (as ``streamer calibrate`` does), exaggerated and solved on
+the project's rig adapted to it, twice in the same process: by the contraction solver alone (the peer) and by it
+with :class:`streamer.core.intact.IntactLimiter` after it (``streamer solve --intact``). Per side: the frames
+whose contractions tear the face (the rig deformed by them, then the lid guard, checked by
+``MeshChecker.check``), the frames the pictures' hold would still move (``hold_intact``: by its tighter bounds),
+the markers' fit (``fit_figures``: root mean square distance between the markers the contractions produce and the
+exaggerated markers, mm), and the solve's wall time per frame (p50 / p99). For the limited side also the frames
+it cut back and the largest change of a channel (the cut, or the re-solve making up for it) as a share of its range.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parent.parent
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--every", type=int, default=1, help="check every Nth frame's face (default: all)")
+    args = parser.parse_args(argv)
+
+    import numpy as np
+
+    from streamer import faces
+    from streamer.core.adaptation import performer_rig
+    from streamer.core.calibration import calibrate
+    from streamer.core.intact import IntactSolver
+    from streamer.core.solve import ContractionSolver
+    from streamer.core.solved import fit_figures, solve_take
+    from streamer.core.take import unit_scale
+    from streamer.formats.takes import read_take
+    from streamer.rigs import load_rig
+
+    class Timed:
+        """The solver with each frame's solve timed."""
+
+        def __init__(self, solver):
+            self.solver, self.seconds = solver, []
+
+        def __getattr__(self, name):
+            return getattr(self.solver, name)
+
+        def solve(self, markers, start=None):
+            t0 = time.perf_counter()
+            out = self.solver.solve(markers, start)
+            self.seconds.append(time.perf_counter() - t0)
+            return out
+
+    print("| take | Θ | side | frames checked | torn | held by the pictures | fit rms mm | solve p50 / p99 ms "
+          "| limited | largest change (share of range) |")
+    print("|---|---|---|---|---|---|---|---|---|---|")
+    for name in ("JawMoCap", "CheeksMoCap"):
+        take = read_take(REPO / "tests" / "data" / "animface" / f"{name}.c3d")
+        calibration = calibrate(take, rig=load_rig())
+        rig, _ = performer_rig(load_rig(), calibration.rig_adaptation)
+        checker, guard, limiter = faces.skin_checker(rig), faces.lid_guard(rig), faces.intact_limiter(rig)
+        scale = unit_scale(calibration.units, "mm")
+        span = rig.ranges[:, 1] - rig.ranges[:, 0]
+        for rate in (1.0, 2.0):
+            solved = {}
+            for side in ("solver alone", "with the limiter"):
+                base = ContractionSolver(rig, calibration.markers, calibration.neutral)
+                intact = IntactSolver(base, limiter)
+                timed = Timed(base if side == "solver alone" else intact)
+                result = solve_take(take, calibration, timed, rate)
+                solved[side] = result.contractions
+                torn = held = 0
+                for q in result.contractions[::args.every]:
+                    before = guard.apply(faces.deform(rig, q))
+                    torn += checker.check(before).torn
+                    held += bool(np.abs(checker.hold_intact(before) - before).max() > 0)
+                fit = fit_figures(result, base).fit_rms * scale
+                ms = f"{1e3 * np.median(timed.seconds):.2f} / {1e3 * np.percentile(timed.seconds, 99):.2f}"
+                extra = "| |"
+                if side != "solver alone":
+                    cut = np.abs(solved["solver alone"] - result.contractions) / span
+                    extra = f"| {intact.limited} | {cut.max():.2f} |"
+                checked = len(result.contractions[::args.every])
+                print(f"| {name} | {rate:g} | {side} | {checked} | {torn} | {held} | {fit:.3f} "
+                      f"| {ms} {extra}", flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
