@@ -4,13 +4,16 @@
     OPENBLAS_NUM_THREADS=1 .venv/bin/python tools/bench_intact.py [--every 1]
 
 Each AnimFace take is calibrated here with defaults (as ``streamer calibrate`` does), exaggerated and solved on
-the project's rig adapted to it, twice in the same process: by the contraction solver alone (the peer) and by it
-with :class:`streamer.core.intact.IntactLimiter` after it (``streamer solve --intact``). Per side: the frames
-whose contractions tear the face (the rig deformed by them, then the lid guard, checked by
-``MeshChecker.check``), the frames the pictures' hold would still move (``hold_intact``: by its tighter bounds),
-the markers' fit (``fit_figures``: root mean square distance between the markers the contractions produce and the
-exaggerated markers, mm), and the solve's wall time per frame (p50 / p99). For the limited side also the frames
-it cut back and the largest change of a channel (the cut, or the re-solve making up for it) as a share of its range.
+the project's rig adapted to it, in the same process: by the contraction solver alone (the peer) and by it
+through :class:`streamer.core.intact.IntactSolver` (``streamer solve --intact``), and a third time through it
+with one re-solve in the narrowed box after each cut (``resolve_rounds=1``). Per side: the frames whose
+contractions tear the face (the rig deformed by them, then the lid guard, checked by ``MeshChecker.check``), the
+frames the pictures' hold would still move (``hold_intact``: by its tighter bounds), the markers' fit
+(``fit_figures``: root mean square distance between the markers the contractions produce and the exaggerated
+markers, mm), the solve's wall time per frame (p50 / p99), and how far the contractions move from one frame to
+the next (the largest channel's step as a share of its range, p99 and max). For the limited side also the frames
+it cut back and the largest change of a channel (the cut, or the re-solve making up for it) as a share of its
+range.
 """
 
 from __future__ import annotations
@@ -20,6 +23,8 @@ import time
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parent.parent
+#: The sides, and the limited ones' re-solves after a cut (IntactSolver's resolve_rounds).
+SIDES = {"solver alone": None, "with the limiter (--intact)": 0, "limiter, then solved again in the cut": 1}
 
 
 def main(argv=None) -> int:
@@ -55,8 +60,8 @@ def main(argv=None) -> int:
             return out
 
     print("| take | Θ | side | frames checked | torn | held by the pictures | fit rms mm | solve p50 / p99 ms "
-          "| limited | largest change (share of range) |")
-    print("|---|---|---|---|---|---|---|---|---|---|")
+          "| step p99 / max | limited | largest change (share of range) |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
     for name in ("JawMoCap", "CheeksMoCap"):
         take = read_take(REPO / "tests" / "data" / "animface" / f"{name}.c3d")
         calibration = calibrate(take, rig=load_rig())
@@ -66,9 +71,9 @@ def main(argv=None) -> int:
         span = rig.ranges[:, 1] - rig.ranges[:, 0]
         for rate in (1.0, 2.0):
             solved = {}
-            for side in ("solver alone", "with the limiter"):
+            for side in SIDES:
                 base = ContractionSolver(rig, calibration.markers, calibration.neutral)
-                intact = IntactSolver(base, limiter)
+                intact = IntactSolver(base, limiter, resolve_rounds=SIDES[side])
                 timed = Timed(base if side == "solver alone" else intact)
                 result = solve_take(take, calibration, timed, rate)
                 solved[side] = result.contractions
@@ -79,6 +84,10 @@ def main(argv=None) -> int:
                     held += bool(np.abs(checker.hold_intact(before) - before).max() > 0)
                 fit = fit_figures(result, base).fit_rms * scale
                 ms = f"{1e3 * np.median(timed.seconds):.2f} / {1e3 * np.percentile(timed.seconds, 99):.2f}"
+                # How far the contractions move from one frame to the next (the largest channel's, as a share of
+                # its range): a limiter that made them jump would show here.
+                step = (np.abs(np.diff(result.contractions, axis=0)) / span).max(axis=1)
+                ms += f" | {np.percentile(step, 99):.3f} / {step.max():.3f}"
                 extra = "| |"
                 if side != "solver alone":
                     cut = np.abs(solved["solver alone"] - result.contractions) / span

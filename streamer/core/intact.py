@@ -6,8 +6,9 @@ vertex (:meth:`~streamer.core.meshcheck.MeshChecker.hold_intact`); an engine tha
 no such hold, so :class:`IntactLimiter` makes the contractions themselves intact: where the rig deformed by them
 (and the lid guard after it) has a faulty element by the hold's bounds, the channels that move the faulty part are
 cut back toward rest, each in proportion to how far it moves that part, by the one fraction nearest to 1 that
-leaves the face intact, and the channels that do not reach it are left as solved; :class:`IntactSolver` then
-solves the frame again within the narrowed box, so the other channels make up on the markers for what the cut took.
+leaves the face intact, and the channels that do not reach it are left as solved (:class:`IntactSolver` can
+then solve the frame again within the narrowed box, so that the other channels make up on the markers for what
+the cut took; measured, and off by default: it makes the contractions jump).
 Intact contractions pass through unchanged (the same array), so a take that never tears is solved exactly as
 without the limiter.
 
@@ -27,11 +28,10 @@ from streamer.core.meshcheck import MeshChecker
 #: its share. After them, whatever is still torn is scaled back with every moving channel alike (rest is intact).
 LIMIT_ROUNDS = 3
 #: The fraction's search: the largest intact of 1 - 2^-k (k from this down to 1), then bisection up to the next
-#: grid point; 2^-6 of a contraction's way is below what a face shows, and each test is a whole deformation.
-LIMIT_GRID = 6
-LIMIT_BISECTIONS = 4
-#: Solves again within the narrowed box after a cut (each followed by the limiter again).
-RESOLVE_ROUNDS = 2
+#: grid point. Each test is a whole deformation and check (about a millisecond on the project's rig); a finer
+#: search (k from 6, 4 bisections) fitted the markers no better (docs/preview.md).
+LIMIT_GRID = 4
+LIMIT_BISECTIONS = 3
 #: A channel whose reach over the faulty vertices is below this share of the farthest-reaching channel's is left
 #: as solved in that round.
 INFLUENCE_SHARE = 0.05
@@ -126,15 +126,19 @@ class IntactSolver:
     """A contraction solver whose every result describes an intact face.
 
     Each frame is solved as usual; where the result would tear the face, the :class:`IntactLimiter` cuts the
-    channels back, and the frame is solved again with each cut channel's box narrowed to where it was cut (the
-    others free to make up for it on the markers), then limited again; ``RESOLVE_ROUNDS`` times at most, so the
-    markers lose no more of the fit than the cut takes. The solver's own warm start stays its unlimited solution
-    (the next frame is solved from where the markers put it). Everything but :meth:`solve` and
-    :meth:`solve_take` is the solver's."""
+    channels back. With ``resolve_rounds`` > 0 the frame is then solved again with each cut channel's box
+    narrowed to between rest and where it was cut (the others free to make up for it on the markers), and limited
+    again, that many times at most. That fits the markers better where it cuts, but makes the contractions jump:
+    a free channel can swing across its range between two frames to make up for a cut (measured in
+    docs/preview.md), which an engine shows as a pop; so the default is
+    0, the cut alone, whose frame-to-frame steps stay near the solve's own. The solver's own warm start stays its
+    unlimited solution (the next frame is solved from where the markers put it). Everything but :meth:`solve`
+    and :meth:`solve_take` is the solver's."""
 
-    def __init__(self, solver, limiter: IntactLimiter):
+    def __init__(self, solver, limiter: IntactLimiter, resolve_rounds: int = 0):
         self.solver = solver
         self.limiter = limiter
+        self.resolve_rounds = int(resolve_rounds)
         #: Frames whose contractions were cut back.
         self.limited = 0
 
@@ -149,12 +153,16 @@ class IntactSolver:
         self.limited += 1
         rest = self.limiter.rest
         low, high = self.solver.ranges[:, 0].copy(), self.solver.ranges[:, 1].copy()
-        for _ in range(RESOLVE_ROUNDS):
+        for _ in range(self.resolve_rounds):
             cut = out != solved
             above = cut & (solved > rest)
             below = cut & (solved < rest)
+            # A cut channel stays between rest and its cut: the re-solve may not carry it past rest to the
+            # other end of its range (a lip pushed out, cut, then pulled in: a jump across the range).
             high[above] = np.minimum(high[above], out[above])
+            low[above] = np.maximum(low[above], np.minimum(rest[above], out[above]))
             low[below] = np.maximum(low[below], out[below])
+            high[below] = np.minimum(high[below], np.maximum(rest[below], out[below]))
             solved = self.solver.solve_within(markers, low, high, start=out)
             out = self.limiter.limit(solved)
             if out is solved:

@@ -167,6 +167,41 @@ def test_take_frame_shows_the_contractions_the_pipeline_solves(tmp_path, short_t
     assert np.array_equal(png(via_take), png(via_csv))
 
 
+def test_take_frame_with_intact_shows_the_limited_contractions(tmp_path, short_take, capsys):
+    # At Θ 2 some frames of the smile tear the face as solved; --intact draws the contractions IntactSolver gives
+    # for the frame (the same picture as those contractions rendered from a file), not the torn ones held back.
+    from streamer.core.intact import IntactSolver
+    from streamer.core.pipeline import exaggerate_take
+    from streamer.core.solve import ContractionSolver
+    from streamer.rigs import load_rig
+
+    take_path, calib_path, take, calibration = short_take
+    rig = load_rig()
+    solved = {}
+    for side in ("plain", "intact"):
+        solver = ContractionSolver(rig, calibration.markers, calibration.neutral)
+        if side == "intact":
+            solver = IntactSolver(solver, faces.intact_limiter(rig))
+        results = []
+        exaggerate_take(take, calibration, 2.0, solver=solver, results=results)
+        solved[side] = np.array([r.contractions for r in results])
+    differs = np.flatnonzero(np.abs(solved["plain"] - solved["intact"]).max(axis=1) > 0.05)
+    assert len(differs), "no frame of the excerpt is limited at Θ 2"
+    frame = int(differs[0])
+    via_take = tmp_path / "take.png"
+    assert cli.main(["render", str(take_path), "-c", str(calib_path), "--drive", "muscles", "--rate", "2",
+                     "--intact", "--frame", str(frame), "--size", "80x96", "-o", str(via_take)]) == 0
+    assert '"intact": true' in capsys.readouterr().out.strip().splitlines()[-1]
+    pictures = {}
+    for side in ("plain", "intact"):
+        csv_path = write_contractions(tmp_path / f"{side}.csv", rig.channels, solved[side][frame:frame + 1])
+        pictures[side] = tmp_path / f"{side}.png"
+        assert cli.main(["render", "--contractions", str(csv_path), "--frame", "0", "--size", "80x96",
+                         "-o", str(pictures[side])]) == 0
+    assert np.array_equal(png(via_take), png(pictures["intact"]))
+    assert not np.array_equal(png(via_take), png(pictures["plain"]))
+
+
 def test_take_grid_layout_and_rates(tmp_path, short_take, capsys):
     take_path, calib_path, _, _ = short_take
     out = tmp_path / "grid.png"

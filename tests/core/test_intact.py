@@ -68,14 +68,14 @@ def test_only_the_channel_that_tears_is_scaled_back_and_nearly_as_far_as_it_can_
     np.testing.assert_array_equal(checker.hold_intact(deform(out)), deform(out))
 
 
-def test_a_drag_far_past_the_fold_is_still_scaled_back_to_an_intact_face():
+def test_a_drag_far_past_the_fold_goes_back_to_rest_and_leaves_the_rest_alone():
     limiter, deform, checker = two_sheets()
-    # Twenty units: every grid point of the search (down to half the way) folds the sheet, so the bisection
-    # below half the way finds the fraction, coarser than near the top.
-    out = limiter.limit(np.array([20.0, 0.0]))
+    # Twenty units: every fraction the search tests (down to half the way, then halves of the lower half down to
+    # 2^-(LIMIT_BISECTIONS + 1), 1.25 units) folds the sheet, so the channel goes to rest, which is intact.
+    out = limiter.limit(np.array([20.0, 0.5]))
+    assert 20.0 * 2.0 ** -(LIMIT_BISECTIONS + 1) > largest_intact_drag(limiter)
     assert not checker.check(deform(out)).torn
-    assert 0.0 < out[0] <= largest_intact_drag(limiter) + 1e-3
-    assert out[1] == 0.0
+    assert out[0] == 0.0 and out[1] == 0.5
 
 
 @pytest.fixture(scope="module")
@@ -104,7 +104,9 @@ def test_on_the_rig_combinations_that_tear_come_back_intact_and_between_rest_and
     assert torn_inputs == 4
 
 
-def test_the_solver_keeps_its_own_warm_start_and_every_frame_comes_back_intact(rig_limiter, animface):
+@pytest.mark.parametrize("resolve_rounds", [0, 1])
+def test_the_solver_keeps_its_own_warm_start_and_every_frame_comes_back_intact(rig_limiter, animface,
+                                                                               resolve_rounds):
     """The Jaw take's widest openings at Θ 2 (frames 300 to 420), solved with and without the limiter: the
     limited frames are intact, the others are the plain solve's exactly (the warm start is the solver's own)."""
     from streamer.core.calibration import calibrate
@@ -117,10 +119,16 @@ def test_the_solver_keeps_its_own_warm_start_and_every_frame_comes_back_intact(r
     cal = calibrate(take, stable="ForeHead_M,ForeHead_L,ForeHead_R,NoseTop", neutral=(0, 30))
     excerpt = take.slice(300, 420)
     plain = solve_take(excerpt, cal, ContractionSolver(rig, cal.markers, cal.neutral), 2.0).contractions
-    limited = solve_take(excerpt, cal, IntactSolver(ContractionSolver(rig, cal.markers, cal.neutral), limiter),
-                         2.0).contractions
+    intact = IntactSolver(ContractionSolver(rig, cal.markers, cal.neutral), limiter, resolve_rounds=resolve_rounds)
+    limited = solve_take(excerpt, cal, intact, 2.0).contractions
     torn = np.array([checker.check(drawn(q)).torn for q in plain])
     assert torn.any()                                  # the test means something: some frames tear
     assert not any(checker.check(drawn(q)).torn for q in limited)
     intact_by_hold = np.array([not limiter.faulty_vertices(q).any() for q in plain])
     np.testing.assert_array_equal(limited[intact_by_hold], plain[intact_by_hold])
+    assert intact.limited == int((~intact_by_hold).sum())
+    if resolve_rounds == 0:
+        # The cut alone only ever takes a channel part of its way back toward rest.
+        rest = limiter.rest
+        assert np.all((limited - rest) * (plain - rest) >= 0)
+        assert np.all(np.abs(limited - rest) <= np.abs(plain - rest))
