@@ -73,7 +73,7 @@ def main(argv=None) -> int:
             solved = {}
             for side in SIDES:
                 base = ContractionSolver(rig, calibration.markers, calibration.neutral)
-                intact = IntactSolver(base, limiter, resolve_rounds=SIDES[side])
+                intact = IntactSolver(base, limiter, resolve_rounds=SIDES[side] or 0)
                 timed = Timed(base if side == "solver alone" else intact)
                 result = solve_take(take, calibration, timed, rate)
                 solved[side] = result.contractions
