@@ -16,9 +16,6 @@ from __future__ import annotations
 
 import argparse
 import time
-from pathlib import Path
-
-REPO = Path(__file__).resolve().parent.parent
 
 
 def main(argv=None) -> int:
@@ -28,19 +25,14 @@ def main(argv=None) -> int:
 
     import numpy as np
 
+    from shared_takes import calibrated_takes
+
     from streamer import faces
-    from streamer.core.adaptation import performer_rig
-    from streamer.core.calibration import calibrate
-    from streamer.formats.takes import read_take
-    from streamer.rigs import load_rig
 
     print("| take | drive | Θ | frames | torn before | held | largest move mm | torn after "
           "| hold p50 / p99 ms | check p50 / p99 ms |")
     print("|---|---|---|---|---|---|---|---|---|---|")
-    for name in ("JawMoCap", "CheeksMoCap"):
-        take = read_take(REPO / "tests" / "data" / "animface" / f"{name}.c3d")
-        calibration = calibrate(take, rig=load_rig())
-        rig, _ = performer_rig(load_rig(), calibration.rig_adaptation)
+    for name, take, calibration, rig in calibrated_takes():
         checker, guard = faces.skin_checker(rig), faces.lid_guard(rig)
         frames = range(0, take.n_frames, args.every)
         for drive in faces.DRIVES:

@@ -20,9 +20,7 @@ from __future__ import annotations
 
 import argparse
 import time
-from pathlib import Path
 
-REPO = Path(__file__).resolve().parent.parent
 #: The sides, and the limited ones' re-solves after a cut (IntactSolver's resolve_rounds).
 SIDES = {"solver alone": None, "with the limiter (--intact)": 0, "limiter, then solved again in the cut": 1}
 
@@ -34,15 +32,13 @@ def main(argv=None) -> int:
 
     import numpy as np
 
+    from shared_takes import calibrated_takes
+
     from streamer import faces
-    from streamer.core.adaptation import performer_rig
-    from streamer.core.calibration import calibrate
     from streamer.core.intact import IntactSolver
     from streamer.core.solve import ContractionSolver
     from streamer.core.solved import fit_figures, solve_take
     from streamer.core.take import unit_scale
-    from streamer.formats.takes import read_take
-    from streamer.rigs import load_rig
 
     class Timed:
         """The solver with each frame's solve timed."""
@@ -62,10 +58,7 @@ def main(argv=None) -> int:
     print("| take | Θ | side | frames checked | torn | held by the pictures | fit rms mm | solve p50 / p99 ms "
           "| step p99 / max | limited | largest change (share of range) |")
     print("|---|---|---|---|---|---|---|---|---|---|---|")
-    for name in ("JawMoCap", "CheeksMoCap"):
-        take = read_take(REPO / "tests" / "data" / "animface" / f"{name}.c3d")
-        calibration = calibrate(take, rig=load_rig())
-        rig, _ = performer_rig(load_rig(), calibration.rig_adaptation)
+    for name, take, calibration, rig in calibrated_takes():
         checker, guard, limiter = faces.skin_checker(rig), faces.lid_guard(rig), faces.intact_limiter(rig)
         scale = unit_scale(calibration.units, "mm")
         span = rig.ranges[:, 1] - rig.ranges[:, 0]
