@@ -202,6 +202,8 @@ def render_take(args, rigs, mode, out, view, platform) -> int:
     take, calibration, label, expression_frames = load_source_take(args, rigs)
     rigs = [adapted_to(rig, calibration) for rig in rigs]
     rates = list(args.rates) if mode == "grid" else [args.rate]
+    if args.intact and args.drive != "muscles":
+        raise UsageError("--intact changes the solved contractions, which only --drive muscles draws")
     take_faces = faces.solve_faces(take, calibration, rigs, rates, args.neutral, drive=args.drive,
                                    intact=args.intact)
     report = {"output": str(out), "source": label, "method": calibration.method, "drive": args.drive,

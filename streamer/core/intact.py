@@ -45,14 +45,14 @@ class IntactLimiter:
         deform: contractions (C,) -> vertices (V, 3) as the pictures draw them before the hold (the rig's
             deformation, then the lid guard).
         rest: (C,) the contractions of the rest face (which is intact).
-        influence: (C, V) how far each channel moves each vertex over its range (any consistent unit).
+        influence: (C, V) how far each channel moves each vertex per unit of its contraction.
     """
 
     def __init__(self, checker: MeshChecker, deform: Callable[[np.ndarray], np.ndarray], rest, influence):
         self.checker = checker
         self.deform = deform
         self.rest = np.asarray(rest, dtype=np.float64)
-        #: (C, V) how far each channel moves each vertex over its range.
+        #: (C, V) how far each channel moves each vertex per unit of its contraction.
         self.influence = np.asarray(influence, dtype=np.float64)
         #: Frames (calls of :meth:`limit`) whose contractions were scaled back, and deformations evaluated.
         self.limited = 0
@@ -63,13 +63,14 @@ class IntactLimiter:
         self.deformations += 1
         return self.checker.faulty_vertices(self.deform(np.asarray(contractions, dtype=np.float64)))
 
-    def shares(self, faulty: np.ndarray, moving: np.ndarray) -> np.ndarray:
-        """(C,) in [0, 1]: how much each moving channel moves the ``faulty`` vertices, against the one that moves
-        them most (its largest displacement over them); below ``INFLUENCE_SHARE``, 0."""
-        reach = np.where(moving, self.influence[:, faulty].max(axis=1, initial=0.0), 0.0)
+    def shares(self, faulty: np.ndarray, way: np.ndarray) -> np.ndarray:
+        """(C,) in [0, 1]: how far each channel moves the ``faulty`` vertices at its contraction's ``way`` from
+        rest (its largest displacement over them), against the one that moves them most; below
+        ``INFLUENCE_SHARE``, 0. A channel that could move them far but is barely contracted moves them little."""
+        reach = self.influence[:, faulty].max(axis=1, initial=0.0) * np.abs(way)
         top = reach.max(initial=0.0)
         if top <= 0.0:
-            return moving.astype(np.float64)
+            return (way != 0.0).astype(np.float64)
         share = reach / top
         return np.where(share > INFLUENCE_SHARE, share, 0.0)
 
@@ -87,8 +88,8 @@ class IntactLimiter:
             return q
         self.limited += 1
         for round_ in range(LIMIT_ROUNDS + 1):
-            moving = q != self.rest
-            share = self.shares(bad, moving) if round_ < LIMIT_ROUNDS else moving.astype(np.float64)
+            way = q - self.rest
+            share = self.shares(bad, way) if round_ < LIMIT_ROUNDS else (way != 0.0).astype(np.float64)
             q, bad = self._scaled_back(q, share)
             if not bad.any():
                 return q
@@ -143,6 +144,10 @@ class IntactSolver:
         self.limited = 0
 
     def __getattr__(self, name):
+        # Only what this object lacks reaches here; "solver" itself (not yet set while a copy or an unpickling
+        # builds the object) and the special names must not recurse into it.
+        if name == "solver" or name.startswith("__"):
+            raise AttributeError(name)
         return getattr(self.solver, name)
 
     def solve(self, markers, start=None) -> np.ndarray:

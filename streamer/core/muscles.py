@@ -659,7 +659,7 @@ class MuscleField:
             # save on one face when the machine is busy.
             flat = self._flat_directions
             if flat is None:
-                flat = self._flat_directions = self.directions.reshape(m, -1)
+                flat = self._flat_directions = self.directions.reshape(m, self.points.size)
             return self.points + np.einsum("m,mk->k", q[:m], flat).reshape(self.points.shape), None
         moved = self.points + np.einsum("mn,mnd->nd", phi, self._own)
         if self._corrections is not None:

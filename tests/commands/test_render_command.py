@@ -200,6 +200,10 @@ def test_take_frame_with_intact_shows_the_limited_contractions(tmp_path, short_t
                          "-o", str(pictures[side])]) == 0
     assert np.array_equal(png(via_take), png(pictures["intact"]))
     assert not np.array_equal(png(via_take), png(pictures["plain"]))
+    # The marker view draws no contractions: --intact there would change nothing, so it is refused.
+    assert cli.main(["render", str(take_path), "-c", str(calib_path), "--drive", "markers", "--intact",
+                     "--frame", str(frame), "--size", "80x96", "-o", str(tmp_path / "m.png")]) == 2
+    assert "--drive muscles" in capsys.readouterr().err
 
 
 def test_take_grid_layout_and_rates(tmp_path, short_take, capsys):

@@ -132,3 +132,20 @@ def test_the_solver_keeps_its_own_warm_start_and_every_frame_comes_back_intact(r
         rest = limiter.rest
         assert np.all((limited - rest) * (plain - rest) >= 0)
         assert np.all(np.abs(limited - rest) <= np.abs(plain - rest))
+
+
+def test_the_solver_wrapper_copies_and_pickles_without_recursing_into_itself():
+    import copy
+    import pickle
+
+    limiter, _, _ = two_sheets()
+    limiter.deform = None                  # the toy's deformation is a closure, which does not pickle
+    solver = IntactSolver(ContractionsEcho(), limiter)
+    for twin in (copy.copy(solver), pickle.loads(pickle.dumps(solver))):
+        assert twin.channels == ("a", "b") and twin.limited == 0
+
+
+class ContractionsEcho:
+    """A stand-in solver with what the wrapper delegates (module level, so it pickles)."""
+
+    channels = ("a", "b")

@@ -259,6 +259,25 @@ def test_threads_share_the_blocks_and_give_the_same_bits(masked):
     assert [k for run in sweep.runs for k in run] == sweep.blocks
 
 
+def test_threads_give_the_same_bits_at_the_sizes_calibrate_runs(animface):
+    """The same at the real sizes: the Jaw take's selective rows (246 x 1,590, nine blocks of 177 columns, rank 8),
+    whose block products are large enough for the BLAS's own threading, which the single thread leaves on and
+    the shared sweep holds to one thread a block."""
+    from threadpoolctl import threadpool_limits
+
+    from streamer.core.methods import split_signs
+    from streamer.formats.takes import read_take
+
+    take = read_take(animface / "JawMoCap.c3d")
+    frames = take.frames - np.nanmean(take.frames[:30], axis=0)
+    m = split_signs(np.nan_to_num(frames.reshape(len(frames), -1)).T)
+    assert m.shape == (246, 1590)
+    with threadpool_limits(2, user_api="blas"):          # the BLAS may thread the single thread's products
+        fits = [fit_nmf(m, 8, max_iter=30, tol=0, threads=t) for t in (1, 2)]
+    np.testing.assert_array_equal(fits[1].basis, fits[0].basis)
+    np.testing.assert_array_equal(fits[1].weights, fits[0].weights)
+
+
 # ------------------------------------------------------------------------------------------- fit: bad input
 @pytest.mark.parametrize("problem", ["negative", "nan", "inf", "rank0", "rank_high", "vector", "mask_shape",
                                      "init_shape", "init_negative"])
