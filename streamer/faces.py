@@ -205,22 +205,23 @@ def intact(rig, vertices) -> np.ndarray:
 
 def intact_limiter(rig) -> IntactLimiter:
     """The rig's :class:`~streamer.core.intact.IntactLimiter`, made once per rig: it checks the face as the
-    pictures deform it (:func:`deform`, then the lid guard), and a channel's influence on a vertex is how far a
-    unit of it moves the vertex on the rest face (the jaw's rotation, per radian: its weight there times the
-    vertex's distance from the hinge's axis)."""
+    pictures deform it (:func:`deform`, then the lid guard), and a channel's influence on a vertex is how far it
+    moves the vertex on the rest face at the larger end of its range (the jaw's rotation: its weight there times
+    the vertex's distance from the hinge's axis, times the range's end)."""
     return _made_once(_LIMITERS, rig, _make_limiter)
 
 
 def _make_limiter(rig) -> IntactLimiter:
     field = rig.mesh_field
     ranges = rig.ranges
+    reach = np.maximum(np.abs(ranges[:, 0]), np.abs(ranges[:, 1]))
     n_muscles = len(field.muscles)
     influence = np.zeros((len(rig.channels), len(rig.vertices)))
-    influence[:n_muscles] = np.linalg.norm(field.directions, axis=2)
+    influence[:n_muscles] = np.linalg.norm(field.directions, axis=2) * reach[:n_muscles, None]
     if field.jaw is not None:
         rel = rig.vertices - field.jaw.pivot
         from_axis = np.linalg.norm(rel - (rel @ field.jaw.axis)[:, None] * field.jaw.axis, axis=1)
-        influence[-1] = field.jaw_weights * from_axis
+        influence[-1] = field.jaw_weights * reach[-1] * from_axis
     guard = lid_guard(rig)
     rest = np.clip(0.0, ranges[:, 0], ranges[:, 1])
     return IntactLimiter(skin_checker(rig), lambda q: guard.apply(deform(rig, q)), rest, influence)

@@ -5,7 +5,7 @@ channels together can still fold or tear the skin where none alone does. A pictu
 vertex (:meth:`~streamer.core.meshcheck.MeshChecker.hold_intact`); an engine that receives the contractions has
 no such hold, so :class:`IntactLimiter` makes the contractions themselves intact: where the rig deformed by them
 (and the lid guard after it) has a faulty element by the hold's bounds, the channels that move the faulty part are
-cut back toward rest, each in proportion to how far it moves that part, by the one fraction nearest to 1 that
+cut back toward rest, each in proportion to how far it can move that part, by the one fraction nearest to 1 that
 leaves the face intact, and the channels that do not reach it are left as solved (:class:`IntactSolver` can
 then solve the frame again within the narrowed box, so that the other channels make up on the markers for what
 the cut took; measured, and off by default: it makes the contractions jump).
@@ -45,14 +45,14 @@ class IntactLimiter:
         deform: contractions (C,) -> vertices (V, 3) as the pictures draw them before the hold (the rig's
             deformation, then the lid guard).
         rest: (C,) the contractions of the rest face (which is intact).
-        influence: (C, V) how far each channel moves each vertex per unit of its contraction.
+        influence: (C, V) how far each channel can move each vertex over its range (any consistent unit).
     """
 
     def __init__(self, checker: MeshChecker, deform: Callable[[np.ndarray], np.ndarray], rest, influence):
         self.checker = checker
         self.deform = deform
         self.rest = np.asarray(rest, dtype=np.float64)
-        #: (C, V) how far each channel moves each vertex per unit of its contraction.
+        #: (C, V) how far each channel can move each vertex over its range.
         self.influence = np.asarray(influence, dtype=np.float64)
         #: Frames (calls of :meth:`limit`) whose contractions were scaled back, and deformations evaluated.
         self.limited = 0
@@ -64,10 +64,14 @@ class IntactLimiter:
         return self.checker.faulty_vertices(self.deform(np.asarray(contractions, dtype=np.float64)))
 
     def shares(self, faulty: np.ndarray, way: np.ndarray) -> np.ndarray:
-        """(C,) in [0, 1]: how far each channel moves the ``faulty`` vertices at its contraction's ``way`` from
-        rest (its largest displacement over them), against the one that moves them most; below
-        ``INFLUENCE_SHARE``, 0. A channel that could move them far but is barely contracted moves them little."""
-        reach = self.influence[:, faulty].max(axis=1, initial=0.0) * np.abs(way)
+        """(C,) in [0, 1]: how far each moving channel (``way`` from rest not 0) can move the ``faulty`` vertices
+        over its range (its largest displacement over them), against the one that can move them most; below
+        ``INFLUENCE_SHARE``, 0.
+
+        By the range, not by the present contraction: weighed by the contraction, the shares change with every
+        frame's contractions and a channel drifts over the threshold and back, and the cut jumped with it (the
+        largest frame-to-frame step on Cheeks at Θ 1 twice as large; docs/preview.md)."""
+        reach = np.where(way != 0.0, self.influence[:, faulty].max(axis=1, initial=0.0), 0.0)
         top = reach.max(initial=0.0)
         if top <= 0.0:
             return (way != 0.0).astype(np.float64)
