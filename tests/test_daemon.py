@@ -464,6 +464,35 @@ def test_workers_in_the_config_file_and_the_flag(tmp_path):
             make_config(load_config(config), {})
 
 
+def test_intact_in_the_config_file_the_flag_and_every_worker(tmp_path):
+    import argparse
+
+    from streamer.commands.serve import add_arguments, config_from_args
+    from streamer.daemon import build_performer
+    from streamer.errors import UsageError
+    from streamer.live.config import load_config, make_config
+    from streamer.workers import worker_configs
+
+    files = live_files()
+    config = tmp_path / "c.toml"
+    performers = "".join(f'[performers.{n}]\ncalibration = "{files["calibration"]}"\n' for n in "ab")
+    config.write_text("intact = true\nworkers = 2\n" + performers)
+    made = make_config(load_config(config), {})
+    assert made.intact and all(c.intact for c in worker_configs(made, 2))
+    # Each performer's pipeline solves through the limiter, on its own solver.
+    solvers = [build_performer(made, p).pipeline.solver for p in made.performer_configs()]
+    assert all(type(s).__name__ == "IntactSolver" for s in solvers) and solvers[0].solver is not solvers[1].solver
+    parser = argparse.ArgumentParser()
+    add_arguments(parser)
+    assert config_from_args(parser.parse_args(["-c", str(files["calibration"]), "--intact"])).intact
+    assert not config_from_args(parser.parse_args(["-c", str(files["calibration"])])).intact
+    plain = make_config({}, {"calibration": files["calibration"]})
+    assert type(build_performer(plain, plain.performer_configs()[0]).pipeline.solver).__name__ == "ContractionSolver"
+    config.write_text('intact = "yes"\n' + performers)
+    with pytest.raises(UsageError, match="intact must be true or false"):
+        make_config(load_config(config), {})
+
+
 def _scheduling_policies(pid: int) -> dict[int, tuple[int, int]]:
     """{thread id: (scheduling policy, real-time priority)} of a process's threads, from /proc (fields 41 and 40 of
     each task's stat)."""
