@@ -81,9 +81,9 @@ class IntactLimiter:
     def limit(self, contractions) -> np.ndarray:
         """``contractions`` (C,), or a copy scaled back toward rest where they would tear the face.
 
-        Per round, each channel's way from rest is cut in proportion to how much it moves the faulty vertices
+        Per round, each channel's way from rest is cut in proportion to how far it can move the faulty vertices
         (:meth:`shares`): by ``(1 - f)`` times its share, ``f`` the fraction nearest to 1 that leaves the face
-        intact; so the channel that moves the torn part most gives up the most, one that barely reaches it
+        intact; so the channel that reaches the torn part most gives up the most, one that barely reaches it
         little, and one that does not reach it nothing. After ``LIMIT_ROUNDS`` rounds, every moving channel is
         cut alike (at ``f = 0`` the face is at rest, which is intact)."""
         q = np.asarray(contractions, dtype=np.float64)
