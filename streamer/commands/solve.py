@@ -29,9 +29,9 @@ from streamer.core.intact import IntactSolver
 from streamer.core.solve import ContractionSolver
 from streamer.core.solved import fit_figures, solve_take
 from streamer.core.take import unit_scale
+from streamer.faces import intact_limiter
 from streamer.formats.calibration import load_calibration
 from streamer.formats.contractions import write_contractions
-from streamer.faces import intact_limiter
 from streamer.formats.takes import read_take
 from streamer.rigs import DEFAULT_RIG, load_rig
 

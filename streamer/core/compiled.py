@@ -1,8 +1,8 @@
 """The compiled per-frame kernels' warm-up.
 
-The per-frame kernels (projection, selective step, head fit, lip guard, muscle solve, torn-skin test) are compiled by numba on
-first use and cached beside their modules (``__pycache__``; ``NUMBA_CACHE_DIR`` moves the cache, e.g. for a
-read-only install). Compiling them all takes about a minute of CPU; loading them from the cache about a second.
+The per-frame kernels (projection, selective step, head fit, lip guard, muscle solve, torn-skin test) are
+compiled by numba on first use and cached beside their modules (``__pycache__``; ``NUMBA_CACHE_DIR`` moves the
+cache, e.g. for a read-only install). Compiling them all takes about a minute of CPU; loading them from the cache about a second.
 A live daemon must not pay either on its first frame: :func:`warm_up` runs every kernel once, through the real
 code paths (a tiny synthetic performance on the built-in rig, with gaps, through ``calibrate``, ``Pipeline.push``
 with the muscle solve, frozen and running statistics, gap filling), so that every specialisation the live and
@@ -39,6 +39,8 @@ def warm_up() -> float:
         pipeline = Pipeline(cal, rate=1.5, stats=stats, solver=solver, fill_gaps=fill_gaps)
         for i, positions in enumerate(frames):
             pipeline.push(MarkerFrame(i, i / take.rate, positions))
-    # The torn-skin test of the contraction limiter (``serve --intact``).
-    MeshChecker(rig.vertices, rig.triangles, rig.deformable).faulty_vertices(rig.vertices)
+    # The torn-skin test of the contraction limiter (``serve --intact``), on one triangle: the kernel's types are
+    # the rig's, and building the rig's checker here would cost every daemon start, --intact or not.
+    triangle = np.array([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
+    MeshChecker(triangle, np.array([[0, 1, 2]]), np.ones(3, bool)).faulty_vertices(triangle)
     return time.perf_counter() - started

@@ -23,6 +23,7 @@ from typing import Callable
 import numpy as np
 
 from streamer.core.meshcheck import MeshChecker
+from streamer.core.solve import ContractionSolver
 
 #: Rounds of scaling back: each cuts the channels that move the faulty part of the face in that round, each by
 #: its share. After them, whatever is still torn is scaled back with every moving channel alike (rest is intact).
@@ -178,9 +179,5 @@ class IntactSolver:
                 break
         return out
 
-    def solve_take(self, frames) -> np.ndarray:
-        frames = np.asarray(frames, dtype=np.float64)
-        out = np.empty((len(frames), len(self.solver.channels)))
-        for t, frame in enumerate(frames):
-            out[t] = self.solve(frame)
-        return out
+    # The solver's own loop over the frames, calling this object's solve (delegated, it would call the solver's).
+    solve_take = ContractionSolver.solve_take

@@ -148,7 +148,7 @@ class MeshChecker:
 
     def faulty_vertices(self, vertices) -> np.ndarray:
         """(V,) bool: the vertices of every element that is faulty by the hold's bounds (the elements
-        :meth:`hold_intact` would scale back). The triangles and edges in one compiled pass (a few per cent of
+        :meth:`hold_intact` would scale back). The triangles and edges in one compiled pass (about a tenth of
         the time numpy's whole-array form takes on a rig's mesh: this runs many times a frame in
         :class:`~streamer.core.intact.IntactLimiter`); the same decisions as :meth:`_faulty`, tested."""
         v = np.ascontiguousarray(vertices, dtype=np.float64)
