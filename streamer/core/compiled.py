@@ -1,8 +1,8 @@
 """The compiled per-frame kernels' warm-up.
 
-The per-frame kernels (projection, selective step, head fit, lip guard, muscle solve, torn-skin test) are compiled
-by numba on first use and cached beside their modules (``__pycache__``; ``NUMBA_CACHE_DIR`` moves the cache, e.g.
-for a read-only install). Compiling them all takes about a minute of CPU; loading them from the cache about a
+The per-frame kernels (projection, selective step, head fit, lip guard, muscle solve, torn-skin test, a whole
+face's guarded muscle sums) are compiled by numba on first use and cached beside their modules (``__pycache__``;
+``NUMBA_CACHE_DIR`` moves the cache, e.g. for a read-only install). Compiling them all takes about a minute of CPU; loading them from the cache about a
 second. A live daemon must not pay either on its first frame: :func:`warm_up` runs every kernel once, through the
 real code paths (a tiny synthetic performance on the built-in rig, with gaps, through ``calibrate``,
 ``Pipeline.push`` with the muscle solve, frozen and running statistics, gap filling), so that every specialisation
@@ -21,7 +21,8 @@ def warm_up() -> float:
 
     from streamer.core.calibration import calibrate
     from streamer.core.frames import MarkerFrame
-    from streamer.core.meshcheck import MeshChecker
+    from streamer.core.meshcheck import MeshChecker, _mark_inside
+    from streamer.core.muscles import _guarded_row_sums
     from streamer.core.pipeline import Pipeline
     from streamer.core.solve import ContractionSolver
     from streamer.core.synth import SynthConfig, synthesize
@@ -43,4 +44,8 @@ def warm_up() -> float:
     # the rig's, and building the rig's checker here would cost every daemon start, --intact or not.
     triangle = np.array([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
     MeshChecker(triangle, np.array([[0, 1, 2]]), np.ones(3, bool)).faulty_vertices(triangle)
+    _mark_inside(triangle, np.array([[0, 1]]), np.zeros(3), np.ones(1), np.zeros(3, dtype=np.bool_))
+    # ... and the whole face's guarded muscle sums it deforms the rig with, on one entry.
+    index, value = np.zeros(2, dtype=np.intp), np.ones(1)
+    _guarded_row_sums(index, value, index[:1], index[:1], value, value, np.empty(1))
     return time.perf_counter() - started

@@ -161,6 +161,8 @@ class IntactSolver:
         if out is solved:
             return solved
         self.limited += 1
+        if not self.resolve_rounds:
+            return out
         rest = self.limiter.rest
         low, high = self.solver.ranges[:, 0].copy(), self.solver.ranges[:, 1].copy()
         for _ in range(self.resolve_rounds):

@@ -96,7 +96,9 @@ class MeshChecker:
             for elements in (near_v[:, None], self.edges[near_e]):
                 floor = np.minimum(radius + HOLD_LID_MARGIN,
                                    np.linalg.norm(self.rest[elements].mean(axis=1) - centre, axis=1) - 1e-9)
-                self.lid_points.append((centre, elements, floor))
+                # C-contiguous, as the compiled check's one variant takes them (compiled.warm_up compiles it).
+                self.lid_points.append((np.ascontiguousarray(centre, dtype=np.float64),
+                                        np.ascontiguousarray(elements), floor))
 
     def _normals(self, v):
         a = v[self.triangles[:, 0]]
@@ -148,17 +150,16 @@ class MeshChecker:
 
     def faulty_vertices(self, vertices) -> np.ndarray:
         """(V,) bool: the vertices of every element that is faulty by the hold's bounds (the elements
-        :meth:`hold_intact` would scale back). The triangles and edges in one compiled pass (about a tenth of
-        the time numpy's whole-array form takes on a rig's mesh: this runs many times a frame in
-        :class:`~streamer.core.intact.IntactLimiter`); the same decisions as :meth:`_faulty`, tested."""
+        :meth:`hold_intact` would scale back). Compiled passes, the triangles and edges in one, each eyeball's
+        lid points in another (about a tenth of the time numpy's whole-array form takes on a rig's mesh: this runs
+        many times a frame in :class:`~streamer.core.intact.IntactLimiter`); the same decisions as
+        :meth:`_faulty`, tested."""
         v = np.ascontiguousarray(vertices, dtype=np.float64)
         bad = np.zeros(len(v), dtype=np.bool_)
         _mark_faulty_skin(v, self.triangles, self.rest_normals, float(np.cos(np.radians(HOLD_FLIP_DEGREES))),
                           self.edges, self.rest_lengths, HOLD_STRETCH, bad)
         for centre, elements, floor in self.lid_points:
-            inside = _inside(v[elements], centre, floor)
-            if inside.any():
-                bad[elements[inside].ravel()] = True
+            _mark_inside(v, elements, centre, floor, bad)
         return bad
 
     def hold_intact(self, vertices) -> np.ndarray:
@@ -266,6 +267,24 @@ def _mark_faulty_skin(v, triangles, rest_normals, cos_limit, edges, rest_lengths
         rest = rest_lengths[i]
         if max(length / rest, rest / max(length, 1e-300)) > stretch:
             bad[a] = bad[b] = True
+
+
+@njit(cache=True)
+def _mark_inside(v, elements, centre, floor, bad):
+    """Marks in ``bad`` the vertices of the lid points :func:`_inside` finds (the same test, point by point: the
+    mean of the element's vertices, its distance from the centre summed in the same order)."""
+    m = elements.shape[1]
+    for i in range(elements.shape[0]):
+        px = py = pz = 0.0
+        for j in range(m):
+            k = elements[i, j]
+            px += v[k, 0]
+            py += v[k, 1]
+            pz += v[k, 2]
+        dx, dy, dz = px / m - centre[0], py / m - centre[1], pz / m - centre[2]
+        if np.sqrt(dx * dx + dy * dy + dz * dz) < floor[i]:
+            for j in range(m):
+                bad[elements[i, j]] = True
 
 
 def _flipped(w, rest_normals, cos_limit):

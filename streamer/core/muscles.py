@@ -43,11 +43,21 @@ from dataclasses import dataclass, field
 from functools import cached_property
 
 import numpy as np
+import scipy.sparse
+from numba import njit
 
 from streamer.errors import UsageError
 
 #: Default guard floor: a vertex keeps at least this fraction of its distance to the point a muscle pulls it to.
 GUARD_FLOOR = 0.05
+#: From this many points on (a whole face, not a solver's few dozen marker points, where the dense sums cost less
+#: than a sparse product's overhead), :meth:`MuscleField.deform` sums the muscles' own fields over their nonzeros
+#: only and turns only the points the jaw moves: each muscle moves its own patch (nine tenths of the built rig's
+#: fields are zeros) and three quarters of the vertices are off the jaw (docs/performance.md).
+SPARSE_FROM_POINTS = 500
+#: The fields with a performer's corrections (an adaptation) are summed over their nonzeros too while at most this
+#: share of them is nonzero; an adaptation's corrections cover most of the face, and the dense sum is then faster.
+SPARSE_DENSITY = 0.25
 
 
 def _vec3(value, what: str) -> np.ndarray:
@@ -419,7 +429,11 @@ class JawRotation:
         rel = points - self.pivot
         a = self.axis
         cos, sin = np.cos(angles)[:, None], np.sin(angles)[:, None]
-        cross = np.cross(a, rel)
+        # a x rel written out: np.cross's generality costs more than the rest of the rotation on a whole face.
+        cross = np.empty_like(rel)
+        cross[:, 0] = a[1] * rel[:, 2] - a[2] * rel[:, 1]
+        cross[:, 1] = a[2] * rel[:, 0] - a[0] * rel[:, 2]
+        cross[:, 2] = a[0] * rel[:, 1] - a[1] * rel[:, 0]
         along = (rel @ a)[:, None] * a
         return self.pivot + rel * cos + cross * sin + along * (1.0 - cos)
 
@@ -572,6 +586,61 @@ class SurfacePoints:
                              tuple(self.regions[i] for i in idx), self.description)
 
 
+class _SparseFieldSums:
+    """A whole face's muscle sums over the fields' nonzeros, term for term the dense sums' (a zero term adds
+    nothing, and each point's terms are added in channel order as the dense sums add them: bit for bit,
+    tests/core/test_muscles.py).
+
+    ``summed(k)``: the displacement ``sum_m k_m v_m`` by the fields with their corrections (only where
+    ``fields`` is not None: those fields are at most ``SPARSE_DENSITY`` nonzero). ``guarded(k, floor)``: by the
+    muscles' own fields, each point's factor the collapse guard's where the guard acts (computed only where a
+    muscle's collapse coefficient is not 0; elsewhere the factor is the contraction), without the corrections."""
+
+    def __init__(self, field: "MuscleField"):
+        m, n = field.collapse.shape
+        flat = field.directions.reshape(m, n * 3).T
+        self.shape = field.points.shape
+        self.rows = n * 3
+        #: (3N, M) the fields with their corrections, compressed, or None where too dense to gain.
+        self.fields = None
+        if np.count_nonzero(flat) <= SPARSE_DENSITY * flat.size:
+            self.fields = scipy.sparse.csr_matrix(flat)
+        own = scipy.sparse.csr_matrix(field._own.reshape(m, n * 3).T)
+        own.sort_indices()
+        # Index arrays of one type, as the compiled sum's one variant takes them (compiled.warm_up compiles it).
+        self.indptr, self.own = own.indptr.astype(np.intp), own.data
+        self.muscle_of = own.indices.astype(np.intp)                                   # each entry's channel
+        point_of = np.repeat(np.arange(n * 3) // 3, np.diff(own.indptr))             # ... and its point
+        self.collapse_muscle, collapse_point = np.nonzero(field.collapse)
+        self.collapse = field.collapse[self.collapse_muscle, collapse_point]
+        where = np.full((m, n), -1, dtype=np.intp)
+        where[self.collapse_muscle, collapse_point] = np.arange(len(self.collapse))
+        #: Each entry's index among the nonzero collapse coefficients, or -1 (its factor is the contraction).
+        self.entry_collapse = where[self.muscle_of, point_of]
+
+    def summed(self, k: np.ndarray) -> np.ndarray:
+        return (self.fields @ k).reshape(self.shape)
+
+    def guarded(self, k: np.ndarray, floor: float) -> np.ndarray:
+        # The same element-wise steps as on the dense (M, N) scales, on the nonzero coefficients only.
+        phi = (guard(1.0 + k[self.collapse_muscle] * self.collapse, floor) - 1.0) / self.collapse
+        out = np.empty(self.rows)
+        _guarded_row_sums(self.indptr, self.own, self.muscle_of, self.entry_collapse, k, phi, out)
+        return out.reshape(self.shape)
+
+
+@njit(cache=True)
+def _guarded_row_sums(indptr, own, muscle_of, entry_collapse, k, phi, out):
+    """``out[i]``: the sum over compressed row i's entries (in column order, from 0) of the entry's field value
+    times its factor: the guard's ``phi`` where it has a collapse coefficient, else its muscle's contraction."""
+    for i in range(out.shape[0]):
+        acc = 0.0
+        for j in range(indptr[i], indptr[i + 1]):
+            c = entry_collapse[j]
+            acc += own[j] * (phi[c] if c >= 0 else k[muscle_of[j]])
+        out[i] = acc
+
+
 class MuscleField:
     """The summed forward model precomputed at fixed rest points.
 
@@ -624,7 +693,12 @@ class MuscleField:
         #: (M, N, 3) displacement per unit contraction (with the corrections); (M, N) collapse coefficients.
         self.directions = vs
         self._flat_directions = None
+        self._sparse_sums = None
+        self._jaw_moved = None
         self.collapse = cs
+        # Each muscle's smallest and largest collapse coefficient: 1 + k c is monotone in c for a given k (under
+        # rounding too), so these two give the smallest scale over all points without forming the (M, N) scales.
+        self._collapse_ends = (cs.min(axis=1, initial=0.0), cs.max(axis=1, initial=0.0))
         if jaw is not None:
             if jaw_weights is None:
                 raise UsageError("a jaw needs per-point jaw weights")
@@ -635,49 +709,75 @@ class MuscleField:
         #: Whether the guard acted at the last :meth:`deform_with_jacobian` (its Jacobian then differs).
         self.guard_active = False
 
-    def _muscle_part(self, q: np.ndarray):
-        """(N, 3) displaced points before the jaw, and (M, N) the guard's slope for the Jacobian."""
+    def _muscle_part(self, q: np.ndarray, jacobian: bool = False):
+        """(N, 3) displaced points before the jaw, and (M, N) the guard's slope for the Jacobian (None where the
+        guard is inert; without ``jacobian``, always None: :meth:`deform` has no use for it)."""
         m = len(self.muscles)
-        k = q[:m, None]
-        if self.guard_floor is None:
-            phi = np.broadcast_to(k, self.collapse.shape)
-            slope = None
-        else:
-            scale = 1.0 + k * self.collapse
-            guarded = guard(scale, self.guard_floor)
-            if guarded is scale:  # the guard is inert everywhere: the common case inside the declared ranges
-                phi = np.broadcast_to(k, self.collapse.shape)
-                slope = None
-            else:
-                with np.errstate(invalid="ignore", divide="ignore"):
-                    phi = np.where(self.collapse != 0.0, (guarded - 1.0) / self.collapse, k)
-                slope = guard_slope(scale, self.guard_floor)
-        if slope is None:
-            # Inert guard: every point's factor is its channel's contraction, so one sum over the channels of
-            # the flattened fields: the same sums as over broadcast (M, N) factors (bit for bit on the shipped
-            # rig, 300 random contractions), in a third less time; not BLAS, whose threads cost more than they
-            # save on one face when the machine is busy.
+        k = q[:m]
+        whole_face = self._whole_face_sums()
+        if self.guard_floor is None or self._guard_inert(k):  # the common case inside the declared ranges
+            # Every point's factor is its channel's contraction, so one sum over the channels of the flattened
+            # fields: the same sums as over broadcast (M, N) factors (bit for bit on the shipped rig, 300 random
+            # contractions), in a third less time; not BLAS, whose threads cost more than they save on one face
+            # when the machine is busy.
+            if whole_face is not None and whole_face.fields is not None:
+                return self.points + whole_face.summed(k), None
             flat = self._flat_directions
             if flat is None:
                 flat = self._flat_directions = self.directions.reshape(m, self.points.size)
-            return self.points + np.einsum("m,mk->k", q[:m], flat).reshape(self.points.shape), None
-        moved = self.points + np.einsum("mn,mnd->nd", phi, self._own)
+            return self.points + np.einsum("m,mk->k", k, flat).reshape(self.points.shape), None
+        slope = None
+        if whole_face is not None and not jacobian:
+            moved = self.points + whole_face.guarded(k, self.guard_floor)
+        else:
+            scale = 1.0 + k[:, None] * self.collapse
+            with np.errstate(invalid="ignore", divide="ignore"):
+                phi = np.where(self.collapse != 0.0, (guard(scale, self.guard_floor) - 1.0) / self.collapse,
+                               k[:, None])
+            moved = self.points + np.einsum("mn,mnd->nd", phi, self._own)
+            if jacobian:
+                slope = guard_slope(scale, self.guard_floor)
         if self._corrections is not None:
-            moved = moved + np.einsum("m,mnd->nd", q[:m], self._corrections)
+            moved = moved + np.einsum("m,mnd->nd", k, self._corrections)
         return moved, slope
+
+    def _whole_face_sums(self):
+        """The sums over the fields' nonzeros (:class:`_SparseFieldSums`) for a field on a whole face, or None."""
+        if self.points.shape[0] < SPARSE_FROM_POINTS:
+            return None
+        if self._sparse_sums is None:
+            self._sparse_sums = _SparseFieldSums(self)
+        return self._sparse_sums
+
+    def _guard_inert(self, k: np.ndarray) -> bool:
+        """Whether :func:`guard` leaves every scale ``1 + k_m c_mn`` as it is (none below its knee): the scales at
+        each muscle's two extreme coefficients decide it exactly, in 2 M operations instead of M N."""
+        low, high = self._collapse_ends
+        lowest = np.minimum(1.0 + k * low, 1.0 + k * high)
+        return not (lowest < 2.0 * self.guard_floor).any()
 
     def deform(self, contractions) -> np.ndarray:
         """(N, 3) the points at ``contractions`` (C,)."""
         q = np.asarray(contractions, dtype=np.float64)
         moved, _ = self._muscle_part(q)
         if self.jaw is not None and q[-1] != 0.0:
-            moved = self.jaw.rotate(moved, self.jaw_weights * q[-1])
+            if self.points.shape[0] < SPARSE_FROM_POINTS:
+                return self.jaw.rotate(moved, self.jaw_weights * q[-1])
+            # A point of jaw weight 0 turns by the angle 0, which :meth:`JawRotation.rotate` makes pivot + (p - pivot):
+            # computed as such here for all, and the rotation only where the jaw moves the point.
+            turning = self._jaw_moved
+            if turning is None:
+                turning = self._jaw_moved = np.flatnonzero(self.jaw_weights != 0.0)
+            pivot = self.jaw.pivot
+            turned = pivot + (moved - pivot)
+            turned[turning] = self.jaw.rotate(moved[turning], self.jaw_weights[turning] * q[-1])
+            return turned
         return moved
 
     def deform_with_jacobian(self, contractions) -> tuple[np.ndarray, np.ndarray]:
         """``(points (N, 3), jacobian (N, 3, C))`` at ``contractions`` (C,)."""
         q = np.asarray(contractions, dtype=np.float64)
-        moved, slope = self._muscle_part(q)
+        moved, slope = self._muscle_part(q, jacobian=True)
         self.guard_active = slope is not None
         if slope is None:
             cols = self.directions

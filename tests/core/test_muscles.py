@@ -351,3 +351,74 @@ def test_sphincter_without_its_x_squeeze_closes_toward_its_line_and_leaves_the_c
     for bad in (-0.1, 1.5):
         with pytest.raises(UsageError):
             SphincterMuscle("eye", centre=(0.0, 0.0, 0.0), semi_axes=(25.0, 21.0), x_squeeze=bad)
+
+
+def _dense_deform(field: MuscleField, own, corrections, q):
+    """The summed model with every term dense, as :class:`MuscleField` forms it: where the collapse guard is inert
+    each channel's field (``own`` plus ``corrections``) times its contraction; where it acts each point's factor
+    the guard's (the contraction where the muscle's collapse coefficient is 0) times the muscle's own field, plus
+    the contraction times the correction; summed over the channels at every point, then every point rotated
+    about the hinge by its own angle."""
+    m = len(field.muscles)
+    k = q[:m, None]
+    scale = 1.0 + k * field.collapse
+    guarded = mm.guard(scale, field.guard_floor)
+    if guarded is scale:
+        moved = field.points + np.einsum("m,mnd->nd", q[:m], own + corrections)
+    else:
+        with np.errstate(invalid="ignore", divide="ignore"):
+            phi = np.where(field.collapse != 0.0, (guarded - 1.0) / field.collapse, k)
+        moved = field.points + np.einsum("mn,mnd->nd", phi, own) + np.einsum("m,mnd->nd", q[:m], corrections)
+    if field.jaw is not None and q[-1] != 0.0:
+        moved = field.jaw.rotate(moved, field.jaw_weights * q[-1])
+    return moved
+
+
+@pytest.mark.parametrize("corrected", [0.0, 0.05, 0.8], ids=["as built", "corrections on a patch", "corrections"
+                                                                 " over most of the face"])
+def test_a_whole_face_deforms_on_the_fields_nonzeros_bit_for_bit_as_the_dense_sums(corrected):
+    from streamer.rigs import load_rig
+
+    rig = load_rig()
+    built = rig.mesh_field
+    assert len(built.points) >= mm.SPARSE_FROM_POINTS  # else this test would not reach the sparse sums
+    rng = np.random.default_rng(7)
+    own = built.directions
+    # A performer's adaptation: small corrections on a share of the vertices (an adaptation's real ones cover
+    # most of the face, where the dense sums are used for the channels' fields; a patch keeps them sparse).
+    patch = rng.random(len(built.points)) < corrected
+    corrections = np.where(patch[None, :, None], rng.normal(0.0, 0.05, own.shape), 0.0)
+    field = MuscleField(built.muscles, built.points, rig.deformable, built.jaw, built.jaw_weights,
+                        corrections=corrections if corrected else None)
+    low, high = rig.ranges[:, 0], rig.ranges[:, 1]
+    # From rest to past the ranges' ends: the collapse guard inert and acting.
+    cases = [low + rng.random(len(low)) * (high - low) * reach for reach in np.linspace(0.05, 1.5, 60)]
+    for q in cases[::3]:
+        q[-1] = 0.0  # the jaw at rest: no rotation at all
+    for q in cases[1::3]:
+        q[rng.random(len(q)) < 0.5] = 0.0  # half the channels at rest
+    m = len(field.muscles)
+    acting = 0
+    for q in cases:
+        scale = 1.0 + q[:m, None] * field.collapse
+        acting += mm.guard(scale, field.guard_floor) is not scale
+        np.testing.assert_array_equal(field.deform(q), _dense_deform(field, own, corrections, q))
+    assert 10 < acting < 50  # both paths were taken
+
+
+def test_the_guards_shortcut_says_inert_exactly_where_the_guard_changes_no_scale():
+    from streamer.rigs import load_rig
+
+    rig = load_rig()
+    field = rig.mesh_field
+    m = len(field.muscles)
+    rng = np.random.default_rng(11)
+    low, high = rig.ranges[:m, 0], rig.ranges[:m, 1]
+    verdicts = []
+    for reach in np.linspace(0.0, 1.6, 81):  # inside the ranges, to their ends and past them
+        k = low + rng.random(m) * (high - low) * reach
+        scale = 1.0 + k[:, None] * field.collapse
+        inert = mm.guard(scale, field.guard_floor) is scale
+        assert field._guard_inert(k) == inert
+        verdicts.append(inert)
+    assert any(verdicts) and not all(verdicts)  # both answers were asked for
