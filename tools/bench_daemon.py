@@ -20,7 +20,8 @@ beside python-osc's, how many performers one 2-core machine sustains at 120 Hz, 
 4. Performers: one daemon with N performers (``--performer pK=CALIB``, each fed its own ``/mocap/pK/frame``
    stream and sending to its own OSC destination), at 120 and at 240 Hz; the largest N with no frame lost and an
    end-to-end p99 under 5 ms (``--performers-at`` the counts to try). With ``--workers N``, each count runs on the
-   single-process daemon and then on ``serve --workers N`` in the same run.
+   single-process daemon and then on ``serve --workers N`` in the same run; with ``--intact`` every daemon runs
+   ``--intact`` (the contractions cut back where they would tear the rig's face).
 5. Stop: SIGTERM to exit, with a recorder to flush.
 """
 
@@ -477,13 +478,14 @@ def daemon_processes(pid: int) -> list[int]:
 
 
 def bench_performers(take, calibration: Path, seconds: float, counts, rate: int, realtime: bool = False,
-                     workers: int = 1):
+                     workers: int = 1, intact: bool = False):
     """N performers at ``rate`` for ``seconds``, each count run on the single-process daemon (the peer) and, with
     ``workers`` above 1, on ``serve --workers`` right after it, in the same run; a side stops at its first count
-    that loses a frame or has a p99 of 5 ms or more."""
+    that loses a frame or has a p99 of 5 ms or more. With ``intact``, the daemons run ``--intact`` (each frame's
+    contractions cut back where they would tear the rig's face)."""
     sides = [("single process", 1)] + ([(f"--workers {workers}", workers)] if workers != 1 else [])
     print(f"\n## Performers at {rate} Hz (N performers, muscle solve on each, {seconds:g} s per run"
-          f"{', --realtime' if realtime else ''})\n")
+          f"{', --realtime' if realtime else ''}{', --intact' if intact else ''})\n")
     print("| performers | daemon | frames sent | lost frames | p50 ms | p99 ms | daemon's processing p99 ms "
           "(worst performer) | daemon's read to markers sent p99 ms (worst) | CPU, cores busy (front; each worker) "
           "| load before |")
@@ -501,7 +503,8 @@ def bench_performers(take, calibration: Path, seconds: float, counts, rate: int,
             rxs = [receiver() for _ in range(count)]
             before = load()
             proc, target = start_daemon(calibration, [rx.getsockname()[1] for rx in rxs], performers=count,
-                                        realtime=realtime, workers=side_workers)
+                                        realtime=realtime, workers=side_workers,
+                                        extra=("--intact",) if intact else ())
             try:
                 time.sleep(0.5)
                 pids = daemon_processes(proc.pid)
@@ -566,6 +569,7 @@ def main():
     parser.add_argument("--performer-seconds", type=float,
                         help="seconds of stream per performers run (default: --seconds)")
     parser.add_argument("--rates", default="120,240", help="performers part: the rates to try")
+    parser.add_argument("--intact", action="store_true", help="performers part: the daemons run --intact")
     parser.add_argument("--skip", default="", help="comma-separated parts to skip: processing,codec,latency,"
                                                     "performers,stop")
     parser.add_argument("--baseline", type=Path, help="peer checkout for the processing part (today's code, e.g. "
@@ -594,7 +598,7 @@ def main():
             counts = [int(c) for c in args.performers_at.split(",")]
             for rate in (int(r) for r in args.rates.split(",")):
                 bench_performers(take, cals[8][1], args.performer_seconds or args.seconds, counts, rate,
-                                 args.realtime, args.workers)
+                                 args.realtime, args.workers, args.intact)
         if "stop" not in skip:
             bench_stop(take, cals[8][1], folder)
 

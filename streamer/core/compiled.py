@@ -1,12 +1,13 @@
 """The compiled per-frame kernels' warm-up.
 
 The per-frame kernels (projection, selective step, head fit, lip guard, muscle solve, torn-skin test, a whole
-face's guarded muscle sums) are compiled by numba on first use and cached beside their modules (``__pycache__``;
-``NUMBA_CACHE_DIR`` moves the cache, e.g. for a read-only install). Compiling them all takes about a minute of CPU; loading them from the cache about a
-second. A live daemon must not pay either on its first frame: :func:`warm_up` runs every kernel once, through the
-real code paths (a tiny synthetic performance on the built-in rig, with gaps, through ``calibrate``,
-``Pipeline.push`` with the muscle solve, frozen and running statistics, gap filling), so that every specialisation
-the live and offline paths use is compiled or loaded before it returns. Nothing is read from or written to the
+face's guarded muscle sums and jaw turn) are compiled by numba on first use and cached beside their modules
+(``__pycache__``; ``NUMBA_CACHE_DIR`` moves the cache, e.g. for a read-only install). Compiling them all takes
+about a minute of CPU; loading them from the cache about a second. A live daemon must not pay either on its
+first frame: :func:`warm_up` runs every kernel once, through the real code paths (a tiny synthetic performance on
+the built-in rig, with gaps, through ``calibrate``, ``Pipeline.push`` with the muscle solve, frozen and running
+statistics, gap filling), so that every specialisation the live and offline paths use is compiled or loaded
+before it returns. Nothing is read from or written to the
 caller's files; the rig is the built-in one.
 """
 
@@ -22,7 +23,7 @@ def warm_up() -> float:
     from streamer.core.calibration import calibrate
     from streamer.core.frames import MarkerFrame
     from streamer.core.meshcheck import MeshChecker, _mark_inside
-    from streamer.core.muscles import _guarded_row_sums
+    from streamer.core.muscles import _guarded_row_sums, _turn_about_hinge
     from streamer.core.pipeline import Pipeline
     from streamer.core.solve import ContractionSolver
     from streamer.core.synth import SynthConfig, synthesize
@@ -48,4 +49,6 @@ def warm_up() -> float:
     # ... and the whole face's guarded muscle sums it deforms the rig with, on one entry.
     index, value = np.zeros(2, dtype=np.intp), np.ones(1)
     _guarded_row_sums(index, value, index[:1], index[:1], value, value, np.empty(1))
+    _turn_about_hinge(triangle, index[:1], np.ones(3), 0.1, np.zeros(3), np.array([1.0, 0.0, 0.0]),
+                      np.empty_like(triangle))
     return time.perf_counter() - started

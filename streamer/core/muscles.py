@@ -641,6 +641,26 @@ def _guarded_row_sums(indptr, own, muscle_of, entry_collapse, k, phi, out):
         out[i] = acc
 
 
+@njit(cache=True)
+def _turn_about_hinge(points, turning, weights, angle, pivot, axis, out):
+    """``out``: ``points`` (N, 3) with those listed in ``turning`` turned about the hinge (``pivot``, unit ``axis``)
+    by ``weights[i] * angle`` as :meth:`JawRotation.rotate` turns them (Rodrigues, its terms in its order), the
+    others ``pivot + (p - pivot)`` (the rotation by 0)."""
+    for i in range(points.shape[0]):
+        for d in range(3):
+            out[i, d] = pivot[d] + (points[i, d] - pivot[d])
+    a0, a1, a2 = axis[0], axis[1], axis[2]
+    for j in range(turning.shape[0]):
+        i = turning[j]
+        theta = weights[i] * angle
+        cos, sin = np.cos(theta), np.sin(theta)
+        r0, r1, r2 = points[i, 0] - pivot[0], points[i, 1] - pivot[1], points[i, 2] - pivot[2]
+        along = r0 * a0 + r1 * a1 + r2 * a2
+        out[i, 0] = pivot[0] + r0 * cos + (a1 * r2 - a2 * r1) * sin + along * a0 * (1.0 - cos)
+        out[i, 1] = pivot[1] + r1 * cos + (a2 * r0 - a0 * r2) * sin + along * a1 * (1.0 - cos)
+        out[i, 2] = pivot[2] + r2 * cos + (a0 * r1 - a1 * r0) * sin + along * a2 * (1.0 - cos)
+
+
 class MuscleField:
     """The summed forward model precomputed at fixed rest points.
 
@@ -763,15 +783,40 @@ class MuscleField:
         if self.jaw is not None and q[-1] != 0.0:
             if self.points.shape[0] < SPARSE_FROM_POINTS:
                 return self.jaw.rotate(moved, self.jaw_weights * q[-1])
-            # A point of jaw weight 0 turns by the angle 0, which :meth:`JawRotation.rotate` makes pivot + (p - pivot):
-            # computed as such here for all, and the rotation only where the jaw moves the point.
-            turning = self._jaw_moved
-            if turning is None:
-                turning = self._jaw_moved = np.flatnonzero(self.jaw_weights != 0.0)
-            pivot = self.jaw.pivot
-            turned = pivot + (moved - pivot)
-            turned[turning] = self.jaw.rotate(moved[turning], self.jaw_weights[turning] * q[-1])
+            # The turn computed only where the jaw moves a point (a point of jaw weight 0 turns by the angle 0,
+            # which :meth:`JawRotation.rotate` makes pivot + (p - pivot)), compiled: the same bits as the rotation
+            # of every point (tests/core/test_muscles.py).
+            if self._jaw_moved is None:
+                self._jaw_moved = (np.flatnonzero(self.jaw_weights != 0.0), np.ascontiguousarray(self.jaw_weights),
+                                   np.array(self.jaw.pivot), np.array(self.jaw.axis))
+            turning, weights, pivot, axis = self._jaw_moved
+            turned = np.empty_like(moved)
+            _turn_about_hinge(moved, turning, weights, float(q[-1]), pivot, axis, turned)
             return turned
+        return moved
+
+    def deform_dense(self, contractions) -> np.ndarray:
+        """:meth:`deform` with every term dense, as the docstring writes the model: where the collapse guard is
+        inert, each channel's field (with its correction) times its contraction; where it acts, each point's
+        factor the guard's (the contraction where the muscle's collapse coefficient is 0) times the muscle's own
+        field, plus the contraction times the correction; summed over the channels at every point, then every point
+        turned about the hinge by its own angle. The reference the whole face's sums over the nonzeros are tested
+        (bit for bit) and benchmarked (``tools/bench_deform.py``) against."""
+        q = np.asarray(contractions, dtype=np.float64)
+        m = len(self.muscles)
+        k = q[:m, None]
+        scale = 1.0 + k * self.collapse
+        guarded = scale if self.guard_floor is None else guard(scale, self.guard_floor)
+        if guarded is scale:
+            moved = self.points + np.einsum("m,mnd->nd", q[:m], self.directions)
+        else:
+            with np.errstate(invalid="ignore", divide="ignore"):
+                phi = np.where(self.collapse != 0.0, (guarded - 1.0) / self.collapse, k)
+            moved = self.points + np.einsum("mn,mnd->nd", phi, self._own)
+            if self._corrections is not None:
+                moved = moved + np.einsum("m,mnd->nd", q[:m], self._corrections)
+        if self.jaw is not None and q[-1] != 0.0:
+            moved = self.jaw.rotate(moved, self.jaw_weights * q[-1])
         return moved
 
     def deform_with_jacobian(self, contractions) -> tuple[np.ndarray, np.ndarray]:

@@ -353,27 +353,6 @@ def test_sphincter_without_its_x_squeeze_closes_toward_its_line_and_leaves_the_c
             SphincterMuscle("eye", centre=(0.0, 0.0, 0.0), semi_axes=(25.0, 21.0), x_squeeze=bad)
 
 
-def _dense_deform(field: MuscleField, own, corrections, q):
-    """The summed model with every term dense, as :class:`MuscleField` forms it: where the collapse guard is inert
-    each channel's field (``own`` plus ``corrections``) times its contraction; where it acts each point's factor
-    the guard's (the contraction where the muscle's collapse coefficient is 0) times the muscle's own field, plus
-    the contraction times the correction; summed over the channels at every point, then every point rotated
-    about the hinge by its own angle."""
-    m = len(field.muscles)
-    k = q[:m, None]
-    scale = 1.0 + k * field.collapse
-    guarded = mm.guard(scale, field.guard_floor)
-    if guarded is scale:
-        moved = field.points + np.einsum("m,mnd->nd", q[:m], own + corrections)
-    else:
-        with np.errstate(invalid="ignore", divide="ignore"):
-            phi = np.where(field.collapse != 0.0, (guarded - 1.0) / field.collapse, k)
-        moved = field.points + np.einsum("mn,mnd->nd", phi, own) + np.einsum("m,mnd->nd", q[:m], corrections)
-    if field.jaw is not None and q[-1] != 0.0:
-        moved = field.jaw.rotate(moved, field.jaw_weights * q[-1])
-    return moved
-
-
 @pytest.mark.parametrize("corrected", [0.0, 0.05, 0.8], ids=["as built", "corrections on a patch", "corrections"
                                                                  " over most of the face"])
 def test_a_whole_face_deforms_on_the_fields_nonzeros_bit_for_bit_as_the_dense_sums(corrected):
@@ -402,7 +381,7 @@ def test_a_whole_face_deforms_on_the_fields_nonzeros_bit_for_bit_as_the_dense_su
     for q in cases:
         scale = 1.0 + q[:m, None] * field.collapse
         acting += mm.guard(scale, field.guard_floor) is not scale
-        np.testing.assert_array_equal(field.deform(q), _dense_deform(field, own, corrections, q))
+        np.testing.assert_array_equal(field.deform(q), field.deform_dense(q))
     assert 10 < acting < 50  # both paths were taken
 
 

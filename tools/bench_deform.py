@@ -1,0 +1,103 @@
+#!/usr/bin/env python3
+"""What a whole face's deformation and torn-skin check cost per call, beside their dense forms in the same process.
+
+    OPENBLAS_NUM_THREADS=1 .venv/bin/python tools/bench_deform.py [--rounds 3]
+
+The contractions are real: the Jaw take calibrated with defaults (as ``streamer calibrate`` does), exaggerated at
+Θ 1 and 2 and solved on the rig adapted to it (``tools/shared_takes.py``), every frame, then deformed
+
+* on the rig as built (its muscles' fields nine tenths zeros) and on the adapted rig (with the performer's
+  corrections, which cover most of the face);
+* by :meth:`~streamer.core.muscles.MuscleField.deform` (the sums over the fields' nonzeros, what the pictures and
+  ``--intact`` run) and by :meth:`~streamer.core.muscles.MuscleField.deform_dense` (every term dense: the peer),
+  the two alternating ``--rounds`` times; the table says whether both gave the same bits on every frame, and on how
+  many frames the collapse guard acted (its own path on both sides).
+
+Then the torn-skin check of those faces (the lid guard applied): ``MeshChecker.faulty_vertices`` (compiled) beside
+the same decisions by numpy's whole-array tests (``MeshChecker._faulty``).
+"""
+
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")   # before numpy: one thread, as the daemon runs
+
+import argparse  # noqa: E402
+import math  # noqa: E402
+import time  # noqa: E402
+
+import numpy as np  # noqa: E402
+
+
+def per_call_us(fn, inputs) -> np.ndarray:
+    out = np.empty(len(inputs))
+    for i, x in enumerate(inputs):
+        t0 = time.perf_counter()
+        fn(x)
+        out[i] = time.perf_counter() - t0
+    return out * 1e6
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--rounds", type=int, default=3, help="alternating rounds per side (default 3)")
+    args = parser.parse_args(argv)
+
+    from shared_takes import calibrated_takes
+
+    from streamer import faces
+    from streamer.core import muscles
+    from streamer.core.meshcheck import HOLD_FLIP_DEGREES
+    from streamer.core.solve import ContractionSolver
+    from streamer.core.solved import solve_take
+    from streamer.rigs import load_rig
+
+    _, take, calibration, adapted = next(calibrated_takes(("JawMoCap",)))
+    solver = ContractionSolver(adapted, calibration.markers, calibration.neutral)
+    frames = np.concatenate([solve_take(take, calibration, solver, rate).contractions for rate in (1.0, 2.0)])
+    print(f"{len(frames)} frames: the Jaw take's contractions at Θ 1 and 2, solved on the adapted rig\n")
+    print("| rig | frames the guard acts on | `deform` µs p50 / mean | dense µs p50 / mean | ratio (mean) "
+          "| same bits |")
+    print("|---|---|---|---|---|---|")
+    for label, rig in (("as built", load_rig()), ("adapted to the take", adapted)):
+        field = rig.mesh_field
+        q = [np.clip(f, rig.ranges[:, 0], rig.ranges[:, 1]) for f in frames]   # as faces.deform clips them
+        m = len(field.muscles)
+        acting = sum(not field._guard_inert(x[:m]) for x in q)
+        same = all(np.array_equal(field.deform(x), field.deform_dense(x)) for x in q)
+        ours, dense = [], []
+        for _ in range(args.rounds):
+            ours.append(per_call_us(field.deform, q))
+            dense.append(per_call_us(field.deform_dense, q))
+        ours, dense = np.concatenate(ours), np.concatenate(dense)
+        print(f"| {label} | {acting} of {len(q)} | {np.median(ours):.0f} / {ours.mean():.0f} "
+              f"| {np.median(dense):.0f} / {dense.mean():.0f} | {dense.mean() / ours.mean():.1f}x "
+              f"| {'yes' if same else 'NO'} |", flush=True)
+
+    checker, guard = faces.skin_checker(adapted), faces.lid_guard(adapted)
+    meshes = [guard.apply(faces.deform(adapted, f)) for f in frames]
+    cos_limit = math.cos(math.radians(HOLD_FLIP_DEGREES))
+
+    def numpy_check(v):
+        bad = np.zeros(len(v), dtype=bool)
+        for elements, _, _ in checker._faulty(v, cos_limit):
+            bad[elements.ravel()] = True
+        return bad
+
+    same = all(np.array_equal(checker.faulty_vertices(v), numpy_check(v)) for v in meshes)
+    torn = sum(bool(checker.faulty_vertices(v).any()) for v in meshes)
+    ours, peer = [], []
+    for _ in range(args.rounds):
+        ours.append(per_call_us(checker.faulty_vertices, meshes))
+        peer.append(per_call_us(numpy_check, meshes))
+    ours, peer = np.concatenate(ours), np.concatenate(peer)
+    print(f"\n| check of the adapted rig's faces ({torn} of {len(meshes)} faulty) | µs p50 / mean | same decisions |")
+    print("|---|---|---|")
+    print(f"| `faulty_vertices` (compiled) | {np.median(ours):.0f} / {ours.mean():.0f} | {'yes' if same else 'NO'} |")
+    print(f"| numpy's whole-array tests | {np.median(peer):.0f} / {peer.mean():.0f} | |")
+    return 0 if same else 1
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
