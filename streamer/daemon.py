@@ -462,7 +462,11 @@ def build_solver(rig_name: str, calibration, intact: bool = False):
         from streamer.core.intact import IntactSolver
         from streamer.faces import intact_limiter
 
-        solver = IntactSolver(solver, intact_limiter(rig))
+        limiter = intact_limiter(rig)
+        # Once at rest (intact), so that what the first check builds (the whole face's sums) is built before the
+        # first frame rather than on it.
+        limiter.limit(limiter.rest)
+        solver = IntactSolver(solver, limiter)
     return solver, mesh
 
 

@@ -808,7 +808,9 @@ class MuscleField:
         scale = 1.0 + k * self.collapse
         guarded = scale if self.guard_floor is None else guard(scale, self.guard_floor)
         if guarded is scale:
-            moved = self.points + np.einsum("m,mnd->nd", q[:m], self.directions)
+            # As the dense sums were before the sums over the nonzeros: one sum over the flattened fields.
+            flat = self.directions.reshape(m, self.points.size)
+            moved = self.points + np.einsum("m,mk->k", q[:m], flat).reshape(self.points.shape)
         else:
             with np.errstate(invalid="ignore", divide="ignore"):
                 phi = np.where(self.collapse != 0.0, (guarded - 1.0) / self.collapse, k)
