@@ -737,9 +737,9 @@ class MuscleField:
         whole_face = self._whole_face_sums()
         if self.guard_floor is None or self._guard_inert(k):  # the common case inside the declared ranges
             # Every point's factor is its channel's contraction, so one sum over the channels of the flattened
-            # fields: the same sums as over broadcast (M, N) factors (bit for bit on the shipped rig, 300 random
-            # contractions), in a third less time; not BLAS, whose threads cost more than they save on one face
-            # when the machine is busy.
+            # fields (on a whole face over their nonzeros, when they are sparse enough): the same sums as over
+            # broadcast (M, N) factors (bit for bit on the shipped rig, 300 random contractions), in a third less
+            # time; not BLAS, whose threads cost more than they save on one face when the machine is busy.
             if whole_face is not None and whole_face.fields is not None:
                 return self.points + whole_face.summed(k), None
             flat = self._flat_directions
