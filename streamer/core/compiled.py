@@ -7,8 +7,7 @@ about a minute of CPU; loading them from the cache about a second. A live daemon
 first frame: :func:`warm_up` runs every kernel once, through the real code paths (a tiny synthetic performance on
 the built-in rig, with gaps, through ``calibrate``, ``Pipeline.push`` with the muscle solve, frozen and running
 statistics, gap filling), so that every specialisation the live and offline paths use is compiled or loaded
-before it returns. Nothing is read from or written to the
-caller's files; the rig is the built-in one.
+before it returns. Nothing is read from or written to the caller's files; the rig is the built-in one.
 """
 
 from __future__ import annotations
@@ -46,7 +45,7 @@ def warm_up() -> float:
     triangle = np.array([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
     MeshChecker(triangle, np.array([[0, 1, 2]]), np.ones(3, bool)).faulty_vertices(triangle)
     _mark_inside(triangle, np.array([[0, 1]]), np.zeros(3), np.ones(1), np.zeros(3, dtype=np.bool_))
-    # ... and the whole face's guarded muscle sums it deforms the rig with, on one entry.
+    # ... and what it deforms the rig's whole face with (the guarded muscle sums, the jaw's turn), on one point.
     index, value = np.zeros(2, dtype=np.intp), np.ones(1)
     _guarded_row_sums(index, value, index[:1], index[:1], value, value, np.empty(1))
     _turn_about_hinge(triangle, index[:1], np.ones(3), 0.1, np.zeros(3), np.array([1.0, 0.0, 0.0]),
