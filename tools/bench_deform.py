@@ -60,8 +60,11 @@ def main(argv=None) -> int:
     print("| rig | frames the guard acts on | `deform` µs p50 / mean | dense µs p50 / mean | ratio (mean) "
           "| same bits |")
     print("|---|---|---|---|---|---|")
+    shares = []
     for label, rig in (("as built", load_rig()), ("adapted to the take", adapted)):
         field = rig.mesh_field
+        shares.append(f"{label}: {np.count_nonzero(field.directions) / field.directions.size:.1%} of the fields' "
+                      f"entries nonzero")
         q = [np.clip(f, rig.ranges[:, 0], rig.ranges[:, 1]) for f in frames]   # as faces.deform clips them
         m = len(field.muscles)
         acting = sum(not field._guard_inert(x[:m]) for x in q)
@@ -74,6 +77,10 @@ def main(argv=None) -> int:
         print(f"| {label} | {acting} of {len(q)} | {np.median(ours):.0f} / {ours.mean():.0f} "
               f"| {np.median(dense):.0f} / {dense.mean():.0f} | {dense.mean() / ours.mean():.1f}x "
               f"| {'yes' if same else 'NO'} |", flush=True)
+
+    field = adapted.mesh_field
+    print(f"\n{'; '.join(shares)}; the jaw moves {np.count_nonzero(field.jaw_weights) / len(field.jaw_weights):.1%}"
+          f" of the vertices")
 
     checker, guard = faces.skin_checker(adapted), faces.lid_guard(adapted)
     meshes = [guard.apply(faces.deform(adapted, f)) for f in frames]

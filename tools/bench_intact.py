@@ -1,7 +1,7 @@
 #!/usr/bin/env python3
 """What making the solved contractions intact costs and changes: every frame of both shared takes, Θ 1 and 2.
 
-    OPENBLAS_NUM_THREADS=1 .venv/bin/python tools/bench_intact.py [--every 1]
+    OPENBLAS_NUM_THREADS=1 .venv/bin/python tools/bench_intact.py [--every 1] [--profile JawMoCap:2]
 
 Each AnimFace take is calibrated here with defaults (as ``streamer calibrate`` does), exaggerated and solved on
 the project's rig adapted to it, in the same process: by the contraction solver alone (the peer) and by it
@@ -13,7 +13,8 @@ frames the pictures' hold would still move (``hold_intact``: by its tighter boun
 markers, mm), the solve's wall time per frame (p50 / p99), and how far the contractions move from one frame to
 the next (the largest channel's step as a share of its range, p99 and max). For the limited side also the frames
 it cut back and the largest change of a channel (the cut, or the re-solve making up for it) as a share of its
-range.
+range. ``--profile TAKE:THETA`` instead runs the ``--intact`` side of one take under cProfile and prints where
+its time goes.
 """
 
 from __future__ import annotations
@@ -28,7 +29,11 @@ SIDES = {"solver alone": None, "with the limiter (--intact)": 0, "limiter, then 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--every", type=int, default=1, help="check every Nth frame's face (default: all)")
+    parser.add_argument("--profile", metavar="TAKE:THETA", help="instead: cProfile the --intact solve of one take "
+                        "(e.g. JawMoCap:2) and print where its time goes, with the deformations it evaluated")
     args = parser.parse_args(argv)
+    if args.profile:
+        return profile(*args.profile.split(":"))
 
     import numpy as np
 
@@ -88,6 +93,31 @@ def main(argv=None) -> int:
                 checked = len(result.contractions[::args.every])
                 print(f"| {name} | {rate:g} | {side} | {checked} | {torn} | {held} | {fit:.3f} "
                       f"| {ms} {extra}", flush=True)
+    return 0
+
+
+def profile(take_name: str, rate: str) -> int:
+    import cProfile
+    import pstats
+
+    from shared_takes import calibrated_takes
+
+    from streamer import faces
+    from streamer.core.intact import IntactSolver
+    from streamer.core.solve import ContractionSolver
+    from streamer.core.solved import solve_take
+
+    _, take, calibration, rig = next(calibrated_takes((take_name,)))
+    limiter = faces.intact_limiter(rig)
+    solver = IntactSolver(ContractionSolver(rig, calibration.markers, calibration.neutral), limiter)
+    before = limiter.deformations
+    profiler = cProfile.Profile()
+    started = time.perf_counter()
+    profiler.runcall(solve_take, take, calibration, solver, float(rate))
+    print(f"{take_name} at Θ {rate}: {take.n_frames} frames, {solver.limited} cut, "
+          f"{limiter.deformations - before} deformations checked, {time.perf_counter() - started:.2f} s "
+          "(under cProfile)")
+    pstats.Stats(profiler).sort_stats("tottime").print_stats(12)
     return 0
 
 

@@ -395,6 +395,12 @@ def _phi(k: float, c: np.ndarray, guard_floor: float | None) -> np.ndarray:
     guarded = guard(scale, guard_floor)
     if guarded is scale:
         return np.full_like(c, k)
+    return _guarded_factors(k, c, guarded)
+
+
+def _guarded_factors(k, c: np.ndarray, guarded: np.ndarray) -> np.ndarray:
+    """Each point's multiple of its field for contraction ``k`` where the guard acts: ``(guarded - 1) / c`` from the
+    guarded scales ``guard(1 + k c)``, and ``k`` where the collapse coefficient ``c`` is 0."""
     with np.errstate(invalid="ignore", divide="ignore"):
         out = (guarded - 1.0) / c
     return np.where(c != 0.0, out, k)
@@ -429,11 +435,7 @@ class JawRotation:
         rel = points - self.pivot
         a = self.axis
         cos, sin = np.cos(angles)[:, None], np.sin(angles)[:, None]
-        # a x rel written out: np.cross's generality costs more than the rest of the rotation on a whole face.
-        cross = np.empty_like(rel)
-        cross[:, 0] = a[1] * rel[:, 2] - a[2] * rel[:, 1]
-        cross[:, 1] = a[2] * rel[:, 0] - a[0] * rel[:, 2]
-        cross[:, 2] = a[0] * rel[:, 1] - a[1] * rel[:, 0]
+        cross = np.cross(a, rel)
         along = (rel @ a)[:, None] * a
         return self.pivot + rel * cos + cross * sin + along * (1.0 - cos)
 
@@ -588,8 +590,9 @@ class SurfacePoints:
 
 class _SparseFieldSums:
     """A whole face's muscle sums over the fields' nonzeros, term for term the dense sums' (a zero term adds
-    nothing, and each point's terms are added in channel order as the dense sums add them: bit for bit,
-    tests/core/test_muscles.py).
+    nothing, and each point's terms are added in channel order as the dense sums add them: bit for bit for finite
+    contractions, tests/core/test_muscles.py; a NaN contraction makes its own muscle's patch NaN, where the dense
+    sums' 0 x NaN made the whole face NaN).
 
     ``summed(k)``: the displacement ``sum_m k_m v_m`` by the fields with their corrections (only where
     ``fields`` is not None: those fields are at most ``SPARSE_DENSITY`` nonzero). ``guarded(k, floor)``: by the
@@ -622,7 +625,9 @@ class _SparseFieldSums:
         return (self.fields @ k).reshape(self.shape)
 
     def guarded(self, k: np.ndarray, floor: float) -> np.ndarray:
-        # The same element-wise steps as on the dense (M, N) scales, on the nonzero coefficients only.
+        # The same element-wise steps as on the dense (M, N) scales, on the nonzero coefficients only. ``k`` copied:
+        # a read-only or strided view would make the compiled sum compile a variant of its own on this call.
+        k = np.array(k, dtype=np.float64)
         phi = (guard(1.0 + k[self.collapse_muscle] * self.collapse, floor) - 1.0) / self.collapse
         out = np.empty(self.rows)
         _guarded_row_sums(self.indptr, self.own, self.muscle_of, self.entry_collapse, k, phi, out)
@@ -718,7 +723,8 @@ class MuscleField:
         self.collapse = cs
         # Each muscle's smallest and largest collapse coefficient: 1 + k c is monotone in c for a given k (under
         # rounding too), so these two give the smallest scale over all points without forming the (M, N) scales.
-        self._collapse_ends = (cs.min(axis=1, initial=0.0), cs.max(axis=1, initial=0.0))
+        self._collapse_ends = ((cs.min(axis=1), cs.max(axis=1)) if cs.shape[1] else
+                               (np.zeros(len(cs)), np.zeros(len(cs))))
         if jaw is not None:
             if jaw_weights is None:
                 raise UsageError("a jaw needs per-point jaw weights")
@@ -751,9 +757,7 @@ class MuscleField:
             moved = self.points + whole_face.guarded(k, self.guard_floor)
         else:
             scale = 1.0 + k[:, None] * self.collapse
-            with np.errstate(invalid="ignore", divide="ignore"):
-                phi = np.where(self.collapse != 0.0, (guard(scale, self.guard_floor) - 1.0) / self.collapse,
-                               k[:, None])
+            phi = _guarded_factors(k[:, None], self.collapse, guard(scale, self.guard_floor))
             moved = self.points + np.einsum("mn,mnd->nd", phi, self._own)
             if jacobian:
                 slope = guard_slope(scale, self.guard_floor)
@@ -773,8 +777,10 @@ class MuscleField:
         """Whether :func:`guard` leaves every scale ``1 + k_m c_mn`` as it is (none below its knee): the scales at
         each muscle's two extreme coefficients decide it exactly, in 2 M operations instead of M N."""
         low, high = self._collapse_ends
-        lowest = np.minimum(1.0 + k * low, 1.0 + k * high)
-        return not (lowest < 2.0 * self.guard_floor).any()
+        knee = 2.0 * self.guard_floor
+        # Each end tested on its own (not their minimum, which would carry a NaN through: an infinite contraction
+        # times a zero coefficient), as the guard tests every scale.
+        return not ((1.0 + k * low < knee) | (1.0 + k * high < knee)).any()
 
     def deform(self, contractions) -> np.ndarray:
         """(N, 3) the points at ``contractions`` (C,)."""
@@ -784,8 +790,8 @@ class MuscleField:
             if self.points.shape[0] < SPARSE_FROM_POINTS:
                 return self.jaw.rotate(moved, self.jaw_weights * q[-1])
             # The turn computed only where the jaw moves a point (a point of jaw weight 0 turns by the angle 0,
-            # which :meth:`JawRotation.rotate` makes pivot + (p - pivot)), compiled: the same bits as the rotation
-            # of every point (tests/core/test_muscles.py).
+            # which :meth:`JawRotation.rotate` makes pivot + (p - pivot)), compiled: for a finite angle the same bits
+            # as the rotation of every point (tests/core/test_muscles.py).
             if self._jaw_moved is None:
                 self._jaw_moved = (np.flatnonzero(self.jaw_weights != 0.0), np.ascontiguousarray(self.jaw_weights),
                                    np.array(self.jaw.pivot), np.array(self.jaw.axis))
@@ -812,8 +818,7 @@ class MuscleField:
             flat = self.directions.reshape(m, self.points.size)
             moved = self.points + np.einsum("m,mk->k", q[:m], flat).reshape(self.points.shape)
         else:
-            with np.errstate(invalid="ignore", divide="ignore"):
-                phi = np.where(self.collapse != 0.0, (guarded - 1.0) / self.collapse, k)
+            phi = _guarded_factors(k, self.collapse, guarded)
             moved = self.points + np.einsum("mn,mnd->nd", phi, self._own)
             if self._corrections is not None:
                 moved = moved + np.einsum("m,mnd->nd", q[:m], self._corrections)

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from streamer.core.meshcheck import STRETCH_LIMIT, MeshChecker
+from streamer.core.meshcheck import STRETCH_LIMIT, MeshChecker, _inside
 from streamer.rigs import load_rig
 
 
@@ -100,7 +100,8 @@ def test_hold_takes_a_lid_out_of_its_eyeball():
 
 def test_faulty_vertices_are_the_holds_faulty_elements_vertices():
     """The compiled pass decides as the hold's numpy tests do, on the rig's face torn in every way at once (many
-    channels at the top of their ranges) and at rest."""
+    channels at the top of their ranges) and at rest, with the lid guard and without it (the guard keeps the lid
+    points out of the eyeballs, so only without it are any inside)."""
     import math
 
     from streamer import faces
@@ -110,12 +111,14 @@ def test_faulty_vertices_are_the_holds_faulty_elements_vertices():
     check = faces.skin_checker(rig)
     lo, hi = rig.ranges[:, 0], rig.ranges[:, 1]
     rng = np.random.default_rng(5)
-    torn_faces = 0
+    torn_faces = lids_inside = 0
     for q in [np.clip(0.0, lo, hi)] + [lo + np.sqrt(rng.random(len(lo))) * (hi - lo) for _ in range(3)]:
-        v = faces.lid_guard(rig).apply(faces.deform(rig, q))
-        expected = np.zeros(len(v), dtype=bool)
-        for elements, _, _ in check._faulty(v, math.cos(math.radians(HOLD_FLIP_DEGREES))):
-            expected[elements.ravel()] = True
-        np.testing.assert_array_equal(check.faulty_vertices(v), expected)
-        torn_faces += bool(expected.any())
-    assert torn_faces == 3
+        deformed = faces.deform(rig, q)
+        for v in (faces.lid_guard(rig).apply(deformed), deformed):
+            expected = np.zeros(len(v), dtype=bool)
+            for elements, test, _ in check._faulty(v, math.cos(math.radians(HOLD_FLIP_DEGREES))):
+                expected[elements.ravel()] = True
+                lids_inside += test is _inside
+            np.testing.assert_array_equal(check.faulty_vertices(v), expected)
+            torn_faces += bool(expected.any())
+    assert torn_faces == 6 and lids_inside > 0

@@ -376,6 +376,8 @@ def test_a_whole_face_deforms_on_the_fields_nonzeros_bit_for_bit_as_the_dense_su
         q[-1] = 0.0  # the jaw at rest: no rotation at all
     for q in cases[1::3]:
         q[rng.random(len(q)) < 0.5] = 0.0  # half the channels at rest
+    # The fields with their corrections are summed over their nonzeros unless the corrections make them dense.
+    assert (field._whole_face_sums().fields is None) == (corrected > mm.SPARSE_DENSITY)
     m = len(field.muscles)
     acting = 0
     for q in cases:
@@ -401,3 +403,12 @@ def test_the_guards_shortcut_says_inert_exactly_where_the_guard_changes_no_scale
         assert field._guard_inert(k) == inert
         verdicts.append(inert)
     assert any(verdicts) and not all(verdicts)  # both answers were asked for
+    # Non-finite contractions (inf times a zero coefficient is NaN, which the guard does not count as below).
+    for value in (np.inf, -np.inf, np.nan):
+        for channel in (0, m // 2, m - 1):
+            k = np.zeros(m)
+            k[channel] = value
+            with np.errstate(invalid="ignore"):  # inf x 0, in the guard's scales as in the shortcut's
+                scale = 1.0 + k[:, None] * field.collapse
+                inert = mm.guard(scale, field.guard_floor) is scale
+                assert field._guard_inert(k) == inert, (value, channel)
