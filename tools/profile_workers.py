@@ -35,11 +35,17 @@ sys.path.insert(0, str(TOOLS))
 import bench_daemon as bench  # noqa: E402
 
 #: (stage, [(file name, function or None for any)]), looked up from the innermost frame outwards; the first match
-#: names the stage. py-spy shows a file as its path inside the package (``streamer/live/session.py``).
+#: names the stage. py-spy shows a file as its path inside the package (``streamer/live/session.py``); numpy's own
+#: Python frames (``numpy/_core/...``) match nothing, so their time goes to the streamer frame that called them.
 STAGES = (
+    ("contraction limiter (--intact)", [("core/intact.py", None), ("core/meshcheck.py", None), ("core/warp.py", None),
+                                        ("streamer/faces.py", None),
+                                        *[("core/muscles.py", name) for name in (
+                                            "deform", "_muscle_part", "guarded", "summed", "_guard_inert",
+                                            "_guarded_row_sums", "_turn_about_hinge", "_whole_face_sums")]]),
     ("muscle solve (Pipeline.solve)", [("core/pipeline.py", "solve"), ("core/solve.py", None),
                                        ("core/solved.py", None)]),
-    ("exaggeration (Pipeline.push)", [("core/pipeline.py", None), ("core/", None)]),
+    ("exaggeration (Pipeline.push)", [("core/pipeline.py", None), ("streamer/core/", None)]),
     ("OSC input decode", [("formats/osc.py", None)]),
     ("channel decode (forward)", [("formats/forward.py", None)]),
     ("output encode", [("formats/osc_layouts.py", None), ("live/outputs.py", None), ("formats/vmc.py", None),
@@ -96,6 +102,7 @@ def main() -> int:
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--seconds", type=float, default=20.0, help="seconds sampled (the stream runs 2 s longer)")
     ap.add_argument("--realtime", action="store_true")
+    ap.add_argument("--intact", action="store_true", help="the daemon runs --intact")
     ap.add_argument("--data", type=Path, default=bench.DEFAULT_DATA)
     ap.add_argument("--keep", type=Path, help="copy py-spy's raw samples (one file per process) into this folder")
     args = ap.parse_args()
@@ -108,14 +115,16 @@ def main() -> int:
     count, rate = args.performers, args.rate
     n = int(rate * (args.seconds + 3.0))
     print(f"# profile_workers: {count} performers at {rate} Hz, --workers {args.workers}"
-          f"{', --realtime' if args.realtime else ''}, {args.seconds:g} s sampled; load before {bench.load()}")
+          f"{', --realtime' if args.realtime else ''}{', --intact' if args.intact else ''}, {args.seconds:g} s sampled;"
+          f" load before {bench.load()}")
     with tempfile.TemporaryDirectory() as tmp:
         folder = Path(tmp)
         calibration = bench.calibrations(take, folder)[8][1]
         streams = [bench.frame_datagrams(take, n, f"/mocap/p{k}/frame") for k in range(count)]
         rxs = [bench.receiver() for _ in range(count)]
         proc, target = bench.start_daemon(calibration, [rx.getsockname()[1] for rx in rxs], performers=count,
-                                          realtime=args.realtime, workers=args.workers)
+                                          realtime=args.realtime, workers=args.workers,
+                                          extra=("--intact",) if args.intact else ())
         try:
             time.sleep(0.5)
             pids = bench.daemon_processes(proc.pid)
