@@ -24,7 +24,6 @@ import os
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")   # before numpy: one thread, as the daemon runs
 
 import argparse  # noqa: E402
-import math  # noqa: E402
 import time  # noqa: E402
 
 import numpy as np  # noqa: E402
@@ -48,7 +47,6 @@ def main(argv=None) -> int:
 
     from streamer import faces
     from streamer.core import muscles
-    from streamer.core.meshcheck import HOLD_FLIP_DEGREES
     from streamer.core.solve import ContractionSolver
     from streamer.core.solved import solve_take
     from streamer.rigs import load_rig
@@ -84,11 +82,10 @@ def main(argv=None) -> int:
 
     checker, guard = faces.skin_checker(adapted), faces.lid_guard(adapted)
     meshes = [guard.apply(faces.deform(adapted, f)) for f in frames]
-    cos_limit = math.cos(math.radians(HOLD_FLIP_DEGREES))
 
     def numpy_check(v):
         bad = np.zeros(len(v), dtype=bool)
-        for elements, _, _ in checker._faulty(v, cos_limit):
+        for elements, _, _ in checker._faulty(v, checker.hold_cos_limit):
             bad[elements.ravel()] = True
         return bad
 

@@ -1,7 +1,7 @@
 """What the face benchmarks share: each shared AnimFace take calibrated with defaults (as ``streamer calibrate``
 does, the rig adaptation included) and the project's rig adapted to it.
 
-Not a tool itself; ``tools/bench_hold.py`` and ``tools/bench_intact.py`` import it.
+Not a tool itself; ``tools/bench_hold.py``, ``tools/bench_intact.py`` and ``tools/bench_deform.py`` import it.
 """
 
 from __future__ import annotations

@@ -29,7 +29,7 @@ from streamer.core.solve import ContractionSolver
 #: its share. After them, whatever is still torn is scaled back with every moving channel alike (rest is intact).
 LIMIT_ROUNDS = 3
 #: The fraction's search: the largest intact of 1 - 2^-k (k from this down to 1), then bisection up to the next
-#: grid point. Each test is a whole deformation and check (about a millisecond on the project's rig); a finer
+#: grid point. Each test is a whole deformation and check (about half a millisecond on the project's rig); a finer
 #: search (k from 6, 4 bisections) fitted the markers no better (docs/preview.md).
 LIMIT_GRID = 4
 LIMIT_BISECTIONS = 3

@@ -82,6 +82,8 @@ class MeshChecker:
         self.edges = np.unique(edges, axis=0)
         self.rest_lengths = np.linalg.norm(self.rest[self.edges[:, 0]] - self.rest[self.edges[:, 1]], axis=1)
         self.cos_limit = float(np.cos(np.radians(flip_degrees)))
+        #: The hold's flip bound as a cosine (the limiter's checks run many times a frame: computed once).
+        self.hold_cos_limit = float(np.cos(np.radians(HOLD_FLIP_DEGREES)))
         self.stretch_limit = float(stretch_limit)
         self.balls = []
         for centre, radius, _ in eyeballs(self.rest, tris, deformable):
@@ -111,7 +113,7 @@ class MeshChecker:
                 "lid_points": [{"centre": [float(x) for x in centre], "size": int(elements.shape[1]),
                                 "elements": elements.reshape(-1).tolist(), "floor": [round(float(f), 6) for f in floor]}
                                for centre, elements, floor in self.lid_points],
-                "flip_cos": float(np.cos(np.radians(HOLD_FLIP_DEGREES))), "stretch": HOLD_STRETCH, "fade": HOLD_FADE,
+                "flip_cos": self.hold_cos_limit, "stretch": HOLD_STRETCH, "fade": HOLD_FADE,
                 "rounds": HOLD_ROUNDS, "bisections": HOLD_BISECTIONS}
 
     def _fade(self, t, d):
@@ -156,8 +158,8 @@ class MeshChecker:
         :meth:`_faulty`, tested."""
         v = np.ascontiguousarray(vertices, dtype=np.float64)
         bad = np.zeros(len(v), dtype=np.bool_)
-        _mark_faulty_skin(v, self.triangles, self.rest_normals, float(np.cos(np.radians(HOLD_FLIP_DEGREES))),
-                          self.edges, self.rest_lengths, HOLD_STRETCH, bad)
+        _mark_faulty_skin(v, self.triangles, self.rest_normals, self.hold_cos_limit, self.edges, self.rest_lengths,
+                          HOLD_STRETCH, bad)
         for centre, elements, floor in self.lid_points:
             _mark_inside(v, elements, centre, floor, bad)
         return bad
@@ -183,9 +185,8 @@ class MeshChecker:
         v = np.array(vertices, dtype=np.float64, copy=True)
         d = v - self.rest
         t = np.ones(len(v))
-        cos_limit = float(np.cos(np.radians(HOLD_FLIP_DEGREES)))
         for round_ in range(HOLD_ROUNDS + len(v) + 1):
-            faulty = self._faulty(v, cos_limit)
+            faulty = self._faulty(v, self.hold_cos_limit)
             if not faulty:
                 return v
             scale = np.ones(len(v))
