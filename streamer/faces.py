@@ -224,7 +224,26 @@ def _make_limiter(rig) -> IntactLimiter:
         influence[-1] = field.jaw_weights * reach[-1] * from_axis
     guard = lid_guard(rig)
     rest = np.clip(0.0, ranges[:, 0], ranges[:, 1])
-    return IntactLimiter(skin_checker(rig), lambda q: guard.apply(deform(rig, q)), rest, influence)
+    return IntactLimiter(skin_checker(rig), lambda q: guard.apply(deform(rig, q)), rest, influence,
+                         along=lambda q, step: _along(rig, guard, q, step))
+
+
+def _along(rig, guard, contractions, step):
+    """The limiter's cheap faces along a segment (:meth:`~streamer.core.muscles.MuscleField.along`), the lid guard
+    after, as :func:`deform` and the guard give them; None where that does not apply: a rig deformed muscle after
+    muscle, or a segment whose ends :func:`deform` would clip to the declared ranges (then every face between is
+    clipped as a whole, not along the segment)."""
+    if rig.meta.get("sequential"):
+        return None
+    q = np.asarray(contractions, dtype=np.float64)
+    far = q - np.asarray(step, dtype=np.float64)
+    low, high = rig.ranges[:, 0], rig.ranges[:, 1]
+    if not ((low <= q) & (q <= high) & (low <= far) & (far <= high)).all():
+        return None
+    at = rig.mesh_field.along(q, step)
+    if at is None:
+        return None
+    return lambda c, g: guard.apply(at(c, g))
 
 
 _LIMITERS: dict = {}

@@ -47,17 +47,25 @@ class IntactLimiter:
             deformation, then the lid guard).
         rest: (C,) the contractions of the rest face (which is intact).
         influence: (C, V) how far each channel can move each vertex over its range (any consistent unit).
+        along: optional, ``along(q, step)`` -> ``at(c, g)`` or None: the faces ``deform`` gives at ``c = q - g step``
+            (g in [0, 1]) made cheaply for one round's search, where they are the same to rounding
+            (:meth:`~streamer.core.muscles.MuscleField.along`); None where it cannot (each face is then deformed
+            in full).
     """
 
-    def __init__(self, checker: MeshChecker, deform: Callable[[np.ndarray], np.ndarray], rest, influence):
+    def __init__(self, checker: MeshChecker, deform: Callable[[np.ndarray], np.ndarray], rest, influence,
+                 along: Callable | None = None):
         self.checker = checker
         self.deform = deform
+        self.along = along
         self.rest = np.asarray(rest, dtype=np.float64)
         #: (C, V) how far each channel can move each vertex over its range.
         self.influence = np.asarray(influence, dtype=np.float64)
-        #: Frames (calls of :meth:`limit`) whose contractions were scaled back, and deformations evaluated.
+        #: Frames (calls of :meth:`limit`) whose contractions were scaled back, and faces checked (each deformed
+        #: in full, or along a round's segment: ``deformed_along`` of them).
         self.limited = 0
         self.deformations = 0
+        self.deformed_along = 0
 
     def faulty_vertices(self, contractions) -> np.ndarray:
         """(V,) bool: the vertices of the elements that are faulty by the hold's bounds at ``contractions``."""
@@ -105,26 +113,38 @@ class IntactLimiter:
         1 the search finds (``LIMIT_*``; from the top, because a fault need not be monotone along the way), and
         the faulty vertices there (none if ``f`` was found)."""
         way = q - self.rest
+        step = share * way
+        # The faces of this round's search lie on one segment of contractions, q - (1 - f) step: made from two
+        # sums over the fields instead of one per face where that is exact to rounding (``along``).
+        along = self.along(q, step) if self.along is not None else None
 
         def at(f: float) -> np.ndarray:
             return self.rest + (1.0 - (1.0 - f) * share) * way
 
+        def faulty_at(f: float) -> np.ndarray:
+            c = at(f)
+            if along is None:
+                return self.faulty_vertices(c)
+            self.deformations += 1
+            self.deformed_along += 1
+            return self.checker.faulty_vertices(along(c, 1.0 - f))
+
         low, high, bad_low = 0.0, 0.5, None
         for k in range(LIMIT_GRID, 0, -1):
             f = 1.0 - 2.0 ** -k
-            bad = self.faulty_vertices(at(f))
+            bad = faulty_at(f)
             if not bad.any():
                 low, high, bad_low = f, (1.0 if k == LIMIT_GRID else 1.0 - 2.0 ** -(k + 1)), bad
                 break
         for _ in range(LIMIT_BISECTIONS):
             mid = 0.5 * (low + high)
-            bad = self.faulty_vertices(at(mid))
+            bad = faulty_at(mid)
             if bad.any():
                 high = mid
             else:
                 low, bad_low = mid, bad
         if bad_low is None:
-            bad_low = self.faulty_vertices(at(low))
+            bad_low = faulty_at(low)
         return at(low), bad_low
 
 

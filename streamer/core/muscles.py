@@ -746,12 +746,7 @@ class MuscleField:
             # fields (on a whole face over their nonzeros, when they are sparse enough): the same sums as over
             # broadcast (M, N) factors (bit for bit on the shipped rig, 300 random contractions), in a third less
             # time; not BLAS, whose threads cost more than they save on one face when the machine is busy.
-            if whole_face is not None and whole_face.fields is not None:
-                return self.points + whole_face.summed(k), None
-            flat = self._flat_directions
-            if flat is None:
-                flat = self._flat_directions = self.directions.reshape(m, self.points.size)
-            return self.points + np.einsum("m,mk->k", k, flat).reshape(self.points.shape), None
+            return self.points + self._linear_sum(k), None
         slope = None
         if whole_face is not None and not jacobian:
             moved = self.points + whole_face.guarded(k, self.guard_floor)
@@ -786,6 +781,64 @@ class MuscleField:
         """(N, 3) the points at ``contractions`` (C,)."""
         q = np.asarray(contractions, dtype=np.float64)
         moved, _ = self._muscle_part(q)
+        return self._turned(moved, q)
+
+    def along(self, contractions, step):
+        """A face deformed cheaply along a segment of contractions: ``at(c, g)``, the points at ``c`` (C,) when
+        ``c`` is ``contractions - g * step`` (g in [0, 1]), the same as :meth:`deform`'s to rounding; None on a
+        field of fewer than ``SPARSE_FROM_POINTS`` points (its sums are cheap) or for contractions that are not
+        finite.
+
+        What is linear in the contractions is summed twice here, at the start and for the step, and combined
+        at each face (``A - g B``) instead of being summed over every channel's field again: where the collapse
+        guard is inert at both ends of the segment it is inert all along it (each scale ``1 + k c`` is linear in
+        g, and rounding keeps it monotone), and the muscles' whole part is linear; where it acts, only the
+        corrections are (the guard scales the muscles' own fields only), and each face sums the guarded own
+        fields over their nonzeros as :meth:`deform` does. Each face is then turned about the hinge by ``c``'s
+        own jaw channel as :meth:`deform` turns it (tests/core/test_muscles.py)."""
+        q = np.asarray(contractions, dtype=np.float64)
+        d = np.asarray(step, dtype=np.float64)
+        m = len(self.muscles)
+        far = q[:m] - d[:m]
+        whole_face = self._whole_face_sums()
+        if whole_face is None or not (np.isfinite(q).all() and np.isfinite(far).all()):
+            return None
+        if self.guard_floor is None or (self._guard_inert(q[:m]) and self._guard_inert(far)):
+            start = self.points + self._linear_sum(q[:m])
+            change = self._linear_sum(d[:m])
+
+            def at(c, g: float) -> np.ndarray:
+                return self._turned(start - float(g) * change, np.asarray(c, dtype=np.float64))
+
+            return at
+        floor = self.guard_floor
+        corrections = self._corrections
+        if corrections is not None:
+            start = np.einsum("m,mnd->nd", q[:m], corrections)
+            change = np.einsum("m,mnd->nd", d[:m], corrections)
+
+        def at_guarded(c, g: float) -> np.ndarray:
+            c = np.asarray(c, dtype=np.float64)
+            moved = self.points + whole_face.guarded(c[:m], floor)
+            if corrections is not None:
+                moved = moved + (start - float(g) * change)
+            return self._turned(moved, c)
+
+        return at_guarded
+
+    def _linear_sum(self, k: np.ndarray) -> np.ndarray:
+        """(N, 3) ``sum_m k_m v_m`` over the fields with their corrections (the muscles' part where the guard is
+        inert), the way :meth:`_muscle_part` sums it."""
+        whole_face = self._whole_face_sums()
+        if whole_face is not None and whole_face.fields is not None:
+            return whole_face.summed(k)
+        flat = self._flat_directions
+        if flat is None:
+            flat = self._flat_directions = self.directions.reshape(len(self.muscles), self.points.size)
+        return np.einsum("m,mk->k", k, flat).reshape(self.points.shape)
+
+    def _turned(self, moved: np.ndarray, q: np.ndarray) -> np.ndarray:
+        """``moved`` (N, 3) turned about the hinge by the jaw channel of ``q`` (as it is when the jaw is shut)."""
         if self.jaw is not None and q[-1] != 0.0:
             if self.points.shape[0] < SPARSE_FROM_POINTS:
                 return self.jaw.rotate(moved, self.jaw_weights * q[-1])

@@ -134,6 +134,29 @@ def test_the_solver_keeps_its_own_warm_start_and_every_frame_comes_back_intact(r
         assert np.all(np.abs(limited - rest) <= np.abs(plain - rest))
 
 
+def test_the_faces_along_a_rounds_segment_decide_every_cut_as_the_faces_deformed_in_full(rig_limiter, animface):
+    """The limiter's search deforms its faces along the round's segment (two sums, then one combination a face);
+    on the Jaw take's widest openings at Θ 2 every frame's contractions are the same bits as with every face
+    deformed in full."""
+    from streamer.core.calibration import calibrate
+    from streamer.core.solve import ContractionSolver
+    from streamer.core.solved import solve_take
+    from streamer.formats.takes import read_take
+
+    rig, limiter, _, _ = rig_limiter
+    assert limiter.along is not None
+    in_full = IntactLimiter(limiter.checker, limiter.deform, limiter.rest, limiter.influence)
+    take = read_take(animface / "JawMoCap.c3d")
+    cal = calibrate(take, stable="ForeHead_M,ForeHead_L,ForeHead_R,NoseTop", neutral=(0, 30))
+    excerpt = take.slice(300, 420)
+    along_before = limiter.deformed_along
+    results = [solve_take(excerpt, cal, IntactSolver(ContractionSolver(rig, cal.markers, cal.neutral), lim),
+                          2.0).contractions for lim in (limiter, in_full)]
+    assert limiter.deformed_along - along_before > 100 and in_full.deformed_along == 0
+    assert in_full.limited > 10
+    np.testing.assert_array_equal(results[0], results[1])
+
+
 def test_the_solver_wrapper_copies_and_pickles_without_recursing_into_itself():
     import copy
     import pickle

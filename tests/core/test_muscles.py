@@ -387,6 +387,40 @@ def test_a_whole_face_deforms_on_the_fields_nonzeros_bit_for_bit_as_the_dense_su
     assert 10 < acting < 50  # both paths were taken
 
 
+@pytest.mark.parametrize("corrected", [0.0, 0.8], ids=["as built", "corrections over most of the face"])
+def test_a_face_along_a_segment_of_contractions_is_the_deformed_face_to_rounding(corrected):
+    """``MuscleField.along`` (the contraction limiter's faces along one round's segment, from two sums) gives
+    what ``deform`` gives at every point of the segment, to rounding, with the guard inert all along and with it
+    acting, and the jaw turned by each face's own contraction."""
+    from streamer.rigs import load_rig
+
+    rig = load_rig()
+    built = rig.mesh_field
+    rng = np.random.default_rng(5)
+    patch = rng.random(len(built.points)) < corrected
+    corrections = np.where(patch[None, :, None], rng.normal(0.0, 0.05, built.directions.shape), 0.0)
+    field = MuscleField(built.muscles, built.points, rig.deformable, built.jaw, built.jaw_weights,
+                        corrections=corrections if corrected else None)
+    low, high = rig.ranges[:, 0], rig.ranges[:, 1]
+    rest = np.clip(0.0, low, high)
+    m = len(field.muscles)
+    paths = {True: 0, False: 0}
+    for reach in np.linspace(0.1, 1.0, 12):
+        q = rest + rng.random(len(low)) * (high - rest) * reach
+        share = np.where(rng.random(len(low)) < 0.5, rng.random(len(low)), 0.0)
+        step = share * (q - rest)
+        at = field.along(q, step)
+        paths[field._guard_inert(q[:m]) and field._guard_inert(q[:m] - step[:m])] += 1
+        for g in (0.0, 0.0625, 0.5, 0.8125, 1.0):
+            c = q - g * step
+            np.testing.assert_allclose(at(c, g), field.deform(c), rtol=0, atol=1e-9)
+    assert paths[True] and paths[False]  # the guard inert along some segments and acting on others
+    # Not on a few points (a solver's marker support: its sums are cheap), nor for contractions that are not finite.
+    few = MuscleField(built.muscles, built.points[:50], None, built.jaw, built.jaw_weights[:50])
+    assert few.along(rest, rest) is None
+    assert field.along(np.full(len(low), np.nan), rest) is None
+
+
 def test_the_guards_shortcut_says_inert_exactly_where_the_guard_changes_no_scale():
     from streamer.rigs import load_rig
 
