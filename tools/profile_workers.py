@@ -38,11 +38,8 @@ import bench_daemon as bench  # noqa: E402
 #: names the stage. py-spy shows a file as its path inside the package (``streamer/live/session.py``); numpy's own
 #: Python frames (``numpy/_core/...``) match nothing, so their time goes to the streamer frame that called them.
 STAGES = (
-    ("contraction limiter (--intact)", [("core/intact.py", None), ("core/meshcheck.py", None), ("core/warp.py", None),
-                                        ("streamer/faces.py", None),
-                                        *[("core/muscles.py", name) for name in (
-                                            "deform", "_muscle_part", "guarded", "summed", "_guard_inert",
-                                            "_guarded_row_sums", "_turn_about_hinge", "_whole_face_sums")]]),
+    # (Also every sample with IntactLimiter's code anywhere on its stack: see stage_of.)
+    ("contraction limiter (--intact)", [("core/intact.py", None)]),
     ("muscle solve (Pipeline.solve)", [("core/pipeline.py", "solve"), ("core/solve.py", None),
                                        ("core/solved.py", None)]),
     ("exaggeration (Pipeline.push)", [("core/pipeline.py", None), ("streamer/core/", None)]),
@@ -64,7 +61,10 @@ STAGES = (
 
 
 def stage_of(stack: list[str]) -> str:
-    """The stage of one sample (frames innermost first, each ``function (file:line)``)."""
+    """The stage of one sample (frames innermost first, each ``function (file:line)``). Everything the contraction
+    limiter calls is the limiter's, wherever it lives (the rig's deformation, the lid guard, the checks)."""
+    if any(frame.startswith("IntactLimiter.") for frame in stack):
+        return STAGES[0][0]
     for frame in stack:
         function, _, where = frame.partition(" (")
         path = where.rsplit(":", 1)[0]

@@ -49,6 +49,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import scipy.sparse as sp
+from numba import njit
 from scipy.sparse.csgraph import connected_components, dijkstra
 from scipy.sparse.linalg import splu
 
@@ -115,6 +116,40 @@ def _elevation(offset: np.ndarray) -> np.ndarray:
     return np.arctan2(offset[:, 1], offset[:, 2])
 
 
+@njit(cache=True)
+def _guard_lids(out, upper, upper_eye, upper_floor, soft, lids, eye, centres, rest, hold, floors):
+    """:meth:`EyeGuard.apply` in place on ``out`` (V, 3), compiled: each step's new positions are all computed from
+    the positions before it, then written, as the whole-array form does."""
+    n_up = upper.shape[0]
+    new_y, new_z = np.empty(n_up), np.empty(n_up)
+    for i in range(n_up):
+        v, e = upper[i], upper_eye[i]
+        o1, o2 = out[v, 1] - centres[e, 1], out[v, 2] - centres[e, 2]
+        height = np.arctan2(o1, o2) - upper_floor[i]
+        turn = (height if height >= soft else soft * np.exp(min(height, soft) / soft - 1.0)) - height
+        cos, sin = np.cos(turn), np.sin(turn)
+        new_y[i] = centres[e, 1] + o2 * sin + o1 * cos
+        new_z[i] = centres[e, 2] + o2 * cos - o1 * sin
+    for i in range(n_up):
+        out[upper[i], 1] = new_y[i]
+        out[upper[i], 2] = new_z[i]
+    n_lids = lids.shape[0]
+    moved = np.empty((n_lids, 3))
+    for i in range(n_lids):
+        v, e = lids[i], eye[i]
+        o0, o1, o2 = out[v, 0] - centres[e, 0], out[v, 1] - centres[e, 1], out[v, 2] - centres[e, 2]
+        distance = max(np.sqrt(o0 * o0 + o1 * o1 + o2 * o2), 1e-12)
+        wanted = max(hold[i] * rest[i] + (1.0 - hold[i]) * distance, floors[i])
+        ratio = wanted / distance
+        moved[i, 0] = centres[e, 0] + o0 * ratio
+        moved[i, 1] = centres[e, 1] + o1 * ratio
+        moved[i, 2] = centres[e, 2] + o2 * ratio
+    for i in range(n_lids):
+        out[lids[i], 0] = moved[i, 0]
+        out[lids[i], 1] = moved[i, 1]
+        out[lids[i], 2] = moved[i, 2]
+
+
 @dataclass(frozen=True, eq=False)
 class EyeGuard:
     """Keeps the lids on the eyeballs, in two steps (module docstring).
@@ -177,7 +212,19 @@ class EyeGuard:
 
     def apply(self, vertices: np.ndarray) -> np.ndarray:
         """``vertices`` (V, 3) with the upper lids floored and the lid vertices at their held distance from their
-        eyeball (a copy; the input is left alone)."""
+        eyeball (a copy; the input is left alone). Compiled (one pass over each step's vertices: the contraction
+        limiter runs this on every face it checks); :meth:`apply_reference` is the same steps in numpy, and the
+        two agree to rounding (their ``exp``, ``sin``, ``cos`` and ``arctan2`` are the C library's and numpy's
+        own: tests/core/test_warp.py)."""
+        out = np.array(vertices, dtype=np.float64, order="C", copy=True)
+        if out.ndim != 2 or out.shape[1] != 3:
+            raise UsageError(f"the lid guard takes (V, 3) vertices, got {out.shape}")
+        _guard_lids(out, self.upper, self.upper_eye, self.upper_floor, float(self.soft), self.lids, self.eye,
+                    self.centres, self.rest, self.hold, self.floors)
+        return out
+
+    def apply_reference(self, vertices: np.ndarray) -> np.ndarray:
+        """:meth:`apply` in numpy, whole arrays at a time: the steps as the class docstring writes them."""
         out = np.array(vertices, dtype=np.float64, copy=True)
         if len(self.upper):
             centre = self.centres[self.upper_eye]
