@@ -1,8 +1,8 @@
 """The compiled per-frame kernels' warm-up.
 
 The per-frame kernels (projection, selective step, head fit, lip guard, muscle solve, torn-skin test, a whole
-face's guarded muscle sums and jaw turn) are compiled by numba on first use and cached beside their modules
-(``__pycache__``; ``NUMBA_CACHE_DIR`` moves the cache, e.g. for a read-only install). Compiling them all takes
+face's guarded muscle sums and jaw turn, the eyelids' guard) are compiled by numba on first use and cached beside
+their modules (``__pycache__``; ``NUMBA_CACHE_DIR`` moves the cache, e.g. for a read-only install). Compiling them all takes
 about a minute of CPU; loading them from the cache about a second. A live daemon must not pay either on its
 first frame: :func:`warm_up` runs every kernel once, through the real code paths (a tiny synthetic performance on
 the built-in rig, with gaps, through ``calibrate``, ``Pipeline.push`` with the muscle solve, frozen and running
@@ -27,6 +27,7 @@ def warm_up() -> float:
     from streamer.core.solve import ContractionSolver
     from streamer.core.synth import SynthConfig, synthesize
     from streamer.core.take import Take
+    from streamer.core.warp import _guard_lids
     from streamer.rigs import load_rig
 
     started = time.perf_counter()
@@ -50,4 +51,8 @@ def warm_up() -> float:
     _guarded_row_sums(index, value, index[:1], index[:1], value, value, np.empty(1))
     _turn_about_hinge(triangle, index[:1], np.ones(3), 0.1, np.zeros(3), np.array([1.0, 0.0, 0.0]),
                       np.empty_like(triangle))
+    # ... and the lid guard it applies to each face it checks (the pictures' too), with nothing to move.
+    none, no_index = np.zeros(0), np.zeros(0, dtype=np.int64)
+    _guard_lids(np.zeros((1, 3)), no_index, no_index, none, 1.0, no_index, no_index, np.zeros((1, 3)), none, none,
+                none)
     return time.perf_counter() - started

@@ -115,6 +115,28 @@ def test_the_lid_guard_keeps_lids_outside_the_eyeballs(rig, warp):
         assert rim.sum() > 10 and warp.still[rim].all()
 
 
+def test_the_compiled_lid_guard_is_the_whole_array_steps_to_rounding(rig):
+    """EyeGuard.apply (compiled) against apply_reference (numpy) on the rig deformed across its ranges and past
+    them, where both steps move vertices (upper lids floored, lid vertices held off the balls)."""
+    from streamer.faces import deform
+
+    guard = EyeGuard.for_mesh(rig.vertices, rig.triangles, rig.deformable)
+    rng = np.random.default_rng(3)
+    low, high = rig.ranges[:, 0], rig.ranges[:, 1]
+    upper_moved = lids_moved = 0
+    for reach in np.linspace(0.2, 1.6, 15):
+        v = deform(rig, low + rng.random(len(low)) * (high - low) * reach)
+        v = v + rng.normal(0.0, 1.5, v.shape) * reach      # lids pushed into the balls, beyond what a rig makes
+        expected = guard.apply_reference(v)
+        np.testing.assert_allclose(guard.apply(v), expected, rtol=0, atol=1e-12)
+        upper_moved += np.abs(expected[guard.upper] - v[guard.upper]).max() > 1e-3
+        lids_moved += np.abs(expected[guard.lids] - v[guard.lids]).max() > 1e-3
+    assert upper_moved > 5 and lids_moved > 5
+    original = v.copy()
+    guard.apply(v)
+    np.testing.assert_array_equal(v, original)            # a copy: the input is left alone
+
+
 def test_guard_leaves_a_mesh_without_eyes_alone():
     v = np.random.default_rng(0).normal(size=(5, 3))
     guard = EyeGuard.for_mesh(v, np.array([[0, 1, 2]]), np.ones(5, bool))
