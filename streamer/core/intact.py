@@ -51,13 +51,16 @@ class IntactLimiter:
             (g in [0, 1]) made cheaply for one round's search, where they are the same to rounding
             (:meth:`~streamer.core.muscles.MuscleField.along`); None where it cannot (each face is then deformed
             in full).
+        near_first: each round's search checks only the elements around the faults it cuts for, then the face
+            it settles on whole (see :meth:`limit`); False: the whole face at every fraction tried.
     """
 
     def __init__(self, checker: MeshChecker, deform: Callable[[np.ndarray], np.ndarray], rest, influence,
-                 along: Callable | None = None):
+                 along: Callable | None = None, near_first: bool = True):
         self.checker = checker
         self.deform = deform
         self.along = along
+        self.near_first = bool(near_first)
         self.rest = np.asarray(rest, dtype=np.float64)
         #: (C, V) how far each channel can move each vertex over its range.
         self.influence = np.asarray(influence, dtype=np.float64)
@@ -66,6 +69,8 @@ class IntactLimiter:
         self.limited = 0
         self.deformations = 0
         self.deformed_along = 0
+        #: Faces of which only the elements around a round's faults were checked.
+        self.checked_near = 0
 
     def faulty_vertices(self, contractions) -> np.ndarray:
         """(V,) bool: the vertices of the elements that are faulty by the hold's bounds at ``contractions``."""
@@ -93,8 +98,10 @@ class IntactLimiter:
         Per round, each channel's way from rest is cut in proportion to how far it can move the faulty vertices
         (:meth:`shares`): by ``(1 - f)`` times its share, ``f`` the fraction nearest to 1 that leaves the face
         intact; so the channel that reaches the torn part most gives up the most, one that barely reaches it
-        little, and one that does not reach it nothing. After ``LIMIT_ROUNDS`` rounds, every moving channel is
-        cut alike (at ``f = 0`` the face is at rest, which is intact)."""
+        little, and one that does not reach it nothing. With ``near_first`` (the default) a round's search checks
+        only the elements around the faults it cuts for, and the face at the fraction found is checked whole: a
+        fault found elsewhere there is the next round's. After ``LIMIT_ROUNDS`` rounds, every moving channel is
+        cut alike, its search checking the whole face (at ``f = 0`` the face is at rest, which is intact)."""
         q = np.asarray(contractions, dtype=np.float64)
         bad = self.faulty_vertices(q)
         if not bad.any():
@@ -102,32 +109,39 @@ class IntactLimiter:
         self.limited += 1
         for round_ in range(LIMIT_ROUNDS + 1):
             way = q - self.rest
-            share = self.shares(bad, way) if round_ < LIMIT_ROUNDS else (way != 0.0).astype(np.float64)
-            q, bad = self._scaled_back(q, share)
+            last = round_ == LIMIT_ROUNDS
+            share = (way != 0.0).astype(np.float64) if last else self.shares(bad, way)
+            q, bad = self._scaled_back(q, share, None if last or not self.near_first else bad)
             if not bad.any():
                 return q
         return self.rest.copy()      # not reached: the last round's search ends at an intact fraction or at rest
 
-    def _scaled_back(self, q: np.ndarray, share: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """``q`` with each channel's way from rest cut by ``(1 - f) share``, ``f`` the intact fraction nearest to
-        1 the search finds (``LIMIT_*``; from the top, because a fault need not be monotone along the way), and
-        the faulty vertices there (none if ``f`` was found)."""
+    def _scaled_back(self, q: np.ndarray, share: np.ndarray, near: np.ndarray | None = None):
+        """``(q', faulty)``: ``q`` with each channel's way from rest cut by ``(1 - f) share``, ``f`` the intact
+        fraction nearest to 1 the search finds (``LIMIT_*``; from the top, because a fault need not be monotone
+        along the way), and the whole face's faulty vertices at ``q'`` (none if ``f`` was found and nothing else
+        is torn there). With ``near`` (V,) bool, the search checks only the elements touching those vertices."""
         way = q - self.rest
         step = share * way
         # The faces of this round's search lie on one segment of contractions, q - (1 - f) step: made from two
         # sums over the fields instead of one per face where that is exact to rounding (``along``).
         along = self.along(q, step) if self.along is not None else None
+        part = self.checker if near is None else self.checker.near(near)
 
         def at(f: float) -> np.ndarray:
             return self.rest + (1.0 - (1.0 - f) * share) * way
 
-        def faulty_at(f: float) -> np.ndarray:
-            c = at(f)
-            if along is None:
-                return self.faulty_vertices(c)
+        def face_at(f: float) -> np.ndarray:
             self.deformations += 1
+            if along is None:
+                return self.deform(at(f))
             self.deformed_along += 1
-            return self.checker.faulty_vertices(along(c, 1.0 - f))
+            return along(at(f), 1.0 - f)
+
+        def faulty_at(f: float) -> np.ndarray:
+            if near is not None:
+                self.checked_near += 1
+            return part.faulty_vertices(face_at(f))
 
         low, high, bad_low = 0.0, 0.5, None
         for k in range(LIMIT_GRID, 0, -1):
@@ -143,8 +157,9 @@ class IntactLimiter:
                 high = mid
             else:
                 low, bad_low = mid, bad
-        if bad_low is None:
-            bad_low = faulty_at(low)
+        if bad_low is None or near is not None:
+            # The whole face at the fraction found (with ``near``, what the search did not look at).
+            bad_low = self.checker.faulty_vertices(face_at(low))
         return at(low), bad_low
 
 

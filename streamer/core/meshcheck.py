@@ -85,6 +85,7 @@ class MeshChecker:
         #: The hold's flip bound as a cosine (the limiter's checks run many times a frame: computed once).
         self.hold_cos_limit = float(np.cos(np.radians(HOLD_FLIP_DEGREES)))
         self.stretch_limit = float(stretch_limit)
+        self._incidence = None      # built by the first near()
         self.balls = []
         for centre, radius, _ in eyeballs(self.rest, tris, deformable):
             near_v = np.flatnonzero(deformable & (np.linalg.norm(self.rest - centre, axis=1) < radius + LID_ZONE))
@@ -164,6 +165,22 @@ class MeshChecker:
             _mark_inside(v, elements, centre, floor, bad)
         return bad
 
+    def near(self, vertices) -> "MeshPart":
+        """The part of the skin's checks that touches ``vertices`` (V,) bool: its triangles, edges and lid points
+        with a vertex among them (a fault there, and the ring of elements around it), in their order here, as a
+        :class:`MeshPart` whose ``faulty_vertices`` runs the same compiled tests on those elements only."""
+        idx = np.flatnonzero(np.asarray(vertices, dtype=bool))
+        if self._incidence is None:
+            n = len(self.rest)
+            self._incidence = [_Incidence(self.triangles, n), _Incidence(self.edges, n),
+                               *[_Incidence(elements, n) for _, elements, _ in self.lid_points]]
+        tris, edges, *lids = [incidence.touching(idx) for incidence in self._incidence]
+        lid_points = [(centre, np.ascontiguousarray(elements[rows]), np.ascontiguousarray(floor[rows]))
+                      for (centre, elements, floor), rows in zip(self.lid_points, lids) if len(rows)]
+        return MeshPart(np.ascontiguousarray(self.triangles[tris]), np.ascontiguousarray(self.rest_normals[tris]),
+                        np.ascontiguousarray(self.edges[edges]), np.ascontiguousarray(self.rest_lengths[edges]),
+                        lid_points, self.hold_cos_limit)
+
     def hold_intact(self, vertices) -> np.ndarray:
         """``vertices`` (V, 3) with every torn part of the skin scaled back toward the rest pose (a copy).
 
@@ -225,6 +242,43 @@ class MeshChecker:
             deepest = max(deepest, float(depth.max(initial=0.0)))
         return MeshFaults(flipped=flipped, stretched=stretched, lid_inside=inside,
                           worst_stretch=float(ratio.max(initial=1.0)), deepest=max(deepest, 0.0))
+
+
+class _Incidence:
+    """Which elements (rows of an (E, k) array of vertex indices) each vertex belongs to, compressed."""
+
+    def __init__(self, elements: np.ndarray, n_vertices: int):
+        flat = elements.reshape(-1)
+        order = np.argsort(flat, kind="stable")
+        self.element = (order // elements.shape[1]).astype(np.intp)
+        self.start = np.searchsorted(flat[order], np.arange(n_vertices + 1)).astype(np.intp)
+
+    def touching(self, vertices: np.ndarray) -> np.ndarray:
+        """The elements with a vertex among ``vertices`` (indices), each once, in ascending order."""
+        starts, ends = self.start[vertices], self.start[vertices + 1]
+        counts = ends - starts
+        slots = np.repeat(starts - np.cumsum(counts) + counts, counts) + np.arange(counts.sum())
+        return np.unique(self.element[slots])
+
+
+class MeshPart:
+    """Some of a :class:`MeshChecker`'s elements (:meth:`MeshChecker.near`), checked by the same bounds."""
+
+    def __init__(self, triangles, rest_normals, edges, rest_lengths, lid_points, cos_limit):
+        self.triangles, self.rest_normals = triangles, rest_normals
+        self.edges, self.rest_lengths = edges, rest_lengths
+        self.lid_points = lid_points
+        self.cos_limit = cos_limit
+
+    def faulty_vertices(self, vertices) -> np.ndarray:
+        """(V,) bool: the vertices of this part's elements that are faulty by the hold's bounds."""
+        v = np.ascontiguousarray(vertices, dtype=np.float64)
+        bad = np.zeros(len(v), dtype=np.bool_)
+        _mark_faulty_skin(v, self.triangles, self.rest_normals, self.cos_limit, self.edges, self.rest_lengths,
+                          HOLD_STRETCH, bad)
+        for centre, elements, floor in self.lid_points:
+            _mark_inside(v, elements, centre, floor, bad)
+        return bad
 
 
 def _nearest_intact_bracket(test, rest, step, payload):

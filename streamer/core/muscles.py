@@ -613,16 +613,46 @@ class _SparseFieldSums:
         # Index arrays of one type, as the compiled sum's one variant takes them (compiled.warm_up compiles it).
         self.indptr, self.own = own.indptr.astype(np.intp), own.data
         self.muscle_of = own.indices.astype(np.intp)                                   # each entry's channel
-        point_of = np.repeat(np.arange(n * 3) // 3, np.diff(own.indptr))             # ... and its point
+        #: Each entry's row (a point's coordinate) ...
+        self.row_of = np.repeat(np.arange(n * 3), np.diff(own.indptr)).astype(np.intp)
+        point_of = self.row_of // 3                                                    # ... and its point
         self.collapse_muscle, collapse_point = np.nonzero(field.collapse)
         self.collapse = field.collapse[self.collapse_muscle, collapse_point]
         where = np.full((m, n), -1, dtype=np.intp)
         where[self.collapse_muscle, collapse_point] = np.arange(len(self.collapse))
         #: Each entry's index among the nonzero collapse coefficients, or -1 (its factor is the contraction).
         self.entry_collapse = where[self.muscle_of, point_of]
+        self.no_collapse = np.full(len(self.own), -1, dtype=np.intp)
 
     def summed(self, k: np.ndarray) -> np.ndarray:
         return (self.fields @ k).reshape(self.shape)
+
+    def of_muscles(self, chosen: np.ndarray) -> "_SparseFieldSums":
+        """These sums restricted to the ``chosen`` (M,) muscles' own fields: ``guarded`` then sums only their
+        entries (a face along a segment where the guard acts on a few muscles only)."""
+        part = object.__new__(_SparseFieldSums)
+        keep = chosen[self.muscle_of]
+        part.shape, part.rows, part.fields = self.shape, self.rows, None
+        counts = np.bincount(self.row_of[keep], minlength=self.rows)
+        part.indptr = np.concatenate(([0], np.cumsum(counts))).astype(np.intp)
+        part.row_of = self.row_of[keep]
+        part.own = np.ascontiguousarray(self.own[keep])
+        part.muscle_of = np.ascontiguousarray(self.muscle_of[keep])
+        # Their collapse coefficients only (the guard's factors are computed for those), renumbered.
+        kept = chosen[self.collapse_muscle]
+        renumbered = np.cumsum(kept) - 1
+        part.collapse_muscle, part.collapse = self.collapse_muscle[kept], self.collapse[kept]
+        entry = self.entry_collapse[keep]
+        part.entry_collapse = np.ascontiguousarray(np.where(entry >= 0, renumbered[entry], -1), dtype=np.intp)
+        part.no_collapse = np.full(len(part.own), -1, dtype=np.intp)
+        return part
+
+    def plain(self, k: np.ndarray) -> np.ndarray:
+        """``sum_m k_m v_m`` over the muscles' own fields (no guard, no corrections), over their nonzeros."""
+        k = np.array(k, dtype=np.float64)
+        out = np.empty(self.rows)
+        _guarded_row_sums(self.indptr, self.own, self.muscle_of, self.no_collapse, k, np.zeros(1), out)
+        return out.reshape(self.shape)
 
     def guarded(self, k: np.ndarray, floor: float) -> np.ndarray:
         # The same element-wise steps as on the dense (M, N) scales, on the nonzero coefficients only. ``k`` copied:
@@ -768,6 +798,13 @@ class MuscleField:
             self._sparse_sums = _SparseFieldSums(self)
         return self._sparse_sums
 
+    def _guard_acting(self, k: np.ndarray) -> np.ndarray:
+        """(M,) bool: the muscles at least one of whose scales ``1 + k_m c_mn`` is below the guard's knee (from
+        each muscle's two extreme coefficients, as :meth:`_guard_inert`)."""
+        low, high = self._collapse_ends
+        knee = 2.0 * self.guard_floor
+        return (1.0 + k * low < knee) | (1.0 + k * high < knee)
+
     def _guard_inert(self, k: np.ndarray) -> bool:
         """Whether :func:`guard` leaves every scale ``1 + k_m c_mn`` as it is (none below its knee): the scales at
         each muscle's two extreme coefficients decide it exactly, in 2 M operations instead of M N."""
@@ -811,18 +848,20 @@ class MuscleField:
                 return self._turned(start - float(g) * change, np.asarray(c, dtype=np.float64))
 
             return at
+        # The muscles the guard acts on somewhere along the segment (at either end: each scale is linear in g) are
+        # summed with it at each face, over their own fields' nonzeros; the others, and every muscle's
+        # correction (the guard does not scale corrections), are linear along the segment.
+        acting = self._guard_acting(q[:m]) | self._guard_acting(far)
         floor = self.guard_floor
-        corrections = self._corrections
-        if corrections is not None:
-            start = np.einsum("m,mnd->nd", q[:m], corrections)
-            change = np.einsum("m,mnd->nd", d[:m], corrections)
+        guarded = whole_face.of_muscles(acting)
+        # Every channel's linear sum, less the acting muscles' own fields' (sparse), is the linear part.
+        start = self.points + self._linear_sum(q[:m]) - guarded.plain(np.where(acting, q[:m], 0.0))
+        change = self._linear_sum(d[:m]) - guarded.plain(np.where(acting, d[:m], 0.0))
 
         def at_guarded(c, g: float) -> np.ndarray:
             c = np.asarray(c, dtype=np.float64)
-            moved = self.points + whole_face.guarded(c[:m], floor)
-            if corrections is not None:
-                moved = moved + (start - float(g) * change)
-            return self._turned(moved, c)
+            k = np.where(acting, c[:m], 0.0)
+            return self._turned(start - float(g) * change + guarded.guarded(k, floor), c)
 
         return at_guarded
 
