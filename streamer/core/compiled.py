@@ -22,7 +22,7 @@ def warm_up() -> float:
     from streamer.core.calibration import calibrate
     from streamer.core.frames import MarkerFrame
     from streamer.core.meshcheck import MeshChecker, _mark_inside
-    from streamer.core.muscles import _guarded_row_sums, _turn_about_hinge
+    from streamer.core.muscles import _channel_sum, _guarded_row_sums, _turn_about_hinge
     from streamer.core.pipeline import Pipeline
     from streamer.core.solve import ContractionSolver
     from streamer.core.synth import SynthConfig, synthesize
@@ -49,6 +49,7 @@ def warm_up() -> float:
     # ... and what it deforms the rig's whole face with (the guarded muscle sums, the jaw's turn), on one point.
     index, value = np.zeros(2, dtype=np.intp), np.ones(1)
     _guarded_row_sums(index, value, index[:1], index[:1], value, value, np.empty(1))
+    _channel_sum(value, np.ones((1, 2)))
     _turn_about_hinge(triangle, index[:1], np.ones(3), 0.1, np.zeros(3), np.array([1.0, 0.0, 0.0]),
                       np.empty_like(triangle))
     # ... and the lid guard it applies to each face it checks (the pictures' too), with nothing to move.

@@ -676,6 +676,26 @@ def _guarded_row_sums(indptr, own, muscle_of, entry_collapse, k, phi, out):
         out[i] = acc
 
 
+def _channel_sum(k: np.ndarray, flat: np.ndarray) -> np.ndarray:
+    """``sum_m k_m flat[m]`` for (M,) ``k`` and (M, P) ``flat``, compiled: each column's terms added in channel
+    order from 0, as numpy's ``einsum("m,mk->k")`` adds them (the same bits, tests/core/test_muscles.py), without
+    its per-call setup (a whole face's dense fields: a quarter of the time)."""
+    out = np.empty(flat.shape[1])
+    _channel_sum_into(np.ascontiguousarray(k, dtype=np.float64), np.ascontiguousarray(flat, dtype=np.float64), out)
+    return out
+
+
+@njit(cache=True)
+def _channel_sum_into(k, flat, out):
+    n = flat.shape[1]
+    for j in range(n):
+        out[j] = 0.0
+    for m in range(flat.shape[0]):
+        km = k[m]
+        for j in range(n):
+            out[j] += km * flat[m, j]
+
+
 @njit(cache=True)
 def _turn_about_hinge(points, turning, weights, angle, pivot, axis, out):
     """``out``: ``points`` (N, 3) with those listed in ``turning`` turned about the hinge (``pivot``, unit ``axis``)
@@ -787,7 +807,10 @@ class MuscleField:
             if jacobian:
                 slope = guard_slope(scale, self.guard_floor)
         if self._corrections is not None:
-            moved = moved + np.einsum("m,mnd->nd", k, self._corrections)
+            if whole_face is not None:
+                moved = moved + _channel_sum(k, self._corrections.reshape(m, -1)).reshape(moved.shape)
+            else:
+                moved = moved + np.einsum("m,mnd->nd", k, self._corrections)
         return moved, slope
 
     def _whole_face_sums(self):
@@ -874,7 +897,7 @@ class MuscleField:
         flat = self._flat_directions
         if flat is None:
             flat = self._flat_directions = self.directions.reshape(len(self.muscles), self.points.size)
-        return np.einsum("m,mk->k", k, flat).reshape(self.points.shape)
+        return _channel_sum(k, flat).reshape(self.points.shape)
 
     def _turned(self, moved: np.ndarray, q: np.ndarray) -> np.ndarray:
         """``moved`` (N, 3) turned about the hinge by the jaw channel of ``q`` (as it is when the jaw is shut)."""
