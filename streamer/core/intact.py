@@ -29,8 +29,9 @@ from streamer.core.solve import ContractionSolver
 #: its share. After them, whatever is still torn is scaled back with every moving channel alike (rest is intact).
 LIMIT_ROUNDS = 3
 #: The fraction's search: the largest intact of 1 - 2^-k (k from this down to 1), then bisection up to the next
-#: grid point. Each test is a whole deformation and check (about half a millisecond on the project's rig); a finer
-#: search (k from 6, 4 bisections) fitted the markers no better (docs/preview.md).
+#: grid point. Each test is a face (deformed along the round's segment, :meth:`MuscleField.along`) checked around
+#: the faults (:meth:`MeshChecker.near`), and the face settled on is checked whole; a finer search (k from 6, 4
+#: bisections) fitted the markers no better (docs/preview.md).
 LIMIT_GRID = 4
 LIMIT_BISECTIONS = 3
 #: A channel whose reach over the faulty vertices is below this share of the farthest-reaching channel's is left
