@@ -87,8 +87,11 @@ def rig_limiter():
     return rig, intact_limiter(rig), (lambda q: lid_guard(rig).apply(deform(rig, q))), skin_checker(rig)
 
 
-def test_on_the_rig_combinations_that_tear_come_back_intact_and_between_rest_and_the_solve(rig_limiter):
-    rig, limiter, drawn, checker = rig_limiter
+@pytest.mark.parametrize("near_first", [True, False], ids=["checked near the faults first", "checked whole"])
+def test_on_the_rig_combinations_that_tear_come_back_intact_and_between_rest_and_the_solve(rig_limiter, near_first):
+    rig, shared, drawn, checker = rig_limiter
+    limiter = IntactLimiter(shared.checker, shared.deform, shared.rest, shared.influence, along=shared.along,
+                            near_first=near_first)
     lo, hi = rig.ranges[:, 0], rig.ranges[:, 1]
     rest = np.clip(0.0, lo, hi)
     rng = np.random.default_rng(1)
@@ -102,6 +105,7 @@ def test_on_the_rig_combinations_that_tear_come_back_intact_and_between_rest_and
         # Each channel kept on its way from rest to the solve, never pushed past it or the other way.
         assert np.all((out - rest) * (q - rest) >= 0) and np.all(np.abs(out - rest) <= np.abs(q - rest))
     assert torn_inputs == 4
+    assert (limiter.checked_near > 0) == near_first
 
 
 @pytest.mark.parametrize("resolve_rounds", [0, 1])

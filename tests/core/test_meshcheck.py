@@ -122,3 +122,36 @@ def test_faulty_vertices_are_the_holds_faulty_elements_vertices():
             np.testing.assert_array_equal(check.faulty_vertices(v), expected)
             torn_faces += bool(expected.any())
     assert torn_faces == 6 and lids_inside > 0
+
+
+def test_the_part_near_some_vertices_checks_the_elements_that_touch_them_and_only_those():
+    """MeshChecker.near: the triangles, edges and lid points with a vertex among the given ones (the boolean
+    selection, in the same order), checked by the same tests: on a torn face, the part near its faulty vertices
+    finds exactly them, and the part near vertices far from any fault finds nothing."""
+    from streamer import faces
+
+    rig = load_rig("streamer-face")
+    check = faces.skin_checker(rig)
+    rng = np.random.default_rng(2)
+    for share in (0.001, 0.02, 0.3):
+        mask = rng.random(len(rig.vertices)) < share
+        part = check.near(mask)
+        np.testing.assert_array_equal(part.triangles, check.triangles[mask[check.triangles].any(axis=1)])
+        np.testing.assert_array_equal(part.edges, check.edges[mask[check.edges].any(axis=1)])
+        expected = [(e[mask[e].any(axis=1)], f[mask[e].any(axis=1)]) for _, e, f in check.lid_points if
+                    mask[e].any()]
+        assert len(part.lid_points) == len(expected)
+        for (_, elements, floor), (e, f) in zip(part.lid_points, expected):
+            np.testing.assert_array_equal(elements, e)
+            np.testing.assert_array_equal(floor, f)
+    lo, hi = rig.ranges[:, 0], rig.ranges[:, 1]
+    v = faces.deform(rig, lo + np.sqrt(rng.random(len(lo))) * (hi - lo))      # torn in many places
+    bad = check.faulty_vertices(v)
+    assert 0 < bad.sum() < len(bad) // 2
+    np.testing.assert_array_equal(check.near(bad).faulty_vertices(v), bad)
+    # Vertices two rings or more away from every faulty vertex: nothing near them is faulty.
+    ring = bad.copy()
+    for _ in range(2):
+        ring[check.edges[ring[check.edges].any(axis=1)].ravel()] = True
+    far = ~ring & rig.deformable
+    assert far.any() and not check.near(far).faulty_vertices(v).any()
