@@ -35,8 +35,8 @@ def add_arguments(parser) -> None:
     parser.add_argument("--rate", type=float, metavar="THETA", help="exaggeration rate (default 1.5)")
     parser.add_argument("--intact", action="store_true", default=None,
                         help="scale each frame's muscle contractions back where they would tear the rig's face, so "
-                             "engines receive an intact face (about half a millisecond a frame, several on the frames "
-                             "it cuts: offline work, or a low rate; one performer at 120 Hz already drops frames)")
+                             "engines receive an intact face (about half a millisecond a frame, a few on the frames it "
+                             "cuts; live, one performer at 120 Hz a worker: see --workers)")
     parser.add_argument("--region-rate", action="append", metavar="REGION=THETA", help="rate of one region")
     parser.add_argument("--param", action="append", metavar="NAME=VALUE", help="a method parameter")
     parser.add_argument("--stats", choices=("running", "frozen"),

@@ -244,8 +244,8 @@ class DaemonConfig:
             as usual.
         intact: every frame's contractions scaled back where they would tear the rig's face
             (:class:`~streamer.core.intact.IntactLimiter`), so what the engines receive describes an intact face.
-            Off by default: about half a millisecond a frame, several on the frames it cuts, too slow live for
-            a performer at 120 Hz (docs/preview.md).
+            Off by default: about half a millisecond a frame, a few on the frames it cuts; live, a worker
+            keeps up with one performer at 120 Hz and not two (docs/preview.md).
         workers: frame-path processes the performers are split among (1: this process alone, as always; 0: one
             per core). Each worker runs a session of its own for its share of the performers and sends their outputs
             itself; this process stays the front (the input socket, the capture source, the page and /status).
