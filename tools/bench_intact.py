@@ -15,6 +15,13 @@ the next (the largest channel's step as a share of its range, p99 and max). For 
 it cut back and the largest change of a channel (the cut, or the re-solve making up for it) as a share of its
 range. ``--profile TAKE:THETA`` instead runs the ``--intact`` side of one take under cProfile and prints where
 its time goes.
+
+``--idle SECONDS`` sleeps that long after each frame's solve (not timed), as a live worker idles between frames
+(8 ms at 120 Hz): its caches are then as cold as a daemon's. ``--searches`` instead compares the limiter's search
+three ways in one process, alternating ``--rounds`` times per take and Θ: every face deformed whole and checked
+whole (the search before 2026-12-25), the faces made along the round's segment and checked whole, and along it
+checked near the faults first (``IntactLimiter``'s default); per way the solve-and-cut time per frame, the faces
+checked per cut frame, and the frames whose contractions differ from the first way's.
 """
 
 from __future__ import annotations
@@ -31,9 +38,17 @@ def main(argv=None) -> int:
     parser.add_argument("--every", type=int, default=1, help="check every Nth frame's face (default: all)")
     parser.add_argument("--profile", metavar="TAKE:THETA", help="instead: cProfile the --intact solve of one take "
                         "(e.g. JawMoCap:2) and print where its time goes, with the deformations it evaluated")
+    parser.add_argument("--idle", type=float, default=0.0, metavar="SECONDS",
+                        help="sleep this long after each frame's solve, as a live worker idles between frames")
+    parser.add_argument("--searches", action="store_true", help="instead: the limiter's three ways of searching, "
+                        "compared in one process (see the module's docstring)")
+    parser.add_argument("--rates", default="1,2", help="Θ values of --searches (default 1,2)")
+    parser.add_argument("--rounds", type=int, default=2, help="alternations of --searches (default 2)")
     args = parser.parse_args(argv)
     if args.profile:
         return profile(*args.profile.split(":"))
+    if args.searches:
+        return searches(args)
 
     import numpy as np
 
@@ -58,6 +73,8 @@ def main(argv=None) -> int:
             t0 = time.perf_counter()
             out = self.solver.solve(markers, start)
             self.seconds.append(time.perf_counter() - t0)
+            if args.idle:
+                time.sleep(args.idle)
             return out
 
     print("| take | Θ | side | frames checked | torn | held by the pictures | fit rms mm | solve p50 / p99 ms "
@@ -93,6 +110,59 @@ def main(argv=None) -> int:
                 checked = len(result.contractions[::args.every])
                 print(f"| {name} | {rate:g} | {side} | {checked} | {torn} | {held} | {fit:.3f} "
                       f"| {ms} {extra}", flush=True)
+    return 0
+
+
+def searches(args) -> int:
+    import numpy as np
+
+    from shared_takes import calibrated_takes
+
+    from streamer import faces
+    from streamer.core.intact import IntactLimiter, IntactSolver
+    from streamer.core.solve import ContractionSolver
+    from streamer.core.solved import solve_take
+
+    ways = ("whole faces, checked whole", "along the segment, checked whole", "along, checked near the faults first")
+    print(f"# bench_intact --searches: idle {args.idle:g} s after each frame, {args.rounds} rounds, load before "
+          f"{__import__('os').getloadavg()[0]:.2f}")
+    print("| take | Θ | search | round | p50 / p99 ms a frame | frames cut | faces checked a cut frame | "
+          "frames differing from the first way (largest difference) |")
+    print("|---|---|---|---|---|---|---|---|")
+    for name, take, calibration, rig in calibrated_takes():
+        shared = faces.intact_limiter(rig)
+        shared.limit(shared.rest)      # what the first check builds, built before the first timed frame
+        for rate in (float(r) for r in args.rates.split(",")):
+            first = None
+            for round_ in range(1, args.rounds + 1):
+                for way in ways:
+                    limiter = IntactLimiter(shared.checker, shared.deform, shared.rest, shared.influence,
+                                            along=None if way == ways[0] else shared.along,
+                                            near_first=way == ways[2])
+                    solver = IntactSolver(ContractionSolver(rig, calibration.markers, calibration.neutral), limiter)
+                    seconds = []
+
+                    class Timed:
+                        def __getattr__(self, attr):
+                            return getattr(solver, attr)
+
+                        def solve(self, markers, start=None):
+                            t0 = time.perf_counter()
+                            out = solver.solve(markers, start)
+                            seconds.append(time.perf_counter() - t0)
+                            if args.idle:
+                                time.sleep(args.idle)
+                            return out
+
+                    before = limiter.deformations
+                    q = solve_take(take, calibration, Timed(), rate).contractions
+                    if first is None:
+                        first = q
+                    faces_a_cut = (limiter.deformations - before - take.n_frames) / max(limiter.limited, 1) + 1
+                    differing = np.abs(q - first).max(axis=1)
+                    print(f"| {name} | {rate:g} | {way} | {round_} | {1e3 * np.median(seconds):.2f} / "
+                          f"{1e3 * np.percentile(seconds, 99):.2f} | {limiter.limited} | {faces_a_cut:.1f} | "
+                          f"{int((differing > 0).sum())} ({differing.max():.3g}) |", flush=True)
     return 0
 
 

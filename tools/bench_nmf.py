@@ -202,6 +202,48 @@ def _split_sweep(delta, bp, bn, et, np_tot, nn_tot, update_e, want_d, floor, flu
     return acc
 
 
+# A fourth form, dense but fused: per frame (a column of M, contiguous), B E, the ratio and the E update's
+# numerator in one pass, then B E again with the new E, the ratio and the B update's numerator (a rank-1 update):
+# every loop runs over the basis's rows (vectorised, numpy's error model so that the division vectorises, rows padded
+# to a multiple of 16), nothing n x m is ever stored. Measured 2026-12-25 against the BLAS blocks: slower (the
+# products are at BLAS's floor already; docs/performance.md).
+_FUSED = {"nnan", "ninf", "nsz", "reassoc", "contract"}
+
+
+@njit(nogil=True, fastmath=_FUSED, error_model="numpy")
+def _fused_sweep(b_t, col_sums, data_t, e_t, numer_b, update_e, floor):
+    r, n = b_t.shape
+    approx = np.empty(n, dtype=b_t.dtype)
+    ratio = np.empty(n, dtype=b_t.dtype)
+    numer_b[:, :] = 0
+    for j in range(data_t.shape[0]):
+        d, e = data_t[j], e_t[j]
+        for again in range(2):
+            if again == 0 and not update_e:
+                continue
+            b0, e0 = b_t[0], e[0]
+            for i in range(n):
+                approx[i] = b0[i] * e0
+            for k in range(1, r):
+                ek, bk = e[k], b_t[k]
+                for i in range(n):
+                    approx[i] += bk[i] * ek
+            for i in range(n):
+                ratio[i] = d[i] / approx[i]
+            if again == 0:
+                for k in range(r):
+                    bk = b_t[k]
+                    acc = bk[0] * ratio[0]
+                    for i in range(1, n):
+                        acc += bk[i] * ratio[i]
+                    e[k] = max(e[k] * (acc / col_sums[k]), floor)
+            else:
+                for k in range(r):
+                    ek, nk = e[k], numer_b[k]
+                    for i in range(n):
+                        nk[i] += ratio[i] * ek
+
+
 def sparse_rows(delta: np.ndarray, rank: int, sweeps: int) -> list[tuple[str, float, float]]:
     """ms per sweep (median of ``sweeps``) and D after them for the dense sweep and the two nonzero-only sweeps,
     on the sign-split matrix of ``delta`` (3K, m), all from the same NNDSVDa start."""
@@ -262,6 +304,34 @@ def sparse_rows(delta: np.ndarray, rank: int, sweeps: int) -> list[tuple[str, fl
     basis = np.concatenate([bp.T, bn.T]).astype(np.float64)
     out.append(("nonzeros only, sign-split vectors (numba)", float(np.median(times)) * 1e3,
                 kl_divergence(m, basis @ et.T.astype(np.float64))))
+    # Dense, fused per frame (numba), float32, in the blocks fit_nmf uses; padded rows: M 0, B 1 (out of the sums).
+    n0 = m.shape[0]
+    n = -(-n0 // 16) * 16
+    padded = np.zeros((n, m.shape[1]), np.float32)
+    padded[:n0] = m
+    b = np.ones((n, rank), np.float32)
+    b[:n0] = np.maximum(b0, 1e-15)
+    e = np.maximum(e0, 1e-15).astype(np.float32)
+    block = max(64, (1 << 19) // (3 * 4 * n0))
+    blocks = [(np.ascontiguousarray(padded[:, j:j + block].T), np.ascontiguousarray(e[:, j:j + block].T),
+               np.empty((rank, n), np.float32)) for j in range(0, m.shape[1], block)]
+    floor = np.float32(1e-15)
+    b_t, col = np.ascontiguousarray(b.T), b[:n0].sum(axis=0)
+    for data_t, e_t, numer in blocks:
+        _fused_sweep(b_t, col, data_t, e_t, numer, False, floor)
+    times = []
+    for _ in range(sweeps):
+        t = time.perf_counter()
+        numer = sum(k[2] for k in blocks)
+        b[:n0] *= numer.T[:n0] / sum(k[1].sum(axis=0) for k in blocks)
+        np.maximum(b, floor, out=b)
+        b_t, col = np.ascontiguousarray(b.T), b[:n0].sum(axis=0)
+        for data_t, e_t, numer in blocks:
+            _fused_sweep(b_t, col, data_t, e_t, numer, True, floor)
+        times.append(time.perf_counter() - t)
+    weights = np.concatenate([k[1].T for k in blocks], axis=1).astype(np.float64)
+    out.append(("dense, fused per frame (numba)", float(np.median(times)) * 1e3,
+                kl_divergence(m, b[:n0].astype(np.float64) @ weights)))
     return out
 
 

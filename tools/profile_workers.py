@@ -120,7 +120,9 @@ def main() -> int:
     with tempfile.TemporaryDirectory() as tmp:
         folder = Path(tmp)
         calibration = bench.calibrations(take, folder)[8][1]
-        streams = [bench.frame_datagrams(take, n, f"/mocap/p{k}/frame") for k in range(count)]
+        # One performer is the daemon's plain case (/mocap/frame), as in bench_daemon.
+        streams = [bench.frame_datagrams(take, n, "/mocap/frame" if count == 1 else f"/mocap/p{k}/frame")
+                   for k in range(count)]
         rxs = [bench.receiver() for _ in range(count)]
         proc, target = bench.start_daemon(calibration, [rx.getsockname()[1] for rx in rxs], performers=count,
                                           realtime=args.realtime, workers=args.workers,
