@@ -14,7 +14,9 @@ The contractions are real: the Jaw take calibrated with defaults (as ``streamer 
   many frames the collapse guard acted (its own path on both sides).
 
 Then the torn-skin check of those faces (the lid guard applied): ``MeshChecker.faulty_vertices`` (compiled) beside
-the same decisions by numpy's whole-array tests (``MeshChecker._faulty``).
+the same decisions by numpy's whole-array tests (``MeshChecker._faulty``); the adapted rig's dense channel sums
+(``muscles._channel_sum``, compiled) beside ``numpy.einsum``; and the lid guard (``EyeGuard.apply``, compiled)
+beside its numpy steps (``apply_reference``).
 """
 
 from __future__ import annotations
@@ -100,7 +102,28 @@ def main(argv=None) -> int:
     print("|---|---|---|")
     print(f"| `faulty_vertices` (compiled) | {np.median(ours):.0f} / {ours.mean():.0f} | {'yes' if same else 'NO'} |")
     print(f"| numpy's whole-array tests | {np.median(peer):.0f} / {peer.mean():.0f} | |")
-    return 0 if same else 1
+
+    # The adapted rig's dense sums over its channels (fields with corrections), and the lid guard.
+    m = len(field.muscles)
+    flat = field.directions.reshape(m, -1)
+    ks = [np.clip(f, adapted.ranges[:, 0], adapted.ranges[:, 1])[:m] for f in frames]
+    sums_same = all(np.array_equal(muscles._channel_sum(k, flat), np.einsum("m,mk->k", k, flat)) for k in ks)
+    lids_same = sum(np.array_equal(guard.apply(v), guard.apply_reference(v)) for v in meshes)
+    rows = []
+    for _ in range(args.rounds):
+        rows.append([per_call_us(lambda k: muscles._channel_sum(k, flat), ks),
+                     per_call_us(lambda k: np.einsum("m,mk->k", k, flat), ks),
+                     per_call_us(guard.apply, meshes), per_call_us(guard.apply_reference, meshes)])
+    ours, peer, lid, lid_peer = (np.concatenate([r[i] for r in rows]) for i in range(4))
+    print(f"
+| step, on the adapted rig ({flat.shape[0]} x {flat.shape[1]} dense fields) | µs p50 / mean | peer µs "
+          f"p50 / mean | same bits |")
+    print("|---|---|---|---|")
+    print(f"| channel sums, `_channel_sum` (peer: `einsum`) | {np.median(ours):.0f} / {ours.mean():.0f} | "
+          f"{np.median(peer):.0f} / {peer.mean():.0f} | {'yes' if sums_same else 'NO'} |")
+    print(f"| lid guard, `EyeGuard.apply` (peer: `apply_reference`) | {np.median(lid):.0f} / {lid.mean():.0f} | "
+          f"{np.median(lid_peer):.0f} / {lid_peer.mean():.0f} | {lids_same} of {len(meshes)} faces |")
+    return 0 if same and sums_same else 1
 
 
 if __name__ == "__main__":

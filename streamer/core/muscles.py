@@ -678,8 +678,8 @@ def _guarded_row_sums(indptr, own, muscle_of, entry_collapse, k, phi, out):
 
 def _channel_sum(k: np.ndarray, flat: np.ndarray) -> np.ndarray:
     """``sum_m k_m flat[m]`` for (M,) ``k`` and (M, P) ``flat``, compiled: each column's terms added in channel
-    order from 0, as numpy's ``einsum("m,mk->k")`` adds them (the same bits, tests/core/test_muscles.py), without
-    its per-call setup (a whole face's dense fields: a quarter of the time)."""
+    order from 0, as numpy's ``einsum("m,mk->k")`` adds them (the same bits, tests/core/test_muscles.py), in about
+    a quarter less time on a whole face's dense fields (0.11 against 0.155 ms, docs/performance.md)."""
     out = np.empty(flat.shape[1])
     _channel_sum_into(np.ascontiguousarray(k, dtype=np.float64), np.ascontiguousarray(flat, dtype=np.float64), out)
     return out
@@ -826,16 +826,14 @@ class MuscleField:
         each muscle's two extreme coefficients, as :meth:`_guard_inert`)."""
         low, high = self._collapse_ends
         knee = 2.0 * self.guard_floor
+        # Each end tested on its own (not their minimum, which would carry a NaN through: an infinite contraction
+        # times a zero coefficient), as the guard tests every scale.
         return (1.0 + k * low < knee) | (1.0 + k * high < knee)
 
     def _guard_inert(self, k: np.ndarray) -> bool:
         """Whether :func:`guard` leaves every scale ``1 + k_m c_mn`` as it is (none below its knee): the scales at
         each muscle's two extreme coefficients decide it exactly, in 2 M operations instead of M N."""
-        low, high = self._collapse_ends
-        knee = 2.0 * self.guard_floor
-        # Each end tested on its own (not their minimum, which would carry a NaN through: an infinite contraction
-        # times a zero coefficient), as the guard tests every scale.
-        return not ((1.0 + k * low < knee) | (1.0 + k * high < knee)).any()
+        return not self._guard_acting(k).any()
 
     def deform(self, contractions) -> np.ndarray:
         """(N, 3) the points at ``contractions`` (C,)."""
@@ -850,12 +848,13 @@ class MuscleField:
         finite.
 
         What is linear in the contractions is summed twice here, at the start and for the step, and combined
-        at each face (``A - g B``) instead of being summed over every channel's field again: where the collapse
-        guard is inert at both ends of the segment it is inert all along it (each scale ``1 + k c`` is linear in
-        g, and rounding keeps it monotone), and the muscles' whole part is linear; where it acts, only the
-        corrections are (the guard scales the muscles' own fields only), and each face sums the guarded own
-        fields over their nonzeros as :meth:`deform` does. Each face is then turned about the hinge by ``c``'s
-        own jaw channel as :meth:`deform` turns it (tests/core/test_muscles.py)."""
+        at each face (``A - g B``) instead of being summed over every channel's field again. A muscle the collapse
+        guard leaves alone at both ends of the segment is left alone all along it (each scale ``1 + k c`` is
+        linear in g, and rounding keeps it monotone), so its part is linear; so are the corrections (the guard
+        scales the muscles' own fields only). Only the own fields of the muscles the guard acts on (at either
+        end) are summed with it at each face, over their nonzeros as :meth:`deform` sums them. Each face is then
+        turned about the hinge by ``c``'s own jaw channel as :meth:`deform` turns it (tests/core/test_muscles.py
+        compares the two, the guard inert and acting)."""
         q = np.asarray(contractions, dtype=np.float64)
         d = np.asarray(step, dtype=np.float64)
         m = len(self.muscles)
