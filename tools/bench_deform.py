@@ -115,8 +115,7 @@ def main(argv=None) -> int:
                      per_call_us(lambda k: np.einsum("m,mk->k", k, flat), ks),
                      per_call_us(guard.apply, meshes), per_call_us(guard.apply_reference, meshes)])
     ours, peer, lid, lid_peer = (np.concatenate([r[i] for r in rows]) for i in range(4))
-    print(f"
-| step, on the adapted rig ({flat.shape[0]} x {flat.shape[1]} dense fields) | µs p50 / mean | peer µs "
+    print(f"\n| step, on the adapted rig ({flat.shape[0]} x {flat.shape[1]} dense fields) | µs p50 / mean | peer µs "
           f"p50 / mean | same bits |")
     print("|---|---|---|---|")
     print(f"| channel sums, `_channel_sum` (peer: `einsum`) | {np.median(ours):.0f} / {ours.mean():.0f} | "
