@@ -21,7 +21,8 @@ its time goes.
 three ways in one process, alternating ``--rounds`` times per take and Θ: every face deformed whole and checked
 whole (the search before 2026-12-25), the faces made along the round's segment and checked whole, and along it
 checked near the faults first (``IntactLimiter``'s default); per way the solve-and-cut time per frame, the faces
-checked per cut frame, and the frames whose contractions differ from the first way's.
+checked per cut frame, and the frames whose contractions differ from the first way's (and the largest difference
+of a channel, as a share of its range).
 """
 
 from __future__ import annotations
@@ -127,7 +128,7 @@ def searches(args) -> int:
     print(f"# bench_intact --searches: idle {args.idle:g} s after each frame, {args.rounds} rounds, load before "
           f"{__import__('os').getloadavg()[0]:.2f}")
     print("| take | Θ | search | round | p50 / p99 ms a frame | frames cut | faces checked a cut frame | "
-          "frames differing from the first way (largest difference) |")
+          "frames differing from the first way (largest difference, share of a range) |")
     print("|---|---|---|---|---|---|---|---|")
     for name, take, calibration, rig in calibrated_takes():
         shared = faces.intact_limiter(rig)
@@ -159,7 +160,7 @@ def searches(args) -> int:
                     if first is None:
                         first = q
                     faces_a_cut = (limiter.deformations - before - take.n_frames) / max(limiter.limited, 1) + 1
-                    differing = np.abs(q - first).max(axis=1)
+                    differing = (np.abs(q - first) / (rig.ranges[:, 1] - rig.ranges[:, 0])).max(axis=1)
                     print(f"| {name} | {rate:g} | {way} | {round_} | {1e3 * np.median(seconds):.2f} / "
                           f"{1e3 * np.percentile(seconds, 99):.2f} | {limiter.limited} | {faces_a_cut:.1f} | "
                           f"{int((differing > 0).sum())} ({differing.max():.3g}) |", flush=True)
