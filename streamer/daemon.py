@@ -456,6 +456,10 @@ def build_solver(rig_name: str, calibration, intact: bool = False):
 
     rig, status = performer_rig(load_rig(rig_name), calibration.rig_adaptation)
     log.info("rig %s: %s", rig.name, status)
+    scaled = rig.meta.get("adapted", {}).get("intact_scaled")
+    if scaled:
+        log.info("rig %s: the adaptation's corrections of %s scaled back so that each alone keeps the face intact",
+                 rig.name, ", ".join(f"{name} (to {share:.0%})" for name, share in scaled.items()))
     solver = ContractionSolver(rig, calibration.markers, calibration.neutral)
     mesh = preview_mesh(rig, calibration, solver)
     if intact:

@@ -79,6 +79,9 @@ REACH_FLOOR = 0.01
 #: AnimFace takes (1,590 and 1,499 frames), so they are used whole; docs/rig-fit.md has what a smaller subset
 #: changes on them.
 DEFAULT_MAX_FRAMES = 3000
+#: Bisection steps for the share of a channel's correction that keeps the face intact with that channel alone at
+#: its range's ends (:func:`intact_corrections`): 2^-10 of the correction.
+INTACT_BISECTIONS = 10
 
 
 @dataclass(frozen=True, eq=False)
@@ -321,9 +324,54 @@ def extend_to_mesh(rig: Rig, adaptation: RigAdaptation, fade: float | None = Non
     return out
 
 
-def adapt_rig(rig: Rig, adaptation: RigAdaptation) -> Rig:
-    """``rig`` with the adaptation's corrections on its vertices. Raises UsageError if the adaptation was
-    learnt for another rig (its name or fingerprint differs)."""
+def intact_corrections(rig: Rig, vertex_corrections: np.ndarray) -> tuple[np.ndarray, dict]:
+    """``(corrections, scaled)``: ``vertex_corrections`` (M, V, 3) with each muscle's scaled back, where needed,
+    so that the muscle alone at either end of its declared range (every other channel at rest) leaves ``rig``'s
+    face intact as the pictures draw it (the lid guard, then the torn-geometry check) whenever the rig as built
+    does: the rig's ranges are chosen so (``tools/build_rig.py``), and a performer's adaptation must not undo
+    that. ``scaled`` maps each muscle scaled back to the share of its correction kept (the largest intact one
+    found by bisection from the rig as built, ``INTACT_BISECTIONS`` steps); a muscle that tears the face alone as
+    built is left as it was (the tear is the rig's)."""
+    from streamer.core.meshcheck import MeshChecker
+    from streamer.core.warp import EyeGuard
+
+    checker = MeshChecker(rig.vertices, rig.triangles, rig.deformable)
+    guard = EyeGuard.for_mesh(rig.vertices, rig.triangles, rig.deformable)
+    built = rig.field_on()
+    ranges = rig.ranges
+    rest = np.clip(0.0, ranges[:, 0], ranges[:, 1])
+    out = np.array(vertex_corrections, dtype=np.float64, copy=True)
+    scaled = {}
+    for m in range(len(rig.muscles)):
+        if not out[m].any():
+            continue
+        ends = []
+        for end in sorted({float(ranges[m, 0]), float(ranges[m, 1])} - {float(rest[m])}):
+            q = rest.copy()
+            q[m] = end
+            ends.append((q, end * out[m]))
+
+        def torn(share: float) -> bool:
+            # A correction is added to the muscles' displacement before the jaw turns the face (and a channel
+            # whose range starts above 0 has none: the others' corrections are 0 at rest).
+            return any(checker.check(guard.apply(built.deform_adding(q, share * moved))).torn for q, moved in ends)
+
+        if not torn(1.0) or torn(0.0):
+            continue
+        low, high = 0.0, 1.0
+        for _ in range(INTACT_BISECTIONS):
+            mid = 0.5 * (low + high)
+            low, high = (low, mid) if torn(mid) else (mid, high)
+        out[m] *= low
+        scaled[rig.muscles[m].name] = low
+    return out, scaled
+
+
+def adapt_rig(rig: Rig, adaptation: RigAdaptation, intact: bool = True) -> Rig:
+    """``rig`` with the adaptation's corrections on its vertices; with ``intact`` (the default) each muscle's
+    scaled back where it alone would tear the face within its range (:func:`intact_corrections`; ``meta["adapted"]
+    ["intact_scaled"]`` says which, and by how much). Raises UsageError if the adaptation was learnt for another
+    rig (its name or fingerprint differs)."""
     if adaptation.rig != rig.name or adaptation.fingerprint != rig_fingerprint(rig, adaptation.marker_set):
         raise UsageError(f"the rig adaptation was learnt for rig {adaptation.rig!r} as it was then "
                          f"(fingerprint {adaptation.fingerprint}); rig {rig.name!r} differs")
@@ -333,8 +381,12 @@ def adapt_rig(rig: Rig, adaptation: RigAdaptation) -> Rig:
     if unknown:
         raise UsageError(f"the rig adaptation names markers rig {rig.name}'s set {adaptation.marker_set!r} lacks: "
                          f"{', '.join(sorted(unknown)[:4])}")
-    adapted = _with_corrections(rig, extend_to_mesh(rig, adaptation))
-    adapted.meta["adapted"] = {"strength": adaptation.strength, **adaptation.info}
+    corrections = extend_to_mesh(rig, adaptation)
+    scaled = {}
+    if intact:
+        corrections, scaled = intact_corrections(rig, corrections)
+    adapted = _with_corrections(rig, corrections)
+    adapted.meta["adapted"] = {"strength": adaptation.strength, **adaptation.info, "intact_scaled": scaled}
     return adapted
 
 

@@ -841,6 +841,14 @@ class MuscleField:
         moved, _ = self._muscle_part(q)
         return self._turned(moved, q)
 
+    def deform_adding(self, contractions, displacement) -> np.ndarray:
+        """(N, 3) the points at ``contractions`` (C,) with ``displacement`` (N, 3) added to the muscles' part
+        before the jaw turns it, as a correction is added (a share of one, for
+        :func:`~streamer.core.adaptation.intact_corrections`)."""
+        q = np.asarray(contractions, dtype=np.float64)
+        moved, _ = self._muscle_part(q)
+        return self._turned(moved + np.asarray(displacement, dtype=np.float64), q)
+
     def along(self, contractions, step):
         """A face deformed cheaply along a segment of contractions: ``at(c, g)``, the points at ``c`` (C,) when
         ``c`` is ``contractions - g * step`` (g in [0, 1]), the same as :meth:`deform`'s to rounding; None on a

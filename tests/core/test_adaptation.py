@@ -78,7 +78,8 @@ def test_finds_the_corrections_a_performer_has(rig, points):
     changed = [_channel(rig, n) for n in ("Left_Zygomatic_Major", "Right_Angular_Depressor", "Left_Labi_Nasi",
                                           "Orbicularis_Oris")]
     truth = _local_corrections(rig, points, changed, rng)
-    performer = adapt_rig(rig, _adaptation(rig, points, truth))
+    # The synthetic performer's face is the truth, whatever it does (not a rig shown to anyone: not kept intact).
+    performer = adapt_rig(rig, _adaptation(rig, points, truth), intact=False)
     take = synthesize(performer, SynthConfig(seconds=30, seed=2, **STILL))
     complement = _span_complement(rig, points)
     own = muscle_fields_at(rig, points)
@@ -111,7 +112,7 @@ def test_a_take_longer_than_the_cap_is_learnt_from_a_subset_that_still_finds_the
     rng = np.random.default_rng(5)
     changed = [_channel(rig, n) for n in ("Left_Zygomatic_Major", "Right_Angular_Depressor")]
     truth = _local_corrections(rig, points, changed, rng)
-    performer = adapt_rig(rig, _adaptation(rig, points, truth))
+    performer = adapt_rig(rig, _adaptation(rig, points, truth), intact=False)     # the truth, as above
     take = synthesize(performer, SynthConfig(seconds=30, seed=2, **STILL))
     whole = fit_adaptation(rig, take.markers, take.clean[0], take.clean)
     part = fit_adaptation(rig, take.markers, take.clean[0], take.clean, max_frames=400)
@@ -154,7 +155,7 @@ def test_the_mesh_carries_exactly_the_fitted_corrections_under_the_markers(rig, 
     m = len(rig.muscles)
     corrections = rng.normal(scale=0.5, size=(m, len(points.names), 3))
     adaptation = _adaptation(rig, points, corrections)
-    adapted = adapt_rig(rig, adaptation)
+    adapted = adapt_rig(rig, adaptation, intact=False)   # what is carried, before any is scaled back (tested below)
     q = np.zeros(len(rig.channels))
     q[:m] = rng.uniform(rig.ranges[:m, 0], rig.ranges[:m, 1])                 # jaw shut: the additive part only
     moved = adapted.marker_positions(q, "animface") - rig.marker_positions(q, "animface")
@@ -222,3 +223,38 @@ def test_refuses_frames_without_motion_and_bad_settings(rig, points):
         fit_adaptation(rig, points.names, rest, frames[:, :5])
     with pytest.raises(UsageError, match="corrections must be"):
         _adaptation(rig, points, np.zeros((2, 3, 3)))
+
+
+def test_an_adaptation_never_makes_a_channel_alone_tear_the_face_within_its_range(rig, points):
+    """The rig's ranges keep each channel alone intact; corrections that would undo that (here: random ones,
+    larger than a performer's) are scaled back, channel by channel, only as far as needed, and only on the
+    channels that tear."""
+    from streamer.core.meshcheck import MeshChecker
+    from streamer.core.warp import EyeGuard
+
+    rng = np.random.default_rng(8)
+    m = len(rig.muscles)
+    adaptation = _adaptation(rig, points, rng.normal(scale=0.5, size=(m, len(points.names), 3)))
+    checker = MeshChecker(rig.vertices, rig.triangles, rig.deformable)
+    guard = EyeGuard.for_mesh(rig.vertices, rig.triangles, rig.deformable)
+    rest = np.clip(0.0, rig.ranges[:, 0], rig.ranges[:, 1])
+
+    def torn_alone(adapted):
+        torn = set()
+        for c in range(len(rig.channels)):
+            for end in rig.ranges[c]:
+                q = rest.copy()
+                q[c] = end
+                if checker.check(guard.apply(adapted.deform(q))).torn:
+                    torn.add(rig.channels[c])
+        return torn
+
+    assert not torn_alone(rig)                                  # the rig as built: each channel alone intact
+    loose = adapt_rig(rig, adaptation, intact=False)
+    kept = adapt_rig(rig, adaptation)
+    tearing = torn_alone(loose)
+    assert tearing and not torn_alone(kept)
+    scaled = kept.meta["adapted"]["intact_scaled"]
+    assert set(scaled) == tearing and all(0.0 < share < 1.0 for share in scaled.values())
+    for i, muscle in enumerate(rig.muscles):
+        np.testing.assert_array_equal(kept.corrections[i], scaled.get(muscle.name, 1.0) * loose.corrections[i])
