@@ -86,6 +86,7 @@ class MeshChecker:
         self.hold_cos_limit = float(np.cos(np.radians(HOLD_FLIP_DEGREES)))
         self.stretch_limit = float(stretch_limit)
         self._incidence = None      # built by the first near()
+        self._whole = None          # every element, as a MeshPart (the first faulty_vertices builds it)
         self.balls = []
         for centre, radius, _ in eyeballs(self.rest, tris, deformable):
             near_v = np.flatnonzero(deformable & (np.linalg.norm(self.rest - centre, axis=1) < radius + LID_ZONE))
@@ -157,13 +158,10 @@ class MeshChecker:
         lid points in another (about a tenth of the time numpy's whole-array form takes on a rig's mesh: this runs
         many times a frame in :class:`~streamer.core.intact.IntactLimiter`); the same decisions as
         :meth:`_faulty`, tested."""
-        v = np.ascontiguousarray(vertices, dtype=np.float64)
-        bad = np.zeros(len(v), dtype=np.bool_)
-        _mark_faulty_skin(v, self.triangles, self.rest_normals, self.hold_cos_limit, self.edges, self.rest_lengths,
-                          HOLD_STRETCH, bad)
-        for centre, elements, floor in self.lid_points:
-            _mark_inside(v, elements, centre, floor, bad)
-        return bad
+        if self._whole is None:
+            self._whole = MeshPart(self.triangles, self.rest_normals, self.edges, self.rest_lengths, self.lid_points,
+                                   self.hold_cos_limit)
+        return self._whole.faulty_vertices(vertices)
 
     def near(self, vertices) -> "MeshPart":
         """The part of the skin's checks that touches ``vertices`` (V,) bool: its triangles, edges and lid points
