@@ -393,16 +393,19 @@ def test_the_daemon_solves_and_shows_the_rig_adapted_to_the_performer():
     points = rig.marker_set("animface")
     m = len(rig.muscles)
     corrections = np.zeros((m, len(points.names), 3))
-    corrections[rig.channels.index("Left_Zygomatic_Major"), points.names.index("Lcheek_Up")] = (0.0, 2.0, 1.0)
+    # (Small enough that the muscle alone keeps the face intact: a larger one would be scaled back, see
+    # tests/core/test_adaptation.py.)
+    corrections[rig.channels.index("Left_Zygomatic_Major"), points.names.index("Lcheek_Up")] = (0.0, 0.5, 0.25)
     adaptation = RigAdaptation(rig=rig.name, fingerprint=rig_fingerprint(rig, "animface"), marker_set="animface",
                                markers=points.names, channels=rig.channels[:m], corrections=corrections)
     solver, mesh = build_solver("streamer-face", dataclasses.replace(cal, rig_adaptation=adaptation))
     assert solver.rig.corrections is not None
     cheek = points.vertices[points.names.index("Lcheek_Up")]
     change = mesh["basis"] - rig.mesh_field.directions
-    np.testing.assert_allclose(change[rig.channels.index("Left_Zygomatic_Major"), cheek], [[0.0, 2.0, 1.0]] * 3)
+    assert solver.rig.meta["adapted"]["intact_scaled"] == {}
+    np.testing.assert_allclose(change[rig.channels.index("Left_Zygomatic_Major"), cheek], [[0.0, 0.5, 0.25]] * 3)
     others = [c for c in range(m) if c != rig.channels.index("Left_Zygomatic_Major")]
-    assert np.all(change[others] == 0) and np.abs(change).max() < 1.1 * 2.0   # smooth around it, no more
+    assert np.all(change[others] == 0) and np.abs(change).max() < 1.1 * 0.5   # smooth around it, no more
     solver, mesh = build_solver("streamer-face",
                                 dataclasses.replace(cal, rig_adaptation=dataclasses.replace(adaptation, rig="other")))
     assert solver.rig.corrections is None
