@@ -331,10 +331,13 @@ def intact_corrections(rig: Rig, vertex_corrections: np.ndarray) -> tuple[np.nda
     does: the rig's ranges are chosen so (``tools/build_rig.py``), and a performer's adaptation must not undo
     that. ``scaled`` maps each muscle scaled back to the share of its correction kept (the largest intact one
     found by bisection from the rig as built, ``INTACT_BISECTIONS`` steps); a muscle that tears the face alone as
-    built is left as it was (the tear is the rig's)."""
+    built is left as it was (the tear is the rig's), and so is a rig deformed muscle after muscle (the book's face:
+    its pictures are not the summed model checked here)."""
     from streamer.core.meshcheck import MeshChecker
     from streamer.core.warp import EyeGuard
 
+    if rig.meta.get("sequential"):
+        return np.array(vertex_corrections, dtype=np.float64, copy=True), {}
     checker = MeshChecker(rig.vertices, rig.triangles, rig.deformable)
     guard = EyeGuard.for_mesh(rig.vertices, rig.triangles, rig.deformable)
     built = rig.field_on()
@@ -342,9 +345,12 @@ def intact_corrections(rig: Rig, vertex_corrections: np.ndarray) -> tuple[np.nda
     rest = np.clip(0.0, ranges[:, 0], ranges[:, 1])
     out = np.array(vertex_corrections, dtype=np.float64, copy=True)
     scaled = {}
-    for m in range(len(rig.muscles)):
+    n_muscles = len(rig.muscles)
+    for m in range(n_muscles):
         if not out[m].any():
             continue
+        # The other channels' corrections at rest (none, unless a range starts above 0).
+        others = np.einsum("c,cvd->vd", np.where(np.arange(n_muscles) == m, 0.0, rest[:n_muscles]), out)
         ends = []
         for end in sorted({float(ranges[m, 0]), float(ranges[m, 1])} - {float(rest[m])}):
             q = rest.copy()
@@ -352,9 +358,9 @@ def intact_corrections(rig: Rig, vertex_corrections: np.ndarray) -> tuple[np.nda
             ends.append((q, end * out[m]))
 
         def torn(share: float) -> bool:
-            # A correction is added to the muscles' displacement before the jaw turns the face (and a channel
-            # whose range starts above 0 has none: the others' corrections are 0 at rest).
-            return any(checker.check(guard.apply(built.deform_adding(q, share * moved))).torn for q, moved in ends)
+            # Corrections are added to the muscles' displacement before the jaw turns the face.
+            return any(checker.check(guard.apply(built.deform_adding(q, others + share * moved))).torn
+                       for q, moved in ends)
 
         if not torn(1.0) or torn(0.0):
             continue
