@@ -1060,11 +1060,14 @@ class Rig:
         """Contraction channel names: the muscles in order, then the jaw."""
         return tuple(m.name for m in self.muscles) + ((self.jaw.name,) if self.jaw is not None else ())
 
-    @property
+    @cached_property
     def ranges(self) -> np.ndarray:
-        """(C, 2) declared valid range [low, high] of each channel."""
+        """(C, 2) declared valid range [low, high] of each channel, read-only (made once: every whole-face
+        deformation clips to it)."""
         parts = list(self.muscles) + ([self.jaw] if self.jaw is not None else [])
-        return np.array([[p.low, p.high] for p in parts], dtype=np.float64)
+        ranges = np.array([[p.low, p.high] for p in parts], dtype=np.float64)
+        ranges.setflags(write=False)
+        return ranges
 
     def contraction_vector(self, values: dict) -> np.ndarray:
         """(C,) contractions from a {channel: value} mapping (absent channels are zero)."""
