@@ -34,6 +34,27 @@ import time
 SIDES = {"solver alone": None, "with the limiter (--intact)": 0, "limiter, then solved again in the cut": 1}
 
 
+class Timed:
+    """A solver with each frame's solve timed (``seconds``), and ``idle`` seconds slept after it (not timed), as a
+    live worker idles between frames."""
+
+    def __init__(self, solver, idle: float = 0.0):
+        self.solver, self.idle, self.seconds = solver, idle, []
+
+    def __getattr__(self, name):
+        if name == "solver" or name.startswith("__"):
+            raise AttributeError(name)
+        return getattr(self.solver, name)
+
+    def solve(self, markers, start=None):
+        t0 = time.perf_counter()
+        out = self.solver.solve(markers, start)
+        self.seconds.append(time.perf_counter() - t0)
+        if self.idle:
+            time.sleep(self.idle)
+        return out
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--every", type=int, default=1, help="check every Nth frame's face (default: all)")
@@ -61,23 +82,6 @@ def main(argv=None) -> int:
     from streamer.core.solved import fit_figures, solve_take
     from streamer.core.take import unit_scale
 
-    class Timed:
-        """The solver with each frame's solve timed."""
-
-        def __init__(self, solver):
-            self.solver, self.seconds = solver, []
-
-        def __getattr__(self, name):
-            return getattr(self.solver, name)
-
-        def solve(self, markers, start=None):
-            t0 = time.perf_counter()
-            out = self.solver.solve(markers, start)
-            self.seconds.append(time.perf_counter() - t0)
-            if args.idle:
-                time.sleep(args.idle)
-            return out
-
     print("| take | Θ | side | frames checked | torn | held by the pictures | fit rms mm | solve p50 / p99 ms "
           "| step p99 / max | limited | largest change (share of range) |")
     print("|---|---|---|---|---|---|---|---|---|---|---|")
@@ -90,7 +94,7 @@ def main(argv=None) -> int:
             for side in SIDES:
                 base = ContractionSolver(rig, calibration.markers, calibration.neutral)
                 intact = IntactSolver(base, limiter, resolve_rounds=SIDES[side] or 0)
-                timed = Timed(base if side == "solver alone" else intact)
+                timed = Timed(base if side == "solver alone" else intact, args.idle)
                 result = solve_take(take, calibration, timed, rate)
                 solved[side] = result.contractions
                 torn = held = 0
@@ -141,28 +145,15 @@ def searches(args) -> int:
                                             along=None if way == ways[0] else shared.along,
                                             near_first=way == ways[2])
                     solver = IntactSolver(ContractionSolver(rig, calibration.markers, calibration.neutral), limiter)
-                    seconds = []
-
-                    class Timed:
-                        def __getattr__(self, attr):
-                            return getattr(solver, attr)
-
-                        def solve(self, markers, start=None):
-                            t0 = time.perf_counter()
-                            out = solver.solve(markers, start)
-                            seconds.append(time.perf_counter() - t0)
-                            if args.idle:
-                                time.sleep(args.idle)
-                            return out
-
+                    timed = Timed(solver, args.idle)
                     before = limiter.deformations
-                    q = solve_take(take, calibration, Timed(), rate).contractions
+                    q = solve_take(take, calibration, timed, rate).contractions
                     if first is None:
                         first = q
                     faces_a_cut = (limiter.deformations - before - take.n_frames) / max(limiter.limited, 1) + 1
                     differing = (np.abs(q - first) / (rig.ranges[:, 1] - rig.ranges[:, 0])).max(axis=1)
-                    print(f"| {name} | {rate:g} | {way} | {round_} | {1e3 * np.median(seconds):.2f} / "
-                          f"{1e3 * np.percentile(seconds, 99):.2f} | {limiter.limited} | {faces_a_cut:.1f} | "
+                    print(f"| {name} | {rate:g} | {way} | {round_} | {1e3 * np.median(timed.seconds):.2f} / "
+                          f"{1e3 * np.percentile(timed.seconds, 99):.2f} | {limiter.limited} | {faces_a_cut:.1f} | "
                           f"{int((differing > 0).sum())} ({differing.max():.3g}) |", flush=True)
     return 0
 

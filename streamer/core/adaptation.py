@@ -340,7 +340,7 @@ def intact_corrections(rig: Rig, vertex_corrections: np.ndarray) -> tuple[np.nda
         return np.array(vertex_corrections, dtype=np.float64, copy=True), {}
     checker = MeshChecker(rig.vertices, rig.triangles, rig.deformable)
     guard = EyeGuard.for_mesh(rig.vertices, rig.triangles, rig.deformable)
-    built = rig.field_on()
+    built = rig.mesh_field
     ranges = rig.ranges
     rest = np.clip(0.0, ranges[:, 0], ranges[:, 1])
     out = np.array(vertex_corrections, dtype=np.float64, copy=True)

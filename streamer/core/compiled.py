@@ -2,8 +2,8 @@
 
 The per-frame kernels (projection, selective step, head fit, lip guard, muscle solve, torn-skin test, a whole
 face's guarded muscle sums and jaw turn, the eyelids' guard) are compiled by numba on first use and cached beside
-their modules (``__pycache__``; ``NUMBA_CACHE_DIR`` moves the cache, e.g. for a read-only install). Compiling them all takes
-about a minute of CPU; loading them from the cache about a second. A live daemon must not pay either on its
+their modules (``__pycache__``; ``NUMBA_CACHE_DIR`` moves the cache, e.g. for a read-only install). Compiling them
+all takes about a minute of CPU; loading them from the cache about a second. A live daemon must not pay either on its
 first frame: :func:`warm_up` runs every kernel once, through the real code paths (a tiny synthetic performance on
 the built-in rig, with gaps, through ``calibrate``, ``Pipeline.push`` with the muscle solve, frozen and running
 statistics, gap filling), so that every specialisation the live and offline paths use is compiled or loaded

@@ -884,14 +884,14 @@ class MuscleField:
         acting = self._guard_acting(q[:m]) | self._guard_acting(far)
         floor = self.guard_floor
         guarded = whole_face.of_muscles(acting)
-        # Every channel's linear sum, less the acting muscles' own fields' (sparse), is the linear part.
-        start = self.points + self._linear_sum(q[:m]) - guarded.plain(np.where(acting, q[:m], 0.0))
-        change = self._linear_sum(d[:m]) - guarded.plain(np.where(acting, d[:m], 0.0))
+        # Every channel's linear sum, less the acting muscles' own fields' (sparse), is the linear part. (``guarded``
+        # holds the acting muscles' entries only: the other channels' contractions are never read there.)
+        start = self.points + self._linear_sum(q[:m]) - guarded.plain(q[:m])
+        change = self._linear_sum(d[:m]) - guarded.plain(d[:m])
 
         def at_guarded(c, g: float) -> np.ndarray:
             c = np.asarray(c, dtype=np.float64)
-            k = np.where(acting, c[:m], 0.0)
-            return self._turned(start - float(g) * change + guarded.guarded(k, floor), c)
+            return self._turned(start - float(g) * change + guarded.guarded(c[:m], floor), c)
 
         return at_guarded
 
