@@ -30,8 +30,11 @@ from __future__ import annotations
 import argparse
 import time
 
-#: The sides, and the limited ones' re-solves after a cut (IntactSolver's resolve_rounds).
-SIDES = {"solver alone": None, "with the limiter (--intact)": 0, "limiter, then solved again in the cut": 1}
+#: The sides, and the limited ones' re-solves after a cut and their pull toward the previous frame's contractions
+#: (IntactSolver's resolve_rounds and pull). ``--pulls`` adds re-solved sides with a pull.
+SIDES = {"solver alone": None, "with the limiter (--intact)": (0, 0.0, False),
+         "limiter, then solved again in the cut": (1, 0.0, False),
+         "limiter, cut toward the previous frame": (0, 0.0, True)}
 
 
 class Timed:
@@ -64,7 +67,10 @@ def main(argv=None) -> int:
                         help="sleep this long after each frame's solve, as a live worker idles between frames")
     parser.add_argument("--searches", action="store_true", help="instead: the limiter's three ways of searching, "
                         "compared in one process (see the module's docstring)")
-    parser.add_argument("--rates", default="1,2", help="Θ values of --searches (default 1,2)")
+    parser.add_argument("--pulls", default="", help="comma-separated pulls: for each a side solved again in the "
+                        "cut, pulled toward the previous frame's contractions by that weight (IntactSolver's pull)")
+    parser.add_argument("--rates", default="1,2", help="Θ values (default 1,2)")
+    parser.add_argument("--takes", default="", help="only these takes (comma-separated names, e.g. JawMoCap)")
     parser.add_argument("--rounds", type=int, default=2, help="alternations of --searches (default 2)")
     args = parser.parse_args(argv)
     if args.profile:
@@ -82,18 +88,23 @@ def main(argv=None) -> int:
     from streamer.core.solved import fit_figures, solve_take
     from streamer.core.take import unit_scale
 
+    sides = dict(SIDES)
+    for pull in (float(p) for p in args.pulls.split(",") if p):
+        sides[f"solved again in the cut, pulled to its solve by {pull:g}"] = (1, pull, False)
     print("| take | Θ | side | frames checked | torn | held by the pictures | fit rms mm | solve p50 / p99 ms "
           "| step p99 / max | limited | largest change (share of range) |")
     print("|---|---|---|---|---|---|---|---|---|---|---|")
-    for name, take, calibration, rig in calibrated_takes():
+    for name, take, calibration, rig in calibrated_takes(*([args.takes.split(",")] if args.takes else [])):
         checker, guard, limiter = faces.skin_checker(rig), faces.lid_guard(rig), faces.intact_limiter(rig)
         scale = unit_scale(calibration.units, "mm")
         span = rig.ranges[:, 1] - rig.ranges[:, 0]
-        for rate in (1.0, 2.0):
+        for rate in (float(r) for r in args.rates.split(",")):
             solved = {}
-            for side in SIDES:
+            for side, how in sides.items():
                 base = ContractionSolver(rig, calibration.markers, calibration.neutral)
-                intact = IntactSolver(base, limiter, resolve_rounds=SIDES[side] or 0)
+                resolve_rounds, pull, from_previous = how or (0, 0.0, False)
+                intact = IntactSolver(base, limiter, resolve_rounds=resolve_rounds, pull=pull,
+                                      from_previous=from_previous)
                 timed = Timed(base if side == "solver alone" else intact, args.idle)
                 result = solve_take(take, calibration, timed, rate)
                 solved[side] = result.contractions
