@@ -1,7 +1,8 @@
 #!/usr/bin/env python3
 """What making the solved contractions intact costs and changes: every frame of both shared takes, Θ 1 and 2.
 
-    OPENBLAS_NUM_THREADS=1 .venv/bin/python tools/bench_intact.py [--every 1] [--profile JawMoCap:2]
+    OPENBLAS_NUM_THREADS=1 .venv/bin/python tools/bench_intact.py [--every 1] [--takes JawMoCap] [--rates 1,2]
+        [--profile JawMoCap:2]
 
 Each AnimFace take is calibrated here with defaults (as ``streamer calibrate`` does), exaggerated and solved on
 the project's rig adapted to it, in the same process: by the contraction solver alone (the peer) and by it
@@ -30,11 +31,8 @@ from __future__ import annotations
 import argparse
 import time
 
-#: The sides, and the limited ones' re-solves after a cut and their pull toward the previous frame's contractions
-#: (IntactSolver's resolve_rounds and pull). ``--pulls`` adds re-solved sides with a pull.
-SIDES = {"solver alone": None, "with the limiter (--intact)": (0, 0.0, False),
-         "limiter, then solved again in the cut": (1, 0.0, False),
-         "limiter, cut toward the previous frame": (0, 0.0, True)}
+#: The sides, and the limited ones' re-solves after a cut (IntactSolver's resolve_rounds).
+SIDES = {"solver alone": None, "with the limiter (--intact)": 0, "limiter, then solved again in the cut": 1}
 
 
 class Timed:
@@ -67,8 +65,6 @@ def main(argv=None) -> int:
                         help="sleep this long after each frame's solve, as a live worker idles between frames")
     parser.add_argument("--searches", action="store_true", help="instead: the limiter's three ways of searching, "
                         "compared in one process (see the module's docstring)")
-    parser.add_argument("--pulls", default="", help="comma-separated pulls: for each a side solved again in the "
-                        "cut, pulled toward the previous frame's contractions by that weight (IntactSolver's pull)")
     parser.add_argument("--rates", default="1,2", help="Θ values (default 1,2)")
     parser.add_argument("--takes", default="", help="only these takes (comma-separated names, e.g. JawMoCap)")
     parser.add_argument("--rounds", type=int, default=2, help="alternations of --searches (default 2)")
@@ -88,9 +84,6 @@ def main(argv=None) -> int:
     from streamer.core.solved import fit_figures, solve_take
     from streamer.core.take import unit_scale
 
-    sides = dict(SIDES)
-    for pull in (float(p) for p in args.pulls.split(",") if p):
-        sides[f"solved again in the cut, pulled to its solve by {pull:g}"] = (1, pull, False)
     print("| take | Θ | side | frames checked | torn | held by the pictures | fit rms mm | solve p50 / p99 ms "
           "| step p99 / max | limited | largest change (share of range) |")
     print("|---|---|---|---|---|---|---|---|---|---|---|")
@@ -100,11 +93,9 @@ def main(argv=None) -> int:
         span = rig.ranges[:, 1] - rig.ranges[:, 0]
         for rate in (float(r) for r in args.rates.split(",")):
             solved = {}
-            for side, how in sides.items():
+            for side, resolve_rounds in SIDES.items():
                 base = ContractionSolver(rig, calibration.markers, calibration.neutral)
-                resolve_rounds, pull, from_previous = how or (0, 0.0, False)
-                intact = IntactSolver(base, limiter, resolve_rounds=resolve_rounds, pull=pull,
-                                      from_previous=from_previous)
+                intact = IntactSolver(base, limiter, resolve_rounds=resolve_rounds or 0)
                 timed = Timed(base if side == "solver alone" else intact, args.idle)
                 result = solve_take(take, calibration, timed, rate)
                 solved[side] = result.contractions

@@ -93,7 +93,7 @@ class IntactLimiter:
         share = reach / top
         return np.where(share > INFLUENCE_SHARE, share, 0.0)
 
-    def limit(self, contractions, previous=None) -> np.ndarray:
+    def limit(self, contractions) -> np.ndarray:
         """``contractions`` (C,), or a copy scaled back toward rest where they would tear the face.
 
         Per round, each channel's way from rest is cut in proportion to how far it can move the faulty vertices
@@ -102,36 +102,27 @@ class IntactLimiter:
         little, and one that does not reach it nothing. With ``near_first`` (the default) a round's search checks
         only the elements around the faults it cuts for, and the face at the fraction found is checked whole: a
         fault found elsewhere there is the next round's. After ``LIMIT_ROUNDS`` rounds, every moving channel is
-        cut alike, its search checking the whole face (at ``f = 0`` the face is at rest, which is intact).
-
-        With ``previous`` (C,), the contractions this limiter let out for the previous frame (so intact), the ways
-        are cut back toward those instead of toward rest, and the last round ends there at worst: every channel
-        then lands between where it was and where the solve puts it, so no channel moves further in a frame than
-        the solve's own step and the previous frame's cut (toward rest, a channel can fall from its solve to rest
-        in one frame where the search finds no intact fraction of its way; docs/preview.md)."""
+        cut alike, its search checking the whole face (at ``f = 0`` the face is at rest, which is intact)."""
         q = np.asarray(contractions, dtype=np.float64)
         bad = self.faulty_vertices(q)
         if not bad.any():
             return q
         self.limited += 1
-        origin = self.rest if previous is None else np.asarray(previous, dtype=np.float64)
         for round_ in range(LIMIT_ROUNDS + 1):
-            way = q - origin
+            way = q - self.rest
             last = round_ == LIMIT_ROUNDS
             share = (way != 0.0).astype(np.float64) if last else self.shares(bad, way)
-            q, bad = self._scaled_back(q, share, None if last or not self.near_first else bad, origin)
+            q, bad = self._scaled_back(q, share, None if last or not self.near_first else bad)
             if not bad.any():
                 return q
-        return origin.copy()      # not reached: the last round's search ends at an intact fraction or at origin
+        return self.rest.copy()      # not reached: the last round's search ends at an intact fraction or at rest
 
-    def _scaled_back(self, q: np.ndarray, share: np.ndarray, near: np.ndarray | None = None, origin=None):
-        """``(q', faulty)``: ``q`` with each channel's way from ``origin`` (intact; default rest) cut by
-        ``(1 - f) share``, ``f`` the intact
+    def _scaled_back(self, q: np.ndarray, share: np.ndarray, near: np.ndarray | None = None):
+        """``(q', faulty)``: ``q`` with each channel's way from rest cut by ``(1 - f) share``, ``f`` the intact
         fraction nearest to 1 the search finds (``LIMIT_*``; from the top, because a fault need not be monotone
         along the way), and the whole face's faulty vertices at ``q'`` (none if ``f`` was found and nothing else
         is torn there). With ``near`` (V,) bool, the search checks only the elements touching those vertices."""
-        origin = self.rest if origin is None else origin
-        way = q - origin
+        way = q - self.rest
         step = share * way
         # The faces of this round's search lie on one segment of contractions, q - (1 - f) step: made from two
         # sums over the fields instead of one per face where that is exact to rounding (``along``).
@@ -139,7 +130,7 @@ class IntactLimiter:
         part = self.checker if near is None else self.checker.near(near)
 
         def at(f: float) -> np.ndarray:
-            return origin + (1.0 - (1.0 - f) * share) * way
+            return self.rest + (1.0 - (1.0 - f) * share) * way
 
         def face_at(f: float) -> np.ndarray:
             self.deformations += 1
@@ -186,18 +177,12 @@ class IntactSolver:
     unlimited solution (the next frame is solved from where the markers put it). Everything but :meth:`solve`
     and :meth:`solve_take` is the solver's."""
 
-    def __init__(self, solver, limiter: IntactLimiter, resolve_rounds: int = 0, pull: float = 0.0,
-                 from_previous: bool = False):
+    def __init__(self, solver, limiter: IntactLimiter, resolve_rounds: int = 0):
         self.solver = solver
         self.limiter = limiter
         self.resolve_rounds = int(resolve_rounds)
-        #: Cut back toward the previous frame's contractions rather than toward rest (:meth:`IntactLimiter.limit`).
-        self.from_previous = bool(from_previous)
-        #: The re-solve's pull toward the previous frame's contractions (``solve_within``'s ``pull``; 0: none).
-        self.pull = float(pull)
         #: Frames whose contractions were cut back.
         self.limited = 0
-        self._previous = None
 
     def __getattr__(self, name):
         # Only what this object lacks reaches here; "solver" itself (not yet set while a copy or an unpickling
@@ -206,25 +191,14 @@ class IntactSolver:
             raise AttributeError(name)
         return getattr(self.solver, name)
 
-    def reset(self):
-        self.solver.reset()
-        self._previous = None
-
     def solve(self, markers, start=None) -> np.ndarray:
-        out = self._solve(markers, start)
-        self._previous = out
-        return out
-
-    def _solve(self, markers, start=None) -> np.ndarray:
         solved = self.solver.solve(markers, start)
-        previous = self._previous if self.from_previous else None
-        out = self.limiter.limit(solved, previous)
+        out = self.limiter.limit(solved)
         if out is solved:
             return solved
         self.limited += 1
         if not self.resolve_rounds:
             return out
-        anchor = solved if self.pull > 0.0 else None
         rest = self.limiter.rest
         low, high = self.solver.ranges[:, 0].copy(), self.solver.ranges[:, 1].copy()
         for _ in range(self.resolve_rounds):
@@ -237,8 +211,8 @@ class IntactSolver:
             low[above] = np.maximum(low[above], np.minimum(rest[above], out[above]))
             low[below] = np.maximum(low[below], out[below])
             high[below] = np.minimum(high[below], np.maximum(rest[below], out[below]))
-            solved = self.solver.solve_within(markers, low, high, start=out, anchor=anchor, pull=self.pull)
-            out = self.limiter.limit(solved, previous)
+            solved = self.solver.solve_within(markers, low, high, start=out)
+            out = self.limiter.limit(solved)
             if out is solved:
                 break
         return out

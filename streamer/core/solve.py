@@ -233,14 +233,12 @@ def _evaluate_model(x, m, jawed, still_pos, still_jac, blend_ptr, blend_vertex, 
 
 
 @njit(cache=True)
-def _gauss_newton(targets, seen, x, lower, upper, ridge, anchor, pull, tolerance, jaw_tolerance, max_rounds,
-                  static_normal, m,
+def _gauss_newton(targets, seen, x, lower, upper, ridge, tolerance, jaw_tolerance, max_rounds, static_normal, m,
                   has_jaw, jawed, still_pos, still_jac, blend_ptr, blend_vertex, blend_weight, base_moving, dir_moving,
                   weights_moving, jaw_low, jaw_span):
     """The solve's Gauss-Newton rounds on the fast model (hinge frame), compiled; x (C,) is updated in place, kept
     within ``lower`` and ``upper`` (C,) (in the solve's units: 0 and 1 are each channel's range ends).
-    Returns (rounds, steps). The same subproblem and stopping rule as :meth:`ContractionSolver.solve`, ``pull`` the
-    weight of its term drawing the contractions to ``anchor`` (C,) (0: none; the same bits as without). ``has_jaw``:
+    Returns (rounds, steps). The same subproblem and stopping rule as :meth:`ContractionSolver.solve`. ``has_jaw``:
     the last channel is the jaw; ``jawed``: it moves some of the support vertices.
 
     The normal matrix A^T A is a sum over markers of J_k^T J_k. A marker that no jaw-moved vertex carries has a
@@ -258,11 +256,10 @@ def _gauss_newton(targets, seen, x, lower, upper, ridge, anchor, pull, tolerance
     for rounds in range(1, max_rounds + 1):
         _evaluate_model(x, m, jawed, still_pos, still_jac, blend_ptr, blend_vertex, blend_weight, base_moving,
                         dir_moving, weights_moving, jaw_low, jaw_span, pos, jac)
-        # Subproblem in the step d: min |a d + r|^2 + ridge |x + d|^2 + pull |x + d - anchor|^2, lower <= x + d <=
-        # upper; solved for z = x + d: hessian = a^T a + (ridge + pull) I, gradient0 = a^T (r - a x) - pull anchor.
+        # Subproblem in the step d: min |a d + r|^2 + ridge |x + d|^2, lower <= x + d <= upper; solved for
+        # z = x + d: hessian = a^T a + ridge I, gradient0 = a^T (r - a x).
         hessian[:, :] = static_normal
-        for j in range(c):
-            gradient0[j] = -pull * anchor[j]
+        gradient0[:] = 0.0
         for i in range(k):
             if not seen[i]:
                 continue
@@ -280,7 +277,7 @@ def _gauss_newton(targets, seen, x, lower, upper, ridge, anchor, pull, tolerance
                         for q in range(j, c):
                             hessian[j, q] += rj * row[q]
         for j in range(c):
-            hessian[j, j] += ridge + pull
+            hessian[j, j] += ridge
             for q in range(j):
                 hessian[j, q] = hessian[q, j]
         z[:] = x
@@ -483,9 +480,7 @@ class ContractionSolver:
             if worst >= knee else None
         basis = self._jacobian_points(self._field.basis()) * self._span      # (K, 3, C), normalised channels
         flat = basis.reshape(-1, len(self.channels))
-        #: The normal matrix's scale (its mean diagonal), which the ridge and a pull are relative to.
-        self._normal_scale = float(np.mean(np.einsum("ij,ij->j", flat, flat)))
-        self._ridge = ridge * self._normal_scale
+        self._ridge = ridge * float(np.mean(np.einsum("ij,ij->j", flat, flat)))
         self._tolerance = tolerance
         self._jaw_tolerance = jaw_tolerance
         self._max_rounds = int(max_rounds)
@@ -505,9 +500,6 @@ class ContractionSolver:
         self._static_value = self._static_key = None
         self._zero01 = np.zeros(len(self.channels))
         self._one01 = np.ones(len(self.channels))
-        # A pull toward given contractions (:meth:`solve_within`): none unless asked.
-        self._anchor01 = np.zeros(len(self.channels))
-        self._pull = 0.0
         self.reset()
 
     # -------------------------------------------------------------------------------------------- helpers
@@ -546,9 +538,9 @@ class ContractionSolver:
                           y, seen) < 3:
             return self._low + self._span * self._x
         x = self._x.copy()
-        rounds, steps = _gauss_newton(y, seen, x, self._zero01, self._one01, self._ridge, self._anchor01, self._pull,
-                                      self._tolerance, self._jaw_tolerance, self._max_rounds,
-                                      self._static_normal(seen), *model.kernel_args)
+        rounds, steps = _gauss_newton(y, seen, x, self._zero01, self._one01, self._ridge, self._tolerance,
+                                      self._jaw_tolerance, self._max_rounds, self._static_normal(seen),
+                                      *model.kernel_args)
         self._x = x
         self.last_rounds, self.last_steps = rounds, steps
         return self._low + self._span * x
@@ -610,9 +602,9 @@ class ContractionSolver:
         n = len(x)
         if self.linearised:
             hessian = self._normal_all if seen.all() else self._normal_all - self._normal_each[~seen].sum(axis=0)
-            hessian = hessian + (self._ridge + self._pull) * np.eye(n)
+            hessian = hessian + self._ridge * np.eye(n)
             a = self._jac0[seen].reshape(-1, n)
-            gradient0 = a.T @ ((self._pos0[seen] - y).reshape(-1) - a @ self._x_rest) - self._pull * self._anchor01
+            gradient0 = a.T @ ((self._pos0[seen] - y).reshape(-1) - a @ self._x_rest)
             x, working, steps = box_qp(hessian, gradient0, self._zero01, self._one01, x, working)
             self._x, self._working = x, working
             self.last_rounds, self.last_steps = 1, steps
@@ -629,11 +621,10 @@ class ContractionSolver:
                 a, r = jac.reshape(-1, n), (pos - y).reshape(-1)
             else:
                 a, r = jac[seen].reshape(-1, n), (pos[seen] - y).reshape(-1)
-            # Subproblem in the step d: min |a d + r|^2 + ridge |x + d|^2 + pull |x + d - anchor|^2, 0 <= x + d <= 1;
-            # solved for z = x + d.
+            # Subproblem in the step d: min |a d + r|^2 + ridge |x + d|^2, 0 <= x + d <= 1; solved for z = x + d.
             hessian = a.T @ a
-            hessian.flat[:: n + 1] += self._ridge + self._pull
-            gradient0 = a.T @ (r - a @ x) - self._pull * self._anchor01
+            hessian.flat[:: n + 1] += self._ridge
+            gradient0 = a.T @ (r - a @ x)
             z, working, k = box_qp(hessian, gradient0, self._zero01, self._one01, x, working)
             steps += k
             change = float(np.abs(z - x).max())
@@ -647,27 +638,20 @@ class ContractionSolver:
         self.last_rounds, self.last_steps = rounds, steps
         return self._low + self._span * x
 
-    def solve_within(self, markers, low, high, start, anchor=None, pull: float = 0.0) -> np.ndarray:
+    def solve_within(self, markers, low, high, start) -> np.ndarray:
         """(C,) contractions for one frame as :meth:`solve` finds them, but each channel kept within ``low`` and
         ``high`` (C,) (inside its range), starting from ``start`` (C,); the warm start of the next :meth:`solve`
         stays what it was. For a caller that narrows the box after a solve
-        (:class:`~streamer.core.intact.IntactSolver`).
-
-        With ``anchor`` (C,) and ``pull`` > 0 the fit also pays ``pull`` times the squared distance to ``anchor``
-        (each channel as a share of its range; ``pull`` relative to the markers' normal matrix, as the ridge is):
-        a channel moves from there only as far as the markers are worth it."""
-        keep = (self._x, self._working, self._zero01, self._one01, self._anchor01, self._pull)
+        (:class:`~streamer.core.intact.IntactSolver`)."""
+        keep = (self._x, self._working, self._zero01, self._one01)
         try:
             self._zero01 = np.clip((np.asarray(low, dtype=np.float64) - self._low) / self._span, 0.0, 1.0)
             self._one01 = np.clip((np.asarray(high, dtype=np.float64) - self._low) / self._span, self._zero01, 1.0)
             start = np.clip(np.asarray(start, dtype=np.float64), self._low + self._span * self._zero01,
                             self._low + self._span * self._one01)
-            if anchor is not None and pull > 0.0:
-                self._anchor01 = (np.asarray(anchor, dtype=np.float64) - self._low) / self._span
-                self._pull = float(pull) * self._normal_scale
             return self.solve(markers, start=start)
         finally:
-            self._x, self._working, self._zero01, self._one01, self._anchor01, self._pull = keep
+            self._x, self._working, self._zero01, self._one01 = keep
 
     @property
     def working_frame(self) -> np.ndarray:
