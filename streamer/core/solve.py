@@ -115,8 +115,20 @@ def _quadratic(hessian, gradient0, x):
 
 
 @njit(cache=True)
+def _symmetric_product_into(hessian, x, gradient0, out):
+    """out <- hessian x + gradient0 (a plain loop: at this size a BLAS call costs more than the arithmetic)."""
+    n = x.size
+    for i in range(n):
+        value = gradient0[i]
+        for j in range(n):
+            value += hessian[i, j] * x[j]
+        out[i] = value
+
+
+@njit(cache=True)
 def _box_qp_kernel(hessian, gradient0, lower, upper, x, max_steps, tol):
-    """:func:`box_qp` compiled, in place on ``x`` (already inside the box); returns the steps taken."""
+    """:func:`box_qp` compiled, in place on ``x`` (already inside the box); returns the steps taken. Its work
+    arrays are made once a call (the free block and its factor in flat buffers reshaped to the free count)."""
     n = x.size
     g_max = 0.0
     h_max = 0.0
@@ -127,10 +139,15 @@ def _box_qp_kernel(hessian, gradient0, lower, upper, x, max_steps, tol):
     scale = tol * (1.0 + g_max + h_max)
     for i in range(n):
         x[i] = min(max(x[i], lower[i]), upper[i])
-    grad = hessian @ x + gradient0
+    grad = np.empty(n)
+    _symmetric_product_into(hessian, x, gradient0, grad)
     direction = np.empty(n)
     trial = np.empty(n)
     free = np.empty(n, dtype=np.int64)
+    sub_buffer = np.empty(n * n)
+    factor_buffer = np.empty(n * n)
+    rhs_buffer = np.empty(n)
+    solved_buffer = np.empty(n)
     steps = 0
     while steps < max_steps:
         steps += 1
@@ -149,14 +166,14 @@ def _box_qp_kernel(hessian, gradient0, lower, upper, x, max_steps, tol):
                 free[n_free] = i
                 n_free += 1
         if n_free:
-            sub = np.empty((n_free, n_free))
-            rhs = np.empty(n_free)
+            sub = sub_buffer[: n_free * n_free].reshape((n_free, n_free))
+            rhs = rhs_buffer[:n_free]
             for a in range(n_free):
                 rhs[a] = grad[free[a]]
                 for b in range(n_free):
                     sub[a, b] = hessian[free[a], free[b]]
-            solved = np.empty(n_free)
-            _spd_solve_into(sub, rhs, solved, np.empty((n_free, n_free)))
+            solved = solved_buffer[:n_free]
+            _spd_solve_into(sub, rhs, solved, factor_buffer[: n_free * n_free].reshape((n_free, n_free)))
             for a in range(n_free):
                 direction[free[a]] = -solved[a]
         value = _quadratic(hessian, gradient0, x)
@@ -170,66 +187,8 @@ def _box_qp_kernel(hessian, gradient0, lower, upper, x, max_steps, tol):
                 break
             alpha *= 0.5
         x[:] = trial
-        grad = hessian @ x + gradient0
+        _symmetric_product_into(hessian, x, gradient0, grad)
     return steps
-
-
-@njit(cache=True)
-def _evaluate_model(x, m, jawed, still_pos, still_jac, blend_ptr, blend_vertex, blend_weight, base_moving,
-                    dir_moving, weights_moving, jaw_low, jaw_span, pos, jac):
-    """:meth:`_MarkerModel.evaluate` compiled: pos (K, 3), jac (K, 3, C) in the hinge frame at x (C,). The blend of
-    the jaw's vertices into markers is sparse (a marker sits on one triangle: three vertices), so it is held as rows
-    ``blend_ptr`` of (vertex, weight) pairs instead of a dense (K, nJ) matrix."""
-    k = pos.shape[0]
-    for i in range(k):
-        for d in range(3):
-            v = still_pos[i, d]
-            for j in range(m):
-                v += still_jac[i, d, j] * x[j]
-                jac[i, d, j] = still_jac[i, d, j]
-            pos[i, d] = v
-    if not jawed:
-        return
-    n_moving = base_moving.shape[0]
-    jaw_angle = jaw_low + jaw_span * x[m]
-    turned = np.empty((n_moving, 3))
-    cos_sin = np.empty((n_moving, 2))
-    moved = np.empty(3)
-    for v in range(n_moving):
-        for d in range(3):
-            value = base_moving[v, d]
-            for j in range(m):
-                value += dir_moving[v, d, j] * x[j]
-            moved[d] = value
-        angle = weights_moving[v] * jaw_angle
-        cos, sin = np.cos(angle), np.sin(angle)
-        cos_sin[v, 0], cos_sin[v, 1] = cos, sin
-        # Rotation about the first axis: (u, v, w) -> (u, v cos - w sin, v sin + w cos), for points and columns.
-        turned[v, 0] = moved[0]
-        turned[v, 1] = cos * moved[1] - sin * moved[2]
-        turned[v, 2] = sin * moved[1] + cos * moved[2]
-    for i in range(k):
-        jaw0 = jaw1 = jaw2 = 0.0
-        for entry in range(blend_ptr[i], blend_ptr[i + 1]):
-            v = blend_vertex[entry]
-            w = blend_weight[entry]
-            cos, sin = cos_sin[v, 0], cos_sin[v, 1]
-            pos[i, 0] += w * turned[v, 0]
-            pos[i, 1] += w * turned[v, 1]
-            pos[i, 2] += w * turned[v, 2]
-            wc, ws = w * cos, w * sin
-            for j in range(m):
-                d1, d2 = dir_moving[v, 1, j], dir_moving[v, 2, j]
-                jac[i, 0, j] += w * dir_moving[v, 0, j]
-                jac[i, 1, j] += wc * d1 - ws * d2
-                jac[i, 2, j] += ws * d1 + wc * d2
-            # d/dtheta of the rotation by w theta: w * (0, -w', v') at the turned point (v', w').
-            scale = w * weights_moving[v] * jaw_span
-            jaw1 -= scale * turned[v, 2]
-            jaw2 += scale * turned[v, 1]
-        jac[i, 0, m] = jaw0
-        jac[i, 1, m] = jaw1
-        jac[i, 2, m] = jaw2
 
 
 @njit(cache=True)
@@ -241,41 +200,101 @@ def _gauss_newton(targets, seen, x, lower, upper, ridge, tolerance, jaw_toleranc
     Returns (rounds, steps). The same subproblem and stopping rule as :meth:`ContractionSolver.solve`. ``has_jaw``:
     the last channel is the jaw; ``jawed``: it moves some of the support vertices.
 
-    The normal matrix A^T A is a sum over markers of J_k^T J_k. A marker that no jaw-moved vertex carries has a
-    constant Jacobian, so their share (``static_normal``, for the markers seen) is formed once per set of seen
-    markers by the caller; each round adds only the jaw-carried markers' share (14 of AnimFace's 41)."""
+    A marker that no jaw-moved vertex carries ("static") is linear in the muscles with a constant Jacobian, so
+    its whole share of the subproblem is fixed for the frame: of the normal matrix, ``static_normal`` (the upper
+    triangle, for the markers seen, formed once per set of seen markers by the caller), and of the gradient,
+    ``J^T (p0 - y)`` (formed here once a frame: its residual at x less its Jacobian times x is its rest position
+    less its target, whatever x is). Each round evaluates only the jaw-carried markers (14 of AnimFace's 41) and
+    adds their shares: the model as :meth:`_MarkerModel.evaluate` evaluates it, for those markers only."""
     k = targets.shape[0]
     c = x.size
-    pos = np.empty((k, 3))
-    jac = np.zeros((k, 3, c))
     z = np.empty(c)
     hessian = np.empty((c, c))
     gradient0 = np.empty(c)
+    static_gradient = np.zeros(c)
+    dynamic = np.empty(k, dtype=np.int64)
+    n_dynamic = 0
+    for i in range(k):
+        if not seen[i]:
+            continue
+        if jawed and blend_ptr[i + 1] > blend_ptr[i]:
+            dynamic[n_dynamic] = i
+            n_dynamic += 1
+            continue
+        for d in range(3):
+            rest = still_pos[i, d] - targets[i, d]
+            for j in range(m):
+                static_gradient[j] += still_jac[i, d, j] * rest
+    n_moving = base_moving.shape[0]
+    turned = np.empty((n_moving, 3))
+    cos_sin = np.empty((n_moving, 2))
+    row = np.empty((3, c))
+    p = np.empty(3)
     steps = 0
     rounds = 0
     for rounds in range(1, max_rounds + 1):
-        _evaluate_model(x, m, jawed, still_pos, still_jac, blend_ptr, blend_vertex, blend_weight, base_moving,
-                        dir_moving, weights_moving, jaw_low, jaw_span, pos, jac)
         # Subproblem in the step d: min |a d + r|^2 + ridge |x + d|^2, lower <= x + d <= upper; solved for
         # z = x + d: hessian = a^T a + ridge I, gradient0 = a^T (r - a x).
         hessian[:, :] = static_normal
-        gradient0[:] = 0.0
-        for i in range(k):
-            if not seen[i]:
-                continue
-            dynamic = jawed and blend_ptr[i + 1] > blend_ptr[i]
+        gradient0[:] = static_gradient
+        if n_dynamic:
+            jaw_angle = jaw_low + jaw_span * x[m]
+            for v in range(n_moving):
+                m0 = base_moving[v, 0]
+                m1 = base_moving[v, 1]
+                m2 = base_moving[v, 2]
+                for j in range(m):
+                    m0 += dir_moving[v, 0, j] * x[j]
+                    m1 += dir_moving[v, 1, j] * x[j]
+                    m2 += dir_moving[v, 2, j] * x[j]
+                angle = weights_moving[v] * jaw_angle
+                cos, sin = np.cos(angle), np.sin(angle)
+                cos_sin[v, 0], cos_sin[v, 1] = cos, sin
+                # Rotation about the first axis: (u, v, w) -> (u, v cos - w sin, v sin + w cos).
+                turned[v, 0] = m0
+                turned[v, 1] = cos * m1 - sin * m2
+                turned[v, 2] = sin * m1 + cos * m2
+        for a in range(n_dynamic):
+            i = dynamic[a]
+            # The marker's position and Jacobian rows: its still vertices' share, then its jaw-moved vertices'.
             for d in range(3):
-                row = jac[i, d]
-                rest = pos[i, d] - targets[i, d]
+                value = still_pos[i, d]
+                for j in range(m):
+                    value += still_jac[i, d, j] * x[j]
+                    row[d, j] = still_jac[i, d, j]
+                p[d] = value
+            jaw1 = jaw2 = 0.0
+            for entry in range(blend_ptr[i], blend_ptr[i + 1]):
+                v = blend_vertex[entry]
+                w = blend_weight[entry]
+                cos, sin = cos_sin[v, 0], cos_sin[v, 1]
+                p[0] += w * turned[v, 0]
+                p[1] += w * turned[v, 1]
+                p[2] += w * turned[v, 2]
+                wc, ws = w * cos, w * sin
+                for j in range(m):
+                    d1, d2 = dir_moving[v, 1, j], dir_moving[v, 2, j]
+                    row[0, j] += w * dir_moving[v, 0, j]
+                    row[1, j] += wc * d1 - ws * d2
+                    row[2, j] += ws * d1 + wc * d2
+                # d/dtheta of the rotation by w theta: w * (0, -w', v') at the turned point (v', w').
+                scale = w * weights_moving[v] * jaw_span
+                jaw1 -= scale * turned[v, 2]
+                jaw2 += scale * turned[v, 1]
+            if has_jaw:
+                row[0, m] = 0.0
+                row[1, m] = jaw1
+                row[2, m] = jaw2
+            for d in range(3):
+                rest = p[d] - targets[i, d]
                 for j in range(c):
-                    rest -= row[j] * x[j]
+                    rest -= row[d, j] * x[j]
                 for j in range(c):
-                    gradient0[j] += row[j] * rest
-                if dynamic:
-                    for j in range(c):
-                        rj = row[j]
-                        for q in range(j, c):
-                            hessian[j, q] += rj * row[q]
+                    gradient0[j] += row[d, j] * rest
+                for j in range(c):
+                    rj = row[d, j]
+                    for q in range(j, c):
+                        hessian[j, q] += rj * row[d, q]
         for j in range(c):
             hessian[j, j] += ridge
             for q in range(j):
@@ -293,6 +312,7 @@ def _gauss_newton(targets, seen, x, lower, upper, ridge, tolerance, jaw_toleranc
             break
     return rounds, steps
 
+
 @njit(cache=True)
 def _hinge_targets(markers, used, neutral, rig_points, jacobians, origin, frame, out, seen):
     """out <- the used markers carried into the rig by the registration (``rig_k + J_k (m_k - neutral_k)``,
@@ -304,12 +324,15 @@ def _hinge_targets(markers, used, neutral, rig_points, jacobians, origin, frame,
         d0 = markers[k, 0] - neutral[a, 0]
         d1 = markers[k, 1] - neutral[a, 1]
         d2 = markers[k, 2] - neutral[a, 2]
-        p = np.empty(3)
+        # Three scalars, not a small array: an allocation per marker cost more than its arithmetic.
+        p0 = rig_points[a, 0] + (jacobians[a, 0, 0] * d0 + jacobians[a, 0, 1] * d1 + jacobians[a, 0, 2] * d2)
+        p1 = rig_points[a, 1] + (jacobians[a, 1, 0] * d0 + jacobians[a, 1, 1] * d1 + jacobians[a, 1, 2] * d2)
+        p2 = rig_points[a, 2] + (jacobians[a, 2, 0] * d0 + jacobians[a, 2, 1] * d1 + jacobians[a, 2, 2] * d2)
+        p0 -= origin[0]
+        p1 -= origin[1]
+        p2 -= origin[2]
         for i in range(3):
-            p[i] = rig_points[a, i] + (jacobians[a, i, 0] * d0 + jacobians[a, i, 1] * d1 + jacobians[a, i, 2] * d2)
-            p[i] -= origin[i]
-        for i in range(3):
-            out[a, i] = p[0] * frame[i, 0] + p[1] * frame[i, 1] + p[2] * frame[i, 2]
+            out[a, i] = p0 * frame[i, 0] + p1 * frame[i, 1] + p2 * frame[i, 2]
         seen[a] = np.isfinite(out[a, 0])
         n_seen += seen[a]
     return n_seen
@@ -587,6 +610,11 @@ class ContractionSolver:
             self._working = None
         if self._model is not None and not self.linearised:
             return self._solve_fast(markers)
+        return self._solve_numpy(markers)
+
+    def _solve_numpy(self, markers) -> np.ndarray:
+        """:meth:`solve` in numpy from the warm start: the linearised problem, or the Gauss-Newton rounds on the
+        rig's field (or on the fast model, for which :meth:`_solve_fast` runs the same rounds compiled)."""
         y = self.targets(markers)
         seen = np.isfinite(y[:, 0])
         if seen.sum() < 3:

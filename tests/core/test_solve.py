@@ -246,3 +246,30 @@ def test_frames_alternating_between_two_sets_of_seen_markers_solve_as_a_fresh_so
         fresh = ContractionSolver(face, markers.names, rest)
         start = np.zeros(len(face.channels))
         np.testing.assert_array_equal(alternating.solve(frame, start=start), fresh.solve(frame, start=start))
+
+
+def test_the_compiled_rounds_solve_as_the_numpy_rounds_do(face):
+    # The compiled Gauss-Newton takes the markers no jaw-moved vertex carries as a fixed share of the subproblem
+    # and evaluates only the jaw-carried ones each round; the numpy rounds evaluate the whole model every round.
+    # Frames with the jaw open and shut, muscles on, and markers of both kinds missing.
+    markers = face.marker_set("animface")
+    rest = markers.positions(face.vertices)
+    rng = np.random.default_rng(11)
+    jaw = face.channels.index("jaw")
+    compiled = ContractionSolver(face, markers.names, rest)
+    numpy_rounds = ContractionSolver(face, markers.names, rest)
+    assert compiled._model is not None and compiled._model.static_markers.sum() < len(markers.names)
+    jaw_carried = np.flatnonzero(~compiled._model.static_markers)
+    static = np.flatnonzero(compiled._model.static_markers)
+    lo, hi = face.ranges.T
+    for i in range(12):
+        q = _random_contractions(face, rng, active=0.4)
+        q[jaw] = lo[jaw] + (hi[jaw] - lo[jaw]) * (i % 4) / 3
+        frame = markers.positions(face.deform(q))
+        if i % 3 == 1:
+            frame[rng.choice(jaw_carried, 2, replace=False)] = np.nan
+            frame[rng.choice(static, 2, replace=False)] = np.nan
+        ours = compiled.solve(frame)
+        reference = numpy_rounds._solve_numpy(frame)
+        assert compiled.last_rounds == numpy_rounds.last_rounds
+        np.testing.assert_allclose((ours - reference) / (hi - lo), 0.0, atol=1e-9)
