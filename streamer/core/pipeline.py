@@ -30,6 +30,10 @@ RATE_RANGE = (0.0, 4.0)
 MAX_NEUTRAL_FRAMES = 144_000
 #: Default time constant of running weight statistics, seconds.
 STATS_TIME_CONSTANT = 30.0
+#: A coordinate farther than this from the capture's origin (metres) is no marker's: such a frame is refused. Finite
+#: but absurd values (a corrupt packet's 1e20) would otherwise enter the slew limit's memory and the neutral capture
+#: and bend the output for tens of seconds after.
+MAX_COORDINATE_M = 1000.0
 
 
 def check_rate(theta, what: str = "rate") -> float:
@@ -137,6 +141,7 @@ class Pipeline:
         self.neutral_captures = 0
         self._marker_rates = marker_rates(calibration, self._rate, region_rates or {})
         self._region_rates = {k: float(v) for k, v in (region_rates or {}).items()}
+        self._max_coordinate = MAX_COORDINATE_M * unit_scale("m", calibration.units)
 
     # ------------------------------------------------------------------------------------------------- controls
     @property
@@ -236,6 +241,10 @@ class Pipeline:
             time = float(frame.time)
         except (TypeError, ValueError):
             raise InputError(f"frame {frame.number}: time {frame.time!r} is not a number") from None
+        # NaN (a missing marker) compares False, so only a finite absurd value (or an Inf) is caught here.
+        if (np.abs(positions) > self._max_coordinate).any():
+            raise InputError(f"frame {frame.number}: a coordinate of {np.nanmax(np.abs(positions)):.3g} "
+                             f"{self.calibration.units}, beyond any marker ({MAX_COORDINATE_M:g} m from the origin)")
         if self._solver_neutral is not None and self.solver is not None and hasattr(self.solver, "set_neutral"):
             self.solver.set_neutral(self._solver_neutral)
         self._solver_neutral = None

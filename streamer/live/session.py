@@ -60,7 +60,8 @@ log = logging.getLogger("streamer.daemon")
 #
 # * The first frame of a sender starts run 1.
 # * After a silence of :data:`NEW_RUN_PAUSE_S` or more, any frame starts a new run (the sender restarted).
-# * Otherwise a number at or below the last accepted one is ``REPEATED`` or ``LATE``.
+# * Otherwise a number at or below the last accepted one is ``REPEATED`` or ``LATE``, except where a 32-bit counter
+#   wrapped: numbers are compared modulo 2^32, so 2^31 - 1 followed by -2^31 (or 2^32 - 1 by 0) continues.
 # * A number more than :data:`MAX_NUMBER_JUMP` above the last, or a time that runs backwards or jumps more than
 #   :data:`MAX_TIME_STEP_S` ahead, is ``SUSPECT``: refused, and remembered. If the next frame continues from it (a
 #   sender that really jumped), that frame starts a new run; if the stream goes on from before (one absurd
@@ -83,6 +84,8 @@ MAX_TIME_STEP_S = 5.0
 #: Frame times beyond this magnitude are refused outright (about 31 years of seconds): the pipeline's time
 #: arithmetic keeps microsecond precision far beyond any real session.
 MAX_ABS_TIME_S = 1e9
+#: Frame numbers are counted modulo this (a 32-bit counter wraps; see :meth:`FrameOrder._continues`).
+NUMBER_MODULUS = 2**32
 
 
 class Arrival(enum.Enum):
@@ -120,7 +123,9 @@ class FrameOrder:
 
     def _continues(self, number: int, time: float, from_number: int, from_time: float) -> bool:
         step = time - from_time
-        return 0 < number - from_number <= self.max_number_jump and 0.0 <= step <= self.max_time_step
+        # Numbers compared modulo 2^32: a 32-bit counter that wraps (2^31 - 1 to -2^31 as OSC's int32 carries it,
+        # or 2^32 - 1 to 0) goes on counting.
+        return 0 < (number - from_number) % NUMBER_MODULUS <= self.max_number_jump and 0.0 <= step <= self.max_time_step
 
     def classify(self, number: int, time: float, arrival: float) -> Arrival:
         """What this frame is; changes nothing."""
@@ -132,10 +137,10 @@ class FrameOrder:
             return Arrival.NEW_RUN
         if number == self.last_number:
             return Arrival.REPEATED
-        if number < self.last_number:
-            return Arrival.LATE
         if self._continues(number, time, self.last_number, self.last_time):
             return Arrival.OK
+        if number < self.last_number:
+            return Arrival.LATE
         if self._suspect is not None and self._continues(number, time, *self._suspect):
             return Arrival.NEW_RUN
         return Arrival.SUSPECT

@@ -517,3 +517,46 @@ def test_every_performers_markers_of_a_batch_go_out_before_their_solves_and_the_
             np.testing.assert_allclose(got[name, "muscles", n], expected.contractions.astype(np.float32), atol=1e-6,
                                        err_msg=f"{name} frame {n} contractions")
     assert all(p.processing.summary()["count"] == 2 for p in session.performers.values())
+
+
+def test_a_frame_number_that_wraps_past_int32_goes_on_counting():
+    """Review 2026-12-25: after 2^31 - 1 the next int32 is -2^31; every frame after the wrap was refused as late
+    until the sender had been refused for a second (60 frames lost at 60 Hz)."""
+    rig = SessionRig()
+    numbers = [2**31 - 120 + i for i in range(120)] + [-(2**31) + i for i in range(120)]
+    for i, n in enumerate(numbers):
+        rig.feed(rig.good(n, time_s=i / 60, positions=rig.positions(i)), step_s=1 / 60)
+    assert sorted(rig.out) == sorted(numbers)
+    assert rig.rejected == {} and rig.session.status()["runs"] == 1
+    reference = rig.reference(range(240), times=lambda i: i / 60)
+    for i, n in enumerate(numbers):
+        np.testing.assert_array_equal(rig.out[n][1].reshape(-1, 3), reference[i])
+
+
+@pytest.mark.parametrize("value", [1e20, -3e38, 1e7])
+def test_one_frame_with_an_absurd_coordinate_is_refused_and_bends_nothing_after(value):
+    """Review 2026-12-25: one in-sequence frame with a coordinate of 1e20 (finite, so not refused as Inf) entered
+    the slew limit's memory and left the output 800 mm off for more than 30 s of good frames. A coordinate beyond
+    1 km of the origin (this calibration is in mm) is no marker's: the frame is refused, counted, and the good
+    frames after it are what a pipeline that never saw it makes of them."""
+    rig = SessionRig()
+    bad = rig.positions(10).copy()
+    bad[0, 1] = value
+    frames = [rig.good(n) for n in range(10)] + [rig.good(10, positions=bad)] + [rig.good(n) for n in range(11, 600)]
+    rig.feed_each(*frames)
+    assert rig.rejected == {"pipeline": 1}
+    assert sorted(rig.out) == [n for n in range(600) if n != 10]
+    reference = rig.reference([n for n in range(600) if n != 10])
+    for n, expected in reference.items():
+        np.testing.assert_array_equal(rig.out[n][1].reshape(-1, 3), expected)
+
+
+def test_a_neutral_capture_never_takes_an_absurd_frame():
+    rig = SessionRig()
+    rig.feed_each(*(rig.good(n) for n in range(10)))
+    rig.pipeline.capture_neutral(3)
+    bad = rig.positions(10).copy()
+    bad[5] = 1e30
+    rig.feed_each(rig.good(10), rig.good(11, positions=bad), rig.good(12), rig.good(13))
+    assert rig.rejected == {"pipeline": 1}
+    assert np.isfinite(rig.pipeline.neutral).all() and np.abs(rig.pipeline.neutral).max() < 1e4
