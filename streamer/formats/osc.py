@@ -218,7 +218,7 @@ def encode_message(address: str, types: str, args) -> bytes:
         value = next(it)
         if tag in _FIXED:
             parts.append(struct.pack(_FIXED[tag][0], value))
-        elif tag == "s":
+        elif tag == "s" or tag == "S":      # a string, or a symbol (the same bytes)
             parts.append(_pad_string(value))
         elif tag == "b":
             value = bytes(value)

@@ -23,6 +23,8 @@ order of that sender): the router only has to be right about where things go.
 
 from __future__ import annotations
 
+import struct
+
 import collections
 import logging
 
@@ -94,7 +96,12 @@ class Router:
         for message in messages:  # a bundle: each message on its own, in order
             workers = self._message_workers(message, peer)
             if workers:
-                encoded = osc.encode_message(message.address, message.types, message.args)
+                try:
+                    encoded = osc.encode_message(message.address, message.types, message.args)
+                except (ValueError, struct.error, OverflowError) as exc:
+                    # Not re-encodable as parsed: this message refused, its neighbours in the bundle still go.
+                    self.reject("bad_types", f"from {_who(peer)}: {message.address}: {exc}")
+                    continue
                 out.extend((worker, encoded) for worker in workers)
         return out
 

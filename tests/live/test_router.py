@@ -123,3 +123,17 @@ def test_status_sums_every_counter_and_keeps_the_daemons_order_of_performers():
     missing = merge_status(front, [worker0, None])
     assert [w["answered"] for w in missing["workers"]] == [True, False] and list(missing["performers"]) == \
         ["alice", "carol"]
+
+
+def test_a_bundle_with_a_symbol_argument_keeps_every_message():
+    """Review 2026-12-25: a bundle holding a good frame and a message with an `S` (symbol) argument raised in the
+    front (the symbol could not be encoded again) and every frame in it was lost as an internal error."""
+    from streamer.formats.osc import _pad_string, message_header
+
+    r = router()
+    symbol = message_header("/mocap/bob/markers", "S") + _pad_string("m1")
+    routed = r.route(encode_bundle([frame("alice"), symbol, frame("carol")]), SENDER)
+    assert [(w, parse_datagram(d)[0].address) for w, d in routed] == \
+        [(0, "/mocap/alice/frame"), (1, "/mocap/bob/markers"), (0, "/mocap/carol/frame")]
+    assert routed[1][1] == symbol      # forwarded as it came, for the worker's session to judge
+    assert not r.rejected
