@@ -79,5 +79,7 @@ def capture_frame(frame: qtm.QtmFrame, layout: LabelLayout) -> CaptureFrame:
 
 def frame_from_qrt_packet(packet, layout: LabelLayout) -> CaptureFrame:
     """A qtm-rt ``QRTPacket`` (what its ``stream_frames`` hands ``on_packet``) as a CaptureFrame: its payload
-    bytes are decoded and checked by :func:`streamer.formats.qtm.decode_data`."""
-    return capture_frame(qtm.decode_data(bytes(packet.data)), layout)
+    bytes are decoded and checked by :func:`streamer.formats.qtm.decode_data` (or were already, by the source's
+    checked receiver: its packets carry the decoded ``frame``)."""
+    frame = getattr(packet, "frame", None)
+    return capture_frame(frame if frame is not None else qtm.decode_data(bytes(packet.data)), layout)

@@ -217,6 +217,62 @@ class NatNetSource(_SourceBase):
 
 
 # ------------------------------------------------------------------------------------------------------ QTM
+class _CheckedPacket:
+    """A data packet as qtm-rt's handlers pass it on (its payload as ``data``), with the frame already decoded."""
+
+    __slots__ = ("data", "frame")
+
+    def __init__(self, data: bytes, frame):
+        self.data, self.frame = data, frame
+
+
+class _CheckedReceiver:
+    """Stands in for qtm-rt's receiver (``QTMProtocol._receiver``, a private attribute of qtm-rt 3.x: the test
+    that drives a source against a hostile server fails if it moves). qtm-rt's own loops forever on a header that
+    says 0 bytes, and walks a data packet's declared component count (up to 2^32, an hour's loop) before anything
+    checks it against the packet's size. Here the stream is cut by :class:`streamer.formats.qtm.PacketSplitter`
+    (size, type, :data:`~streamer.formats.qtm.MAX_PACKET`): a header that cannot be one is counted and the
+    connection closed (its framing is lost; the source reconnects). A data packet reaches qtm-rt's handler only
+    once :func:`streamer.formats.qtm.decode_data` has read it whole; one it refuses is counted and dropped. The
+    other packets are handed on as qtm-rt's receiver hands them."""
+
+    def __init__(self, handlers, rejected: Counter, transport):
+        self._handlers = handlers
+        self._rejected = rejected
+        self._transport = transport
+        self._splitter = qtm.PacketSplitter()
+
+    def data_received(self, data: bytes) -> None:
+        from qtm_rt.packet import QRTEvent, QRTPacketType
+
+        try:
+            packets = self._splitter.feed(data)
+        except CapturePacketError as exc:
+            self._rejected[exc.reason] += 1
+            log.warning("qtm: %s; dropping the connection", exc)
+            self._transport.close()
+            return
+        for packet_type, payload in packets:
+            try:
+                kind = QRTPacketType(packet_type)
+                if kind is QRTPacketType.PacketData:
+                    value = _CheckedPacket(payload, qtm.decode_data(payload))
+                elif kind in (QRTPacketType.PacketError, QRTPacketType.PacketCommand, QRTPacketType.PacketXML):
+                    value = payload[:-1]
+                elif kind is QRTPacketType.PacketEvent:
+                    if len(payload) != 1:
+                        raise CapturePacketError("qtm", "bad_value", f"an event packet of {len(payload)} bytes")
+                    value = QRTEvent(payload[0])
+                else:
+                    value = payload
+                handler = self._handlers.get(kind)
+            except (CapturePacketError, ValueError) as exc:
+                self._rejected[getattr(exc, "reason", "bad_value")] += 1
+                continue
+            if handler is not None:
+                handler(value)
+
+
 class QtmSource(_SourceBase):
     """Reads a QTM RT server through qtm-rt (Qualisys' asyncio client): ``Version 1.25``, ``GetParameters 3D``
     for the labels, then ``StreamFrames AllFrames 3DRes`` (3D with residuals). A connection that closes, or that
@@ -237,6 +293,7 @@ class QtmSource(_SourceBase):
         self.version = version
         self.layout = None
         self._rejected: Counter = Counter()
+        self._connect_problem = ""
         self._last_packet = 0.0
         self._refresh = None
         self._callback_error: BaseException | None = None
@@ -250,10 +307,9 @@ class QtmSource(_SourceBase):
 
         while not self._stopping.is_set():
             lost = asyncio.Event()
-            connection = await qtm_rt.connect(self.spec.host, self.spec.port, version=self.version,
-                                              on_disconnect=lambda exc: lost.set(), timeout=self.command_timeout)
+            connection = await self._connect(lambda exc: lost.set())
             if connection is None:
-                self._set_lost("cannot connect")
+                self._set_lost(f"cannot connect ({self._connect_problem})")
                 await self._pause(self._backoff.delay())
                 continue
             try:
@@ -270,6 +326,32 @@ class QtmSource(_SourceBase):
                 if self.status == "connected":
                     self._set_lost(self.last_error or "connection closed")
                 await self._pause(self._backoff.delay())
+
+    async def _connect(self, on_disconnect):
+        """qtm-rt's ``connect``, with two differences: the version handshake has a timeout (qtm-rt's covers the
+        TCP connect only, so a server that accepts and never answers held the source forever), and the protocol's
+        packets are cut and checked by :class:`_CheckedReceiver` before qtm-rt sees them. None if it fails."""
+        from qtm_rt import QRTCommandException
+        from qtm_rt.protocol import QTMProtocol
+        from qtm_rt.qrt import QRTConnection
+
+        loop = asyncio.get_running_loop()
+        try:
+            transport, protocol = await asyncio.wait_for(
+                loop.create_connection(lambda: QTMProtocol(loop=loop, on_disconnect=on_disconnect),
+                                       self.spec.host, self.spec.port), self.command_timeout)
+        except (OSError, asyncio.TimeoutError) as exc:
+            self._connect_problem = f"{type(exc).__name__}: {exc}"
+            return None
+        protocol._receiver = _CheckedReceiver(protocol._handlers, self._rejected, transport)
+        try:
+            await asyncio.wait_for(protocol.set_version(self.version), self.command_timeout)
+        except (asyncio.TimeoutError, QRTCommandException, OSError) as exc:
+            self._rejected["session_error"] += 1
+            self._connect_problem = f"no answer to the version handshake: {type(exc).__name__} {exc}".strip()
+            transport.close()
+            return None
+        return QRTConnection(protocol, timeout=self.command_timeout)
 
     async def _fetch_layout(self, connection) -> None:
         xml = await connection.get_parameters(["3d"])

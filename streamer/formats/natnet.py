@@ -119,7 +119,9 @@ def _fail(reason: str, problem: str):
     return CapturePacketError("natnet", reason, problem)
 
 
+#: Versions already checked (every frame is decoded for one); bounded, since any datagram can announce a new one.
 _CHECKED_VERSIONS: dict = {}
+_CHECKED_VERSIONS_MAX = 16
 
 
 def check_version(version) -> tuple[int, int, int, int]:
@@ -133,6 +135,8 @@ def check_version(version) -> tuple[int, int, int, int]:
         raise _fail("unsupported_version", f"NatNet {'.'.join(map(str, version))} is not supported "
                     f"(this codec reads NatNet 3.x and 4.x)")
     if isinstance(given, tuple):
+        if len(_CHECKED_VERSIONS) >= _CHECKED_VERSIONS_MAX:
+            _CHECKED_VERSIONS.clear()
         _CHECKED_VERSIONS[given] = version[:4]
     return version[:4]
 

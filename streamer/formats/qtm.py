@@ -243,8 +243,10 @@ def parse_3d_parameters(text) -> Parameters3D:
     if any(not name for name in labels):
         raise _fail("bad_value", "a 3D label has no name")
     declared = the_3d.findtext("Labels")
-    if declared is not None and declared.strip().isdigit() and int(declared) != len(labels):
-        raise _fail("bad_value", f"3D parameters say {declared.strip()} labels but list {len(labels)}")
+    # ASCII digits only: str.isdigit() also takes the likes of "²", which int() then refuses.
+    declared = declared.strip() if declared is not None else None
+    if declared and declared.isascii() and declared.isdigit() and int(declared) != len(labels):
+        raise _fail("bad_value", f"3D parameters say {declared} labels but list {len(labels)}")
     axis = the_3d.findtext("AxisUpwards")
     return Parameters3D(labels, axis.strip() if axis else None)
 

@@ -2,6 +2,8 @@
 through qtm-rt, Qualisys' client), several performers, hostile packets, stalls and servers that go away."""
 
 import asyncio
+import contextlib
+import signal
 import socket
 import struct
 
@@ -340,3 +342,73 @@ def test_an_on_frame_bug_is_raised_not_retried(jaw):
 
     for kind in ("natnet", "qtm"):
         asyncio.run(scenario(kind))
+
+
+class _Hangs(Exception):
+    pass
+
+
+@contextlib.contextmanager
+def _no_hang(seconds: float):
+    """Fails the test if the event loop is stuck in one call for ``seconds`` (asyncio's own timeouts never fire
+    then): SIGALRM raises in the main thread, inside whatever Python loop holds it."""
+    def on_alarm(signum, frame):
+        raise _Hangs(f"the event loop was stuck for {seconds} s")
+
+    previous = signal.signal(signal.SIGALRM, on_alarm)
+    signal.setitimer(signal.ITIMER_REAL, seconds)
+    try:
+        yield
+    finally:
+        signal.setitimer(signal.ITIMER_REAL, 0)
+        signal.signal(signal.SIGALRM, previous)
+
+
+@pytest.mark.parametrize("hostile", ["zero-size header", "endless component count"])
+def test_qtm_packets_that_would_hang_qtm_rt_are_refused(jaw, hostile):
+    """Review 2026-12-25: qtm-rt's receiver loops forever on a header that says 0 bytes, and its data packet walks
+    a declared component count of 2^32 - 1 (about an hour) before anything checks it against the packet's size;
+    either froze the daemon's whole event loop. The source cuts and checks packets itself: the first loses the
+    stream's framing (counted, reconnected), the second is one bad data packet (counted, dropped)."""
+    take = jaw.slice(0, 300)
+    bad = (struct.pack("<II", 0, 1) if hostile == "zero-size header" else
+           struct.pack("<II", 8 + 24, 3) + struct.pack("<qII", 0, 1, 2**32 - 1) + struct.pack("<II", 0, 1))
+
+    async def during(server, source, received):
+        await until(lambda: len(received.frames) > 50)
+        for client in list(server.clients):
+            client.writer.write(bad)
+
+    with _no_hang(30.0):
+        received, source, server = asyncio.run(play("qtm", [("JawMoCap", take)], speed=4.0,
+                                                    source_options={"backoff": (0.1, 0.4)}, during=during))
+    assert received.numbers == sorted(set(received.numbers)) and len(received.frames) > 250
+    if hostile == "zero-size header":
+        assert source.rejected["truncated"] == 1 and source.reconnects == 1
+    else:
+        assert source.rejected["truncated"] == 1 and source.reconnects == 0 and len(received.frames) == 300
+
+
+def test_a_qtm_server_that_never_answers_is_retried_and_stop_ends_the_source():
+    """Review 2026-12-25: a server that accepts the connection and never answers held qtm-rt's version handshake,
+    and with it the source, forever (no retry; stop() did not end it)."""
+    async def main():
+        accepted = []
+
+        async def silent(reader, writer):
+            accepted.append(1)
+            await reader.read()
+
+        server = await asyncio.start_server(silent, "127.0.0.1", 0)
+        port = server.sockets[0].getsockname()[1]
+        source = make_source("qtm", port, Received(), backoff=(0.05, 0.1), command_timeout=0.3)
+        task = asyncio.create_task(source.run())
+        await until(lambda: len(accepted) >= 3, timeout=10)
+        source.stop()
+        await asyncio.wait_for(task, 3)
+        server.close()
+        return source
+
+    source = asyncio.run(main())
+    assert source.rejected["session_error"] >= 2 and source.status != "connected"
+    assert "no answer to the version handshake" in source.last_error

@@ -356,3 +356,11 @@ def test_random_bit_flips_never_crash(packets, name):
             decode_any(bytes(flipped))
         except CapturePacketError:
             pass
+
+
+def test_the_checked_versions_stay_few_whatever_servers_announce():
+    """Review 2026-12-25: every version a server-info datagram announced was kept, never freed (64 MiB after
+    300,000 small datagrams)."""
+    for minor in range(200):
+        assert nn.check_version((4, minor % 256, minor // 256, 0)) == (4, minor % 256, minor // 256, 0)
+    assert len(nn._CHECKED_VERSIONS) <= nn._CHECKED_VERSIONS_MAX

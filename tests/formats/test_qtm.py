@@ -140,3 +140,10 @@ def test_random_bit_flips_never_crash():
             continue
         assert frame.positions is None or frame.positions.shape[1] == 3
         assert frame.positions is None or not np.isinf(frame.positions).any()  # non-finite is missing
+
+
+def test_a_label_count_in_other_digits_is_not_a_count():
+    """Review 2026-12-25: "²" passes str.isdigit() and int() refuses it: the ValueError ended the QTM source."""
+    xml = ("<QTM_Parameters_Ver_1.25><The_3D><Labels>\u00b2</Labels><Label><Name>a</Name></Label></The_3D>"
+           "</QTM_Parameters_Ver_1.25>")
+    assert qtm.parse_3d_parameters(xml).labels == ("a",)
