@@ -11,26 +11,50 @@ from collections import Counter
 
 #: A source silent this long may start again from any number (a restarted take or server): the session's rule.
 NEW_RUN_PAUSE_S = 1.0
+#: A number more than this above the last one passed is suspect (the session's MAX_NUMBER_JUMP).
+MAX_NUMBER_JUMP = 1000
+#: Numbers are compared modulo this: a 32-bit counter that wraps goes on counting.
+NUMBER_MODULUS = 2**32
 
 
 class FrameGate:
     """Passes each frame number once. A number not above the last one passed is refused as ``repeated`` (equal)
     or ``late`` (below), unless the source was silent for ``new_run_pause`` seconds or more: then it is a new run
-    and passes. Refusals are counted in ``rejected``."""
+    and passes. A number more than ``max_number_jump`` above the last is refused as ``out_of_sequence`` and
+    remembered: if the next one continues from it, the source really jumped and that one starts a new run;
+    otherwise the jump was one stray datagram and cost nothing (before this rule a single forged frame numbered
+    2^31 - 1 made every later frame late until the source fell silent for a second). Numbers are compared modulo
+    2^32. Refusals are counted in ``rejected``."""
 
-    def __init__(self, new_run_pause: float = NEW_RUN_PAUSE_S):
+    def __init__(self, new_run_pause: float = NEW_RUN_PAUSE_S, max_number_jump: int = MAX_NUMBER_JUMP):
         self.new_run_pause = new_run_pause
+        self.max_number_jump = max_number_jump
         self.rejected: Counter = Counter()
         self.runs = 0
         self.last_number: int | None = None
         self._last_arrival = 0.0
+        self._suspect: int | None = None
+
+    def _follows(self, number: int, last: int) -> bool:
+        return 0 < (number - last) % NUMBER_MODULUS <= self.max_number_jump
 
     def admit(self, number: int, arrival_s: float) -> bool:
         last = self.last_number
-        if last is not None and number <= last and arrival_s - self._last_arrival < self.new_run_pause:
-            self.rejected["repeated" if number == last else "late"] += 1
-            return False
-        if last is None or number <= last:
+        new_run = last is None or arrival_s - self._last_arrival >= self.new_run_pause
+        if not new_run and not self._follows(number, last):
+            if self._suspect is not None and self._follows(number, self._suspect):
+                new_run = True                      # it continues from the jump: the source really jumped
+            else:
+                ahead = (number - last) % NUMBER_MODULUS
+                if ahead == 0:
+                    reason = "repeated"
+                elif ahead < NUMBER_MODULUS // 2:
+                    reason, self._suspect = "out_of_sequence", number
+                else:
+                    reason = "late"
+                self.rejected[reason] += 1
+                return False
+        if new_run:
             self.runs += 1
-        self.last_number, self._last_arrival = number, arrival_s
+        self.last_number, self._last_arrival, self._suspect = number, arrival_s, None
         return True
