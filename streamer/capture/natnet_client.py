@@ -58,6 +58,8 @@ class NatNetClientProtocol:
         self._last_subjects: frozenset = frozenset()
         self._names_cache: dict = {}
         self._handshake_pending = False
+        #: Frames that decoded (whether or not they carried a marker set this client delivers).
+        self.frames_decoded = 0
 
     # -------------------------------------------------------------------------------------------- sending
     def start(self, now: float) -> None:
@@ -96,18 +98,31 @@ class NatNetClientProtocol:
         self._definitions_asked_at = now
 
     # ------------------------------------------------------------------------------------------ receiving
-    def receive(self, data: bytes, now: float) -> CaptureFrame | None:
+    def receive(self, data: bytes, now: float, from_server: bool = True) -> CaptureFrame | None:
         """Take one datagram; returns the frame it carried (None for anything else or a refused packet, which is
-        counted in :attr:`rejected` with :attr:`last_error` saying why)."""
+        counted in :attr:`rejected` with :attr:`last_error` saying why). ``from_server``: the datagram came from the
+        server's command port (the pump knows the sender's address). Only such a datagram, and only while this
+        client waits for one, may tell it the server's version or its models: a stray or forged server info or
+        model definitions (from anyone on the network) would otherwise make every later frame undecodable or
+        relabel its markers. :attr:`frames_decoded` counts the frames that decoded (what "the server is
+        streaming" means)."""
         try:
             message_id, payload = nn.split_message(data)
             if message_id == nn.NAT_FRAMEOFDATA:
                 return self._frame(payload, now)
-            if message_id == nn.NAT_SERVERINFO:
-                self._server_info(nn.decode_server_info(payload), now)
+            if message_id in (nn.NAT_SERVERINFO, nn.NAT_MODELDEF) and not from_server:
+                self._reject("foreign_sender", f"{nn.MESSAGE_NAMES[message_id]} from another address than the "
+                                               f"server's command port")
+            elif message_id == nn.NAT_SERVERINFO:
+                if not self._handshake_pending:
+                    self._reject("unexpected_message", "a server info nobody asked for")
+                else:
+                    self._server_info(nn.decode_server_info(payload), now)
             elif message_id == nn.NAT_MODELDEF:
                 if self.server_info is None:
                     self._reject("no_server_info", "model definitions before the server info")
+                elif self._definitions_asked_at is None:
+                    self._reject("unexpected_message", "model definitions nobody asked for")
                 else:
                     self._definitions(nn.decode_model_definitions(payload, self.server_info.natnet_version))
             elif message_id in (nn.NAT_RESPONSE, nn.NAT_MESSAGESTRING, nn.NAT_ECHORESPONSE):
@@ -149,6 +164,7 @@ class NatNetClientProtocol:
             self._reject("no_server_info", "a frame before the server info (its NatNet version is unknown)")
             return None
         frame = nn.decode_frame(payload, self.server_info.natnet_version)
+        self.frames_decoded += 1
         if frame.tracked_models_changed:
             self.events["models_changed"] += 1
             self.definitions = None

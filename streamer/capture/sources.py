@@ -103,7 +103,7 @@ class _Datagrams(asyncio.DatagramProtocol):
         self.queue = queue
 
     def datagram_received(self, data, addr):
-        self.queue.put_nowait((data, time.perf_counter_ns()))
+        self.queue.put_nowait((data, time.perf_counter_ns(), addr))
 
     def error_received(self, exc):
         pass  # ICMP "port unreachable" after a send to a server that is not up yet: the timeout handles it
@@ -174,6 +174,12 @@ class NatNetSource(_SourceBase):
                 transports.append(data_transport)
             self.local_address = transport.get_extra_info("sockname")
             server = (self.spec.host, self.spec.port)
+            # The server's command port, as the replies' sender address reads (the host may be a name).
+            try:
+                replies_from = {(info[4][0], self.spec.port) for info in await loop.getaddrinfo(
+                    self.spec.host, self.spec.port, type=socket.SOCK_DGRAM)}
+            except OSError:
+                replies_from = set()
             protocol = self.protocol
             now = time.monotonic()
             protocol.start(now)
@@ -195,18 +201,21 @@ class NatNetSource(_SourceBase):
                     except OSError as exc:
                         self.last_error = f"send: {exc.strerror or exc}"
                 try:
-                    packet, arrival_ns = await asyncio.wait_for(queue.get(), 0.1)
+                    packet, arrival_ns, sender = await asyncio.wait_for(queue.get(), 0.1)
                 except asyncio.TimeoutError:
                     continue
                 while True:
-                    frame = protocol.receive(packet, time.monotonic())
-                    if packet[:2] == _FRAME_ID and protocol.server_info is not None:
-                        last_heard = time.monotonic()  # streaming, not just answering on the command port
+                    decoded = protocol.frames_decoded
+                    frame = protocol.receive(packet, time.monotonic(), from_server=tuple(sender[:2]) in replies_from)
+                    if protocol.frames_decoded != decoded:
+                        # Streaming (not just answering on the command port), and frames that decode: a stream
+                        # that stops decoding times out and repeats the handshake.
+                        last_heard = time.monotonic()
                         self._set_connected()
                     if frame is not None:
                         self._deliver(frame, arrival_ns)
                     try:
-                        packet, arrival_ns = queue.get_nowait()
+                        packet, arrival_ns, sender = queue.get_nowait()
                     except asyncio.QueueEmpty:
                         break
                 if protocol.last_error:

@@ -412,3 +412,29 @@ def test_a_qtm_server_that_never_answers_is_retried_and_stop_ends_the_source():
     source = asyncio.run(main())
     assert source.rejected["session_error"] >= 2 and source.status != "connected"
     assert "no answer to the version handshake" in source.last_error
+
+
+def test_natnet_forged_server_info_and_definitions_from_the_network_change_nothing(jaw):
+    """Review 2026-12-25: a server info announcing NatNet 4.1 (the server speaks 3.0), sent by another machine to
+    the source's port, made every later frame undecodable while the source still said "connected"; forged model
+    definitions relabelled every later frame."""
+    take = jaw.slice(0, 300)
+    stranger = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    stranger.bind(("127.0.0.1", 0))
+    forged = [nn.encode_server_info(nn.ServerInfo("evil", (0, 1, 0, 0), (4, 1, 0, 0), 1, 1, False, "0.0.0.0")),
+              nn.encode_model_definitions([("JawMoCap", tuple(reversed(take.markers)))])]
+
+    async def during(server, source, received):
+        await until(lambda: len(received.frames) > 50)
+        for datagram in forged:
+            stranger.sendto(datagram, ("127.0.0.1", source.local_address[1]))
+
+    try:
+        received, source, server = asyncio.run(play("natnet", [("JawMoCap", take)], speed=4.0, during=during))
+    finally:
+        stranger.close()
+    # every frame after the handshake, none lost to the forgeries (the first may come before the definitions)
+    first = received.numbers[0]
+    assert received.numbers == list(range(first, first + len(received.numbers))) and len(received.numbers) >= 299
+    assert all(f.subjects["JawMoCap"].names == tuple(take.markers) for f in received.frames)
+    assert source.rejected["foreign_sender"] == 2 and source.reconnects == 0

@@ -76,6 +76,9 @@ def test_mismatch_and_unknown_sets_are_counted_others_kept(connected):
 
 
 def test_vanished_marker_set_is_an_event(connected):
+    # Motive flags a change of the tracked models in a frame; the client asks for the definitions again.
+    connected.receive(frame(0, [("Alice", np.ones((3, 3)))], params=nn.FRAME_MODELS_CHANGED), 0.4)
+    assert ids(connected.take_outgoing()) == [nn.NAT_REQUEST_MODELDEF]
     connected.receive(nn.encode_model_definitions([("Alice", FACE), ("Bob", ("x",))]), 0.5)
     connected.receive(frame(1, [("Alice", np.ones((3, 3))), ("Bob", np.ones((1, 3)))]), 1.0)
     got = connected.receive(frame(2, [("Alice", np.ones((3, 3)))]), 1.01)
@@ -114,3 +117,23 @@ def test_natnet_41_stream():
     client.receive(nn.encode_model_definitions([("Alice", FACE)], (4, 1, 0, 0)), 0.0)
     got = client.receive(frame(9, [("Alice", np.ones((3, 3)))], version=(4, 1, 0, 0)), 0.1)
     assert got.subjects["Alice"].names == FACE
+
+
+def test_server_info_and_definitions_nobody_asked_for_change_nothing(connected):
+    """Review 2026-12-25: one server info announcing NatNet 4.1 to a client of a 3.0 server, from anyone on the
+    network, made every later frame undecodable; one set of model definitions with the markers in another order
+    silently relabelled every later frame."""
+    positions = np.arange(9.0).reshape(3, 3)
+    forged_info = nn.encode_server_info(nn.ServerInfo("evil", (0, 1, 0, 0), (4, 1, 0, 0), 1, 1, False, "0.0.0.0"))
+    relabelled = nn.encode_model_definitions([("Alice", FACE[::-1]), ("all", FACE)])
+    # from another address than the server's command port
+    connected.receive(forged_info, 0.5, from_server=False)
+    connected.receive(relabelled, 0.51, from_server=False)
+    # from the server's address, but unasked
+    connected.receive(forged_info, 0.52)
+    connected.receive(relabelled, 0.53)
+    got = connected.receive(frame(1, [("Alice", positions)]), 1.0)
+    assert got.subjects["Alice"].names == FACE
+    np.testing.assert_array_equal(got.subjects["Alice"].positions, positions)
+    assert connected.server_info == nn.decode_server_info(nn.split_message(INFO)[1])
+    assert dict(connected.rejected) == {"foreign_sender": 2, "unexpected_message": 2}
