@@ -120,6 +120,7 @@ class FrameOrder:
         self._suspect: tuple[int, float] | None = None
         self._offset = 0.0           # pipeline time - frame time, changed only when a run starts
         self._last_pipeline_time: float | None = None
+        self._rebase_from: float | None = None   # set on a takeover: the pipeline time the next frame follows
 
     def _continues(self, number: int, time: float, from_number: int, from_time: float) -> bool:
         step = time - from_time
@@ -150,9 +151,18 @@ class FrameOrder:
         if kind is Arrival.SUSPECT:
             self._suspect = (number, time)
 
+    def take_over(self, pipeline_time: float | None) -> None:
+        """This sender takes a performer over from another whose frames left the pipeline at ``pipeline_time``:
+        its next frame is re-based as a restart of the same sender would be, against the pipeline's own time (its
+        own last time, if it streamed the performer before, is not what the pipeline saw last)."""
+        self._rebase_from = pipeline_time
+
     def pipeline_time(self, time: float, kind: Arrival) -> float:
         """The time to hand the pipeline for an accepted frame of this kind (call before :meth:`accept`)."""
-        if kind is Arrival.NEW_RUN and self._last_pipeline_time is not None:
+        if self._rebase_from is not None:
+            step = time - self._rebase_from
+            self._offset = 0.0 if 0.0 <= step <= self.max_time_step else self._rebase_from - time
+        elif kind is Arrival.NEW_RUN and self._last_pipeline_time is not None:
             step = time - self.last_time
             if not 0.0 <= step <= self.max_time_step:
                 # The sender's clock restarted or jumped: carry on from the last pipeline time with no time
@@ -166,6 +176,7 @@ class FrameOrder:
         self._last_pipeline_time = time + self._offset
         self.last_number, self.last_time, self.last_arrival = number, time, arrival
         self._suspect = None
+        self._rebase_from = None
 
 
 # ------------------------------------------------------------------------------------------------ the session
@@ -262,6 +273,7 @@ class Performer:
         self.owner = None              # the sender whose frames this performer takes (see LiveSession._process)
         self.outputs: list = []        # the session's outputs that serve this performer (set by the session)
         self.owner_arrival = 0.0
+        self.last_pipeline_time: float | None = None   # the time the pipeline last saw (any sender's)
         self.processing = LatencyWindow()
         self.end_to_end = LatencyWindow()
         self.rejected: collections.Counter = collections.Counter()
@@ -589,6 +601,9 @@ class LiveSession:
             if performer.owner is not None:
                 log.info("%s: sender %s takes over from %s (silent for %.1f s)", performer.name,
                          self._who(sender.key), self._who(performer.owner), silent)
+                # Its times are re-based against what the pipeline saw last, as a restart of the same sender's
+                # are (the running statistics and the slew limit decay by the elapsed time).
+                sender.order.take_over(performer.last_pipeline_time)
             performer.owner = sender.key
         order = sender.order
         kind = order.classify(number, frame_time, arrival_s)
@@ -624,6 +639,7 @@ class LiveSession:
             log.info("%s: neutral pose re-captured (frames up to %d; applies from the next frame)", performer.name,
                      number)
         order.accept(number, frame_time, arrival_s, kind)
+        performer.last_pipeline_time = pipeline_time
         performer.last_number = number
         performer.owner_arrival = arrival_s
         name = performer.name

@@ -560,3 +560,21 @@ def test_a_neutral_capture_never_takes_an_absurd_frame():
     rig.feed_each(rig.good(10), rig.good(11, positions=bad), rig.good(12), rig.good(13))
     assert rig.rejected == {"pipeline": 1}
     assert np.isfinite(rig.pipeline.neutral).all() and np.abs(rig.pipeline.neutral).max() < 1e4
+
+
+@pytest.mark.parametrize("restart_at", [0.0, 1100.0, 1e8])
+def test_a_sender_that_comes_back_from_another_port_is_re_based_as_the_same_one(restart_at):
+    """Review 2026-12-25: the pipeline-time re-basing was kept per sender, the pipeline per performer: a sender
+    restarting on a new source port (a new sender to the session) with its clock elsewhere handed the pipeline
+    the whole leap, and the running statistics collapsed (3.5 mm off the same restart from the same port)."""
+    def run(second_peer):
+        rig = SessionRig(stats="running")
+        rig.feed_each(*(rig.good(n, time_s=1000 + n / 60) for n in range(200)), peer=SENDER)
+        rig.clock.advance(1.5)  # silence: the sender restarts
+        rig.feed_each(*(rig.good(n, time_s=restart_at + (n - 200) / 60) for n in range(200, 400)), peer=second_peer)
+        return rig
+
+    same, other = run(SENDER), run(OTHER)
+    assert same.rejected == other.rejected == {}
+    for n in range(400):
+        np.testing.assert_array_equal(other.out[n][1], same.out[n][1])
