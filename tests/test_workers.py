@@ -3,6 +3,7 @@ real CLI as a child process, python-osc as the receiver: each performer's stream
 `streamer exaggerate` of its frames; what no worker takes is refused once, in the front; /status merges every
 worker; /stream is relayed to the performer's worker; a worker that dies is restarted; nothing is left running."""
 
+import json
 import os
 import signal
 import socket
@@ -315,3 +316,39 @@ def test_a_stalled_page_through_the_relay_loses_its_oldest_frames_and_stops_no_o
     assert drops[-1] > 100 and drops[-1] > 2 * drops[0]  # the stalled client's, dropped by alice's worker
     assert len(by_performer(collector.snapshot())["alice"]) == n_frames
     assert status["performers"]["alice"]["frames_out"] == n_frames and status["rejected"] == {}
+
+
+def test_a_page_that_turns_an_output_off_turns_it_off_on_every_worker():
+    """Review 2026-12-25: the page's set_output reached its own worker only, so the output went on carrying the
+    other workers' performers (OSC's /streamer/output reached every worker that has the output)."""
+    files = live_files()
+    calibration = files["calibration_obj"]
+    data = files["excerpt"].reorder(calibration.markers).frames
+    k = len(calibration.markers)
+    shifts = {n: 0 for n in NAMES}
+    collector = UdpCollector()
+    daemon = start(collector)
+    tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    page = None
+    try:
+        page = Reader(f"ws://{daemon.ws}/stream?performer=alice", origin=f"http://{daemon.ws}")
+        wait_for(lambda: page.of_type("hello"), 20, what="hello")
+        send_frames(daemon, data, k, range(0, 10), shifts, tx)
+        wait_for(lambda: all(len(by_performer(collector.snapshot()).get(n, {})) >= 10 for n in NAMES), 20,
+                 what="10 frames of each performer")
+        page.connection.send(json.dumps({"type": "set_output", "name": f"osc {collector.address}", "enabled": False}))
+        wait_for(lambda: page.of_type("ack") or page.of_type("error"), 10, what="the page's ack")
+        assert page.of_type("ack") and not page.of_type("error")
+        wait_for(lambda: not any(o["enabled"] for o in daemon.status()["outputs"]), 10, what="every worker's output off")
+        before = {n: len(v) for n, v in by_performer(collector.snapshot()).items()}
+        send_frames(daemon, data, k, range(10, 40), shifts, tx)
+        time.sleep(1.0)
+        after = {n: len(v) for n, v in by_performer(collector.snapshot()).items()}
+        assert {n: after.get(n, 0) - before.get(n, 0) for n in NAMES} == {n: 0 for n in NAMES}
+    finally:
+        tx.close()
+        if page is not None:
+            page.close()
+        daemon.stop()
+        daemon.close()
+        collector.close()

@@ -19,12 +19,15 @@ from __future__ import annotations
 import asyncio
 import json
 import socket
+import time
 from urllib.parse import urlencode
 
 from websockets.asyncio.client import connect
 from websockets.exceptions import ConnectionClosed, InvalidHandshake
 
-from streamer.live import access
+from streamer.errors import WireRejected
+from streamer.formats import forward, osc
+from streamer.live import access, controls
 from streamer.live.router import merge_status
 from streamer.web.server import CLIENT_SNDBUF, WebServer, _ws_log, log, set_buffer
 
@@ -71,6 +74,33 @@ class RelayWebServer(WebServer):
             log.warning("a worker's /status at %s did not answer: %r", ws, exc)
             return None
 
+    def _fan_out(self, text, performer: str) -> None:
+        """A page's ``set_output`` reaches the other workers that have the output too (the page's own worker
+        applies it and answers): an output is the daemon's, not one worker's, and OSC's ``/streamer/output`` reaches
+        every worker that has it the same way (:meth:`~streamer.live.router.Router.route`). Anything else, or what
+        the worker will refuse, goes to the page's worker alone."""
+        front = self._front
+        try:
+            request = controls.from_json(text)
+        except (WireRejected, ValueError, TypeError):
+            return
+        if not isinstance(request, controls.SetOutput):
+            return
+        own = front.router.owners.get(performer)
+        token = front.control_token
+        message = osc.encode_message("/streamer/output", "si" + ("s" if token else ""),
+                                     [request.name, int(bool(request.enabled))] + ([token] if token else []))
+        # As sent from an address the workers' sender filter allows (they filter what the front forwards as the
+        # front does): the page itself was admitted by the page server's own rules, which are not allow_from's.
+        networks = front.router.sender_filter.networks
+        if not networks:
+            return
+        peer = (str(networks[0].network_address), 0)
+        for index, names in enumerate(front.router.outputs):
+            if index != own and request.name in names:
+                for packed, count in forward.pack([forward.encode_osc(message, peer, time.perf_counter_ns())]):
+                    front._forward(index, packed, count)
+
     async def _handle(self, connection) -> None:
         set_buffer(connection.transport, socket.SO_SNDBUF, CLIENT_SNDBUF)
         try:
@@ -111,6 +141,8 @@ class RelayWebServer(WebServer):
         async def up():
             async for text in connection:
                 await upstream.send(text)
+                if role is access.Role.CONTROL:
+                    self._fan_out(text, performer)
 
         tasks = [asyncio.create_task(down()), asyncio.create_task(up())]
         try:
