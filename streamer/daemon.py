@@ -170,7 +170,11 @@ class Daemon:
             separator = self.config.label_separator or ("_" if len(self.session.performers) > 1 else None)
             self.source = QtmSource(spec, on_frame, separator=separator, subjects=subjects or None)
         self.listening["input"] = name
-        self._tasks.append(asyncio.create_task(self.source.run()))
+        def crashed(exc: BaseException) -> None:
+            self.session.rejected["internal_error"] += 1
+            log.error("input %s stopped on an internal error; starting it again", name, exc_info=exc)
+
+        self._tasks.append(asyncio.create_task(self.source.run_supervised(crashed)))
         log.info("input %s: %s, axes %s, to %s (connecting; retried until it answers)", name, conversion.units,
                  conversion.axes, conversion.target_units)
 

@@ -233,7 +233,12 @@ class FrontDaemon:
             subjects = [p.subject or p.name for p in self.config.performers]
             self.source = QtmSource(spec, on_frame, separator=self.config.label_separator or "_", subjects=subjects)
         self.listening["input"] = name
-        self._tasks.append(asyncio.create_task(self.source.run()))
+
+        def crashed(exc: BaseException) -> None:
+            router.rejected["internal_error"] += 1
+            log.error("input %s stopped on an internal error; starting it again", name, exc_info=exc)
+
+        self._tasks.append(asyncio.create_task(self.source.run_supervised(crashed)))
         log.info("input %s: %s, axes %s, to %s (connecting; retried until it answers)", name,
                  self._conversion.units, self._conversion.axes, self._conversion.target_units)
 

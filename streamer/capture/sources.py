@@ -86,6 +86,23 @@ class _SourceBase:
             self.frames += 1
             self.on_frame(frame, arrival_ns)
 
+    async def run_supervised(self, on_crash, pause: float = 1.0) -> None:
+        """:meth:`run` for as long as the caller runs: a run that ends on an exception (a bug: every packet's own
+        faults are counted inside it) is handed to ``on_crash`` (the daemon logs it with its traceback and counts
+        it) and started again after ``pause`` seconds, so one unforeseen packet cannot end the input for good."""
+        while True:
+            try:
+                await self.run()
+                return
+            except asyncio.CancelledError:
+                raise
+            except Exception as exc:  # noqa: BLE001 -- see the docstring
+                on_crash(exc)
+                self._set_lost(f"internal error: {exc!r}")
+                await self._pause(pause)
+                if self._stopping.is_set():
+                    return
+
     async def _pause(self, seconds: float) -> None:
         try:
             await asyncio.wait_for(self._stopping.wait(), seconds)

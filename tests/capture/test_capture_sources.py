@@ -438,3 +438,29 @@ def test_natnet_forged_server_info_and_definitions_from_the_network_change_nothi
     assert received.numbers == list(range(first, first + len(received.numbers))) and len(received.numbers) >= 299
     assert all(f.subjects["JawMoCap"].names == tuple(take.markers) for f in received.frames)
     assert source.rejected["foreign_sender"] == 2 and source.reconnects == 0
+
+
+def test_a_source_whose_run_fails_is_started_again():
+    """Review 2026-12-25: a source whose run() ended on an unforeseen exception stayed dead while the daemon ran
+    on (nothing watched its task). Supervised, the crash is reported and the source runs again."""
+    class Flaky(QtmSource):
+        runs = 0
+
+        async def run(self):
+            Flaky.runs += 1
+            if Flaky.runs == 1:
+                raise ValueError("an unforeseen packet")
+            await self._stopping.wait()
+
+    async def main():
+        source = Flaky(parse_input("qtm://127.0.0.1:1"), Received())
+        crashes = []
+        task = asyncio.create_task(source.run_supervised(crashes.append, pause=0.05))
+        await until(lambda: Flaky.runs == 2)
+        assert source.status == "waiting" and "an unforeseen packet" in source.last_error
+        source.stop()
+        await asyncio.wait_for(task, 2)
+        return crashes
+
+    crashes = asyncio.run(main())
+    assert [str(c) for c in crashes] == ["an unforeseen packet"]
