@@ -30,9 +30,9 @@ RATE_RANGE = (0.0, 4.0)
 MAX_NEUTRAL_FRAMES = 144_000
 #: Default time constant of running weight statistics, seconds.
 STATS_TIME_CONSTANT = 30.0
-#: A coordinate farther than this from the capture's origin (metres) is no marker's: such a frame is refused. Finite
-#: but absurd values (a corrupt packet's 1e20) would otherwise enter the slew limit's memory and the neutral capture
-#: and bend the output for tens of seconds after.
+#: A coordinate farther than this from the capture's origin (metres) is no marker's: its marker is missing in that
+#: frame, as one with an infinite coordinate is. Finite but absurd values (a corrupt packet's 1e20) would otherwise
+#: enter the slew limit's memory and the neutral capture and bend the output for tens of seconds after.
 MAX_COORDINATE_M = 1000.0
 
 
@@ -149,6 +149,11 @@ class Pipeline:
         return self._rate
 
     @property
+    def max_coordinate(self) -> float:
+        """The largest coordinate magnitude taken as a marker's, in the calibration's units (:data:`MAX_COORDINATE_M`)."""
+        return self._max_coordinate
+
+    @property
     def neutral(self) -> np.ndarray:
         return self._neutral
 
@@ -241,10 +246,10 @@ class Pipeline:
             time = float(frame.time)
         except (TypeError, ValueError):
             raise InputError(f"frame {frame.number}: time {frame.time!r} is not a number") from None
-        # NaN (a missing marker) compares False, so only a finite absurd value (or an Inf) is caught here.
-        if (np.abs(positions) > self._max_coordinate).any():
-            raise InputError(f"frame {frame.number}: a coordinate of {np.nanmax(np.abs(positions)):.3g} "
-                             f"{self.calibration.units}, beyond any marker ({MAX_COORDINATE_M:g} m from the origin)")
+        # NaN (a missing marker) compares False; an Inf is missing below anyway.
+        absurd = np.abs(positions) > self._max_coordinate
+        if absurd.any():
+            positions = np.where(absurd.any(axis=1)[:, None], np.nan, positions)
         if self._solver_neutral is not None and self.solver is not None and hasattr(self.solver, "set_neutral"):
             self.solver.set_neutral(self._solver_neutral)
         self._solver_neutral = None

@@ -615,6 +615,11 @@ class LiveSession:
         clock = self.clock
         start = clock()
         pipeline = performer.pipeline
+        if (np.abs(positions) > pipeline.max_coordinate).any():
+            # Refused, as an infinite coordinate is: a marker 1 km from the origin is a corrupt packet.
+            self.reject("bad_value", f"{performer.name}: frame {number}: a coordinate of "
+                                     f"{np.nanmax(np.abs(positions)):.3g}, beyond any marker", performer)
+            return
         try:
             pipeline_time = order.pipeline_time(frame_time, kind)
             # Markers go out before the muscle solve is paid for (push then solve is the same as one push).

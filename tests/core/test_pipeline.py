@@ -117,8 +117,10 @@ def test_wrong_shape_raises_input_error_and_changes_no_state(shape, scene):
     np.testing.assert_array_equal(pipeline.neutral, reference_pipeline.neutral)
 
 
-@pytest.mark.parametrize("value", [np.inf, -np.inf, np.nan])
+@pytest.mark.parametrize("value", [np.inf, -np.inf, np.nan, 1e20, -3e38])
 def test_non_finite_coordinates_are_missing_markers(value, scene):
+    # 1e20 and -3e38: finite, but no marker's (beyond 1 km of the origin), so missing too (a review found one such
+    # frame bent the output for 30 s after it)
     s, cals = scene
     frames = frames_of(s.take)[100:130]
     k = 9

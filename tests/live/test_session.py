@@ -537,14 +537,14 @@ def test_a_frame_number_that_wraps_past_int32_goes_on_counting():
 def test_one_frame_with_an_absurd_coordinate_is_refused_and_bends_nothing_after(value):
     """Review 2026-12-25: one in-sequence frame with a coordinate of 1e20 (finite, so not refused as Inf) entered
     the slew limit's memory and left the output 800 mm off for more than 30 s of good frames. A coordinate beyond
-    1 km of the origin (this calibration is in mm) is no marker's: the frame is refused, counted, and the good
-    frames after it are what a pipeline that never saw it makes of them."""
+    1 km of the origin (this calibration is in mm) is no marker's: the frame is refused (``bad_value``, as an Inf
+    is refused), counted, and the good frames after it are what a pipeline that never saw it makes of them."""
     rig = SessionRig()
     bad = rig.positions(10).copy()
     bad[0, 1] = value
     frames = [rig.good(n) for n in range(10)] + [rig.good(10, positions=bad)] + [rig.good(n) for n in range(11, 600)]
     rig.feed_each(*frames)
-    assert rig.rejected == {"pipeline": 1}
+    assert rig.rejected == {"bad_value": 1}
     assert sorted(rig.out) == [n for n in range(600) if n != 10]
     reference = rig.reference([n for n in range(600) if n != 10])
     for n, expected in reference.items():
@@ -558,7 +558,7 @@ def test_a_neutral_capture_never_takes_an_absurd_frame():
     bad = rig.positions(10).copy()
     bad[5] = 1e30
     rig.feed_each(rig.good(10), rig.good(11, positions=bad), rig.good(12), rig.good(13))
-    assert rig.rejected == {"pipeline": 1}
+    assert rig.rejected == {"bad_value": 1}
     assert np.isfinite(rig.pipeline.neutral).all() and np.abs(rig.pipeline.neutral).max() < 1e4
 
 
