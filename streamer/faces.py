@@ -224,8 +224,10 @@ def _make_limiter(rig) -> IntactLimiter:
         influence[-1] = field.jaw_weights * reach[-1] * from_axis
     guard = lid_guard(rig)
     rest = np.clip(0.0, ranges[:, 0], ranges[:, 1])
+    # The jaw (the hinge's turn of the whole lower face) is given back after the cut where the cut took it to rest.
     return IntactLimiter(skin_checker(rig), lambda q: guard.apply(deform(rig, q)), rest, influence,
-                         along=lambda q, step: _along(rig, guard, q, step))
+                         along=lambda q, step: _along(rig, guard, q, step),
+                         restorable=(len(rig.channels) - 1,) if field.jaw is not None else (), ranges=ranges)
 
 
 def _along(rig, guard, contractions, step):

@@ -6,7 +6,9 @@ vertex (:meth:`~streamer.core.meshcheck.MeshChecker.hold_intact`); an engine tha
 no such hold, so :class:`IntactLimiter` makes the contractions themselves intact: where the rig deformed by them
 (and the lid guard after it) has a faulty element by the hold's bounds, the channels that move the faulty part are
 cut back toward rest, each in proportion to how far it can move that part, by the one fraction nearest to 1 that
-leaves the face intact, and the channels that do not reach it are left as solved (:class:`IntactSolver` can
+leaves the face intact, and the channels that do not reach it are left as solved; a channel that reaches the
+whole lower face (the jaw), which the rounds may take to rest for another channel's fault, is then given back as
+much of its way as leaves the face intact (:class:`IntactSolver` can
 then solve the frame again within the narrowed box, so that the other channels make up on the markers for what
 the cut took; measured, and off by default: it makes the contractions jump).
 Intact contractions pass through unchanged (the same array), so a take that never tears is solved exactly as
@@ -37,6 +39,9 @@ LIMIT_BISECTIONS = 3
 #: A channel whose reach over the faulty vertices is below this share of the farthest-reaching channel's is left
 #: as solved in that round.
 INFLUENCE_SHARE = 0.05
+#: A channel given back after the rounds (``IntactLimiter``'s ``restorable``, the jaw) is given back when the rounds
+#: kept less than this share of its way from rest and took more than this share of its range.
+RESTORE_BELOW = 0.25
 
 
 class IntactLimiter:
@@ -57,11 +62,19 @@ class IntactLimiter:
     """
 
     def __init__(self, checker: MeshChecker, deform: Callable[[np.ndarray], np.ndarray], rest, influence,
-                 along: Callable | None = None, near_first: bool = True):
+                 along: Callable | None = None, near_first: bool = True, restorable=(), ranges=None):
         self.checker = checker
         self.deform = deform
         self.along = along
         self.near_first = bool(near_first)
+        #: Channels given back after the rounds where these cut them nearly to rest (:meth:`_given_back`), and the
+        #: (C, 2) ranges that "nearly" is measured against.
+        self.restorable = tuple(int(c) for c in restorable)
+        self.ranges = None if ranges is None else np.asarray(ranges, dtype=np.float64)
+        if self.restorable and self.ranges is None:
+            raise ValueError("restorable channels need the ranges")
+        #: Frames in which a restorable channel was given back some of its way.
+        self.given_back = 0
         self.rest = np.asarray(rest, dtype=np.float64)
         #: (C, V) how far each channel can move each vertex over its range.
         self.influence = np.asarray(influence, dtype=np.float64)
@@ -108,14 +121,62 @@ class IntactLimiter:
         if not bad.any():
             return q
         self.limited += 1
+        solved = q
         for round_ in range(LIMIT_ROUNDS + 1):
             way = q - self.rest
             last = round_ == LIMIT_ROUNDS
             share = (way != 0.0).astype(np.float64) if last else self.shares(bad, way)
             q, bad = self._scaled_back(q, share, None if last or not self.near_first else bad)
             if not bad.any():
-                return q
+                return self._given_back(solved, q) if self.restorable else q
         return self.rest.copy()      # not reached: the last round's search ends at an intact fraction or at rest
+
+    def _given_back(self, solved: np.ndarray, q: np.ndarray) -> np.ndarray:
+        """``q`` (intact) with each restorable channel the rounds cut nearly to rest given back as much of its way
+        toward ``solved`` as leaves the face intact (the whole face checked at each fraction tried; the search
+        as a round's: from the top, then bisection).
+
+        The shares go by reach, and a channel that turns the whole lower face about a hinge (the jaw) reaches every
+        fault there farther than any muscle does, whether or not its motion is what tears: the rounds then take it
+        to rest, and back to where it was solved on the next frame the face is whole (on JawMoCap at Θ 2 the jaw
+        fell from 0.52 to rest in one frame, four times; docs/preview.md). Given back, it closes only as far as
+        the face needs."""
+        out = q
+        span = self.ranges[:, 1] - self.ranges[:, 0]
+        for c in self.restorable:
+            way = solved[c] - self.rest[c]
+            if way == 0.0:
+                continue
+            kept = (out[c] - self.rest[c]) / way
+            if kept >= RESTORE_BELOW or (1.0 - kept) * abs(way) <= RESTORE_BELOW * span[c]:
+                continue
+
+            def at(g: float, c=c, kept=kept, way=way) -> np.ndarray:
+                trial = out.copy()
+                trial[c] = self.rest[c] + (kept + g * (1.0 - kept)) * way
+                return trial
+
+            if not self.faulty_vertices(at(1.0)).any():
+                out = at(1.0)          # all of its way: it tore nothing
+                self.given_back += 1
+                continue
+            low, high, found = 0.0, 0.5, False
+            for k in range(LIMIT_GRID, 0, -1):
+                g = 1.0 - 2.0 ** -k
+                if not self.faulty_vertices(at(g)).any():
+                    low, high, found = g, (1.0 if k == LIMIT_GRID else 1.0 - 2.0 ** -(k + 1)), True
+                    break
+            if not found:
+                continue
+            for _ in range(LIMIT_BISECTIONS):
+                mid = 0.5 * (low + high)
+                if self.faulty_vertices(at(mid)).any():
+                    high = mid
+                else:
+                    low = mid
+            out = at(low)
+            self.given_back += 1
+        return out
 
     def _scaled_back(self, q: np.ndarray, share: np.ndarray, near: np.ndarray | None = None):
         """``(q', faulty)``: ``q`` with each channel's way from rest cut by ``(1 - f) share``, ``f`` the intact

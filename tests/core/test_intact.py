@@ -176,3 +176,46 @@ class ContractionsEcho:
     """A stand-in solver with what the wrapper delegates (module level, so it pickles)."""
 
     channels = ("a", "b")
+
+
+def hinge_and_drag():
+    """The first of :func:`two_sheets`' grids with two channels: 0 drags its centre along +x (past its neighbours
+    it folds the grid; range 0 to 2), 1 lifts the whole grid along z (a rigid move, which never tears; range 0 to
+    10), so channel 1 reaches every vertex farther than channel 0 does without ever tearing anything, as the jaw's
+    turn of the whole lower face does."""
+    xy = np.array([(x, y) for y in range(3) for x in range(3)], dtype=np.float64)
+    vertices = np.column_stack([xy, np.zeros(9)])
+    tris = [(a, a + 1, a + 4) for a in (0, 1, 3, 4)] + [(a, a + 4, a + 3) for a in (0, 1, 3, 4)]
+    directions = np.zeros((2, 9, 3))
+    directions[0, 4, 0] = 1.0
+    directions[1, :, 2] = 1.0
+    ranges = np.array([[0.0, 2.0], [0.0, 10.0]])
+    influence = np.linalg.norm(directions, axis=2) * ranges[:, 1:]
+
+    def deform(q):
+        return vertices + np.einsum("c,cvd->vd", q, directions)
+
+    return MeshChecker(vertices, np.array(tris), np.ones(9, bool)), deform, influence, ranges
+
+
+@pytest.mark.parametrize("restorable", [(), (1,)], ids=["as cut", "the hinge given back"])
+def test_a_channel_that_reaches_everything_is_given_back_what_it_did_not_tear(restorable):
+    """The shares go by reach, so the rounds take the far-reaching channel (the hinge) to rest for the drag's fold;
+    given back, it returns all of its way, since the face is intact with it (on JawMoCap at Θ 2 the jaw fell
+    from 0.52 to rest in one frame four times)."""
+    checker, deform, influence, ranges = hinge_and_drag()
+    limiter = IntactLimiter(checker, deform, np.zeros(2), influence, restorable=restorable, ranges=ranges)
+    solved = np.array([2.0, 8.0])
+    assert checker.check(deform(solved)).torn
+    out = limiter.limit(solved)
+    assert not checker.check(deform(out)).torn and 0.0 < out[0] < 2.0
+    if restorable:
+        assert out[1] == 8.0 and limiter.given_back == 1
+    else:
+        assert out[1] < 0.25 * 8.0 and limiter.given_back == 0
+
+
+def test_restorable_channels_need_the_ranges():
+    checker, deform, influence, _ = hinge_and_drag()
+    with pytest.raises(ValueError, match="ranges"):
+        IntactLimiter(checker, deform, np.zeros(2), influence, restorable=(1,))
