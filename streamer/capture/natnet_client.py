@@ -35,7 +35,7 @@ class NatNetClientProtocol:
         definitions: the last :class:`~streamer.formats.natnet.ModelDefinitions` (None until they come).
         rejected: Counter of packets and subjects not delivered, by reason (a
             :class:`~streamer.errors.CapturePacketError` reason, ``no_server_info``, ``no_definitions``,
-            ``unknown_marker_set``, ``definition_mismatch``, ``unexpected_message``).
+            ``unknown_marker_set``, ``definition_mismatch``, ``unexpected_message``, ``foreign_sender``).
         events: Counter of notable things: ``models_changed``, ``definitions``, ``marker_set_vanished``,
             ``marker_set_appeared``, ``server_info``.
     """

@@ -96,12 +96,19 @@ class _SourceBase:
                 return
             except asyncio.CancelledError:
                 raise
+            except UsageError as exc:
+                # The input cannot be opened as given (an interface that is not up yet, a port taken, a multicast
+                # group that cannot be joined): said once, retried with the backoff; not a bug.
+                if self.last_error != str(exc):
+                    log.error("%s: %s (retrying)", self.spec.url, exc)
+                self._set_lost(str(exc))
+                await self._pause(self._backoff.delay())
             except Exception as exc:  # noqa: BLE001 -- see the docstring
                 on_crash(exc)
                 self._set_lost(f"internal error: {exc!r}")
                 await self._pause(pause)
-                if self._stopping.is_set():
-                    return
+            if self._stopping.is_set():
+                return
 
     async def _pause(self, seconds: float) -> None:
         try:
@@ -178,6 +185,19 @@ class NatNetSource(_SourceBase):
     def rejected(self) -> Counter:
         return self.protocol.rejected + self.gate.rejected
 
+    async def _server_addresses(self) -> set:
+        """The (address, port) pairs the server's command replies come from: the host resolved (it may be a
+        name; empty while it does not resolve), and for a wildcard host (0.0.0.0, ::: this machine) loopback."""
+        try:
+            infos = await asyncio.get_running_loop().getaddrinfo(self.spec.host, self.spec.port,
+                                                                 type=socket.SOCK_DGRAM)
+        except OSError:
+            return set()
+        hosts = {info[4][0] for info in infos}
+        if hosts & {"0.0.0.0", "::"}:
+            hosts |= {"127.0.0.1", "::1"}
+        return {(host, self.spec.port) for host in hosts}
+
     async def run(self) -> None:
         loop = asyncio.get_running_loop()
         command, data = open_natnet_sockets(self.spec)
@@ -191,12 +211,7 @@ class NatNetSource(_SourceBase):
                 transports.append(data_transport)
             self.local_address = transport.get_extra_info("sockname")
             server = (self.spec.host, self.spec.port)
-            # The server's command port, as the replies' sender address reads (the host may be a name).
-            try:
-                replies_from = {(info[4][0], self.spec.port) for info in await loop.getaddrinfo(
-                    self.spec.host, self.spec.port, type=socket.SOCK_DGRAM)}
-            except OSError:
-                replies_from = set()
+            replies_from = await self._server_addresses()
             protocol = self.protocol
             now = time.monotonic()
             protocol.start(now)
@@ -210,6 +225,7 @@ class NatNetSource(_SourceBase):
                 if self.status != "connected" and now >= next_connect:
                     protocol.start(now)  # connect again: a restarted server needs the handshake
                     next_connect = now + self._backoff.delay()
+                    replies_from = await self._server_addresses()   # DNS may be back, or point elsewhere now
                 if self.status == "connected":
                     protocol.tick(now)
                 for datagram in protocol.take_outgoing():
@@ -347,7 +363,10 @@ class QtmSource(_SourceBase):
                 if connection.has_transport():
                     connection.disconnect()
             if self._callback_error is not None:
-                raise self._callback_error  # on_frame's own bug, not the source's: not retried
+                # on_frame's own bug, not the source's: raised to the caller (a supervised source is started
+                # again, so it is cleared here, or every restart would end on it at once)
+                error, self._callback_error = self._callback_error, None
+                raise error
             if not self._stopping.is_set():
                 if self.status == "connected":
                     self._set_lost(self.last_error or "connection closed")

@@ -73,7 +73,7 @@ class IntactLimiter:
         self.ranges = None if ranges is None else np.asarray(ranges, dtype=np.float64)
         if self.restorable and self.ranges is None:
             raise ValueError("restorable channels need the ranges")
-        #: Frames in which a restorable channel was given back some of its way.
+        #: Times a restorable channel was given back some of its way (one a frame with the jaw alone).
         self.given_back = 0
         self.rest = np.asarray(rest, dtype=np.float64)
         #: (C, V) how far each channel can move each vertex over its range.
@@ -160,22 +160,21 @@ class IntactLimiter:
                 out = at(1.0)          # all of its way: it tore nothing
                 self.given_back += 1
                 continue
-            low, high, found = 0.0, 0.5, False
+            low, high = 0.0, 0.5     # g = 0 is the rounds' result, intact
             for k in range(LIMIT_GRID, 0, -1):
                 g = 1.0 - 2.0 ** -k
                 if not self.faulty_vertices(at(g)).any():
-                    low, high, found = g, (1.0 if k == LIMIT_GRID else 1.0 - 2.0 ** -(k + 1)), True
+                    low, high = g, (1.0 if k == LIMIT_GRID else 1.0 - 2.0 ** -(k + 1))
                     break
-            if not found:
-                continue
             for _ in range(LIMIT_BISECTIONS):
                 mid = 0.5 * (low + high)
                 if self.faulty_vertices(at(mid)).any():
                     high = mid
                 else:
                     low = mid
-            out = at(low)
-            self.given_back += 1
+            if low > 0.0:
+                out = at(low)
+                self.given_back += 1
         return out
 
     def _scaled_back(self, q: np.ndarray, share: np.ndarray, near: np.ndarray | None = None):

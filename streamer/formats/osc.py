@@ -209,7 +209,8 @@ def _pad_string(text: str) -> bytes:
 
 
 def encode_message(address: str, types: str, args) -> bytes:
-    """Encode one OSC message. ``types`` has no leading comma; supports i f d h s b T F N I."""
+    """Encode one OSC message. ``types`` has no leading comma; supports every tag the decoder reads: i f d h t c r
+    m s S b T F N I."""
     parts = [_pad_string(address), _pad_string("," + types)]
     it = iter(args)
     for tag in types:

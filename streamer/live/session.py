@@ -140,7 +140,7 @@ class FrameOrder:
             return Arrival.REPEATED
         if self._continues(number, time, self.last_number, self.last_time):
             return Arrival.OK
-        if number < self.last_number:
+        if (number - self.last_number) % NUMBER_MODULUS >= NUMBER_MODULUS // 2:   # behind, across a wrap too
             return Arrival.LATE
         if self._suspect is not None and self._continues(number, time, *self._suspect):
             return Arrival.NEW_RUN

@@ -88,8 +88,11 @@ class RelayWebServer(WebServer):
             return
         own = front.router.owners.get(performer)
         token = front.control_token
-        message = osc.encode_message("/streamer/output", "si" + ("s" if token else ""),
-                                     [request.name, int(bool(request.enabled))] + ([token] if token else []))
+        try:
+            message = osc.encode_message("/streamer/output", "si" + ("s" if token else ""),
+                                         [request.name, int(bool(request.enabled))] + ([token] if token else []))
+        except (ValueError, UnicodeError):   # a name OSC cannot carry: no output has it; the page's worker says so
+            return
         # As sent from an address the workers' sender filter allows (they filter what the front forwards as the
         # front does): the page itself was admitted by the page server's own rules, which are not allow_from's.
         networks = front.router.sender_filter.networks

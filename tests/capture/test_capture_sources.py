@@ -464,3 +464,58 @@ def test_a_source_whose_run_fails_is_started_again():
 
     crashes = asyncio.run(main())
     assert [str(c) for c in crashes] == ["an unforeseen packet"]
+
+
+def test_a_supervised_source_whose_on_frame_failed_once_streams_again(jaw):
+    """Review 2026-12-25 (of the supervision above): an on_frame error was kept after run() raised it, so every
+    restart ended on it at once (14 crashes in 3 s)."""
+    calls = {"n": 0}
+
+    def on_frame(frame, arrival_ns):
+        calls["n"] += 1
+        if calls["n"] == 1:
+            raise RuntimeError("a transient bug in on_frame, once")
+
+    async def main():
+        server = make_server("qtm", [("JawMoCap", jaw.slice(0, 600))], speed=2.0)
+        await server.start()
+        streaming = asyncio.create_task(server.stream())
+        source = make_source("qtm", server.port, on_frame, backoff=(0.05, 0.1))
+        crashes = []
+        task = asyncio.create_task(source.run_supervised(crashes.append, pause=0.05))
+        await until(lambda: calls["n"] > 60)
+        source.stop()
+        await asyncio.wait_for(task, 5)
+        streaming.cancel()
+        server.close()
+        return crashes
+
+    crashes = asyncio.run(main())
+    assert [str(c) for c in crashes] == ["a transient bug in on_frame, once"]
+
+
+def test_an_input_that_cannot_be_opened_is_retried_not_counted_as_a_crash():
+    """Review 2026-12-25: a NatNet interface that is not up (a UsageError from opening its sockets) was taken for a
+    crash: a traceback and an internal_error a second, for ever."""
+    async def main():
+        source = make_source("natnet", 1511, Received(), backoff=(0.05, 0.1))
+        source.spec = parse_input("natnet://127.0.0.1?interface=192.0.2.77")   # TEST-NET: not this machine's
+        crashes = []
+        task = asyncio.create_task(source.run_supervised(crashes.append, pause=0.05))
+        await until(lambda: source.last_error and "command socket" in source.last_error)
+        await asyncio.sleep(0.3)
+        source.stop()
+        await asyncio.wait_for(task, 2)
+        return source, crashes
+
+    source, crashes = asyncio.run(main())
+    assert crashes == [] and source.status == "waiting"
+
+
+@pytest.mark.parametrize("host, expected", [("127.0.0.1", {"127.0.0.1"}), ("0.0.0.0", {"0.0.0.0", "127.0.0.1", "::1"}),
+                                            ("localhost", {"127.0.0.1"})])
+def test_natnet_replies_are_taken_from_the_servers_addresses(host, expected):
+    source = make_source("natnet", 1510, Received())
+    source.spec = parse_input(f"natnet://{host}")
+    addresses = asyncio.run(source._server_addresses())
+    assert {a for a, _ in addresses} >= expected and {p for _, p in addresses} == {1510}

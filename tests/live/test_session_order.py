@@ -71,3 +71,22 @@ def test_pipeline_time_is_the_frame_time_while_nothing_happened():
         kind = order.classify(n, t, n / 240)
         assert order.pipeline_time(t, kind) == t   # exactly: the live path equals the offline one bit for bit
         order.accept(n, t, n / 240, kind)
+
+
+def test_a_frame_from_before_a_wrap_is_late_after_it():
+    """Review 2026-12-25: just after an int32 wrap, a reordered frame from before it counted as a jump ahead, and
+    two of them in a row were taken as a new run going backwards."""
+    from streamer.live.session import Arrival, FrameOrder
+
+    order = FrameOrder()
+    sequence = [(2**31 - 3, 0.00), (2**31 - 2, 0.01), (2**31 - 1, 0.02), (-(2**31), 0.03), (-(2**31) + 1, 0.04),
+                (2**31 - 2, 0.01), (2**31 - 1, 0.02), (-(2**31) + 2, 0.05)]
+    kinds = []
+    for i, (number, time) in enumerate(sequence):
+        kind = order.classify(number, time, i / 100)
+        kinds.append(kind)
+        if kind.accepted:
+            order.accept(number, time, i / 100, kind)
+        else:
+            order.refuse(number, time, kind)
+    assert kinds == [Arrival.NEW_RUN] + [Arrival.OK] * 4 + [Arrival.LATE, Arrival.LATE, Arrival.OK]
