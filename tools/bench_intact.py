@@ -145,7 +145,8 @@ def searches(args) -> int:
                 for way in ways:
                     limiter = IntactLimiter(shared.checker, shared.deform, shared.rest, shared.influence,
                                             along=None if way == ways[0] else shared.along,
-                                            near_first=way == ways[2])
+                                            near_first=way == ways[2], restorable=shared.restorable,
+                                            ranges=shared.ranges)
                     solver = IntactSolver(ContractionSolver(rig, calibration.markers, calibration.neutral), limiter)
                     timed = Timed(solver, args.idle)
                     before = limiter.deformations

@@ -149,7 +149,8 @@ def test_the_faces_along_a_rounds_segment_decide_every_cut_as_the_faces_deformed
 
     rig, limiter, _, _ = rig_limiter
     assert limiter.along is not None
-    in_full = IntactLimiter(limiter.checker, limiter.deform, limiter.rest, limiter.influence)
+    in_full = IntactLimiter(limiter.checker, limiter.deform, limiter.rest, limiter.influence,
+                            restorable=limiter.restorable, ranges=limiter.ranges)
     take = read_take(animface / "JawMoCap.c3d")
     cal = calibrate(take, stable="ForeHead_M,ForeHead_L,ForeHead_R,NoseTop", neutral=(0, 30))
     excerpt = take.slice(300, 420)
