@@ -23,10 +23,9 @@ order of that sender): the router only has to be right about where things go.
 
 from __future__ import annotations
 
-import struct
-
 import collections
 import logging
+import struct
 
 from streamer.core.frames import CaptureFrame
 from streamer.core.pipeline import check_rate
