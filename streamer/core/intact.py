@@ -160,18 +160,7 @@ class IntactLimiter:
                 out = at(1.0)          # all of its way: it tore nothing
                 self.given_back += 1
                 continue
-            low, high = 0.0, 0.5     # g = 0 is the rounds' result, intact
-            for k in range(LIMIT_GRID, 0, -1):
-                g = 1.0 - 2.0 ** -k
-                if not self.faulty_vertices(at(g)).any():
-                    low, high = g, (1.0 if k == LIMIT_GRID else 1.0 - 2.0 ** -(k + 1))
-                    break
-            for _ in range(LIMIT_BISECTIONS):
-                mid = 0.5 * (low + high)
-                if self.faulty_vertices(at(mid)).any():
-                    high = mid
-                else:
-                    low = mid
+            low, _ = _nearest_intact(lambda g: self.faulty_vertices(at(g)))   # g = 0, the rounds' result, is intact
             if low > 0.0:
                 out = at(low)
                 self.given_back += 1
@@ -204,24 +193,33 @@ class IntactLimiter:
                 self.checked_near += 1
             return part.faulty_vertices(face_at(f))
 
-        low, high, bad_low = 0.0, 0.5, None
-        for k in range(LIMIT_GRID, 0, -1):
-            f = 1.0 - 2.0 ** -k
-            bad = faulty_at(f)
-            if not bad.any():
-                low, high, bad_low = f, (1.0 if k == LIMIT_GRID else 1.0 - 2.0 ** -(k + 1)), bad
-                break
-        for _ in range(LIMIT_BISECTIONS):
-            mid = 0.5 * (low + high)
-            bad = faulty_at(mid)
-            if bad.any():
-                high = mid
-            else:
-                low, bad_low = mid, bad
+        low, bad_low = _nearest_intact(faulty_at)
         if bad_low is None or near is not None:
             # The whole face at the fraction found (with ``near``, what the search did not look at).
             bad_low = self.checker.faulty_vertices(face_at(low))
         return at(low), bad_low
+
+
+def _nearest_intact(faulty_at: Callable[[float], np.ndarray]) -> tuple[float, np.ndarray | None]:
+    """``(f, faulty)``: the fraction of a way nearest to 1 found intact, with ``faulty_at(f)``'s (empty) answer
+    there (None if it is 0, which the caller knows to be intact and which is not tested): the largest intact of
+    1 - 2^-k (k = ``LIMIT_GRID`` down to 1), searched from the top because a fault need not be monotone along the
+    way, then ``LIMIT_BISECTIONS`` bisections up to the next grid point (between 0 and 1/2 if none is intact)."""
+    low, high, bad_low = 0.0, 0.5, None
+    for k in range(LIMIT_GRID, 0, -1):
+        f = 1.0 - 2.0 ** -k
+        bad = faulty_at(f)
+        if not bad.any():
+            low, high, bad_low = f, (1.0 if k == LIMIT_GRID else 1.0 - 2.0 ** -(k + 1)), bad
+            break
+    for _ in range(LIMIT_BISECTIONS):
+        mid = 0.5 * (low + high)
+        bad = faulty_at(mid)
+        if bad.any():
+            high = mid
+        else:
+            low, bad_low = mid, bad
+    return low, bad_low
 
 
 class IntactSolver:
