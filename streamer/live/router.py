@@ -123,12 +123,14 @@ class Router:
             self.reject("bad_token", f"{request.type} from {_who(peer)}: the control token is missing or wrong")
             return []
         try:
-            return self._request_workers(request)
+            return self.request_workers(request)
         except UsageError as exc:
             self.reject("bad_control", f"{request.type} from osc {_who(peer)}: {exc}")
             return []
 
-    def _request_workers(self, request) -> list[int]:
+    def request_workers(self, request) -> list[int]:
+        """The workers a control request goes to (raises UsageError for one no worker can take). The relay asks it
+        too, for a page's ``set_output``."""
         if request.performer is not None:
             if request.performer not in self.owners:
                 raise UsageError(f"no performer named {request.performer!r}; performers: {', '.join(self.owners)}")

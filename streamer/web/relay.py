@@ -17,6 +17,7 @@ the front.
 from __future__ import annotations
 
 import asyncio
+import dataclasses
 import json
 import socket
 import time
@@ -25,7 +26,7 @@ from urllib.parse import urlencode
 from websockets.asyncio.client import connect
 from websockets.exceptions import ConnectionClosed, InvalidHandshake
 
-from streamer.errors import WireRejected
+from streamer.errors import UsageError, WireRejected
 from streamer.formats import forward, osc
 from streamer.live import access, controls
 from streamer.live.router import merge_status
@@ -86,6 +87,12 @@ class RelayWebServer(WebServer):
             return
         if not isinstance(request, controls.SetOutput):
             return
+        try:
+            # every worker that has the output, as OSC's request finds them (the output is the daemon's, whoever
+            # the page shows)
+            workers = front.router.request_workers(dataclasses.replace(request, performer=None))
+        except UsageError:
+            return                                           # no worker has it: the page's worker says so
         own = front.router.owners.get(performer)
         token = front.control_token
         try:
@@ -99,8 +106,8 @@ class RelayWebServer(WebServer):
         if not networks:
             return
         peer = (str(networks[0].network_address), 0)
-        for index, names in enumerate(front.router.outputs):
-            if index != own and request.name in names:
+        for index in workers:
+            if index != own:
                 for packed, count in forward.pack([forward.encode_osc(message, peer, time.perf_counter_ns())]):
                     front._forward(index, packed, count)
 
