@@ -9,12 +9,7 @@ from __future__ import annotations
 
 from collections import Counter
 
-#: A source silent this long may start again from any number (a restarted take or server): the session's rule.
-NEW_RUN_PAUSE_S = 1.0
-#: A number more than this above the last one passed is suspect (the session's MAX_NUMBER_JUMP).
-MAX_NUMBER_JUMP = 1000
-#: Numbers are compared modulo this: a 32-bit counter that wraps goes on counting.
-NUMBER_MODULUS = 2**32
+from streamer.core.frames import MAX_NUMBER_JUMP, NEW_RUN_PAUSE_S, number_step
 
 
 class FrameGate:
@@ -36,7 +31,7 @@ class FrameGate:
         self._suspect: int | None = None
 
     def _follows(self, number: int, last: int) -> bool:
-        return 0 < (number - last) % NUMBER_MODULUS <= self.max_number_jump
+        return 0 < number_step(number, last) <= self.max_number_jump
 
     def admit(self, number: int, arrival_s: float) -> bool:
         last = self.last_number
@@ -45,10 +40,10 @@ class FrameGate:
             if self._suspect is not None and self._follows(number, self._suspect):
                 new_run = True                      # it continues from the jump: the source really jumped
             else:
-                ahead = (number - last) % NUMBER_MODULUS
+                ahead = number_step(number, last)
                 if ahead == 0:
                     reason = "repeated"
-                elif ahead < NUMBER_MODULUS // 2:
+                elif ahead > 0:
                     reason, self._suspect = "out_of_sequence", number
                 else:
                     reason = "late"

@@ -7,6 +7,25 @@ from dataclasses import dataclass
 
 import numpy as np
 
+# The frame-number rules the live session's frame order and the capture sources' gate share.
+
+#: A sender whose frame number falls back after at least this long a silence starts a new run.
+NEW_RUN_PAUSE_S = 1.0
+
+#: The largest rise of the frame number from one frame to the next that is taken without question (a few
+#: seconds of frames at the highest capture rates; a sender that skips more has restarted).
+MAX_NUMBER_JUMP = 1000
+
+#: Frame numbers are counted modulo this (see :func:`number_step`).
+NUMBER_MODULUS = 2**32
+
+
+def number_step(number: int, last: int) -> int:
+    """How far frame ``number`` is ahead of ``last``, in [-2^31, 2^31): negative is behind. Counted modulo 2^32,
+    so a 32-bit counter that wraps (2^31 - 1 to -2^31 as OSC's int32 carries it, or 2^32 - 1 to 0) steps by 1."""
+    step = (number - last) % NUMBER_MODULUS
+    return step - NUMBER_MODULUS if step >= NUMBER_MODULUS // 2 else step
+
 
 @dataclass(frozen=True, eq=False)
 class MarkerFrame:

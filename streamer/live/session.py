@@ -36,7 +36,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from streamer.core.frames import MarkerFrame
+from streamer.core.frames import MAX_NUMBER_JUMP, NEW_RUN_PAUSE_S, MarkerFrame, number_step
 from streamer.errors import ClientRefused, InputError, OscRejected, UsageError, WireRejected
 from streamer.formats import osc, wire
 from streamer.live import controls
@@ -71,12 +71,6 @@ log = logging.getLogger("streamer.daemon")
 # gives the time to hand the pipeline, equal to the frame's own time until a new run re-bases it so that the
 # pipeline never sees a step longer than :data:`MAX_TIME_STEP_S` or a step backwards.
 
-#: A sender whose frame number falls back after at least this long a silence starts a new run.
-NEW_RUN_PAUSE_S = 1.0
-
-#: The largest rise of the frame number from one frame to the next that is taken without question (a few
-#: seconds of frames at the highest capture rates; a sender that skips more has restarted).
-MAX_NUMBER_JUMP = 1000
 
 #: The largest step of the frame time from one frame to the next taken without question, seconds.
 MAX_TIME_STEP_S = 5.0
@@ -84,8 +78,6 @@ MAX_TIME_STEP_S = 5.0
 #: Frame times beyond this magnitude are refused outright (about 31 years of seconds): the pipeline's time
 #: arithmetic keeps microsecond precision far beyond any real session.
 MAX_ABS_TIME_S = 1e9
-#: Frame numbers are counted modulo this (a 32-bit counter wraps; see :meth:`FrameOrder._continues`).
-NUMBER_MODULUS = 2**32
 
 
 class Arrival(enum.Enum):
@@ -124,9 +116,8 @@ class FrameOrder:
 
     def _continues(self, number: int, time: float, from_number: int, from_time: float) -> bool:
         step = time - from_time
-        # Numbers compared modulo 2^32: a 32-bit counter that wraps (2^31 - 1 to -2^31 as OSC's int32 carries it,
-        # or 2^32 - 1 to 0) goes on counting.
-        return 0 < (number - from_number) % NUMBER_MODULUS <= self.max_number_jump and 0.0 <= step <= self.max_time_step
+        # Numbers compared modulo 2^32 (number_step): a 32-bit counter that wraps goes on counting.
+        return 0 < number_step(number, from_number) <= self.max_number_jump and 0.0 <= step <= self.max_time_step
 
     def classify(self, number: int, time: float, arrival: float) -> Arrival:
         """What this frame is; changes nothing."""
@@ -140,7 +131,7 @@ class FrameOrder:
             return Arrival.REPEATED
         if self._continues(number, time, self.last_number, self.last_time):
             return Arrival.OK
-        if (number - self.last_number) % NUMBER_MODULUS >= NUMBER_MODULUS // 2:   # behind, across a wrap too
+        if number_step(number, self.last_number) < 0:   # behind, across a wrap too
             return Arrival.LATE
         if self._suspect is not None and self._continues(number, time, *self._suspect):
             return Arrival.NEW_RUN
