@@ -28,13 +28,18 @@ characters); the frame time is an ``FQualifiedFrameTime`` (``FFrameTime`` frame 
 numerator and denominator).
 
 **Head and eyes.** Head yaw, pitch and roll are the head's rotation relative to the calibration's neutral head pose
-(the rotation part R of the pipeline's head pose, see :mod:`streamer.formats.vmc`), in radians, as the intrinsic
-rotations R = Ry(yaw) Rx(pitch) Rz(roll) about the calibration's axes (x to the subject's left, y up, z forward):
-yaw > 0 turns the face toward the subject's left, pitch > 0 nods it down, roll > 0 tilts it toward the subject's
-right shoulder. Markers on the face do not see the eyeballs: the six eye angles are 0.
+(the rotation part R of the pipeline's head pose, see :mod:`streamer.formats.vmc`), as the intrinsic rotations
+R = Ry(yaw) Rx(pitch) Rz(roll) about the calibration's axes (x to the subject's left, y up, z forward): yaw > 0
+turns the face toward the subject's left, pitch > 0 nods it down, roll > 0 tilts it toward the subject's right
+shoulder. Each goes out as a fraction of half a turn (the angle in degrees / 180, so -1 to 1), the scale Epic's
+own sender of this packet uses for its head and eye curves (it maps -180..180 degrees to -1..1); in radians a
+receiver made for the app would turn the head π times too far. Markers on the face do not see the eyeballs: the
+six eye angles are 0.
 
 **Frame time.** From the frame's time stamp in seconds: frame = floor(time x fps), sub-frame = the remainder; the
-frame rate is ``fps`` as a fraction (60 -> 60/1, 59.94 -> 60000/1001). A non-finite time falls back to the frame
+frame rate is ``fps`` as a fraction (60 -> 60/1, 59.94 -> 60000/1001). Unreal requires 0 <= sub-frame < 1: a
+remainder just below 1 that rounds to 1.0 as a float32 counts as the next frame with sub-frame 0 (else the frame
+number, and any timecode made of it, would read a frame early). A non-finite time falls back to the frame
 number (wrapped into int32) with sub-frame 0, and so does a time too far out for an int32 frame count.
 
 A non-finite value is sent as 0 (the packet has no "missing"); values are clipped to ARKit's 0 to 1.
@@ -82,7 +87,8 @@ def frame_rate_fraction(fps: float) -> tuple[int, int]:
 
 
 def yaw_pitch_roll(rotation: np.ndarray) -> tuple[float, float, float]:
-    """(yaw, pitch, roll) radians with R = Ry(yaw) Rx(pitch) Rz(roll) (module docstring)."""
+    """(yaw, pitch, roll) radians with R = Ry(yaw) Rx(pitch) Rz(roll) (module docstring); the packet carries each
+    divided by π."""
     return _yaw_pitch_roll(np.ascontiguousarray(rotation, dtype=np.float64))
 
 
@@ -121,7 +127,12 @@ class LiveLinkEncoder:
         if not math.isfinite(frames) or not -2**31 <= frames < 2**31:
             return int32(number), 0.0
         whole = math.floor(frames)
-        return int(whole), float(frames - whole)
+        sub = float(np.float32(frames - whole))
+        if sub >= 1.0:
+            # Rounded up to 1.0 in float32, which Unreal's frame time does not allow. (Only where frames < 2^25 or
+            # so: above, float64's spacing leaves no remainder that close to 1, so whole + 1 stays an int32.)
+            return int(whole) + 1, 0.0
+        return int(whole), sub
 
     def frame(self, number: int, time: float, arkit_values, head_pose=None) -> bytes:
         """The packet for one frame. ``arkit_values``: (52,) in :data:`ARKIT_52` order; ``head_pose``: (4, 4) (the
@@ -153,7 +164,8 @@ def _yaw_pitch_roll(m):
 @njit(cache=True)
 def _packet_values(values, pose, out):
     """The packet's 61 values, native float32: the blend shapes with a non-finite value as 0, clipped to 0..1;
-    the head's yaw, pitch and roll (:func:`yaw_pitch_roll`) from a (4, 4) pose whose rotation is finite, else 0;
+    the head's yaw, pitch and roll (:func:`yaw_pitch_roll`, in half turns) from a (4, 4) pose whose rotation is
+    finite, else 0;
     the eyes' six angles 0. One compiled pass instead of a dozen numpy calls and a 61-argument pack."""
     for i in range(values.shape[0]):
         v = values[i]
@@ -166,4 +178,6 @@ def _packet_values(values, pose, out):
         out[i] = 0.0
     if pose.shape[0] == 4 and np.isfinite(pose[:3, :3]).all():
         head = values.shape[0]
-        out[head], out[head + 1], out[head + 2] = _yaw_pitch_roll(pose)
+        yaw, pitch, roll = _yaw_pitch_roll(pose)
+        # Half turns (degrees / 180), as Epic's sender scales them; each is within -1..1 by construction.
+        out[head], out[head + 1], out[head + 2] = yaw / math.pi, pitch / math.pi, roll / math.pi

@@ -64,7 +64,8 @@ def test_pylivelinkface_decodes_our_packet():
         assert face.get_blendshape(enum) == pytest.approx(value, abs=1e-7)
     yaw, pitch, roll = (face.get_blendshape(pylivelinkface.FaceBlendShape[n]) for n in ("HeadYaw", "HeadPitch",
                                                                                          "HeadRoll"))
-    assert (yaw, pitch, roll) == pytest.approx((0.2, -0.1, 0.05), abs=1e-6)
+    # Half turns (degrees / 180), the scale of Epic's own sender of this packet: 0.2 rad is 0.2 / π.
+    assert (yaw, pitch, roll) == pytest.approx((0.2 / np.pi, -0.1 / np.pi, 0.05 / np.pi), abs=1e-6)
     assert face._blend_shapes[55:] == (0.0,) * 6                           # the eyes
     # Where pylivelinkface reads the header differently: it takes the version byte and the first three bytes of
     # the device id's length as one little-endian int (6 while the id is shorter than 256 bytes), then the
@@ -93,6 +94,36 @@ def test_head_angles_are_scipys_intrinsic_yxz_euler_angles():
     # yaw > 0 turns the face (z, forward) toward the subject's left (+x)
     turned = Rotation.from_euler("YXZ", [0.3, 0.0, 0.0]).as_matrix()
     assert (turned @ [0, 0, 1])[0] > 0
+
+
+def test_head_angles_go_out_as_degrees_over_180():
+    # Epic's sender (AppleARKitFaceSupport, ToBlendShapeMap) writes FRotator.Yaw / 180: a head turned 20 degrees
+    # is 0.111..., which a receiver made for the app reads back as 20 degrees (not 0.349 rad = 62.8 degrees).
+    encoder = LiveLinkEncoder("s", DEVICE, 60)
+    for degrees in (20.0, -45.0, 90.0, 179.0):
+        rotation = Rotation.from_euler("YXZ", [degrees, 0.0, 0.0], degrees=True).as_matrix()
+        packet = encoder.frame(0, 0.0, np.zeros(52), pose_of(rotation))
+        yaw, pitch, roll = struct.unpack_from(">3f", packet, len(packet) - 9 * 4)
+        assert yaw * 180 == pytest.approx(degrees, abs=1e-4)
+        assert (pitch, roll) == pytest.approx((0.0, 0.0), abs=1e-7)
+    packet = encoder.frame(0, 0.0, np.zeros(52), pose_of(Rotation.from_euler("YXZ", [0, 30, -10], degrees=True)
+                                                          .as_matrix()))
+    assert np.array(struct.unpack_from(">3f", packet, len(packet) - 9 * 4)) * 180 == pytest.approx([0, 30, -10],
+                                                                                                  abs=1e-4)
+
+
+def test_sub_frame_is_below_one_as_sent():
+    # float64 remainders just below 1 round to 1.0 as float32; Unreal's FFrameTime needs 0 <= sub-frame < 1, so
+    # such a time is the next frame at sub-frame 0 (31 / 60 s is frame 31, not frame 30 and a whole frame).
+    encoder = LiveLinkEncoder("s", DEVICE, 60)
+    assert encoder.frame_time(0, 31 * (1 / 60)) == (31, 0.0)
+    rng = np.random.default_rng(3)
+    times = np.concatenate([np.arange(40_000) / 60.0, np.arange(20_000) / 90.0, rng.uniform(0, 3600, 20_000)])
+    for t in times:
+        whole, sub = encoder.frame_time(0, float(t))
+        sent, = struct.unpack(">f", struct.pack(">f", sub))
+        assert 0.0 <= sent < 1.0
+        assert abs((whole + sent) / 60 - t) < 1e-6
 
 
 def test_frame_time_values_and_fps():
