@@ -27,7 +27,7 @@ from streamer.live import access
 from streamer.live.config import DaemonConfig, format_hostport, parse_destination, parse_hostport
 from streamer.live.outputs import LiveLinkOutput, OscOutput, OutputKind, RecorderOutput, VmcOutput
 from streamer.live.session import LiveSession, PerformerSetup
-from streamer.formats.blendmap import ARKIT_52, BlendMap, load_vmc_map
+from streamer.formats.blendmap import ARKIT_52, BlendMap, is_shipped_map, load_vmc_map
 from streamer.sinks import Recorder, UdpTransport
 from streamer.sources import drain, open_udp
 from streamer.web.server import WebServer, start_web, stop_web
@@ -380,9 +380,10 @@ def build_session(config: DaemonConfig, several: bool | None = None) -> tuple[Li
             if kind == "vmc_out":
                 blend_map = (load_vmc_map(config.vmc_map, setup.channels) if config.vmc_map
                              else BlendMap.identity(setup.channels))
+                style = destination.names or ("vrm" if config.vmc_map and is_shipped_map(config.vmc_map) else "map")
                 outputs.append(VmcOutput(f"vmc {destination.address}", (destination.host, destination.port),
                                          blend_map, setup.name, setup.units, setup.pipeline.neutral,
-                                         destination.max_rate, destination.max_bundle))
+                                         destination.max_rate, destination.max_bundle, style))
             else:
                 arkit = load_vmc_map(config.vmc_map or "arkit52", setup.channels).select(ARKIT_52)
                 device = str(uuid.uuid5(uuid.NAMESPACE_URL, f"streamer:{setup.name}"))  # stable across restarts

@@ -158,8 +158,10 @@ def test_replay_through_the_daemon_equals_exaggerate(tmp_path):
         assert "/VMC/Ext/Root/Pos" in [a for a, _ in frame] and ["Head"] in [p[:1] for a, p in frame
                                                                                if a == "/VMC/Ext/Bone/Pos"]
         values = dict(params for address, params in frame if address == "/VMC/Ext/Blend/Val")
-        assert list(values) == list(blend.names) and len(values) == 52
-        np.testing.assert_allclose([values[b] for b in blend.names], blend.apply(expected_contractions[i]), atol=1e-5)
+        # The shipped map's ARKit names go out as a perfect-sync VRM avatar's expressions are named (EyeBlinkLeft)
+        clips = [n[0].upper() + n[1:] for n in blend.names]
+        assert list(values) == clips and len(values) == 52 and clips[ARKIT_52.index("jawOpen")] == "JawOpen"
+        np.testing.assert_allclose([values[b] for b in clips], blend.apply(expected_contractions[i]), atol=1e-5)
         start = end + 1
     assert status["frames_in"] == status["frames_out"] == take.n_frames and status["rejected"] == {}
     for name, got in (("python-osc", pyosc.markers()), ("oscdump", dump.markers())):

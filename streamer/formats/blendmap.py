@@ -194,6 +194,31 @@ def parse_vmc_map(text: str, channels, source: str = "<text>") -> BlendMap:
                     negative if negative.any() else None, tuple(unreached))
 
 
+def is_shipped_map(path) -> bool:
+    """Is ``path`` the name of a shipped map (``"arkit52"``, ``"example"``) rather than a file of the user's?"""
+    return str(path) in _MAP_FILES
+
+
+#: How a VMC output spells its blend shape names (its ``names`` option). ``vrm``: the first letter upper case, the
+#: names of the expressions (blend shape clips) of a "perfect sync" VRM avatar (``EyeBlinkLeft``, ``JawOpen``)
+#: for the ARKit names of the shipped map, which are the spelling of the mesh's shape keys (``eyeBlinkLeft``);
+#: ``map``: as the map writes them.
+VMC_NAME_STYLES = ("vrm", "map")
+
+
+def vmc_names(names, style: str) -> tuple[str, ...]:
+    """``names`` spelt as the VMC ``names`` option ``style`` says (:data:`VMC_NAME_STYLES`)."""
+    if style == "map":
+        return tuple(names)
+    if style == "vrm":
+        spelt = tuple(n[:1].upper() + n[1:] for n in names)
+        if len(set(spelt)) < len(spelt):
+            raise UsageError("VMC names=vrm would send two blend shapes under one name (the map has names that"
+                             " differ only in the case of their first letter); use names=map")
+        return spelt
+    raise UsageError(f"VMC names must be one of {', '.join(VMC_NAME_STYLES)}, got {style!r}")
+
+
 def load_vmc_map(path, channels) -> BlendMap:
     """A mapping file, or the shipped one by name: ``"arkit52"`` (all 52 ARKit shapes; ``"example"`` too)."""
     if str(path) in _MAP_FILES:

@@ -24,7 +24,7 @@ from streamer.live.access import LOOPBACK_NETWORKS, parse_networks
 #: Options each kind of output destination takes after ``?``.
 OUTPUT_OPTIONS = {
     "osc_out": ("layout", "prefix", "max_rate", "performer"),
-    "vmc_out": ("max_rate", "max_bundle", "performer"),
+    "vmc_out": ("max_rate", "max_bundle", "names", "performer"),
     "livelink_out": ("subject", "fps", "max_rate", "performer"),
 }
 
@@ -62,6 +62,8 @@ class Destination:
         performer: the only performer it gets (default: every performer for OSC, the only one for the others).
         layout, prefix: OSC only: ``typed`` (default), ``flat`` or ``channels``; the address prefix.
         max_bundle: VMC only: the largest bundle in bytes (the reference sender keeps to 1200).
+        names: VMC only: how the blend shape names are spelt (:data:`~streamer.formats.blendmap.VMC_NAME_STYLES`);
+            None: ``vrm`` with a shipped map, ``map`` with a map file or none.
         subject, fps: Live Link only: the subject name Unreal shows (default: the performer's), the frame rate.
     """
 
@@ -72,6 +74,7 @@ class Destination:
     layout: str = "typed"
     prefix: str = "/streamer"
     max_bundle: int = 1200
+    names: str | None = None
     subject: str | None = None
     fps: float = 60.0
 
@@ -124,6 +127,12 @@ def parse_destination(text: str, what: str) -> Destination:
         values["prefix"] = check_prefix(options["prefix"])
     if "max_bundle" in options:
         values["max_bundle"] = _option_number(options, "max_bundle", text, what, 63, 65000, integer=True)
+    if "names" in options:
+        from streamer.formats.blendmap import VMC_NAME_STYLES
+
+        if options["names"] not in VMC_NAME_STYLES:
+            raise UsageError(f"{what} {text!r}: names must be one of {', '.join(VMC_NAME_STYLES)}")
+        values["names"] = options["names"]
     if "fps" in options:
         values["fps"] = _option_number(options, "fps", text, what, 0, 1000)
     if "subject" in options:
@@ -218,7 +227,7 @@ class DaemonConfig:
             beyond loopback (and none is needed on loopback only); ``"off"``: never needed.
         osc_out: destinations of ``/streamer/markers`` and ``/streamer/muscles`` (options: layout, prefix,
             max_rate, performer).
-        vmc_out: destinations of the VMC stream (options: max_rate, max_bundle, performer).
+        vmc_out: destinations of the VMC stream (options: max_rate, max_bundle, names, performer).
         livelink_out: destinations of the Live Link Face stream for Unreal (options: subject, fps, max_rate,
             performer).
         vmc_map: channel -> blend shape map (TOML, see :func:`streamer.formats.blendmap.parse_vmc_map`):

@@ -13,7 +13,7 @@ import enum
 import numpy as np
 
 from streamer.formats import osc
-from streamer.formats.blendmap import ARKIT_52, BlendMap, parse_vmc_map
+from streamer.formats.blendmap import ARKIT_52, BlendMap, parse_vmc_map, vmc_names
 from streamer.formats.livelink import LiveLinkEncoder
 from streamer.formats.osc_layouts import DEFAULT_PREFIX, RateCap, make_layout, performer_prefix
 from streamer.formats.vmc import MAX_BUNDLE, VmcEncoder, head_pivot
@@ -120,10 +120,15 @@ class VmcOutput(Output):
     kind = OutputKind.VMC
 
     def __init__(self, name, destination, blend_map, performer: str, units: str, neutral, max_rate=None,
-                 max_bundle: int = MAX_BUNDLE):
+                 max_bundle: int = MAX_BUNDLE, names: str = "map"):
         super().__init__(name, destination, (performer,), max_rate)
         self.blend_map = blend_map
-        self._encoder = VmcEncoder(blend_map.names, units, max_bundle, pivot=head_pivot(neutral, units))
+        self.name_style = names
+        self._encoder = VmcEncoder(vmc_names(blend_map.names, names), units, max_bundle,
+                                   pivot=head_pivot(neutral, units))
+
+    def describe(self) -> dict:
+        return {**super().describe(), "names": self.name_style}
 
     def muscles(self, view, result):
         if result.contractions is None:

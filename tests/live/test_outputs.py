@@ -8,6 +8,7 @@ import pytest
 from pythonosc.osc_bundle import OscBundle
 from pythonosc.osc_message import OscMessage as PyOscMessage
 
+from streamer.errors import UsageError
 from streamer.formats.blendmap import BlendMap
 from streamer.live.outputs import OscOutput, VmcOutput
 
@@ -64,6 +65,22 @@ def test_vmc_output_one_apply_per_frame():
     assert values[0] == [["jawOpen", pytest.approx(0.4)], ["mouthSmileLeft", 1.0]]
     assert values[1] == [["jawOpen", 1.0], ["mouthSmileLeft", 0.0]]
     assert output.markers(performer, result(1, 0.5, np.zeros((2, 3)))) == []
+
+
+def test_vmc_output_spells_names_as_asked():
+    blend = BlendMap(("jawOpen", "mouthSmileLeft"), np.eye(2), 0.0, 1.0)
+    performer = view("jaw")
+    sent = {}
+    for style in ("vrm", "map"):
+        output = VmcOutput("vmc x", ("127.0.0.1", 9), blend, "jaw", "mm", np.zeros((2, 3)), names=style)
+        frame = [m for d in output.muscles(performer, result(1, 0.5, np.zeros((2, 3)), [0.2, 0.3]))
+                 for m in OscBundle(d)]
+        sent[style] = [m.params[0] for m in frame if m.address == "/VMC/Ext/Blend/Val"]
+        assert output.describe()["names"] == style
+    assert sent == {"vrm": ["JawOpen", "MouthSmileLeft"], "map": ["jawOpen", "mouthSmileLeft"]}
+    with pytest.raises(UsageError, match="two blend shapes under one name"):
+        VmcOutput("vmc x", ("127.0.0.1", 9), BlendMap(("jawOpen", "JawOpen"), np.eye(2), 0.0, 1.0), "jaw", "mm",
+                  np.zeros((2, 3)), names="vrm")
 
 
 def test_outputs_cap_each_performer_on_its_own():
