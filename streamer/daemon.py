@@ -197,7 +197,7 @@ class Daemon:
         web_token = self.control_token if self._web_token is None else self._web_token
         self._web = WebServer(self.session, config.ws, asyncio.get_running_loop(), self.status,
                               config.allowed_hosts, config.allowed_origins, web_token,
-                              WEB_REALTIME_PRIORITY if config.realtime else None)
+                              WEB_REALTIME_PRIORITY if config.realtime else None, config.client_timeout)
         self.listening["ws"], self._switch_interval = await start_web(self._web)
 
     def request_stop(self) -> None:

@@ -250,7 +250,8 @@ class FrontDaemon:
         config = self.config
         loop = asyncio.get_running_loop()
         self._web = RelayWebServer(self, config.ws, loop, config.allowed_hosts, config.allowed_origins,
-                                   self.control_token, WEB_REALTIME_PRIORITY if config.realtime else None)
+                                   self.control_token, WEB_REALTIME_PRIORITY if config.realtime else None,
+                                   config.client_timeout)
         self.listening["ws"], self._switch_interval = await start_web(self._web)
 
     def request_stop(self) -> None:

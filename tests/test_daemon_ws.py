@@ -41,7 +41,9 @@ def test_hello_then_every_frame_and_a_stalled_client_does_not_stop_the_others():
     files = live_files()
     take, calibration = files["excerpt"], files["calibration_obj"]
     collector = UdpCollector()
-    daemon = make_daemon(collector)
+    # The stalled client stays connected throughout (a busy machine must not let it reach the stall limit, which
+    # has a test of its own below), so that its drops are counted.
+    daemon = make_daemon(collector, client_timeout=60.0)
     stalled = stalled_client(daemon.ws)
     reader = Reader(f"ws://{daemon.ws}/stream")
     try:
@@ -275,6 +277,35 @@ def test_the_page_gets_the_adapted_face_one_channel_a_message_after_the_hello():
         got[message["index"]] = np.reshape(message["delta"], (-1, 3))
         np.testing.assert_allclose(got, mesh["basis"][message["channel"]], atol=1e-6)
     assert sorted(m["channel"] for m in reader.of_type("basis")) == list(range(channels))
+
+
+def test_pages_stalled_while_loading_are_closed_and_the_next_page_loads():
+    """Two pages that stop reading during their face's bulk messages (a tablet asleep while loading) once held
+    both bulk senders' places for ever, and every page after them got nothing, not even frames (their keepalive
+    could not end them: a ping waits on the same full buffer). Now a client that takes no message for
+    client_timeout is closed and counted, and the next page loads."""
+    daemon = make_daemon(rig="streamer-face", client_timeout=1.0)
+    stalled = [stalled_client(daemon.ws) for _ in range(2)]
+    reader = None
+    try:
+        time.sleep(0.5)                                     # both stalled in their hello and basis by now
+        started = time.monotonic()
+        reader = Reader(f"ws://{daemon.ws}/stream")
+        wait_for(lambda: reader.of_type("hello"), 20, what="the new page's hello")
+        waited = time.monotonic() - started
+        channels = reader.of_type("hello")[0]["mesh"]["basis_channels"]
+        wait_for(lambda: len(reader.of_type("basis")) == channels, 20, what="every channel's basis")
+        wait_for(lambda: daemon.status()["rejected"].get("stalled_client") == 2, 10,
+                 what="both stalled pages counted")
+        status = daemon.status()
+    finally:
+        for sock in stalled:
+            sock.close()
+        if reader is not None:
+            reader.close()
+        daemon.stop()
+    assert waited < 15, waited
+    assert status["clients"] == 1, status["clients"]        # the stalled pages are gone, the new one stays
 
 
 def test_a_flood_of_control_messages_is_answered_in_order_and_frames_keep_flowing():

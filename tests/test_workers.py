@@ -284,7 +284,8 @@ def test_a_stalled_page_through_the_relay_loses_its_oldest_frames_and_stops_no_o
     data = files["excerpt"].reorder(calibration.markers).frames
     k = len(calibration.markers)
     collector = UdpCollector()
-    daemon = start(collector, "--client-queue", "16")
+    # (--client-timeout: the stalled client stays for the whole test on a busy machine, so its drops are counted)
+    daemon = start(collector, "--client-queue", "16", "--client-timeout", "120")
     tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     host, port = daemon.osc_in.rsplit(":", 1)
     stalled = stalled_client(daemon.ws)  # alice's (the first performer), like the reader
@@ -316,6 +317,37 @@ def test_a_stalled_page_through_the_relay_loses_its_oldest_frames_and_stops_no_o
     assert drops[-1] > 100 and drops[-1] > 2 * drops[0]  # the stalled client's, dropped by alice's worker
     assert len(by_performer(collector.snapshot())["alice"]) == n_frames
     assert status["performers"]["alice"]["frames_out"] == n_frames and status["rejected"] == {}
+
+
+def test_pages_stalled_while_loading_through_the_relay_are_closed_and_the_next_page_loads():
+    """Through the front: pages that stop reading during their face's bulk messages stall their relays, which
+    stall the worker's sends to them; the front closes such a page and the worker its relay after
+    client_timeout, so a page after them loads."""
+    from live_helpers import stalled_client
+
+    collector = UdpCollector()
+    daemon = start(collector, "--rig", "streamer-face", "--client-timeout", "1")
+    stalled = []
+    reader = None
+    try:
+        stalled = [stalled_client(daemon.ws) for _ in range(2)]
+        time.sleep(1.0)
+        reader = Reader(f"ws://{daemon.ws}/stream?performer=alice")
+        wait_for(lambda: reader.of_type("hello"), 30, what="the new page's hello")
+        channels = reader.of_type("hello")[0]["mesh"]["basis_channels"]
+        wait_for(lambda: len(reader.of_type("basis")) == channels, 30, what="every channel's basis")
+        wait_for(lambda: daemon.status()["rejected"].get("stalled_client", 0) >= 2, 20,
+                 what="the stalled pages counted")
+        status = daemon.status()
+    finally:
+        for sock in stalled:
+            sock.close()
+        if reader is not None:
+            reader.close()
+        daemon.stop()
+        daemon.close()
+        collector.close()
+    assert status["clients"] == 1, status["clients"]
 
 
 def test_a_page_that_turns_an_output_off_turns_it_off_on_every_worker():

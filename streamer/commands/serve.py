@@ -82,6 +82,9 @@ def add_arguments(parser) -> None:
                         help="a web origin allowed to control the daemon besides its own page (repeatable)")
     parser.add_argument("--record", metavar="TAKE", help="record the exaggerated stream to this take file")
     parser.add_argument("--client-queue", type=int, metavar="N", help="frames queued per WebSocket client")
+    parser.add_argument("--client-timeout", type=float, metavar="S",
+                        help="seconds a WebSocket client may take to accept one message before it is closed "
+                             "(default 5)")
     parser.add_argument("--max-clients", type=int, metavar="N",
                         help="WebSocket clients served at once (default 64; more are refused)")
     parser.add_argument("--input-backlog", type=int, metavar="N",
@@ -124,7 +127,8 @@ def config_from_args(args):
         "vmc_out": tuple(args.vmc_out) if args.vmc_out else None,
         "livelink_out": tuple(args.livelink_out) if args.livelink_out else None,
         "vmc_map": args.vmc_map, "allowed_origins": tuple(args.allow_origin) if args.allow_origin else None,
-        "record": args.record, "client_queue": args.client_queue, "input_backlog": args.input_backlog,
+        "record": args.record, "client_queue": args.client_queue, "client_timeout": args.client_timeout,
+        "input_backlog": args.input_backlog,
         "status_interval": args.status_interval, "input": args.input, "ws": args.ws, "realtime": args.realtime,
         "workers": args.workers, "intact": args.intact,
     }

@@ -241,6 +241,8 @@ class DaemonConfig:
         record: take file the exaggerated stream is recorded to (written on stop), or None; with several
             performers it must contain ``{performer}``.
         client_queue: frames queued per WebSocket client before its oldest are dropped.
+        client_timeout: seconds a WebSocket client may take to accept one message before it is closed (counted as
+            ``stalled_client``): a page stalled while loading, asleep, or a peer that never reads.
         input_backlog: waiting input frames (per sender) beyond which the oldest are dropped as a burst (32: a
             stall of the daemon of up to 133 ms at 240 Hz loses nothing and is caught up in about 20 ms; a
             sender's burst far above its rate is cut to its newest 32 frames).
@@ -286,6 +288,7 @@ class DaemonConfig:
     max_clients: int = 64
     record: Path | None = None
     client_queue: int = 32
+    client_timeout: float = 5.0
     input_backlog: int = 32
     status_interval: float = 10.0
     names_interval: float = 1.0
@@ -309,7 +312,7 @@ class DaemonConfig:
         # The pipeline's own range check, so a rate the pipeline takes live (0 included) is taken at start too.
         _check_rate_value(self.rate, "rate")
         _check_rates_table(self.region_rates, "region_rates")
-        for name in ("status_interval", "names_interval", "log_interval", "stats_time_constant"):
+        for name in ("status_interval", "names_interval", "log_interval", "stats_time_constant", "client_timeout"):
             _check_number(getattr(self, name), name)
         if self.calibration is None and not self.performers:
             raise UsageError("a calibration is required (-c CALIB.npz, --performer NAME=CALIB.npz, or calibration = "

@@ -186,6 +186,7 @@ REASONS = (
     "unknown_subject",     # a capture subject no performer is bound to (counted once per frame)
     "too_many_clients",    # a WebSocket beyond max_clients
     "forbidden_origin",    # a WebSocket from a foreign web page
+    "stalled_client",      # a WebSocket client that took no message for a while (closed)
 )
 
 #: Senders remembered per performer (their marker order and frame order); the least recently heard is forgotten.

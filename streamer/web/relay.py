@@ -11,7 +11,8 @@ without it, so a worker gives each the role the front gave it.
 The relay is message for message, both ways, one awaited send at a time. A client that stops reading stalls its
 relay, the relay stops reading the worker (a small receive buffer and a short queue), and the worker's client
 queue drops that client's oldest frames: the slow-client rule is the worker's, unchanged, and no frame waits in
-the front.
+the front. A page that takes no message for ``client_timeout`` seconds is closed here (and its relay by the
+worker, by the same rule), so stalled pages cannot hold the worker's bulk senders or the front's places.
 """
 
 from __future__ import annotations
@@ -30,7 +31,7 @@ from streamer.errors import UsageError, WireRejected
 from streamer.formats import forward, osc
 from streamer.live import access, controls
 from streamer.live.router import merge_status
-from streamer.web.server import CLIENT_SNDBUF, WebServer, _ws_log, log, set_buffer
+from streamer.web.server import CLIENT_SNDBUF, SEND_TIMEOUT_S, WebServer, _ws_log, log, set_buffer
 
 #: The relay's receive buffer from a worker (bytes) and the messages it queues: small, so a client that stops
 #: reading backs up into the worker's client queue (which drops its oldest frames) instead of into the front.
@@ -44,9 +45,10 @@ class RelayWebServer(WebServer):
     """``front`` is the :class:`streamer.workers.FrontDaemon` (it counts refusals like a session does)."""
 
     def __init__(self, front, address: str, main_loop, allowed_hosts=(), allowed_origins=(),
-                 control_token: str | None = None, realtime_priority: int | None = None):
+                 control_token: str | None = None, realtime_priority: int | None = None,
+                 send_timeout: float = SEND_TIMEOUT_S):
         super().__init__(front, address, main_loop, front.front_status, allowed_hosts, allowed_origins,
-                         control_token, realtime_priority)
+                         control_token, realtime_priority, send_timeout)
         self._front = front
 
     async def _status_document(self) -> dict:
@@ -146,7 +148,15 @@ class RelayWebServer(WebServer):
         async def down():
             while True:
                 message = await upstream.recv(decode=False)  # the worker's UTF-8 text, sent on as it is
-                await connection.send(message, text=True)
+                try:
+                    async with asyncio.timeout(self.send_timeout):
+                        await connection.send(message, text=True)
+                except TimeoutError:
+                    # A page that takes nothing for that long is gone (the worker's rule for its own clients).
+                    connection.transport.abort()
+                    self._on_main(front.reject, "stalled_client",
+                                  f"closed a relayed page of {performer}: it took no message for {self.send_timeout:g} s")
+                    return
 
         async def up():
             async for text in connection:

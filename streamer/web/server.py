@@ -43,6 +43,7 @@ from streamer.formats import wire
 from streamer.live import access
 from streamer.live.config import format_hostport, parse_hostport
 from streamer.live.controls import MAX_CONTROL_CHARS
+from streamer.live.telemetry import KindLog
 
 log = logging.getLogger("streamer.daemon")
 #: websockets logs every HTTP request at INFO; the daemon logs what matters itself.
@@ -72,6 +73,16 @@ SWITCH_INTERVAL_S = 0.0005
 
 #: How long a request handed to the daemon's loop may take before the web side gives up on it (seconds).
 MAIN_TIMEOUT_S = 5.0
+
+#: The longest a client may take to accept one message (seconds; the default of the config's ``client_timeout``):
+#: a connection that stays behind this long (a page stalled while loading, a tablet asleep, a peer that never
+#: reads) is closed and counted as ``stalled_client``. Without it such a client would hold a bulk sender's place for ever (two of them would keep
+#: every new page from loading), and its keepalive could not end it: a ping waits for the same full buffer.
+SEND_TIMEOUT_S = 5.0
+
+#: Clients connecting and leaving are logged at most once a second per kind, with how many more came meanwhile:
+#: a peer that connects and resets in a loop would otherwise fill the log.
+CLIENT_LOG_INTERVAL_S = 1.0
 
 
 def load_web_files() -> dict[str, tuple[bytes, str]]:
@@ -130,8 +141,9 @@ class WebServer:
 
     def __init__(self, session, address: str, main_loop: asyncio.AbstractEventLoop, status,
                  allowed_hosts=(), allowed_origins=(), control_token: str | None = None,
-                 realtime_priority: int | None = None):
+                 realtime_priority: int | None = None, send_timeout: float = SEND_TIMEOUT_S):
         self.session = session
+        self.send_timeout = float(send_timeout)
         self.address = address
         self._main = main_loop
         self._status = status
@@ -192,6 +204,7 @@ class WebServer:
 
     async def _listen(self) -> int:
         self._bulk_gate = asyncio.Semaphore(BULK_SENDERS)
+        self._client_log = KindLog(log, CLIENT_LOG_INTERVAL_S)
         try:
             self._server = await serve(
                 self._handle, self._host, self._port, process_request=self._process_request, compression=None,
@@ -340,8 +353,8 @@ class WebServer:
             self._admitted.discard(connection)
             await connection.close(1008 if exc.status == 404 else 1013, exc.problem[:120])
             return
-        log.info("client %s connected to %s (%s)", name, client.performer,
-                 "control" if client.control_allowed else "read only")
+        self._client_log("client connected", f"{name} to {client.performer}"
+                         f" ({'control' if client.control_allowed else 'read only'})", logging.INFO)
         writer = _Writer(connection)
         self._writers[client] = writer
         client.notify = self._notify
@@ -358,7 +371,7 @@ class WebServer:
             self._writers.pop(client, None)
             self._on_main(self.session.close_client, client)
             task.cancel()
-            log.info("client %s left (%d frames dropped for it)", name, client.dropped)
+            self._client_log("client left", f"{name} ({client.dropped} frames dropped for it)", logging.INFO)
 
     async def _write(self, client, writer: "_Writer") -> None:
         """The client's writer: what :meth:`_write_now` leaves (bulk, long messages, a connection that is behind),
@@ -378,15 +391,23 @@ class WebServer:
                 try:
                     if lane == "bulk" or len(text) > BULK_BYTES:
                         async with self._bulk_gate:
-                            await connection.send(text, text=True)
+                            async with asyncio.timeout(self.send_timeout):
+                                await connection.send(text, text=True)
                         await asyncio.sleep(0)  # let the other clients' frames go between two bulk messages
                     else:
-                        await connection.send(text, text=True)  # frames come as UTF-8 bytes, the rest as str
+                        async with asyncio.timeout(self.send_timeout):
+                            await connection.send(text, text=True)  # frames come as UTF-8 bytes, the rest as str
                 finally:
                     writer.busy = False
                 client.sent += 1
         except ConnectionClosed:
             pass
+        except TimeoutError:
+            # A message cut off half sent leaves nothing to resume: the connection goes (its reader ends, and the
+            # handler closes the client as for any other).
+            connection.transport.abort()
+            self._on_main(self.session.reject, "stalled_client",
+                          f"closed {client.name}: it took no message for {self.send_timeout:g} s")
 
 
 class _Writer:
