@@ -28,7 +28,7 @@ from streamer.live.config import DaemonConfig, format_hostport, parse_destinatio
 from streamer.live.outputs import LiveLinkOutput, OscOutput, OutputKind, RecorderOutput, VmcOutput
 from streamer.live.session import LiveSession, PerformerSetup
 from streamer.formats.blendmap import ARKIT_52, BlendMap, is_shipped_map, load_vmc_map
-from streamer.sinks import Recorder, UdpTransport
+from streamer.sinks import RETRY_S, Recorder, UdpTransport
 from streamer.sources import drain, open_udp
 from streamer.web.server import WebServer, start_web, stop_web
 
@@ -117,6 +117,7 @@ class Daemon:
         self._tasks.append(asyncio.create_task(self._every(config.names_interval, self._send_names)))
         self._tasks.append(asyncio.create_task(self._every(config.status_interval, self.session.log_status)))
         self._tasks.append(asyncio.create_task(self._every(1.0, self._push_status)))
+        self._tasks.append(asyncio.create_task(self._reopen_transports()))
         for name in ("osc_in", "ws"):
             if name in self.listening:
                 log.info("listening %s on %s", name, self.listening[name])
@@ -238,6 +239,25 @@ class Daemon:
         self.session.log_status()
         self._stopped.set()
 
+    async def _reopen_transports(self) -> None:
+        """Every RETRY_S, a fresh socket for each destination that wants one (unresolved or unreachable so far,
+        or its socket cannot recover: the machine's address changed). Resolving a name blocks, so it runs in a
+        thread; the frame path only ever sees the new socket's ``send``."""
+        loop = asyncio.get_running_loop()
+        while True:
+            await asyncio.sleep(RETRY_S)
+            for transport in list(self._transports.values()):
+                if not transport.wants_reopen:
+                    continue
+                try:
+                    sock = await loop.run_in_executor(None, transport.connect_new)
+                except OSError as exc:
+                    transport.cannot(exc)
+                except Exception:  # a chore must never end the daemon
+                    log.exception("reopening %s failed", transport.name)
+                else:
+                    transport.adopt(sock)
+
     async def _every(self, seconds: float, action) -> None:
         while True:
             await asyncio.sleep(seconds)
@@ -249,6 +269,8 @@ class Daemon:
     def _refresh_sources(self) -> None:
         if self.source is not None:
             self.session.sources[self.source.spec.url] = self.source.describe()
+        for output, transport in self._transports.items():
+            output.problem = transport.problem
 
     def _push_status(self) -> None:
         self._refresh_sources()
@@ -268,9 +290,11 @@ class Daemon:
             except OSError as exc:  # a full disk: the recorder keeps what it has, the stream goes on
                 self.session.output_failed(output, "spooling a frame", exc, disable=True)
             return
+        transport = self._transports[output]
         try:
-            self._transports[output].send(send.payload)
+            transport.send(send.payload)
         except OSError as exc:  # buffer full, receiver gone (ICMP), network down: count, go on
+            transport.failed(exc)
             self.session.output_failed(output, "send", exc)
 
     def _send_all(self, sends) -> None:

@@ -7,6 +7,7 @@ recorder appends to a spool file that becomes a take when it is closed.
 
 from __future__ import annotations
 
+import errno
 import logging
 import os
 import socket
@@ -20,37 +21,121 @@ from streamer.errors import UsageError
 
 log = logging.getLogger("streamer.sinks")
 
+#: How often a destination that cannot be reached as given is tried again (seconds): resolved and connected anew.
+RETRY_S = 2.0
+
+#: Send errors after which the socket itself is fine and is kept: the receiver is gone for now (an ICMP port
+#: unreachable surfaces as ECONNREFUSED on a later send, and sends reach it again once it is back), or the
+#: buffer is full. Any other (the network unreachable, the local address gone after the machine was given a new
+#: one) opens a fresh socket, resolved again, at most every RETRY_S: a socket connected from an address the
+#: machine no longer has never sends again.
+_SOCKET_FINE = frozenset({errno.ECONNREFUSED, errno.EAGAIN, errno.EWOULDBLOCK, errno.ENOBUFS})
+
+
 def _resolve(host: str, port: int):
+    """(family, address) of ``host``, IPv4 first: a name with both (``localhost`` is 127.0.0.1 and ::1 on many
+    systems) is sent to over IPv4, where engines listen by default (an engine on 0.0.0.0 never hears ::1)."""
     try:
         infos = socket.getaddrinfo(host, port, type=socket.SOCK_DGRAM)
     except socket.gaierror as exc:
-        raise UsageError(f"cannot resolve {host!r}: {exc.strerror}") from exc
+        raise OSError(f"cannot resolve {host!r}: {exc.strerror}") from exc
+    infos.sort(key=lambda info: info[0] != socket.AF_INET)   # stable: the resolver's order within a family
     family, _, _, _, address = infos[0]
     return family, address
 
 
 class UdpTransport:
     """One UDP destination: a non-blocking socket connected to it, so the kernel binds it to the interface whose
-    route reaches the destination (loopback for 127.0.0.1) instead of every interface. ``send`` raises
-    :class:`OSError` (buffer full, receiver gone: an ICMP error surfaces on a later send); the caller counts it."""
+    route reaches the destination (loopback for 127.0.0.1) instead of every interface.
+
+    ``send(payload)`` is the socket's own while it is connected (nothing between the daemon and the system call)
+    and raises :class:`OSError` (buffer full, receiver gone: an ICMP error surfaces on a later send); the caller
+    counts it and tells :meth:`failed`. A destination that cannot be resolved or connected (the engine's machine
+    not up yet, no route) does not stop the daemon: :attr:`problem` says why and every send raises at once.
+    :attr:`wants_reopen` says when a fresh socket is due (none yet, or the old one cannot recover); the pump opens
+    it with :meth:`connect_new` (resolving a name blocks: run it off the frame path) and hands it to :meth:`adopt`.
+    """
 
     def __init__(self, host: str, port: int):
-        family, address = _resolve(host, port)
-        self.sock = socket.socket(family, socket.SOCK_DGRAM)
-        self.sock.setblocking(False)
+        self.host, self.port = host, port
+        self.sock: socket.socket | None = None
+        self.address = None
+        #: Why it cannot send now (None: connected).
+        self.problem: str | None = None
+        #: Fresh sockets adopted after the first (a new address, a route back).
+        self.reopened = 0
+        self._stale = False
+        self.send = self._unconnected
         try:
-            self.sock.connect(address)
+            self.adopt(self.connect_new())
         except OSError as exc:
+            self.cannot(exc)
+
+    @property
+    def name(self) -> str:
+        return _format((self.host, self.port))
+
+    def connect_new(self) -> socket.socket:
+        """A fresh socket connected to the destination, resolved again (blocking; touches no state, so it may run
+        in another thread). Raises :class:`OSError`."""
+        family, address = _resolve(self.host, self.port)
+        sock = socket.socket(family, socket.SOCK_DGRAM)
+        try:
+            sock.setblocking(False)
+            sock.connect(address)
+        except OSError:
+            sock.close()
+            raise
+        return sock
+
+    def adopt(self, sock: socket.socket) -> None:
+        """Send through ``sock`` from now on (the old socket closed)."""
+        old, self.sock, self.address = self.sock, sock, sock.getpeername()
+        if old is not None:
+            old.close()
+            self.reopened += 1
+        if self.problem is not None:
+            log.info("sending to %s again, at %s", self.name, _format(self.address))
+        self.problem = None
+        self._stale = False
+        self.send = sock.send
+
+    def cannot(self, exc: OSError) -> None:
+        """Opening a socket failed with ``exc``: no socket until the next try."""
+        problem = f"cannot send to {self.name}: {exc.strerror or exc}"
+        if problem != self.problem:
+            log.warning("%s; trying again every %g s", problem, RETRY_S)
+        self.problem = problem
+        if self.sock is not None:
             self.sock.close()
-            raise UsageError(f"cannot send to {host}:{port}: {exc.strerror or exc}") from exc
-        self.send = self.sock.send
+            self.sock = None
+        self.send = self._unconnected
+
+    def _unconnected(self, payload) -> int:
+        raise OSError(errno.ENOTCONN, self.problem or "not connected")
+
+    def failed(self, exc: OSError) -> None:
+        """A send raised ``exc``: a socket that cannot recover from it wants a fresh one."""
+        if exc.errno not in _SOCKET_FINE:
+            self._stale = True
+
+    @property
+    def wants_reopen(self) -> bool:
+        return self.sock is None or self._stale
 
     @property
     def local_address(self):
-        return self.sock.getsockname()
+        return None if self.sock is None else self.sock.getsockname()
 
     def close(self) -> None:
-        self.sock.close()
+        if self.sock is not None:
+            self.sock.close()
+            self.sock = None
+        self.send = self._unconnected
+
+
+def _format(address) -> str:
+    return f"[{address[0]}]:{address[1]}" if ":" in address[0] else f"{address[0]}:{address[1]}"
 
 
 class Recorder:

@@ -179,3 +179,58 @@ def test_a_recorder_on_a_full_disk_stops_itself_and_the_stream_goes_on(tmp_path,
     for n in range(n_frames):
         expected = reference.push(MarkerFrame(n, n / 60, data[n])).exaggerated.astype(np.float32)
         np.testing.assert_allclose(out[n][1], expected, atol=1e-4, err_msg=f"frame {n}")
+
+
+def test_an_engine_whose_name_resolves_only_later_gets_the_stream_once_it_does(monkeypatch):
+    """An output whose machine is not up yet (its name unknown to the resolver) once stopped the daemon at start.
+    Now the daemon starts, the other outputs get every frame, /status says why that one cannot send, and once the
+    name resolves (here the resolver's answer is switched on mid-stream) the frames reach it."""
+    files = live_files()
+    calibration = files["calibration_obj"]
+    data = files["excerpt"].reorder(calibration.markers).frames
+    good, late = UdpCollector(), UdpCollector()
+    good_name, late_port = f"osc {good.address}", int(late.address.rsplit(":", 1)[1])
+    real = socket.getaddrinfo
+    known = {"up": False}
+
+    def resolver(host, *args, **kwargs):
+        if host == "engine-pc.studio":
+            if not known["up"]:
+                raise socket.gaierror(socket.EAI_NONAME, "Name or service not known")
+            host = "127.0.0.1"
+        return real(host, *args, **kwargs)
+
+    monkeypatch.setattr(socket, "getaddrinfo", resolver)
+    config = DaemonConfig(calibration=files["calibration"], rig="none", stats="frozen", osc_in="127.0.0.1:0",
+                          ws="127.0.0.1:0", osc_out=(good.address, f"engine-pc.studio:{late_port}"),
+                          status_interval=60.0, log_interval=60.0)
+    daemon = ThreadDaemon(config)
+    tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        for n in range(30):
+            tx.sendto(frame_datagram(n, n / 60, data[n]), daemon.osc_in)
+            time.sleep(0.01)
+        wait_for(lambda: len(good.frames()) == 30, 10, what="the first 30 frames at the good output")
+        before = daemon.status()
+        known["up"] = True
+        n = 30
+        deadline = time.monotonic() + 15
+        while not late.frames() and time.monotonic() < deadline:   # the retry comes within RETRY_S
+            tx.sendto(frame_datagram(n, n / 60, data[n % len(data)]), daemon.osc_in)
+            n += 1
+            time.sleep(0.02)
+        wait_for(lambda: len(good.frames()) == n, 10, what="every frame at the good output")
+        after = daemon.status()
+    finally:
+        tx.close()
+        daemon.stop()
+        good.close()
+        late.close()
+    outputs = {o["name"]: o for o in before["outputs"]}
+    late_name = f"osc engine-pc.studio:{late_port}"
+    assert "cannot send to engine-pc.studio" in outputs[late_name]["problem"]
+    assert outputs[late_name]["errors"] > 0 and outputs[good_name]["problem"] is None
+    assert sorted(good.frames()) == list(range(n))
+    got = sorted(late.frames())
+    assert got and got[-1] == n - 1 and got == list(range(got[0], n))   # every frame since it resolved
+    assert {o["name"]: o for o in after["outputs"]}[late_name]["problem"] is None

@@ -122,3 +122,63 @@ def test_assemble_take_keeps_arrival_order_across_a_new_run():
     take = assemble_take([5, 6, 1, 2], [0.5, 0.6, 0.1, 0.2], np.arange(12.0).reshape(4, 1, 3), ("a",), "mm", 30.0)
     assert take.n_frames == 4 and take.rate == pytest.approx(10.0)
     np.testing.assert_array_equal(take.frames[2, 0], [6, 7, 8])
+
+
+def test_udp_transport_to_a_name_that_does_not_resolve_waits_instead_of_stopping_the_daemon():
+    """An engine's machine that is not up (its name unknown yet) once stopped the daemon at start, and every other
+    output with it; now the destination says why it cannot send, every send raises at once (counted), and a
+    fresh socket is opened when the name resolves."""
+    transport = UdpTransport("nowhere.invalid", 9)
+    try:
+        assert transport.sock is None and transport.wants_reopen
+        assert "cannot send to nowhere.invalid:9" in transport.problem
+        with pytest.raises(OSError, match="cannot send to nowhere.invalid:9"):
+            transport.send(b"/x\x00\x00,\x00\x00\x00")
+        with pytest.raises(OSError):
+            transport.connect_new()
+    finally:
+        transport.close()
+
+
+def test_udp_transport_prefers_ipv4_for_a_name_with_both(receiver, monkeypatch):
+    """``localhost`` is ::1 and 127.0.0.1 on many systems, ::1 first: an engine listening on 0.0.0.0 never heard
+    it. The resolver's answer is given here in that order; the datagram must reach the IPv4 receiver."""
+    port = receiver.getsockname()[1]
+    real = socket.getaddrinfo
+
+    def both(host, *args, **kwargs):
+        if host == "engine-pc":
+            return ([(socket.AF_INET6, socket.SOCK_DGRAM, 17, "", ("::1", port, 0, 0))]
+                    + real("127.0.0.1", *args, **kwargs))
+        return real(host, *args, **kwargs)
+
+    monkeypatch.setattr(socket, "getaddrinfo", both)
+    transport = UdpTransport("engine-pc", port)
+    try:
+        assert transport.address == ("127.0.0.1", port)
+        transport.send(b"/x\x00\x00,\x00\x00\x00")
+        assert receiver.recv(64) == b"/x\x00\x00,\x00\x00\x00"
+    finally:
+        transport.close()
+
+
+def test_udp_transport_wants_a_fresh_socket_only_where_the_old_cannot_recover(receiver):
+    """A receiver gone (ECONNREFUSED) or a full buffer keep the socket (it reaches the receiver once it is back);
+    any other error (the network unreachable, the local address gone after the machine got a new one, where the
+    old socket never sends again) wants a fresh one, which then carries the stream."""
+    import errno
+
+    transport = UdpTransport("127.0.0.1", receiver.getsockname()[1])
+    try:
+        for code in (errno.ECONNREFUSED, errno.EAGAIN, errno.ENOBUFS):
+            transport.failed(OSError(code, "x"))
+            assert not transport.wants_reopen
+        old = transport.sock
+        transport.failed(OSError(errno.EADDRNOTAVAIL, "Cannot assign requested address"))
+        assert transport.wants_reopen
+        transport.adopt(transport.connect_new())
+        assert not transport.wants_reopen and transport.reopened == 1 and old.fileno() == -1   # the old one closed
+        transport.send(b"/y\x00\x00,\x00\x00\x00")
+        assert receiver.recv(64) == b"/y\x00\x00,\x00\x00\x00"
+    finally:
+        transport.close()

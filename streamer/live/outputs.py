@@ -35,6 +35,7 @@ class Output:
         destination: (host, port) for the UDP outputs, the file path for the recorder.
         performers: the performers it serves (None: all).
         enabled: False while switched off by a control request, or for good once ``failed`` is set.
+        problem: why the pump cannot send to it now (it keeps trying), or None.
         produced: payloads handed to the pump; errors: payloads the pump could not send.
     """
 
@@ -46,6 +47,9 @@ class Output:
         self.performers = None if performers is None else frozenset(performers)
         self.enabled = True
         self.failed: str | None = None
+        #: Why the pump cannot send to it now (its destination does not resolve or cannot be reached; it is tried
+        #: again), None while it can: set by the pump.
+        self.problem: str | None = None
         self.produced = 0
         self.errors = 0          # payloads the pump could not send
         self.encode_errors = 0   # frames the encoder failed on (a bug)
@@ -79,7 +83,8 @@ class Output:
 
     def stats(self) -> dict:
         return {**self.describe(), "sent": self.produced - self.errors, "errors": self.errors,
-                "encode_errors": self.encode_errors, "failed": self.failed, "max_rate": self.max_rate}
+                "encode_errors": self.encode_errors, "failed": self.failed, "problem": self.problem,
+                "max_rate": self.max_rate}
 
 
 class OscOutput(Output):

@@ -215,6 +215,8 @@ def merge_status(front: dict, workers) -> dict:
                 merged[key] += output[key]
             merged["enabled"] = merged["enabled"] and output["enabled"]
             merged["failed"] = merged["failed"] or output["failed"]
+            if "problem" in output:
+                merged["problem"] = merged.get("problem") or output["problem"]
     ordered = {name: performers[name] for name in front["performers"] if name in performers}
     return {"frames_in": frames_in, "frames_out": frames_out, "rejected": dict(sorted(rejected.items())),
             "dropped": dropped, "output_errors": dict(output_errors), "clients": clients,
