@@ -165,6 +165,9 @@ def parse_vmc_map(text: str, channels, source: str = "<text>") -> BlendMap:
     parts = {"": matrix, "+": positive, "-": negative}
     names, unreached = [], []
     for row, (name, spec) in enumerate(blend.items()):
+        if not str(name).isprintable():
+            raise UsageError(f"{source}: blend shape name {name!r} holds a control character (a receiver would"
+                             f" read a wrong name or value)")
         names.append(str(name))
         if isinstance(spec, (int, float)) and not isinstance(spec, bool) and spec == 0:
             unreached.append(str(name))

@@ -34,7 +34,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from streamer.core.take import duplicate_names
-from streamer.errors import OscRejected  # noqa: F401  (raised here; part of this codec's interface)
+from streamer.errors import OscRejected, UsageError  # noqa: F401  (OscRejected raised here; part of this codec's interface)
 
 #: Largest datagram the daemon sends: 1500-byte Ethernet MTU minus 20 (IPv4) and 8 (UDP) header bytes.
 MAX_DATAGRAM = 1472
@@ -204,6 +204,9 @@ def _parse_packet(data: bytes, start: int, end: int, depth: int, out: list) -> N
 
 
 def _pad_string(text: str) -> bytes:
+    if "\x00" in text:
+        # OSC ends a string at its first NUL: the rest would be read as the next arguments (garbage values).
+        raise UsageError(f"OSC cannot carry a string holding a NUL character: {text!r}")
     raw = text.encode("utf-8") + b"\x00"
     return raw + b"\x00" * (-len(raw) % 4)
 

@@ -296,5 +296,8 @@ _BUNDLE_HEAD = b"#bundle\x00" + struct.pack(">Q", 1)
 
 
 def _pad(text: str) -> bytes:
+    if "\x00" in text:
+        # OSC ends a string at its first NUL: the receiver would read the rest as the value (garbage).
+        raise UsageError(f"VMC cannot carry a name holding a NUL character: {text!r}")
     raw = text.encode("utf-8") + b"\x00"
     return raw + b"\x00" * (-len(raw) % 4)

@@ -197,3 +197,10 @@ def test_the_rigs_expressions_come_out_as_their_arkit_values(face, arkit, perfor
     got, expected = arkit.apply(solver.solve(observe(q))), arkit.apply(q)
     np.testing.assert_allclose(got, expected, atol=0.05)
     assert expected.max() > 0.5
+
+
+def test_a_map_name_with_a_control_character_is_refused():
+    with pytest.raises(UsageError, match="control character"):
+        parse_vmc_map('[blend]\n"jaw\\u0000Open" = "jaw"\n', ["jaw"], "my.toml")
+    with pytest.raises(UsageError, match="my.toml"):
+        parse_vmc_map('[blend]\n"jaw\\tOpen" = "jaw"\n', ["jaw"], "my.toml")

@@ -10,6 +10,7 @@ import pytest
 from pythonosc.osc_bundle_builder import IMMEDIATELY, OscBundleBuilder
 from pythonosc.osc_message_builder import OscMessageBuilder
 
+from streamer.errors import UsageError
 from streamer.formats import osc
 
 # /mocap/frame, frame 7, time 0.5 (d), markers (1, 2, NaN) -- every byte written out by hand from OSC 1.0.
@@ -280,3 +281,11 @@ def test_fast_frame_path_leaves_everything_else_to_the_parser():
     decoder.declare(osc.OscMessage("/mocap/markers", "s", ("b",)))               # now one marker per frame
     frame = decoder.decode_datagram(osc.encode_message("/mocap/frame", "idfff", [2, 0.1, 7, 8, 9]))
     assert np.isnan(frame.positions[0]).all() and (frame.positions[1] == [7, 8, 9]).all()
+
+
+def test_a_string_holding_a_nul_is_refused_not_sent_cut():
+    # OSC ends a string at its first NUL: "jaw\0Open" would reach a receiver as "jaw" and the rest as garbage.
+    with pytest.raises(UsageError, match="NUL"):
+        osc.encode_message("/streamer/markers/names", "ss", ["Jaw", "jaw\x00Open"])
+    with pytest.raises(UsageError, match="NUL"):
+        osc.encode_message("/a\x00b", "i", [1])

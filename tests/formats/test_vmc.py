@@ -186,3 +186,8 @@ def test_head_pivot_sits_behind_and_below_the_markers_in_their_units():
     neutral = np.array([[0.0, 0.0, 0.0], [2.0, 4.0, 6.0], [np.nan, np.nan, np.nan]])
     np.testing.assert_allclose(head_pivot(neutral, "cm"), [1.0, 2.0 - 6.0, 3.0 - 9.0])
     np.testing.assert_allclose(head_pivot(neutral * 10, "mm"), [10.0, 20.0 - 60.0, 30.0 - 90.0])
+
+
+def test_a_blend_name_holding_a_nul_is_refused():
+    with pytest.raises(UsageError, match="NUL"):
+        VmcEncoder(["jaw\x00Open"], "mm", pivot=(0, 0, 0))
