@@ -98,21 +98,24 @@ class NatNetClientProtocol:
         self._definitions_asked_at = now
 
     # ------------------------------------------------------------------------------------------ receiving
-    def receive(self, data: bytes, now: float, from_server: bool = True) -> CaptureFrame | None:
+    def receive(self, data: bytes, now: float, from_server: bool = True, sender: str | None = None) -> CaptureFrame | None:
         """Take one datagram; returns the frame it carried (None for anything else or a refused packet, which is
         counted in :attr:`rejected` with :attr:`last_error` saying why). ``from_server``: the datagram came from the
         server's command port (the pump knows the sender's address). Only such a datagram, and only while this
         client waits for one, may tell it the server's version or its models: a stray or forged server info or
         model definitions (from anyone on the network) would otherwise make every later frame undecodable or
         relabel its markers. :attr:`frames_decoded` counts the frames that decoded (what "the server is
-        streaming" means)."""
+        streaming" means). ``sender``: the datagram's source address as text, named when it is refused."""
         try:
             message_id, payload = nn.split_message(data)
             if message_id == nn.NAT_FRAMEOFDATA:
                 return self._frame(payload, now)
             if message_id in (nn.NAT_SERVERINFO, nn.NAT_MODELDEF) and not from_server:
-                self._reject("foreign_sender", f"{nn.MESSAGE_NAMES[message_id]} from another address than the "
-                                               f"server's command port")
+                # Named, so that a server with several interfaces (one for the cameras, one for the studio
+                # network) that answers from another address than the one given is a one-line fix to see.
+                self._reject("foreign_sender", f"{nn.MESSAGE_NAMES[message_id]} from {sender or 'another address'},"
+                                               f" not the server's command port (a server with several addresses:"
+                                               f" give the one it answers from)")
             elif message_id == nn.NAT_SERVERINFO:
                 if not self._handshake_pending:
                     self._reject("unexpected_message", "a server info nobody asked for")

@@ -239,7 +239,8 @@ class NatNetSource(_SourceBase):
                     continue
                 while True:
                     decoded = protocol.frames_decoded
-                    frame = protocol.receive(packet, time.monotonic(), from_server=tuple(sender[:2]) in replies_from)
+                    frame = protocol.receive(packet, time.monotonic(), from_server=tuple(sender[:2]) in replies_from,
+                                             sender=_address_text(sender))
                     if protocol.frames_decoded != decoded:
                         # Streaming (not just answering on the command port), and frames that decode: a stream
                         # that stops decoding times out and repeats the handshake.
@@ -442,3 +443,8 @@ class QtmSource(_SourceBase):
             self._deliver(frame, arrival_ns)
         except Exception as exc:  # noqa: BLE001 -- handed to run(), which raises it (qtm-rt would swallow it)
             self._callback_error = exc
+
+
+def _address_text(address) -> str:
+    host, port = address[:2]
+    return f"[{host}]:{port}" if ":" in host else f"{host}:{port}"

@@ -421,6 +421,7 @@ def test_natnet_forged_server_info_and_definitions_from_the_network_change_nothi
     take = jaw.slice(0, 300)
     stranger = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     stranger.bind(("127.0.0.1", 0))
+    stranger_address = "127.0.0.1:%d" % stranger.getsockname()[1]
     forged = [nn.encode_server_info(nn.ServerInfo("evil", (0, 1, 0, 0), (4, 1, 0, 0), 1, 1, False, "0.0.0.0")),
               nn.encode_model_definitions([("JawMoCap", tuple(reversed(take.markers)))])]
 
@@ -438,6 +439,8 @@ def test_natnet_forged_server_info_and_definitions_from_the_network_change_nothi
     assert received.numbers == list(range(first, first + len(received.numbers))) and len(received.numbers) >= 299
     assert all(f.subjects["JawMoCap"].names == tuple(take.markers) for f in received.frames)
     assert source.rejected["foreign_sender"] == 2 and source.reconnects == 0
+    # named, so that a server answering from another of its addresses is seen at once
+    assert f"from {stranger_address}, not the server's command port" in source.last_error
 
 
 def test_a_source_whose_run_fails_is_started_again():
