@@ -27,6 +27,7 @@ from streamer.live import access
 from streamer.live.config import DaemonConfig, format_hostport, parse_destination, parse_hostport
 from streamer.live.outputs import LiveLinkOutput, OscOutput, OutputKind, RecorderOutput, VmcOutput
 from streamer.live.session import LiveSession, PerformerSetup
+from streamer.formats import osc
 from streamer.formats.blendmap import ARKIT_52, BlendMap, is_shipped_map, load_vmc_map
 from streamer.sinks import RETRY_S, Recorder, UdpTransport
 from streamer.sources import drain, open_udp
@@ -395,8 +396,12 @@ def build_session(config: DaemonConfig, several: bool | None = None) -> tuple[Li
     for text in config.osc_out:
         destination = parse_destination(text, "osc_out")
         performers = None if destination.performer is None else (destination.performer,)
+        # An IPv6 literal goes out over IPv6, whose datagrams carry 20 bytes less in one Ethernet frame (a name is
+        # sent to over IPv4 where it has an IPv4 address: sinks.UdpTransport).
+        largest = osc.MAX_DATAGRAM_IPV6 if ":" in destination.host else osc.MAX_DATAGRAM
         outputs.append(OscOutput(f"osc {destination.address}", (destination.host, destination.port), setups,
-                                 several, performers, destination.max_rate, destination.layout, destination.prefix))
+                                 several, performers, destination.max_rate, destination.layout, destination.prefix,
+                                 largest))
     for kind, texts in (("vmc_out", config.vmc_out), ("livelink_out", config.livelink_out)):
         for text in texts:
             destination = parse_destination(text, kind)

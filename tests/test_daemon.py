@@ -532,3 +532,18 @@ def test_realtime_raises_the_frame_path_only():
     else:
         assert "realtime: the frame path stays at normal priority" in log and "CAP_SYS_NICE" in log, log
         assert set(policies.values()) == {(os.SCHED_OTHER, 0)}, policies
+
+
+def test_osc_datagrams_to_an_ipv6_destination_fit_one_ethernet_frame_over_ipv6():
+    """IPv6's header is 20 bytes longer than IPv4's: a 1472-byte datagram (IPv4's largest in a 1500-byte frame)
+    goes out in fragments over IPv6. An IPv6 destination's layout keeps to 1452."""
+    from streamer.daemon import DaemonConfig, build_session
+    from streamer.formats import osc
+
+    files = live_files()
+    session, _ = build_session(DaemonConfig(calibration=files["calibration"], rig="none",
+                                            osc_out=("[::1]:9001", "127.0.0.1:9001"), ws=None))
+    largest = {output.name: {layout.max_datagram for layout in output._layouts.values()}
+               for output in session.outputs}
+    assert largest == {"osc [::1]:9001": {osc.MAX_DATAGRAM_IPV6}, "osc 127.0.0.1:9001": {osc.MAX_DATAGRAM}}
+    assert osc.MAX_DATAGRAM_IPV6 == 1500 - 40 - 8 and osc.MAX_DATAGRAM == 1500 - 20 - 8

@@ -38,6 +38,9 @@ from streamer.errors import OscRejected, UsageError  # noqa: F401  (OscRejected 
 
 #: Largest datagram the daemon sends: 1500-byte Ethernet MTU minus 20 (IPv4) and 8 (UDP) header bytes.
 MAX_DATAGRAM = 1472
+#: The same over IPv6, whose header is 20 bytes longer (1500 - 40 - 8): a larger datagram goes out in fragments,
+#: which one lost piece loses whole.
+MAX_DATAGRAM_IPV6 = 1452
 
 #: Nesting limit for bundles in bundles (a hostile datagram must not recurse without end).
 MAX_BUNDLE_DEPTH = 8
