@@ -375,3 +375,153 @@ def test_the_marker_views_warp_follows_the_basis_a_marker_a_message():
 
 def calibration_used(files, solver):
     return files["calibration_obj"].neutral[solver.used]
+
+
+def test_a_page_on_a_slow_but_steady_link_is_never_cut_off():
+    """The stall limit counts time without progress, not a whole message's time: a reader taking 200 kB/s needs
+    over 3 s for the rig's 650 kB hello, more than client_timeout here, and must get all of it."""
+    daemon = make_daemon(rig="streamer-face", client_timeout=1.0)
+    host, port = daemon.ws.rsplit(":", 1)
+    sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+    sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 8192)
+    received = 0
+    try:
+        sock.connect((host, int(port)))
+        sock.sendall((f"GET /stream HTTP/1.1\r\nHost: {daemon.ws}\r\nUpgrade: websocket\r\nConnection: Upgrade\r\n"
+                      "Sec-WebSocket-Key: dGhlIHNhbXBsZSBub25jZQ==\r\nSec-WebSocket-Version: 13\r\n\r\n").encode())
+        sock.settimeout(5)
+        started = time.monotonic()
+        while received < 700_000:                 # the hello and the first basis messages
+            chunk = sock.recv(4096)
+            assert chunk, f"closed after {received} bytes, {time.monotonic() - started:.1f} s"
+            received += len(chunk)
+            time.sleep(0.02)                      # about 200 kB/s
+        took = time.monotonic() - started
+        status = daemon.status()
+    finally:
+        sock.close()
+        daemon.stop()
+    assert took > 2.0, took                       # slower than client_timeout per message: the case at hand
+    assert "stalled_client" not in status["rejected"], status["rejected"]
+
+
+def test_a_dozen_stalled_pages_do_not_hold_back_the_next_pages_face():
+    """A page that takes nothing gives its bulk sender's place to the next after WATCH_S (its message waits in
+    its own buffer): twelve stalled pages once made an honest page wait for six times client_timeout."""
+    daemon = make_daemon(rig="streamer-face", client_timeout=60.0)
+    stalled = [stalled_client(daemon.ws) for _ in range(12)]
+    reader = None
+    try:
+        time.sleep(0.5)
+        started = time.monotonic()
+        reader = Reader(f"ws://{daemon.ws}/stream")
+        wait_for(lambda: reader.of_type("hello"), 30, what="the honest page's hello")
+        waited = time.monotonic() - started
+        channels = reader.of_type("hello")[0]["mesh"]["basis_channels"]
+        wait_for(lambda: len(reader.of_type("basis")) == channels, 30, what="every channel's basis")
+    finally:
+        for sock in stalled:
+            sock.close()
+        if reader is not None:
+            reader.close()
+        daemon.stop()
+    assert waited < 10, waited                    # 12 x 0.25 s of places given up, at most, on a loaded machine
+
+
+def test_a_request_with_a_header_given_twice_is_refused_and_counted():
+    """Two Host (or Origin) headers made the server raise, answer 500 and log a traceback per request."""
+    daemon = make_daemon()
+    host, port = daemon.ws.rsplit(":", 1)
+    answers = []
+    try:
+        for headers in (f"Host: {daemon.ws}\r\nHost: evil.example\r\n",
+                        f"Host: {daemon.ws}\r\nOrigin: http://{daemon.ws}\r\nOrigin: http://evil.example\r\n"):
+            with socket.create_connection((host, int(port)), timeout=5) as sock:
+                sock.sendall(f"GET /status HTTP/1.1\r\n{headers}\r\n".encode())
+                answers.append(sock.recv(200).split(b"\r\n")[0])
+        status = daemon.status()
+    finally:
+        daemon.stop()
+    assert answers == [b"HTTP/1.1 400 Bad Request"] * 2
+    assert status["rejected"].get("bad_request") == 2
+
+
+def test_a_flood_of_status_requests_shares_documents_each_made_after_its_request(monkeypatch):
+    """Every /status document is made on the frame path: 900 requests a second made frames 70 ms late. Requests
+    that come together now share one, one is made at most every STATUS_GAP_S, and each is made after its request
+    came in (so a test, or a tool, that reads /status after an event sees it)."""
+    import threading as _threading
+
+    from streamer.web import server
+
+    files = live_files()
+    collector = UdpCollector()
+    daemon = make_daemon(collector)
+    made = []
+    real = daemon.daemon.session.status
+
+    def counted(*args, **kwargs):
+        made.append(time.monotonic())
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(daemon.daemon.session, "status", counted)
+    data = files["excerpt"].reorder(files["calibration_obj"].markers).frames
+    stop = _threading.Event()
+    answered = []
+
+    def flood():
+        while not stop.is_set():
+            answered.append(daemon.status()["frames_in"])
+
+    threads = [_threading.Thread(target=flood) for _ in range(8)]
+    tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        started = time.monotonic()
+        for thread in threads:
+            thread.start()
+        for n in range(60):
+            tx.sendto(frame_datagram(n, n / 60, data[n]), daemon.osc_in)
+            time.sleep(1 / 60)
+        wait_for(lambda: len(collector.frames()) == 60, 10, what="every frame")
+        fresh = daemon.status()                      # asked after the last frame went out, amid the flood
+        stop.set()
+        for thread in threads:
+            thread.join(10)
+        elapsed = time.monotonic() - started
+    finally:
+        tx.close()
+        daemon.stop()
+        collector.close()
+    assert fresh["frames_in"] == fresh["frames_out"] == 60
+    assert len(answered) > 2 * len(made)             # documents shared
+    assert len(made) <= elapsed / server.STATUS_GAP_S + 3, (len(made), elapsed)
+
+
+def test_pages_whose_hand_over_timed_out_do_not_keep_their_places(monkeypatch):
+    """A page's connection is handed to the frame path's loop; when that took longer than MAIN_TIMEOUT_S, the
+    page was dropped but the client the loop opened later stayed, holding a place for good (max_clients of them
+    and no page could connect). Here the loop is held up on purpose; afterwards a page connects as usual."""
+    from websockets.exceptions import ConnectionClosed
+
+    monkeypatch.setattr("streamer.web.server.MAIN_TIMEOUT_S", 0.5)
+    daemon = make_daemon(max_clients=2)
+    early = []
+    reader = None
+    try:
+        daemon.loop.call_soon_threadsafe(time.sleep, 2.0)            # the frame path's loop busy for 2 s
+        for _ in range(2):
+            with connect(f"ws://{daemon.ws}/stream", open_timeout=5) as page:
+                try:
+                    page.recv(timeout=5)
+                except (ConnectionClosed, TimeoutError) as exc:
+                    early.append(type(exc).__name__)
+        time.sleep(2.5)                                              # the loop free again
+        reader = Reader(f"ws://{daemon.ws}/stream")
+        wait_for(lambda: reader.of_type("hello"), 10, what="a page's hello after the stall")
+        status = daemon.status()
+    finally:
+        if reader is not None:
+            reader.close()
+        daemon.stop()
+    assert early == ["ConnectionClosedError"] * 2, early                  # told to come back
+    assert status["clients"] == 1 and "too_many_clients" not in status["rejected"], status

@@ -83,8 +83,8 @@ def add_arguments(parser) -> None:
     parser.add_argument("--record", metavar="TAKE", help="record the exaggerated stream to this take file")
     parser.add_argument("--client-queue", type=int, metavar="N", help="frames queued per WebSocket client")
     parser.add_argument("--client-timeout", type=float, metavar="S",
-                        help="seconds a WebSocket client may take to accept one message before it is closed "
-                             "(default 5)")
+                        help="seconds a WebSocket client may go without taking a byte of what is sent to it "
+                             "before it is closed (default 5)")
     parser.add_argument("--max-clients", type=int, metavar="N",
                         help="WebSocket clients served at once (default 64; more are refused)")
     parser.add_argument("--input-backlog", type=int, metavar="N",

@@ -241,8 +241,9 @@ class DaemonConfig:
         record: take file the exaggerated stream is recorded to (written on stop), or None; with several
             performers it must contain ``{performer}``.
         client_queue: frames queued per WebSocket client before its oldest are dropped.
-        client_timeout: seconds a WebSocket client may take to accept one message before it is closed (counted as
-            ``stalled_client``): a page stalled while loading, asleep, or a peer that never reads.
+        client_timeout: seconds a WebSocket client may go without taking a byte of what is sent to it before it is
+            closed (counted as ``stalled_client``): a page stalled while loading, asleep, or a peer that never
+            reads; a slow but steady reader is never cut off.
         input_backlog: waiting input frames (per sender) beyond which the oldest are dropped as a burst (32: a
             stall of the daemon of up to 133 ms at 240 Hz loses nothing and is caught up in about 20 ms; a
             sender's burst far above its rate is cut to its newest 32 frames).

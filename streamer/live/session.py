@@ -793,11 +793,17 @@ class LiveSession:
         return [o.describe() for o in self.outputs]
 
     def _broadcast_state(self, performers) -> None:
+        # Encoded once per performer, not once per client: with 60 pages open, a control message cost the frame
+        # path 0.57 ms when every client's copy was encoded apart (review 2026-12-25).
         names = {p.name for p in performers}
+        texts: dict[str, str] = {}
         for client in self.clients:
             if client.performer in names:
-                client.put_state(wire.encode_state(self.performers[client.performer].pipeline.state(),
-                                                   self.outputs_described()))
+                text = texts.get(client.performer)
+                if text is None:
+                    text = texts[client.performer] = wire.encode_state(
+                        self.performers[client.performer].pipeline.state(), self.outputs_described())
+                client.put_state(text)
 
     # -------------------------------------------------------------------------------------------- WebSocket
 

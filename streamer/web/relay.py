@@ -149,13 +149,12 @@ class RelayWebServer(WebServer):
             while True:
                 message = await upstream.recv(decode=False)  # the worker's UTF-8 text, sent on as it is
                 try:
-                    async with asyncio.timeout(self.send_timeout):
-                        await connection.send(message, text=True)
+                    await self._send_watched(connection, message)
                 except TimeoutError:
                     # A page that takes nothing for that long is gone (the worker's rule for its own clients).
                     connection.transport.abort()
                     self._on_main(front.reject, "stalled_client",
-                                  f"closed a relayed page of {performer}: it took no message for {self.send_timeout:g} s")
+                                  f"closed a relayed page of {performer}: it took nothing for {self.send_timeout:g} s")
                     return
 
         async def up():

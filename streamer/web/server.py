@@ -24,6 +24,7 @@ import concurrent.futures
 import http
 import json
 import logging
+import math
 import os
 import socket
 import sys
@@ -74,11 +75,18 @@ SWITCH_INTERVAL_S = 0.0005
 #: How long a request handed to the daemon's loop may take before the web side gives up on it (seconds).
 MAIN_TIMEOUT_S = 5.0
 
-#: The longest a client may take to accept one message (seconds; the default of the config's ``client_timeout``):
-#: a connection that stays behind this long (a page stalled while loading, a tablet asleep, a peer that never
-#: reads) is closed and counted as ``stalled_client``. Without it such a client would hold a bulk sender's place for ever (two of them would keep
+#: The longest a client may go without taking a byte of what is sent to it (seconds; the default of the config's
+#: ``client_timeout``): a connection that stays stuck this long (a page stalled while loading, a tablet asleep, a
+#: peer that never reads) is closed and counted as ``stalled_client``; a slow but steady reader is not. Without it such a client would hold a bulk sender's place for ever (two of them would keep
 #: every new page from loading), and its keepalive could not end it: a ping waits for the same full buffer.
 SEND_TIMEOUT_S = 5.0
+
+#: The shortest time between two /status documents made for HTTP requests (seconds): see
+#: :meth:`WebServer._status_after_request`.
+STATUS_GAP_S = 0.05
+
+#: How often a send in progress is looked at (seconds): whether the client took any of it since.
+WATCH_S = 0.25
 
 #: Clients connecting and leaving are logged at most once a second per kind, with how many more came meanwhile:
 #: a peer that connects and resets in a loop would otherwise fill the log.
@@ -205,6 +213,9 @@ class WebServer:
     async def _listen(self) -> int:
         self._bulk_gate = asyncio.Semaphore(BULK_SENDERS)
         self._client_log = KindLog(log, CLIENT_LOG_INTERVAL_S)
+        self._status_lock = asyncio.Lock()
+        self._status_cache: tuple[float, dict] | None = None
+        self._status_made_at = -math.inf
         try:
             self._server = await serve(
                 self._handle, self._host, self._port, process_request=self._process_request, compression=None,
@@ -245,18 +256,40 @@ class WebServer:
         """Run ``fn(*args)`` on the daemon's loop, in order with everything else handed over; not waited for."""
         self._main.call_soon_threadsafe(fn, *args)
 
-    async def _ask_main(self, fn, *args):
-        """``fn(*args)`` run on the daemon's loop, its result (or exception) here."""
+    async def _ask_main(self, fn, *args, abandoned=None):
+        """``fn(*args)`` run on the daemon's loop, its result (or exception) here; :class:`TimeoutError` after
+        MAIN_TIMEOUT_S. A call given up before it ran is not run; one that ran anyway (it had started) has its
+        result handed to ``abandoned`` on the daemon's loop, so that what it opened is closed (a client opened
+        for a handshake that gave up would otherwise hold a place for ever)."""
         future: concurrent.futures.Future = concurrent.futures.Future()
+        lock = threading.Lock()
+        state = {"gave_up": False, "done": False}
 
         def run():
+            if not future.set_running_or_notify_cancel():
+                return
             try:
-                future.set_result(fn(*args))
+                result = fn(*args)
             except BaseException as exc:  # handed back to the caller, who decides
                 future.set_exception(exc)
+                return
+            future.set_result(result)
+            with lock:
+                state["done"] = True
+                late = state["gave_up"]
+            if late and abandoned is not None:
+                abandoned(result)
 
         self._main.call_soon_threadsafe(run)
-        return await asyncio.wait_for(asyncio.wrap_future(future), MAIN_TIMEOUT_S)
+        try:
+            return await asyncio.wait_for(asyncio.wrap_future(future), MAIN_TIMEOUT_S)
+        except TimeoutError:
+            with lock:
+                state["gave_up"] = True
+                done = state["done"]
+            if done and abandoned is not None and future.exception() is None:
+                self._on_main(abandoned, future.result())
+            raise
 
     def _notify(self) -> None:
         """A client's outbox got a message (called from either thread): wake the writers, once per burst."""
@@ -293,6 +326,15 @@ class WebServer:
     # ------------------------------------------------------------------------------------------ HTTP + WebSocket
 
     async def _process_request(self, connection, request):
+        try:
+            return await self._answer_request(connection, request)
+        except Exception as exc:  # a request the code did not foresee: answered, logged (at most once a second)
+            self._client_log("request_failed", f"{request.path[:80]!r}: {exc!r}", logging.ERROR)
+            body = b"internal error\n"
+            return Response(500, "Internal Server Error", Headers([("Content-Length", str(len(body))),
+                                                                   ("Connection", "close")]), body)
+
+    async def _answer_request(self, connection, request):
         def respond(status: http.HTTPStatus, body: bytes, content_type: str = "text/plain; charset=utf-8"):
             headers = Headers([("Content-Type", content_type), ("Content-Length", str(len(body))),
                                ("Cache-Control", "no-store"), ("X-Content-Type-Options", "nosniff"),
@@ -300,6 +342,11 @@ class WebServer:
             return Response(status.value, status.phrase, headers, body)
 
         web, session = self._access, self.session
+        for header in ("Host", "Origin"):
+            if len(request.headers.get_all(header)) > 1:
+                # Which one would count is anybody's guess (a proxy may read the first, a check the last): refused.
+                self._on_main(session.reject, "bad_request", f"refused a request with {header} given twice")
+                return respond(http.HTTPStatus.BAD_REQUEST, f"{header} given twice\n".encode())
         host = request.headers.get("Host")
         if not web.host_ok(host):
             self._on_main(session.kind_log, "forbidden_host", f"refused a request for Host {host!r}")
@@ -326,12 +373,31 @@ class WebServer:
             connection.streamer_performer = query.get("performer", [None])[0]
             return None
         if url.path == "/status":
-            body = (json.dumps(wire._jsonable(await self._status_document()), indent=1) + "\n").encode()
+            body = (json.dumps(wire._jsonable(await self._status_after_request()), indent=1) + "\n").encode()
             return respond(http.HTTPStatus.OK, body, "application/json")
         if url.path in self._files:
             body, content_type = self._files[url.path]
             return respond(http.HTTPStatus.OK, body, content_type)
         return respond(http.HTTPStatus.NOT_FOUND, b"not found\n")
+
+    async def _status_after_request(self) -> dict:
+        """The /status document, computed after this request came in. The document is made on the frame path (a
+        millisecond or two with many performers), so requests that come together share one, and one is made at
+        most every STATUS_GAP_S: a flood of requests (900 a second from one script made frames 70 ms late) costs
+        the frame path a bounded share, and every request still sees the counters as they were when it asked."""
+        loop = asyncio.get_running_loop()
+        asked = loop.time()
+        async with self._status_lock:                  # one at a time, in order of arrival
+            if self._status_cache is not None and self._status_cache[0] >= asked:
+                return self._status_cache[1]           # made after this request came in
+            wait = self._status_made_at + STATUS_GAP_S - loop.time()
+            if wait > 0:
+                await asyncio.sleep(wait)
+            started = loop.time()
+            document = await self._status_document()
+            self._status_cache = (started, document)
+            self._status_made_at = loop.time()
+            return document
 
     async def _status_document(self) -> dict:
         """The /status document (the front of ``serve --workers`` gathers its workers' in its relay)."""
@@ -348,10 +414,15 @@ class WebServer:
         name = f"ws#{self._serial} {format_hostport(*peer[:2]) if peer else '?'}"
         try:
             client = await self._ask_main(self.session.open_client, name, role,
-                                          getattr(connection, "streamer_performer", None))
+                                          getattr(connection, "streamer_performer", None),
+                                          abandoned=self.session.close_client)
         except ClientRefused as exc:
             self._admitted.discard(connection)
             await connection.close(1008 if exc.status == 404 else 1013, exc.problem[:120])
+            return
+        except TimeoutError:
+            self._admitted.discard(connection)
+            await connection.close(1013, "the daemon is busy; try again")
             return
         self._client_log("client connected", f"{name} to {client.performer}"
                          f" ({'control' if client.control_allowed else 'read only'})", logging.INFO)
@@ -390,13 +461,10 @@ class WebServer:
                 writer.busy = True
                 try:
                     if lane == "bulk" or len(text) > BULK_BYTES:
-                        async with self._bulk_gate:
-                            async with asyncio.timeout(self.send_timeout):
-                                await connection.send(text, text=True)
+                        await self._send_watched(connection, text, gated=True)
                         await asyncio.sleep(0)  # let the other clients' frames go between two bulk messages
                     else:
-                        async with asyncio.timeout(self.send_timeout):
-                            await connection.send(text, text=True)  # frames come as UTF-8 bytes, the rest as str
+                        await self._send_watched(connection, text)  # frames come as UTF-8 bytes, the rest as str
                 finally:
                     writer.busy = False
                 client.sent += 1
@@ -407,7 +475,42 @@ class WebServer:
             # handler closes the client as for any other).
             connection.transport.abort()
             self._on_main(self.session.reject, "stalled_client",
-                          f"closed {client.name}: it took no message for {self.send_timeout:g} s")
+                          f"closed {client.name}: it took nothing for {self.send_timeout:g} s")
+
+    async def _send_watched(self, connection, text, gated: bool = False) -> None:
+        """``connection.send(text)``, watched: :class:`TimeoutError` when the client takes no byte of it for
+        ``send_timeout`` seconds (one that reads slowly but steadily, a page on a slow link, is never cut off).
+        ``gated``: a bulk message, sent holding one of the BULK_SENDERS places; a client that takes nothing for
+        WATCH_S gives its place to the next (its message waits in its own buffer), so stalled pages cannot keep
+        the others' faces from loading."""
+        loop = asyncio.get_running_loop()
+        transport = connection.transport
+        holding = False
+        if gated:
+            await self._bulk_gate.acquire()
+            holding = True
+        send = loop.create_task(connection.send(text, text=True))
+        try:
+            size, progress_at = transport.get_write_buffer_size(), loop.time()
+            while True:
+                done, _ = await asyncio.wait((send,), timeout=WATCH_S)
+                if done:
+                    send.result()  # its error, if any (ConnectionClosed)
+                    return
+                now, left = loop.time(), transport.get_write_buffer_size()
+                if left < size:
+                    progress_at = now
+                size = left
+                if holding and now - progress_at >= WATCH_S:
+                    self._bulk_gate.release()
+                    holding = False
+                if now - progress_at >= self.send_timeout:
+                    raise TimeoutError
+        finally:
+            if holding:
+                self._bulk_gate.release()
+            if not send.done():
+                send.cancel()
 
 
 class _Writer:
