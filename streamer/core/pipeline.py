@@ -47,7 +47,9 @@ def check_rate(theta, what: str = "rate") -> float:
 
 
 def check_param(name: str, value) -> float:
-    """A method parameter's value: a positive finite number."""
+    """A method parameter's value: a positive finite number (a boolean is not one, though Python takes True as 1)."""
+    if isinstance(value, bool):
+        raise UsageError(f"parameter {name} must be a number, got {value!r}")
     try:
         number = float(value)
     except (TypeError, ValueError):

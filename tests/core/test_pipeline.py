@@ -276,6 +276,8 @@ def test_set_param_applies_from_the_next_frame(scene):
         pipeline.set_param("loudness", 2.0)
     with pytest.raises(UsageError):
         pipeline.set_param("full_at", -1.0)
+    with pytest.raises(UsageError, match="must be a number, got True"):   # Python would take it as 1.0
+        pipeline.set_param("full_at", True)
 
 
 # ------------------------------------------------------------------------------------------- statistics
