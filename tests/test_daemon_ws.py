@@ -525,3 +525,20 @@ def test_pages_whose_hand_over_timed_out_do_not_keep_their_places(monkeypatch):
         daemon.stop()
     assert early == ["ConnectionClosedError"] * 2, early                  # told to come back
     assert status["clients"] == 1 and "too_many_clients" not in status["rejected"], status
+
+
+def test_only_get_is_served():
+    """HEAD and OPTIONS were answered with the whole body (a HEAD response has none)."""
+    daemon = make_daemon()
+    host, port = daemon.ws.rsplit(":", 1)
+    answers = []
+    try:
+        for method in ("HEAD", "OPTIONS", "POST"):
+            with socket.create_connection((host, int(port)), timeout=5) as sock:
+                sock.sendall(f"{method} /preview.js HTTP/1.1\r\nHost: {daemon.ws}\r\n\r\n".encode())
+                answers.append(sock.recv(4096))
+    finally:
+        daemon.stop()
+    for answer in answers:
+        head, _, body = answer.partition(b"\r\n\r\n")
+        assert head.startswith(b"HTTP/1.1 405") and b"Allow: GET" in head and len(body) < 20, answer[:200]

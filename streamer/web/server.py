@@ -342,6 +342,12 @@ class WebServer:
             return Response(status.value, status.phrase, headers, body)
 
         web, session = self._access, self.session
+        method = getattr(request, "method", "GET")
+        if method != "GET":
+            # Only GET is served (a HEAD answered with the body, as before, breaks the HTTP exchange).
+            response = respond(http.HTTPStatus.METHOD_NOT_ALLOWED, b"only GET\n")
+            response.headers["Allow"] = "GET"
+            return response
         for header in ("Host", "Origin"):
             if len(request.headers.get_all(header)) > 1:
                 # Which one would count is anybody's guess (a proxy may read the first, a check the last): refused.
