@@ -146,3 +146,28 @@ def test_blender_script_outside_blender_prints_what_it_would_set():
     for line, values in zip(lines, frames):
         for name in ("mouthSmileLeft", "browInnerUp"):
             assert line["shape_keys"][name] == pytest.approx(values[ARKIT_52.index(name)], abs=1e-6)
+
+
+def test_blender_driver_takes_the_daemons_default_vmc_names():
+    """With the shipped map the daemon's VMC output spells names as a VRM avatar's expressions (JawOpen); the
+    Blender script must still move shape keys in Apple's spelling (jawOpen), and exactly named ones first."""
+    from types import SimpleNamespace
+
+    from live_helpers import live_files
+    from streamer.daemon import DaemonConfig, build_session
+    from streamer.live.outputs import VmcOutput
+
+    files = live_files()
+    session, _ = build_session(DaemonConfig(calibration=files["calibration"], rig="streamer-face",
+                                            vmc_out=("127.0.0.1:39539",), vmc_map="arkit52", ws=None))
+    output = next(o for o in session.outputs if isinstance(o, VmcOutput))
+    assert output.name_style == "vrm"
+    view = session.performers[next(iter(session.performers))]
+    contractions = np.zeros(len(view.channels))
+    contractions[list(view.channels).index("jaw")] = 0.3
+    result = SimpleNamespace(time=0.5, contractions=contractions, head_pose=np.eye(4), number=1)
+    keys = {"jawOpen": Key(), "mouthSmileLeft": Key()}
+    driver = load_blender_script().ShapeKeyDriver(keys)
+    for datagram in output.muscles(view, result):
+        driver.feed(datagram)
+    assert driver.frames == 1 and keys["jawOpen"].value > 0.1 and keys["mouthSmileLeft"].value == 0.0

@@ -79,6 +79,10 @@ class ShapeKeyDriver:
                 applied, self.waiting = self.waiting, {}
                 for name, value in applied.items():
                     block = self.key_blocks.get(name)
+                    if block is None and name[:1].isupper():
+                        # The VMC output's default with the shipped map spells names as a VRM avatar's
+                        # expressions (JawOpen); a mesh's shape keys keep Apple's spelling (jawOpen).
+                        block = self.key_blocks.get(name[:1].lower() + name[1:])
                     if block is not None:
                         block.value = value
                 self.frames += 1
