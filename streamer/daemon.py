@@ -14,9 +14,11 @@ from __future__ import annotations
 
 import asyncio
 import gc
+import ipaddress
 import logging
 import os
 import signal
+import threading
 import uuid
 from pathlib import Path
 
@@ -197,9 +199,12 @@ class Daemon:
         """The page and the WebSocket stream, served from a thread of their own (streamer.web.server)."""
         config = self.config
         web_token = self.control_token if self._web_token is None else self._web_token
+        # A worker's clients are the front's relays: the front closes a stalled page after client_timeout, and the
+        # worker waits twice as long, so that one stalled page is closed (and counted) once, by the front.
+        timeout = config.client_timeout * (2 if self._channel is not None else 1)
         self._web = WebServer(self.session, config.ws, asyncio.get_running_loop(), self.status,
                               config.allowed_hosts, config.allowed_origins, web_token,
-                              WEB_REALTIME_PRIORITY if config.realtime else None, config.client_timeout)
+                              WEB_REALTIME_PRIORITY if config.realtime else None, timeout)
         self.listening["ws"], self._switch_interval = await start_web(self._web)
 
     def request_stop(self) -> None:
@@ -244,20 +249,19 @@ class Daemon:
         """Every RETRY_S, a fresh socket for each destination that wants one (unresolved or unreachable so far,
         or its socket cannot recover: the machine's address changed). Resolving a name blocks, so it runs in a
         thread; the frame path only ever sees the new socket's ``send``."""
-        loop = asyncio.get_running_loop()
         while True:
             await asyncio.sleep(RETRY_S)
             for transport in list(self._transports.values()):
                 if not transport.wants_reopen:
                     continue
                 try:
-                    sock = await loop.run_in_executor(None, transport.connect_new)
+                    sock = await _in_a_daemon_thread(transport.connect_new)
                 except OSError as exc:
                     transport.cannot(exc)
                 except Exception:  # a chore must never end the daemon
                     log.exception("reopening %s failed", transport.name)
                 else:
-                    transport.adopt(sock)
+                    transport.adopt(sock)     # (closed meanwhile, the daemon stopping: it closes the socket)
 
     async def _every(self, seconds: float, action) -> None:
         while True:
@@ -386,6 +390,42 @@ def control_token_for(config: DaemonConfig, hosts) -> str | None:
 # ------------------------------------------------------------------------------------------------- building
 
 
+def _is_ipv4(host: str) -> bool:
+    try:
+        return isinstance(ipaddress.ip_address(host), ipaddress.IPv4Address)
+    except ValueError:
+        return False
+
+
+async def _in_a_daemon_thread(fn):
+    """``fn()`` in a daemon thread of its own, awaited. Not the loop's executor: a name lookup that hangs must not
+    hold the process at exit (``asyncio.run`` joins the executor's threads), and a result that comes after the
+    waiter is gone (the daemon stopped) is closed, never adopted."""
+    loop = asyncio.get_running_loop()
+    future = loop.create_future()
+
+    def settle(outcome, value):
+        if future.cancelled():
+            if outcome == "result":
+                value.close()
+            return
+        (future.set_result if outcome == "result" else future.set_exception)(value)
+
+    def work():
+        try:
+            outcome, value = "result", fn()
+        except BaseException as exc:  # handed to the waiter
+            outcome, value = "error", exc
+        try:
+            loop.call_soon_threadsafe(settle, outcome, value)
+        except RuntimeError:  # the loop is closed: the daemon is gone
+            if outcome == "result":
+                value.close()
+
+    threading.Thread(target=work, name="streamer-resolve", daemon=True).start()
+    return await future
+
+
 def build_session(config: DaemonConfig, several: bool | None = None) -> tuple[LiveSession, dict]:
     """The session for a config: each performer's pipeline (with its rig's solver), the outputs, and the recorders
     ({RecorderOutput: Recorder}) the pump writes. ``several``: the performers are some of several (a worker's share,
@@ -396,9 +436,9 @@ def build_session(config: DaemonConfig, several: bool | None = None) -> tuple[Li
     for text in config.osc_out:
         destination = parse_destination(text, "osc_out")
         performers = None if destination.performer is None else (destination.performer,)
-        # An IPv6 literal goes out over IPv6, whose datagrams carry 20 bytes less in one Ethernet frame (a name is
-        # sent to over IPv4 where it has an IPv4 address: sinks.UdpTransport).
-        largest = osc.MAX_DATAGRAM_IPV6 if ":" in destination.host else osc.MAX_DATAGRAM
+        # IPv6's datagrams carry 20 bytes less in one Ethernet frame. Only an IPv4 address is sure to go out over
+        # IPv4 (a name goes wherever it resolves, IPv6 where it has no IPv4 address: sinks.UdpTransport).
+        largest = osc.MAX_DATAGRAM if _is_ipv4(destination.host) else osc.MAX_DATAGRAM_IPV6
         outputs.append(OscOutput(f"osc {destination.address}", (destination.host, destination.port), setups,
                                  several, performers, destination.max_rate, destination.layout, destination.prefix,
                                  largest))

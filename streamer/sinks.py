@@ -29,19 +29,20 @@ RETRY_S = 2.0
 #: buffer is full. Any other (the network unreachable, the local address gone after the machine was given a new
 #: one) opens a fresh socket, resolved again, at most every RETRY_S: a socket connected from an address the
 #: machine no longer has never sends again.
-_SOCKET_FINE = frozenset({errno.ECONNREFUSED, errno.EAGAIN, errno.EWOULDBLOCK, errno.ENOBUFS})
+_SOCKET_FINE = frozenset({errno.ECONNREFUSED, errno.EAGAIN, errno.EWOULDBLOCK, errno.ENOBUFS,
+                          errno.EHOSTUNREACH,   # the engine's machine off (no answer to ARP): it may come back
+                          errno.EMSGSIZE})      # that payload too large: the next one is not
 
 
-def _resolve(host: str, port: int):
-    """(family, address) of ``host``, IPv4 first: a name with both (``localhost`` is 127.0.0.1 and ::1 on many
+def _resolve(host: str, port: int) -> list:
+    """[(family, address)] of ``host``, IPv4 first: a name with both (``localhost`` is 127.0.0.1 and ::1 on many
     systems) is sent to over IPv4, where engines listen by default (an engine on 0.0.0.0 never hears ::1)."""
     try:
         infos = socket.getaddrinfo(host, port, type=socket.SOCK_DGRAM)
     except socket.gaierror as exc:
         raise OSError(f"cannot resolve {host!r}: {exc.strerror}") from exc
     infos.sort(key=lambda info: info[0] != socket.AF_INET)   # stable: the resolver's order within a family
-    family, _, _, _, address = infos[0]
-    return family, address
+    return [(info[0], info[4]) for info in infos]
 
 
 class UdpTransport:
@@ -64,6 +65,7 @@ class UdpTransport:
         self.problem: str | None = None
         #: Fresh sockets adopted after the first (a new address, a route back).
         self.reopened = 0
+        self.closed = False
         self._stale = False
         self.send = self._unconnected
         try:
@@ -76,20 +78,26 @@ class UdpTransport:
         return _format((self.host, self.port))
 
     def connect_new(self) -> socket.socket:
-        """A fresh socket connected to the destination, resolved again (blocking; touches no state, so it may run
-        in another thread). Raises :class:`OSError`."""
-        family, address = _resolve(self.host, self.port)
-        sock = socket.socket(family, socket.SOCK_DGRAM)
-        try:
-            sock.setblocking(False)
-            sock.connect(address)
-        except OSError:
-            sock.close()
-            raise
-        return sock
+        """A fresh socket connected to the destination, resolved again, to the first of its addresses that has a
+        route (blocking; touches no state, so it may run in another thread). Raises :class:`OSError`."""
+        problem = None
+        for family, address in _resolve(self.host, self.port):
+            sock = socket.socket(family, socket.SOCK_DGRAM)
+            try:
+                sock.setblocking(False)
+                sock.connect(address)
+            except OSError as exc:
+                sock.close()
+                problem = problem or exc
+                continue
+            return sock
+        raise problem
 
     def adopt(self, sock: socket.socket) -> None:
-        """Send through ``sock`` from now on (the old socket closed)."""
+        """Send through ``sock`` from now on (the old socket closed); a closed transport closes ``sock``."""
+        if self.closed:
+            sock.close()
+            return
         old, self.sock, self.address = self.sock, sock, sock.getpeername()
         if old is not None:
             old.close()
@@ -121,13 +129,14 @@ class UdpTransport:
 
     @property
     def wants_reopen(self) -> bool:
-        return self.sock is None or self._stale
+        return not self.closed and (self.sock is None or self._stale)
 
     @property
     def local_address(self):
         return None if self.sock is None else self.sock.getsockname()
 
     def close(self) -> None:
+        self.closed = True
         if self.sock is not None:
             self.sock.close()
             self.sock = None

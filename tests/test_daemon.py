@@ -542,8 +542,10 @@ def test_osc_datagrams_to_an_ipv6_destination_fit_one_ethernet_frame_over_ipv6()
 
     files = live_files()
     session, _ = build_session(DaemonConfig(calibration=files["calibration"], rig="none",
-                                            osc_out=("[::1]:9001", "127.0.0.1:9001"), ws=None))
+                                            osc_out=("[::1]:9001", "127.0.0.1:9001", "engine-pc:9001"), ws=None))
     largest = {output.name: {layout.max_datagram for layout in output._layouts.values()}
                for output in session.outputs}
-    assert largest == {"osc [::1]:9001": {osc.MAX_DATAGRAM_IPV6}, "osc 127.0.0.1:9001": {osc.MAX_DATAGRAM}}
+    # a name may resolve to IPv6 only: only an IPv4 address is sure to go out over IPv4
+    assert largest == {"osc [::1]:9001": {osc.MAX_DATAGRAM_IPV6}, "osc 127.0.0.1:9001": {osc.MAX_DATAGRAM},
+                       "osc engine-pc:9001": {osc.MAX_DATAGRAM_IPV6}}
     assert osc.MAX_DATAGRAM_IPV6 == 1500 - 40 - 8 and osc.MAX_DATAGRAM == 1500 - 20 - 8

@@ -234,3 +234,30 @@ def test_an_engine_whose_name_resolves_only_later_gets_the_stream_once_it_does(m
     got = sorted(late.frames())
     assert got and got[-1] == n - 1 and got == list(range(got[0], n))   # every frame since it resolved
     assert {o["name"]: o for o in after["outputs"]}[late_name]["problem"] is None
+
+
+def test_a_name_lookup_that_hangs_does_not_hold_the_daemon_at_stop(monkeypatch):
+    """An output's name is looked up again every 2 s in a thread; a lookup that hangs (a resolver that does not
+    answer) once held the daemon's stop until it ended, and a `serve --workers` front then killed its workers."""
+    files = live_files()
+    real = socket.getaddrinfo
+    calls = []
+
+    def resolver(host, *args, **kwargs):
+        if host == "engine-pc.studio":
+            calls.append(time.monotonic())
+            if len(calls) > 1:
+                time.sleep(8.0)                       # the retry's lookup hangs
+            raise socket.gaierror(socket.EAI_AGAIN, "Temporary failure in name resolution")
+        return real(host, *args, **kwargs)
+
+    monkeypatch.setattr(socket, "getaddrinfo", resolver)
+    daemon = ThreadDaemon(DaemonConfig(calibration=files["calibration"], rig="none", osc_in="127.0.0.1:0",
+                                       ws=None, osc_out=("engine-pc.studio:9001",), status_interval=60.0))
+    try:
+        wait_for(lambda: len(calls) >= 2, 10, what="the retry's lookup under way")
+    finally:
+        started = time.monotonic()
+        daemon.stop()
+        took = time.monotonic() - started
+    assert took < 3.0, took

@@ -182,3 +182,40 @@ def test_udp_transport_wants_a_fresh_socket_only_where_the_old_cannot_recover(re
         assert receiver.recv(64) == b"/y\x00\x00,\x00\x00\x00"
     finally:
         transport.close()
+
+
+def test_udp_transport_tries_each_address_of_a_name_until_one_has_a_route(receiver, monkeypatch):
+    """A name whose first address has no route (an IPv4 network down, IPv6 up) once retried that address for
+    ever; the next address is tried. Here the first is a link-local IPv6 address without a scope, which no
+    socket can be connected to."""
+    port = receiver.getsockname()[1]
+    real = socket.getaddrinfo
+
+    def two(host, *args, **kwargs):
+        if host == "engine-pc":
+            return ([(socket.AF_INET6, socket.SOCK_DGRAM, 17, "", ("fe80::1", port, 0, 0))]
+                    + real("127.0.0.1", *args, **kwargs))
+        return real(host, *args, **kwargs)
+
+    monkeypatch.setattr(socket, "getaddrinfo", two)
+    monkeypatch.setattr("streamer.sinks._resolve", lambda host, port: [
+        (info[0], info[4]) for info in socket.getaddrinfo(host, port, type=socket.SOCK_DGRAM)])  # resolver order
+    transport = UdpTransport("engine-pc", port)
+    try:
+        assert transport.problem is None and transport.address == ("127.0.0.1", port)
+        transport.send(b"/z\x00\x00,\x00\x00\x00")
+        assert receiver.recv(64) == b"/z\x00\x00,\x00\x00\x00"
+    finally:
+        transport.close()
+
+
+def test_a_closed_transport_never_takes_a_socket_again(receiver):
+    """A fresh socket that arrives after the daemon stopped (a lookup that ended late) is closed, not adopted."""
+    transport = UdpTransport("127.0.0.1", receiver.getsockname()[1])
+    late = transport.connect_new()
+    transport.close()
+    assert not transport.wants_reopen
+    transport.adopt(late)
+    assert transport.sock is None and late.fileno() == -1
+    with pytest.raises(OSError):
+        transport.send(b"x")

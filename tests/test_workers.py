@@ -338,6 +338,7 @@ def test_pages_stalled_while_loading_through_the_relay_are_closed_and_the_next_p
         wait_for(lambda: len(reader.of_type("basis")) == channels, 30, what="every channel's basis")
         wait_for(lambda: daemon.status()["rejected"].get("stalled_client", 0) >= 2, 20,
                  what="the stalled pages counted")
+        time.sleep(2.5)                 # a worker that counted them too would have done so by now
         status = daemon.status()
     finally:
         for sock in stalled:
@@ -348,6 +349,7 @@ def test_pages_stalled_while_loading_through_the_relay_are_closed_and_the_next_p
         daemon.close()
         collector.close()
     assert status["clients"] == 1, status["clients"]
+    assert status["rejected"]["stalled_client"] == 2      # each page once: by the front, not again by its worker
 
 
 def test_a_page_that_turns_an_output_off_turns_it_off_on_every_worker():
