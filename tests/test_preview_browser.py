@@ -343,3 +343,25 @@ def test_page_takes_every_frame_of_a_120_hz_stream_and_draws_the_newest_at_its_c
     assert all(0.7 <= scale <= 1 for _, _, _, scale, _ in samples), samples
     width, css_width, height, css_height, scale = sizes
     assert scale == 0.5 and width == round(css_width * 0.5) and height == round(css_height * 0.5), sizes
+
+
+def test_page_says_which_output_cannot_send(tmp_path):
+    """An output whose name does not resolve keeps trying without stopping the daemon; the page's HUD says so."""
+    files = live_files()
+    daemon = DaemonProcess("-c", files["calibration"], "--rig", "none", "--stats", "frozen", "--osc-in",
+                           "127.0.0.1:0", "--ws", "127.0.0.1:0", "--osc-out", "engine-pc.invalid:9001")
+    replay = subprocess.Popen(streamer_command("replay", files["take"], "--to", daemon.osc_in, "--loop"),
+                              stderr=subprocess.DEVNULL, env=child_env())
+    errors = []
+    try:
+        with playwright.sync_playwright() as p:
+            context, page = open_page(p, tmp_path, f"http://{daemon.ws}/", 900, errors)
+            try:
+                page.wait_for_function("window.preview && preview.outputProblems.length > 0", timeout=20000)
+                page.wait_for_function("document.getElementById('hud').textContent.includes("
+                                       "'cannot send to engine-pc.invalid:9001')", timeout=5000)
+            finally:
+                context.close()
+    finally:
+        stop(replay, daemon)
+    assert errors == []

@@ -10,7 +10,7 @@
   // Everything the page knows, exposed for the curious (and for the browser test).
   const preview = {
     connected: false, hello: null, control: false,
-    framesReceived: 0, lastFrame: null, gaps: 0, daemonDropped: 0, rejected: 0,
+    framesReceived: 0, lastFrame: null, gaps: 0, daemonDropped: 0, rejected: 0, outputProblems: [],
     drawCount: 0, lastDrawnFrame: null, meshMotion: 0, lastError: null,
     missedFrames: [],   // the frame numbers missing from the stream (the first MISSED_KEPT of them)
     stats: { fps: 0, drawFps: 0, clockHz: 0, daemonMs: null, transportMs: null, renderScale: 1, drawMs: null,
@@ -650,6 +650,9 @@
       else if (m.type === "status") {
         preview.daemonDropped = m.dropped;
         preview.rejected = Object.values(m.status.rejected || {}).reduce((a, b) => a + b, 0);
+        // An output the daemon cannot send to now (a name that does not resolve, no route): said on the page, so
+        // whoever watches it sees why an engine gets nothing.
+        preview.outputProblems = (m.status.outputs || []).filter((o) => o.problem).map((o) => o.problem);
       } else if (m.type === "error") { message.textContent = m.problem; preview.lastError = m.problem; }
       else if (m.type === "unreadable") { preview.lastError = "unreadable message: " + m.problem; }
       else if (m.type === "ack" && m.request && m.request.type === "capture_neutral") {
@@ -690,6 +693,7 @@
       `to page ${s.transportMs === null ? "–" : s.transportMs.toFixed(1)} ms\n` +
       `drops: ${preview.gaps} missed, ${preview.daemonDropped} queue, ${preview.rejected} rejected input` +
       held() + lighter() +
+      (preview.outputProblems.length ? "\n" + preview.outputProblems.join("\n") : "") +
       (preview.lastError ? "\n" + preview.lastError : "");
   }, 250);
 
