@@ -3,7 +3,8 @@
 Input (what a mocap system sends to ``streamer serve``):
 
 * ``/mocap/frame``: ``i`` frame number, ``d`` or ``f`` time in seconds, then ``3 x K`` ``f`` (x, y, z of each
-  marker, NaN for a missing one), in the calibration's marker order, or in the order the sender declared last with
+  marker, NaN for a missing one; ``h`` or a whole ``f``/``d`` frame number and ``d`` coordinates are taken too), in
+  the calibration's marker order, or in the order the sender declared last with
 * ``/mocap/markers``: ``K`` ``s``, the sender's marker names. The daemon maps them to the calibration's by name;
   calibration markers the sender does not name are missing, names the calibration does not know are ignored.
 * Control: ``/streamer/rate f``, ``/streamer/rate/REGION f``, ``/streamer/neutral i`` and more, decoded by
@@ -371,19 +372,27 @@ class FrameDecoder:
         return tuple(m for m in self.markers if m not in named)
 
     def decode(self, message: OscMessage) -> DecodedFrame:
-        """Decode one ``/mocap/frame``; raises :class:`OscRejected`."""
+        """Decode one ``/mocap/frame``; raises :class:`OscRejected`. Besides the layout above it takes what other
+        senders make of it: the frame number as ``h`` (int64) or as a whole ``f``/``d`` (a sender whose values
+        are all floats, TouchDesigner's for one), and ``d`` coordinates."""
         types, address = message.types, message.address
-        if len(types) < 2 or types[0] != "i" or types[1] not in "df" or types[2:].strip("f"):
+        if len(types) < 2 or types[0] not in "ihfd" or types[1] not in "df" or types[2:].strip("fd"):
             raise OscRejected("bad_types", f"expected ',i(d|f)f...', got ',{types}'", address)
         n_floats = len(types) - 2
         if n_floats != self._n_floats:
             raise OscRejected("bad_count", f"expected {self._n_floats} coordinates "
                               f"({self._n_floats // 3} markers x 3), got {n_floats}", address)
         args = message.args
+        number = args[0]
+        if types[0] in "fd":
+            if not math.isfinite(number):
+                raise OscRejected("non_finite", f"frame number is {number}", address)
+            if number != int(number) or abs(number) > 2**63:
+                raise OscRejected("bad_value", f"frame number {number} is not a whole number", address)
         time = float(args[1])
         if not math.isfinite(time):
             raise OscRejected("non_finite", f"frame {args[0]}: time is {time}", address)
-        return self._finish(int(args[0]), time, np.array(args[2:], dtype=np.float64).reshape(-1, 3))
+        return self._finish(int(number), time, np.array(args[2:], dtype=np.float64).reshape(-1, 3))
 
     def _finish(self, number: int, time: float, coords: np.ndarray) -> DecodedFrame:
         """Missing markers as whole rows, Inf refused, mapped to the calibration's order. ``coords`` is owned."""

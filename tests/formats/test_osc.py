@@ -208,10 +208,27 @@ def test_markers_of_another_calibration_are_refused_and_change_nothing():
     assert info.value.reason == "bad_types"
 
 
+def test_frames_from_senders_of_floats_and_doubles_decode_as_the_typed_one():
+    # A sender whose values are all floats (TouchDesigner's) sends the frame number as f; others send d
+    # coordinates or an int64 number: the same frame.
+    decoder = osc.FrameDecoder(["a", "b"])
+    coords = (1.0, 2.0, 3.0, 4.0, float("nan"), 6.0)
+    expected = decoder.decode(osc.OscMessage("/mocap/frame", "idffffff", (7, 0.5) + coords))
+    for types, number in (("ffffffff", 7.0), ("dddddddd", 7.0), ("hdffffff", 7), ("idfdfdfd", 7)):
+        got = decoder.decode(osc.OscMessage("/mocap/frame", types, (number, 0.5) + coords))
+        assert got.number == 7 and isinstance(got.number, int) and got.time == 0.5, types
+        np.testing.assert_array_equal(got.positions, expected.positions)
+    datagram = osc.encode_message("/mocap/frame", "ffffffff", [7.0, 0.5, *coords])     # through the real parser
+    (message,) = osc.parse_datagram(datagram)
+    np.testing.assert_array_equal(decoder.decode(message).positions, expected.positions)
+
+
 @pytest.mark.parametrize("message, reason", [
     (osc.OscMessage("/mocap/frame", "idff", (1, 0.0, 1.0, 2.0)), "bad_count"),
     (osc.OscMessage("/mocap/frame", "idfffffff", (1, 0.0) + (1.0,) * 7), "bad_count"),
-    (osc.OscMessage("/mocap/frame", "ddffffff", (1.0, 0.0) + (1.0,) * 6), "bad_types"),
+    (osc.OscMessage("/mocap/frame", "ddffffff", (1.5, 0.0) + (1.0,) * 6), "bad_value"),
+    (osc.OscMessage("/mocap/frame", "ddffffff", (float("nan"), 0.0) + (1.0,) * 6), "non_finite"),
+    (osc.OscMessage("/mocap/frame", "sdffffff", ("1", 0.0) + (1.0,) * 6), "bad_types"),
     (osc.OscMessage("/mocap/frame", "iiffffff", (1, 0) + (1.0,) * 6), "bad_types"),
     (osc.OscMessage("/mocap/frame", "idffiffff"[:8], (1, 0.0, 1.0, 1.0, 1, 1.0, 1.0, 1.0)), "bad_types"),
     (osc.OscMessage("/mocap/frame", "idfffffs", (1, 0.0) + (1.0,) * 5 + ("x",)), "bad_types"),
