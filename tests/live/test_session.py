@@ -38,7 +38,7 @@ def test_every_bad_input_is_counted_and_the_good_frames_are_untouched(caplog):
         (encode_message("/mocap/frmae", "i", [21]), "unknown_address"),
         (encode_message("/foo", "", []), "unknown_address"),
         (frame_with(999_999, "id" + "f" * (3 * k - 1) + "s", coords[:-1] + ["x"]), "bad_types"),
-        (encode_message("/mocap/frame", "ff" + "f" * 3 * k, [1.0, 0.0] + coords), "bad_types"),
+        (encode_message("/mocap/frame", "sf" + "f" * 3 * k, ["1", 0.0] + coords), "bad_types"),
         (frame_with(999_999, "id" + "f" * (3 * k - 3), coords[:-3]), "bad_count"),  # one marker short
         (frame_with(999_999, "id" + "f" * (3 * k + 3), coords + [0, 0, 0]), "bad_count"),
         (encode_message("/mocap/frame", "id" + "f" * 3 * k, [999_999, math.nan] + coords), "non_finite"),
