@@ -542,3 +542,41 @@ def test_only_get_is_served():
     for answer in answers:
         head, _, body = answer.partition(b"\r\n\r\n")
         assert head.startswith(b"HTTP/1.1 405") and b"Allow: GET" in head and len(body) < 20, answer[:200]
+
+
+def test_stopping_with_a_slow_page_still_loading_logs_no_errors(caplog):
+    """A page that was still taking its face when the daemon stopped left its sends and reader to the loop's
+    shutdown, which logged "aclose(): asynchronous generator is already running" for each."""
+    import logging
+    import threading
+
+    caplog.set_level(logging.WARNING)
+    daemon = make_daemon(rig="streamer-face")
+    host, port = daemon.ws.rsplit(":", 1)
+    sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+    sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 8192)
+    sock.connect((host, int(port)))
+    sock.sendall((f"GET /stream HTTP/1.1\r\nHost: {daemon.ws}\r\nUpgrade: websocket\r\nConnection: Upgrade\r\n"
+                  "Sec-WebSocket-Key: dGhlIHNhbXBsZSBub25jZQ==\r\nSec-WebSocket-Version: 13\r\n\r\n").encode())
+    reading = threading.Event()
+    reading.set()
+
+    def slowly():
+        while reading.is_set():
+            try:
+                if not sock.recv(4096):
+                    return
+            except OSError:
+                return
+            time.sleep(0.05)
+
+    reader = threading.Thread(target=slowly, daemon=True)
+    reader.start()
+    try:
+        time.sleep(1.5)                        # its face's messages under way, far from all taken
+    finally:
+        daemon.stop()
+        reading.clear()
+        sock.close()
+    errors = [r for r in caplog.records if r.levelno >= logging.ERROR]
+    assert errors == [], [r.getMessage() for r in errors]

@@ -249,6 +249,14 @@ class WebServer:
                 await asyncio.wait_for(self._server.wait_closed(), timeout=0.5)
             except asyncio.TimeoutError:
                 log.warning("some WebSocket clients did not close in time")
+        # What is still running (a slow client's send, its reader) is cancelled and let finish here: left to the
+        # loop's shutdown, each of its suspended generators raised "aclose(): asynchronous generator is already
+        # running" into the log.
+        others = [task for task in asyncio.all_tasks() if task is not asyncio.current_task()]
+        for task in others:
+            task.cancel()
+        if others:
+            await asyncio.wait(others, timeout=0.5)
 
     # ------------------------------------------------------------------------------------------ the daemon's side
 
