@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 import importlib
 import logging
+import os
 import sys
 
 from streamer import __version__
@@ -51,7 +52,43 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+class _StdoutThatOutlivesItsReader:
+    """Standard output that, once its reader has gone (``streamer exaggerate A B C -o OUT | head -1``), drops what
+    is written to it instead of raising: the command's work (files written, a server serving) goes on to its end;
+    only its report goes nowhere."""
+
+    def __init__(self, stream):
+        self._stream = stream
+
+    def write(self, text):
+        try:
+            return self._stream.write(text)
+        except BrokenPipeError:
+            self._gone()
+            return len(text)
+
+    def flush(self):
+        try:
+            self._stream.flush()
+        except BrokenPipeError:
+            self._gone()
+
+    def _gone(self):
+        try:  # Python's own flush at exit would raise again on the old descriptor
+            os.dup2(os.open(os.devnull, os.O_WRONLY), self._stream.fileno())
+        except (OSError, ValueError):
+            pass
+        self._stream = open(os.devnull, "w")
+
+    def __getattr__(self, name):
+        return getattr(self._stream, name)
+
+
 def main(argv=None) -> int:
+    if sys.stderr is None:      # started with standard error closed (2>&-): what would go there goes nowhere
+        sys.stderr = open(os.devnull, "w")
+    if sys.stdout is not None and not isinstance(sys.stdout, _StdoutThatOutlivesItsReader):
+        sys.stdout = _StdoutThatOutlivesItsReader(sys.stdout)
     parser = build_parser()
     args = parser.parse_args(argv)
     level = logging.WARNING if args.quiet else (logging.DEBUG if args.verbose > 1 else logging.INFO)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
 import sys
 import time
 from pathlib import Path
@@ -15,17 +16,47 @@ log = logging.getLogger(__name__)
 
 def invoke(command: str, run) -> int:
     """``run()``'s exit status, with the package's own errors printed as one line: status 2 for bad usage, 1 for
-    bad input. Anything else is a bug and keeps its traceback."""
+    bad input. A file the command cannot write (a folder in the way, no permission, a full disk) is one line too,
+    status 1; standard output closed by its reader (``| head -1``) ends the command quietly, as other tools end.
+    Anything else is a bug and keeps its traceback."""
     try:
         return int(run() or 0)
     except UsageError as exc:
-        print(f"streamer {command}: error: {exc}", file=sys.stderr)
+        _say(f"streamer {command}: error: {exc}")
         return 2
     except (InputError, StreamerError) as exc:
-        print(f"streamer {command}: error: {exc}", file=sys.stderr)
+        _say(f"streamer {command}: error: {exc}")
         return 1
     except KeyboardInterrupt:
         return 130
+    except BrokenPipeError:
+        # Further writes to the closed pipe (and Python's own flush at exit) would raise again: send them nowhere.
+        try:
+            os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        except (OSError, AttributeError, ValueError):
+            pass
+        return 141  # 128 + SIGPIPE, what a shell reports for a command its pipe's reader left
+    except OSError as exc:
+        where = f"{exc.filename}: " if getattr(exc, "filename", None) else ""
+        _say(f"streamer {command}: error: {where}{exc.strerror or exc}")
+        return 1
+
+
+def _say(text: str) -> None:
+    """A line on standard error, if there is one (``2>&-`` closes it)."""
+    if sys.stderr is not None:
+        try:
+            print(text, file=sys.stderr)
+        except (OSError, ValueError):
+            pass
+
+
+def stderr_is_terminal() -> bool:
+    """Whether standard error is a terminal (False when it is closed: ``2>&-``)."""
+    try:
+        return sys.stderr is not None and sys.stderr.isatty()
+    except (OSError, ValueError):
+        return False
 
 
 def frame_range(text: str) -> tuple[int, int]:
@@ -114,7 +145,7 @@ class Progress:
         self.label = label
         self.total = total
         self.interval = interval
-        self.enabled = always or sys.stderr.isatty()
+        self.enabled = always or stderr_is_terminal()
         self._last = 0.0
 
     def __call__(self, step: int, value: float | None = None) -> None:

@@ -30,6 +30,13 @@ def write_atomically(path, data: bytes) -> None:
     path = Path(path)
     fd, temporary = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
+        # mkstemp makes the file 0600; the file written gets the mode a plain open() would give it (the umask's),
+        # or the mode of the file it replaces.
+        try:
+            mode = os.stat(path).st_mode & 0o7777
+        except OSError:
+            mode = 0o666 & ~_umask()
+        os.fchmod(fd, mode)
         with os.fdopen(fd, "wb") as fh:
             fh.write(data)
             fh.flush()
@@ -39,6 +46,12 @@ def write_atomically(path, data: bytes) -> None:
         Path(temporary).unlink(missing_ok=True)
         raise
     _sync_folder(path.parent)
+
+
+def _umask() -> int:
+    mask = os.umask(0)   # the only way to read it is to set it: set it straight back
+    os.umask(mask)
+    return mask
 
 
 def _sync_folder(folder: Path) -> None:

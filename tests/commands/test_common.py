@@ -1,0 +1,64 @@
+"""What every command shares (streamer/cli.py, streamer/commands/_common.py, the atomic writes): a closed standard
+output or standard error, the mode of the files written, a file that cannot be written."""
+
+from __future__ import annotations
+
+import os
+import stat
+import subprocess
+
+from live_helpers import child_env, streamer_command
+
+from streamer.formats._files import write_atomically
+
+
+def test_a_reader_that_leaves_does_not_stop_the_work(tmp_path):
+    """``streamer ... | head -1``: the command printed its first line, then died on BrokenPipeError with a
+    traceback (exit 1) and left the rest of its work undone. Now it finishes; only its report goes nowhere."""
+    out = tmp_path / "synth.c3d"
+    child = subprocess.Popen(streamer_command("synth", "--seconds", "1", "-o", str(out)), stdout=subprocess.PIPE,
+                             stderr=subprocess.PIPE, env=child_env(), cwd=tmp_path)
+    child.stdout.close()                        # the reader is gone before the command writes a line
+    _, err = child.communicate(timeout=120)
+    assert child.returncode == 0, err.decode()
+    assert b"Traceback" not in err and out.stat().st_size > 0
+
+
+def test_a_closed_standard_error_does_not_stop_the_work(tmp_path):
+    """``2>&-``: the progress check asked None whether it is a terminal, and the command failed, writing nothing."""
+    out = tmp_path / "synth.c3d"
+    result = subprocess.run(streamer_command("synth", "--seconds", "1", "-o", str(out)), stdout=subprocess.PIPE,
+                            env=child_env(), cwd=tmp_path, timeout=120, preexec_fn=lambda: os.close(2))
+    assert result.returncode == 0 and out.stat().st_size > 0
+
+
+def test_files_written_get_the_umasks_mode_or_keep_the_old_files(tmp_path):
+    """Written through a temporary file (mkstemp: mode 0600), every output was readable by its owner only, and a
+    file replaced lost its mode."""
+    old = os.umask(0o022)
+    try:
+        fresh = tmp_path / "fresh.bin"
+        write_atomically(fresh, b"x")
+        assert stat.S_IMODE(fresh.stat().st_mode) == 0o644
+        kept = tmp_path / "kept.bin"
+        kept.write_bytes(b"old")
+        kept.chmod(0o640)
+        write_atomically(kept, b"new")
+        assert stat.S_IMODE(kept.stat().st_mode) == 0o640 and kept.read_bytes() == b"new"
+    finally:
+        os.umask(old)
+
+
+def test_an_output_that_cannot_be_written_is_one_line(tmp_path):
+    """``report -o`` naming a file (its output is a folder) gave a FileExistsError traceback; any file a command
+    cannot write is now one line naming it, exit 1."""
+    from live_helpers import live_files
+
+    files = live_files()
+    taken = tmp_path / "taken.c3d"
+    taken.write_bytes(b"")
+    result = subprocess.run(streamer_command("report", str(files["take"]), "-c", str(files["calibration"]),
+                                             "--rates", "1.5", "-o", str(taken)),
+                            capture_output=True, text=True, env=child_env(), cwd=tmp_path, timeout=300)
+    assert result.returncode == 1 and "Traceback" not in result.stderr, result.stderr
+    assert "taken.c3d" in result.stderr.splitlines()[-1]
