@@ -42,6 +42,22 @@ def invoke(command: str, run) -> int:
         return 1
 
 
+def check_output_path(output, suffix: str, inputs=()) -> Path:
+    """``output`` as a path, refused (:class:`UsageError`) unless it ends in ``suffix`` and is none of ``inputs``:
+    a command that wrote its result over its own input (``calibrate take.c3d -o take.c3d``) destroyed the take."""
+    path = Path(output)
+    if path.suffix.lower() != suffix:
+        raise UsageError(f"-o {output}: the output must be a {suffix} file")
+    for given in inputs:
+        try:
+            same = path.resolve() == Path(given).resolve()
+        except OSError:
+            same = False
+        if same:
+            raise UsageError(f"-o {output} is one of the inputs: it would be overwritten")
+    return path
+
+
 def _say(text: str) -> None:
     """A line on standard error, if there is one (``2>&-`` closes it)."""
     if sys.stderr is not None:

@@ -11,7 +11,7 @@ from __future__ import annotations
 import json
 import sys
 
-from streamer.commands._common import Progress, existing_file, frame_range, regions_for
+from streamer.commands._common import Progress, check_output_path, existing_file, frame_range, regions_for
 from streamer.core.adaptation import DEFAULT_ROUNDS, DEFAULT_STRENGTH
 from streamer.core.calibration import calibrate
 from streamer.core.methods import DEFAULT_METHOD, METHODS
@@ -64,6 +64,7 @@ class RigFitProgress(Progress):
 
 
 def run(args) -> int:
+    check_output_path(args.output, ".npz", args.takes)
     takes = []
     for path in args.takes:
         take = read_take(path)

@@ -23,7 +23,7 @@ import json
 import sys
 import time
 
-from streamer.commands._common import existing_file, frame_range
+from streamer.commands._common import check_output_path, existing_file, frame_range
 from streamer.core.adaptation import performer_rig
 from streamer.core.intact import IntactSolver
 from streamer.core.solve import ContractionSolver
@@ -53,6 +53,7 @@ def add_arguments(p):
 
 
 def run(args) -> int:
+    check_output_path(args.output, ".csv", (args.take, args.calibration))
     take = read_take(args.take)
     cal = load_calibration(args.calibration)
     rig, rig_fit = performer_rig(load_rig(args.rig), cal.rig_adaptation)

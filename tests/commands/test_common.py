@@ -6,6 +6,7 @@ from __future__ import annotations
 import os
 import stat
 import subprocess
+from pathlib import Path
 
 from live_helpers import child_env, streamer_command
 
@@ -62,3 +63,28 @@ def test_an_output_that_cannot_be_written_is_one_line(tmp_path):
                             capture_output=True, text=True, env=child_env(), cwd=tmp_path, timeout=300)
     assert result.returncode == 1 and "Traceback" not in result.stderr, result.stderr
     assert "taken.c3d" in result.stderr.splitlines()[-1]
+
+
+def test_calibrate_and_solve_never_write_over_their_input(tmp_path):
+    """``calibrate victim.c3d -o victim.c3d`` wrote a calibration (a zip) over the take; ``solve`` a CSV over its
+    take. The output must have the command's own extension and be none of the inputs."""
+    import shutil
+
+    from live_helpers import live_files
+
+    files = live_files()
+    victim = tmp_path / "victim.c3d"
+    shutil.copy(Path(__file__).resolve().parents[1] / "data" / "animface" / "JawMoCap.c3d", victim)
+    before = victim.read_bytes()
+    for args in (("calibrate", str(victim), "-o", str(victim)),
+                 ("calibrate", str(victim), "-o", str(tmp_path / "c.txt")),
+                 ("solve", str(victim), "-c", str(files["calibration"]), "-o", str(victim))):
+        result = subprocess.run(streamer_command(*args), capture_output=True, text=True, env=child_env(),
+                                cwd=tmp_path, timeout=120)
+        assert result.returncode == 2 and "Traceback" not in result.stderr, (args, result.stderr)
+    assert victim.read_bytes() == before
+    csv = tmp_path / "victim.csv"
+    csv.write_text("frame,time\n")
+    result = subprocess.run(streamer_command("solve", str(csv), "-c", str(files["calibration"]), "-o", str(csv)),
+                            capture_output=True, text=True, env=child_env(), cwd=tmp_path, timeout=120)
+    assert result.returncode == 2 and "one of the inputs" in result.stderr and csv.read_text() == "frame,time\n"
