@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import signal
 import time
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
@@ -72,7 +73,11 @@ def run(args) -> int:
             print(json.dumps(exaggerate_file(take, args.calibration, output, *options)), flush=True)
         return 0
     failures = []
-    with ProcessPoolExecutor(max_workers=jobs) as pool:
+    # The workers leave Ctrl-C to this process (else each prints its own traceback), which cancels the takes not
+    # started yet and lets the ones under way finish (each is written whole, atomically): a Ctrl-C once let every
+    # queued take be written before the command ended.
+    pool = ProcessPoolExecutor(max_workers=jobs, initializer=_ignore_interrupts)
+    try:
         futures = [pool.submit(_job, take, args.calibration, output, *options) for take, output in zip(takes, outputs)]
         for future in futures:
             summary, problem = future.result()
@@ -80,11 +85,19 @@ def run(args) -> int:
                 print(json.dumps(summary), flush=True)
             else:
                 failures.append(problem)
+    except BaseException:
+        pool.shutdown(cancel_futures=True)
+        raise
+    pool.shutdown()
     if failures:
         # The other takes are written; the error names the first failure (and how many there were).
         more = f" (and {len(failures) - 1} more)" if len(failures) > 1 else ""
         raise InputError(f"{failures[0]}{more}")
     return 0
+
+
+def _ignore_interrupts() -> None:
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
 
 
 def _job(*args):

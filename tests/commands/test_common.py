@@ -88,3 +88,34 @@ def test_calibrate_and_solve_never_write_over_their_input(tmp_path):
     result = subprocess.run(streamer_command("solve", str(csv), "-c", str(files["calibration"]), "-o", str(csv)),
                             capture_output=True, text=True, env=child_env(), cwd=tmp_path, timeout=120)
     assert result.returncode == 2 and "one of the inputs" in result.stderr and csv.read_text() == "frame,time\n"
+
+
+def test_ctrl_c_during_exaggerate_jobs_stops_the_queued_takes(tmp_path):
+    """Ctrl-C during ``exaggerate A B ... --jobs 2`` once let every queued take be written before the command
+    ended (28 of 30 after the interrupt). Now the takes not started are dropped, the ones under way finish whole."""
+    import shutil
+    import signal
+    import time
+
+    from live_helpers import live_files
+
+    files = live_files()
+    source = Path(__file__).resolve().parents[1] / "data" / "animface" / "JawMoCap.c3d"
+    takes = []
+    for k in range(40):
+        take = tmp_path / f"take{k:02d}.c3d"
+        shutil.copy(source, take)
+        takes.append(str(take))
+    out = tmp_path / "out"
+    child = subprocess.Popen(streamer_command("exaggerate", *takes, "-c", str(files["calibration"]), "-o", str(out),
+                                              "--jobs", "2"), stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                             env=child_env(), cwd=tmp_path)
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline and len(list(out.glob("*.c3d"))) < 2:
+        time.sleep(0.05)
+    child.send_signal(signal.SIGINT)
+    _, err = child.communicate(timeout=60)
+    written = sorted(out.glob("*.c3d"))
+    assert child.returncode == 130, err.decode()
+    assert 2 <= len(written) <= 10, len(written)                 # those done or under way, not the queue
+    assert b"Traceback" not in err and not list(out.glob(".*.tmp"))
