@@ -34,13 +34,15 @@ def add_arguments(parser) -> None:
 def messages(args) -> list[tuple[str, list]]:
     """(address, arguments) of every request asked for, in order."""
     from streamer.commands.serve import _pairs
+    from streamer.core.pipeline import check_rate
 
     prefix = "/streamer" + (f"/{args.performer}" if args.performer else "")
     out = []
+    # Checked as the daemon checks them, so that a value it would refuse is an error here, not "sent".
     if args.rate is not None:
-        out.append((f"{prefix}/rate", [float(args.rate)]))
+        out.append((f"{prefix}/rate", [check_rate(args.rate, "--rate")]))
     for region, value in (_pairs(args.region_rate, "--region-rate") or {}).items():
-        out.append((f"{prefix}/rate/{region}", [value]))
+        out.append((f"{prefix}/rate/{region}", [check_rate(value, f"--region-rate {region}")]))
     if args.neutral is not None:
         if args.neutral < 1:
             raise UsageError("--neutral takes a positive number of frames")
@@ -65,8 +67,13 @@ def run(args) -> int:
     from streamer.live.config import parse_hostport
 
     host, port = parse_hostport(args.daemon, "daemon")
+    if port == 0:
+        raise UsageError(f"daemon {args.daemon!r}: port 0 is no daemon's; give its --osc-in port")
     requests = messages(args)
-    client = SimpleUDPClient(host, port)
+    try:
+        client = SimpleUDPClient(host, port)
+    except OSError as exc:   # a name that does not resolve (socket.gaierror is an OSError)
+        raise UsageError(f"daemon {args.daemon!r}: {exc.strerror or exc}") from None
     for address, values in requests:
         client.send_message(address, values)
         shown = values[:-1] if args.token else values  # the token is not for the terminal's scrollback

@@ -26,7 +26,10 @@ def test_control_sets_rates_and_starts_a_neutral_capture():
         state = wait_for(lambda: (s := daemon.status()["state"])["capturing_neutral"] and s, 10,
                          what="the requests to apply")
         assert state["rate"] == 1.25 and state["region_rates"] == {"mouth": pytest.approx(1.6)}  # (OSC's float32)
-        result = control(address, "--rate", "9")   # out of range: refused by the daemon, counted
+        result = control(address, "--rate", "9")   # out of range: refused here, as the daemon would refuse it
+        assert result.returncode == 2 and "rate must be between" in result.stderr and not result.stdout
+        from pythonosc.udp_client import SimpleUDPClient
+        SimpleUDPClient(*daemon.osc_in).send_message("/streamer/rate", 9.0)    # sent anyway: the daemon refuses it
         wait_for(lambda: daemon.status()["rejected"].get("bad_control") == 1, 10, what="the refusal")
     finally:
         daemon.stop()
@@ -35,5 +38,11 @@ def test_control_sets_rates_and_starts_a_neutral_capture():
 def test_control_needs_something_to_send():
     result = control("127.0.0.1:9")
     assert result.returncode == 2 and "nothing to send" in result.stderr
+    for args, says in ((("no.such.invalid:9000", "--rate", "1.2"), "no.such.invalid"),   # a traceback before
+                       (("127.0.0.1:0", "--rate", "1.2"), "port 0"),
+                       (("127.0.0.1:9", "--rate", "nan"), "rate must be"),
+                       (("127.0.0.1:9", "--region-rate", "mouth=7"), "mouth")):
+        result = control(*args)
+        assert result.returncode == 2 and says in result.stderr and "Traceback" not in result.stderr, result.stderr
     result = control("127.0.0.1:9", "--output", "osc x=maybe")
     assert result.returncode == 2 and "NAME=on" in result.stderr
