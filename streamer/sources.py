@@ -176,12 +176,14 @@ class UdpSender:
         family, _, _, _, self.address = infos[0]
         self.sock = socket.socket(family, socket.SOCK_DGRAM)
         self.errors = 0
+        self.last_error: str | None = None
 
     def __call__(self, datagram: bytes) -> None:
         try:
             self.sock.sendto(datagram, self.address)
-        except OSError:
+        except OSError as exc:
             self.errors += 1  # nobody listening yet is normal for a replay; the receiver may start later
+            self.last_error = exc.strerror or str(exc)
 
     def close(self):
         self.sock.close()

@@ -37,6 +37,15 @@ def add_arguments(parser) -> None:
 
 
 def run(args) -> int:
+    from streamer.core.take import unit_scale
+    from streamer.errors import UsageError
+
+    # Checked before anything is recorded: a unit the take cannot have was found only at the end, the session's
+    # frames left in a spool file.
+    unit_scale(args.units, "mm")
+    for name, value in (("--frames", args.frames), ("--seconds", args.seconds), ("--idle", args.idle)):
+        if value is not None and not value > 0:
+            raise UsageError(f"{name} must be above 0, got {value}")
     text = str(args.source)
     if text.startswith(("natnet://", "qtm://")):
         import asyncio
@@ -65,6 +74,8 @@ async def _record_capture(args) -> int:
     loop = asyncio.get_running_loop()
 
     def on_frame(frame, arrival_ns):
+        if args.frames is not None and state["frames"] >= args.frames:
+            return  # --frames N: exactly N, though the source delivers more before the recording stops
         takes.add(frame)
         state["frames"] += 1
         state["last"] = loop.time()
@@ -142,6 +153,8 @@ def _record_osc(args) -> int:
                 for kind, number, t, values in frames:
                     if kind != "markers":
                         continue
+                    if args.frames is not None and recorder is not None and recorder.frames >= args.frames:
+                        break
                     if recorder is None:
                         names = assembler.marker_names or tuple(f"M{i + 1}" for i in range(len(values)))
                         recorder = Recorder(args.output, names, args.units)

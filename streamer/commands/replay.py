@@ -56,6 +56,7 @@ def run(args) -> int:
 
 
 def _run_osc(args) -> int:
+    from streamer.errors import UsageError
     from streamer.formats.takes import read_take
     from streamer.sources import Replayer, ReplaySchedule, UdpSender, parse_hostport
 
@@ -65,6 +66,8 @@ def _run_osc(args) -> int:
     if args.start:
         take = take.slice(args.start, take.n_frames)
     host, port = parse_hostport(args.to, "--to")
+    if port == 0:
+        raise UsageError(f"--to {args.to}: port 0 is nobody's; give the daemon's --osc-in port")
     schedule = ReplaySchedule(take, speed=args.speed, loop=args.loop)
     sender = UdpSender(host, port)
     stopping = []
@@ -76,6 +79,9 @@ def _run_osc(args) -> int:
     sent = replayer.run(max_frames=args.frames, stop=lambda: bool(stopping))
     sender.close()
     log.info("sent %d frames%s", sent, f" ({replayer.shifts} schedule shifts after stalls)" if replayer.shifts else "")
+    if sender.errors:
+        # Nobody listening yet is normal for a replay (the receiver may start later): said, not an error.
+        log.warning("%d of them could not be sent (%s)", sender.errors, sender.last_error)
     return 0
 
 
@@ -109,6 +115,8 @@ async def _run_server(args) -> int:
     performers = source_takes(performers, args.protocol, args.units, args.axes)
     frames = ReplayFrames(performers, loop=args.loop)
     host, port = parse_hostport(args.serve, "--serve")
+    if args.protocol == "natnet" and port == 65535:
+        raise UsageError(f"--serve {args.serve}: NatNet serves on the port and the next one; 65535 has none after it")
     if args.protocol == "natnet":
         version = tuple(int(p) for p in args.natnet_version.split(".")) + (0, 0)
         server = NatNetReplayServer(frames, host, port, version=version, speed=args.speed,

@@ -75,3 +75,28 @@ def test_replay_refuses_bad_combinations(takes):
     result = subprocess.run(streamer_command("record", "--from", "natnet://127.0.0.1:9?group=1", "-o", "x.c3d"),
                             capture_output=True, text=True, env=child_env(), timeout=30)
     assert result.returncode == 2 and "unknown option" in result.stderr
+
+
+def test_record_takes_exactly_the_frames_asked_and_checks_its_options_first(takes, tmp_path):
+    """``--frames 60`` wrote 62 frames (those the source delivered before it stopped); ``--units parsecs`` was
+    refused only after the whole session, its frames left in a spool; ``--frames -1`` recorded one frame."""
+    replay, port = start_replay("natnet", takes["paths"][:1])
+    try:
+        result = record(f"natnet://127.0.0.1:{port}", tmp_path / "sixty.c3d", "--frames", "60")
+        assert result.returncode == 0, result.stderr
+    finally:
+        replay.kill()
+        replay.wait(30)
+    assert read_take(tmp_path / "sixty.c3d").n_frames == 60
+    for extra, says in ((("--units", "parsecs"), "unknown length unit"), (("--frames", "-1"), "--frames must be"),
+                        (("--seconds", "0"), "--seconds must be")):
+        result = subprocess.run(streamer_command("record", "--from", "127.0.0.1:0", "-o", str(tmp_path / "x.c3d"),
+                                                 *extra), capture_output=True, text=True, env=child_env(), timeout=30)
+        assert result.returncode == 2 and says in result.stderr, result.stderr
+    result = subprocess.run(streamer_command("replay", str(takes["paths"][0]), "--to", "127.0.0.1:0"),
+                            capture_output=True, text=True, env=child_env(), timeout=30)
+    assert result.returncode == 2 and "port 0" in result.stderr
+    result = subprocess.run(streamer_command("replay", *map(str, takes["paths"]), "--as", "natnet", "--serve",
+                                             "127.0.0.1:65535"), capture_output=True, text=True, env=child_env(),
+                            timeout=30)
+    assert result.returncode == 2 and "Traceback" not in result.stderr and "65535" in result.stderr
