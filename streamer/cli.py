@@ -85,15 +85,20 @@ class _StdoutThatOutlivesItsReader:
 
 
 def main(argv=None) -> int:
+    streams = sys.stdout, sys.stderr
     if sys.stderr is None:      # started with standard error closed (2>&-): what would go there goes nowhere
         sys.stderr = open(os.devnull, "w")
     if sys.stdout is not None and not isinstance(sys.stdout, _StdoutThatOutlivesItsReader):
         sys.stdout = _StdoutThatOutlivesItsReader(sys.stdout)
-    parser = build_parser()
-    args = parser.parse_args(argv)
-    level = logging.WARNING if args.quiet else (logging.DEBUG if args.verbose > 1 else logging.INFO)
-    logging.basicConfig(level=level, format="%(asctime)s %(levelname)s %(name)s: %(message)s", stream=sys.stderr)
-    if not getattr(args, "_run", None):
-        parser.print_help()
-        return 2
-    return invoke(args.command, lambda: args._run(args))
+    try:
+        parser = build_parser()
+        args = parser.parse_args(argv)
+        level = logging.WARNING if args.quiet else (logging.DEBUG if args.verbose > 1 else logging.INFO)
+        logging.basicConfig(level=level, format="%(asctime)s %(levelname)s %(name)s: %(message)s",
+                            stream=sys.stderr)
+        if not getattr(args, "_run", None):
+            parser.print_help()
+            return 2
+        return invoke(args.command, lambda: args._run(args))
+    finally:
+        sys.stdout, sys.stderr = streams   # a caller in the same process (a test, a script) gets its own back

@@ -11,6 +11,7 @@ from streamer.errors import UsageError
 from streamer.formats.takes import write_take
 from streamer.formats.truth import write_truth
 from streamer.rigs import DEFAULT_RIG, load_rig
+from streamer.sinks import check_record_path
 
 NAME = "synth"
 HELP = ("synthesise a performance on a rig (six expressions with attack/sustain/relaxation, every channel "
@@ -35,8 +36,11 @@ def add_arguments(p):
 
 def run(args) -> int:
     rig = load_rig(args.rig)
-    if args.head_motion < 0:
-        raise UsageError("--head-motion must not be negative")
+    if not args.head_motion >= 0 or not np.isfinite(args.head_motion):
+        raise UsageError(f"--head-motion must be a finite number, not negative, got {args.head_motion}")
+    check_record_path(args.output)
+    if args.truth:   # checked before the take is written: a bad truth path left the take without its truth
+        check_record_path(args.truth, check_format=False)
     config = SynthConfig(seconds=args.seconds, fps=args.fps, seed=args.seed, noise_mm=args.noise,
                          gaps_per_marker_minute=args.gaps,
                          head_rotation_deg=SynthConfig.head_rotation_deg * args.head_motion,

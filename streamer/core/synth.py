@@ -61,8 +61,18 @@ class SynthConfig:
             raise UsageError(f"seconds and fps must be positive, got {self.seconds} and {self.fps}")
         if self.seconds * self.fps < 2:
             raise UsageError("a synthetic take needs at least two frames")
-        if self.noise_mm < 0 or self.gaps_per_marker_minute < 0:
-            raise UsageError("noise and gap rate must not be negative")
+        if self.seconds * self.fps > MAX_FRAMES:
+            raise UsageError(f"a synthetic take holds at most {MAX_FRAMES:,} frames (an hour at 240 Hz), "
+                             f"got {self.seconds * self.fps:,.0f}")
+        # (not x >= 0 is True for NaN too: a NaN noise or head motion made every marker NaN)
+        for name in ("noise_mm", "gaps_per_marker_minute", "head_rotation_deg", "head_translation_mm"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value >= 0):
+                raise UsageError(f"{name} must be a finite number, not negative, got {value}")
+
+
+#: The longest synthetic take, in frames (an hour at 240 Hz): a longer one would not fit in memory.
+MAX_FRAMES = 864_000
 
 
 @dataclass(frozen=True, eq=False)

@@ -68,3 +68,13 @@ def test_synth_errors_are_one_line(tmp_path, capsys):
     assert "error" in capsys.readouterr().err
     assert cli.main(["synth", "--rig", str(tmp_path / "nowhere"), "-o", str(tmp_path / "x.c3d")]) == 1
     assert cli.main(["synth", "-o", str(tmp_path / "x.unknown")]) == 2
+    # a NaN (which no "not negative" check caught) made every marker NaN; a take too long for memory was a
+    # MemoryError traceback; a truth path in no folder was found only after the take was written
+    for args, says in ((["--seconds", "2", "--head-motion", "nan"], "--head-motion"),
+                       (["--seconds", "2", "--noise", "nan"], "noise_mm"),
+                       (["--seconds", "1e9"], "at most 864,000 frames"),
+                       (["--seconds", "2", "--truth", str(tmp_path / "nodir" / "t.npz")], "does not exist")):
+        capsys.readouterr()
+        assert cli.main(["synth", *args, "-o", str(tmp_path / "y.c3d")]) == 2, args
+        assert says in capsys.readouterr().err, args
+    assert not (tmp_path / "y.c3d").exists()
