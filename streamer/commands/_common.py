@@ -97,15 +97,20 @@ def rate_list(text: str) -> list[float]:
     return values
 
 
-def region_rate(text: str) -> tuple[str, float]:
-    """``REGION=THETA``."""
+def region_rate(text: str, form: str = "REGION=THETA") -> tuple[str, float]:
+    """``REGION=THETA`` (or, for ``form``, another ``NAME=NUMBER``)."""
     name, sep, value = text.partition("=")
     try:
         if not sep or not name:
             raise ValueError
         return name.strip(), float(value)
     except ValueError:
-        raise argparse.ArgumentTypeError(f"expected REGION=THETA, got {text!r}") from None
+        raise argparse.ArgumentTypeError(f"expected {form}, got {text!r}") from None
+
+
+def param_value(text: str) -> tuple[str, float]:
+    """``NAME=VALUE``, a method parameter."""
+    return region_rate(text, "NAME=VALUE (a method parameter and a number)")
 
 
 def existing_file(text: str) -> Path:

@@ -15,6 +15,7 @@ from streamer.commands._common import Progress, check_output_path, existing_file
 from streamer.core.adaptation import DEFAULT_ROUNDS, DEFAULT_STRENGTH
 from streamer.core.calibration import calibrate
 from streamer.core.methods import DEFAULT_METHOD, METHODS
+from streamer.errors import UsageError
 from streamer.formats.calibration import save_calibration
 from streamer.formats.takes import read_take
 from streamer.rigs import load_rig
@@ -65,6 +66,10 @@ class RigFitProgress(Progress):
 
 def run(args) -> int:
     check_output_path(args.output, ".npz", args.takes)
+    if args.iterations < 1:   # 0 wrote an unfitted basis
+        raise UsageError(f"--iterations must be at least 1, got {args.iterations}")
+    if not args.tol >= 0:
+        raise UsageError(f"--tol must not be negative, got {args.tol}")
     takes = []
     for path in args.takes:
         take = read_take(path)

@@ -58,7 +58,9 @@ def run(args) -> int:
     rates = args.rates
     window = args.neutral
     calibration_window = args.calibration_neutral
-    methods = [m.strip() for m in args.methods.split(",") if m.strip()] if args.methods else list(METHODS)
+    methods = [m.strip() for m in args.methods.split(",") if m.strip()] if args.methods is not None else list(METHODS)
+    if not methods:
+        raise UsageError("--methods names no method")
     unknown = [m for m in methods if m not in METHODS]
     if unknown:
         raise UsageError(f"unknown methods: {', '.join(unknown)}; known: {', '.join(METHODS)}")

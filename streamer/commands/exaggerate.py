@@ -9,7 +9,7 @@ import time
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
-from streamer.commands._common import existing_file, frame_range, region_rate
+from streamer.commands._common import existing_file, frame_range, param_value, region_rate
 from streamer.core.pipeline import exaggerate_take
 from streamer.errors import InputError, StreamerError, UsageError
 from streamer.formats.calibration import load_calibration
@@ -32,7 +32,7 @@ def add_arguments(p):
     p.add_argument("--neutral", type=frame_range, help="re-capture the neutral pose from frames START:END of this take")
     p.add_argument("--stats", choices=("frozen", "running"), default="frozen", help="weight statistics (default frozen)")
     p.add_argument("--fill-gaps", action="store_true", help="fill missing markers from the basis instead of leaving them missing")
-    p.add_argument("--param", action="append", default=[], type=region_rate, metavar="NAME=VALUE",
+    p.add_argument("--param", action="append", default=[], type=param_value, metavar="NAME=VALUE",
                    help="override a method parameter (e.g. full_at=0.6)")
 
 
@@ -90,9 +90,11 @@ def run(args) -> int:
         raise
     pool.shutdown()
     if failures:
-        # The other takes are written; the error names the first failure (and how many there were).
+        # The other takes are written; the error names the first failure (and how many there were), and is a usage
+        # error (status 2) if that one was, as it is without --jobs.
         more = f" (and {len(failures) - 1} more)" if len(failures) > 1 else ""
-        raise InputError(f"{failures[0]}{more}")
+        usage, problem = failures[0]
+        raise (UsageError if usage else InputError)(f"{problem}{more}")
     return 0
 
 
@@ -106,4 +108,4 @@ def _job(*args):
     try:
         return exaggerate_file(*args), None
     except StreamerError as exc:
-        return None, str(exc)
+        return None, (isinstance(exc, UsageError), str(exc))

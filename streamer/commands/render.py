@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import json
 import logging
+import math
 import re
 import time
 from pathlib import Path
@@ -171,7 +172,7 @@ def load_source_take(args, rigs):
     """(take, calibration, label, expression frames or None) for a TAKE or --synth."""
     expression_frames = None
     if args.synth:
-        config = SynthConfig(seed=args.seed, **({"seconds": args.seconds} if args.seconds else {}))
+        config = SynthConfig(seed=args.seed, **({"seconds": args.seconds} if args.seconds is not None else {}))
         synth = synthesize(rigs[0], config)
         take = synth.take(rigs[0].units, f"streamer synth --rig {rigs[0].name} --seed {args.seed}")
         label = f"synth (seed {args.seed})"
@@ -291,6 +292,9 @@ def _check_output(args, mode):
 
 
 def run(args) -> int:
+    # (0 was taken as "not given", the source's rate used; -3 refused only when the video was written)
+    if args.fps is not None and not (math.isfinite(args.fps) and args.fps > 0):
+        raise UsageError(f"--fps must be a positive number, got {args.fps}")
     sources = [s for s, on in (("take", args.take), ("synth", args.synth), ("contractions", args.contractions),
                                ("preset", args.preset)) if on]
     rigs = load_rigs(args.rig)

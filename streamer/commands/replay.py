@@ -44,6 +44,10 @@ def add_arguments(parser) -> None:
 def run(args) -> int:
     from streamer.errors import UsageError
 
+    if args.start < 0:   # -3 played the last three frames
+        raise UsageError(f"--start must not be negative, got {args.start}")
+    if args.frames is not None and args.frames < 1:
+        raise UsageError(f"--frames must be at least 1, got {args.frames}")
     if args.protocol == "osc":
         if len(args.takes) != 1:
             raise UsageError("OSC replay plays one take (several takes need --as natnet or --as qtm)")

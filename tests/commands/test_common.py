@@ -119,3 +119,31 @@ def test_ctrl_c_during_exaggerate_jobs_stops_the_queued_takes(tmp_path):
     assert child.returncode == 130, err.decode()
     assert 2 <= len(written) <= 10, len(written)                 # those done or under way, not the queue
     assert b"Traceback" not in err and not list(out.glob(".*.tmp"))
+
+
+def test_options_a_command_would_misread_are_refused_in_one_line(tmp_path):
+    """Values that were taken as something else (render --fps 0 as "not given", replay --start -3 as the last
+    three frames, calibrate --iterations 0 as an unfitted basis, compare --methods "" as every method) or refused
+    with the wrong words (--param full_at=abc: "expected REGION=THETA") or status (exaggerate --jobs 2 with an
+    unknown region: 1, against 2 without --jobs)."""
+    from live_helpers import live_files
+
+    files = live_files()
+    take = str(Path(__file__).resolve().parents[1] / "data" / "animface" / "JawMoCap.c3d")
+    cases = [
+        (("render", "--synth", "--frame", "0", "--fps", "0", "-o", str(tmp_path / "f.png")), "--fps must be"),
+        (("replay", take, "--to", "127.0.0.1:9", "--start", "-3"), "--start must not be negative"),
+        (("replay", take, "--to", "127.0.0.1:9", "--frames", "0"), "--frames must be"),
+        (("calibrate", take, "-o", str(tmp_path / "c.npz"), "--iterations", "0"), "--iterations must be"),
+        (("calibrate", take, "-o", str(tmp_path / "c.npz"), "--tol", "-1"), "--tol must not"),
+        (("compare", take, "--methods", "", "-o", str(tmp_path / "cmp")), "names no method"),
+        (("exaggerate", take, "-c", str(files["calibration"]), "-o", str(tmp_path / "e.c3d"), "--param",
+          "full_at=abc"), "NAME=VALUE"),
+        (("exaggerate", take, take.replace("JawMoCap", "CheeksMoCap"), "-c", str(files["calibration"]), "-o",
+          str(tmp_path / "jobs"), "--jobs", "2", "--region-rate", "nosuch=1"), "unknown region"),
+    ]
+    for args, says in cases:
+        result = subprocess.run(streamer_command(*args), capture_output=True, text=True, env=child_env(),
+                                cwd=tmp_path, timeout=300)
+        assert result.returncode == 2 and says in result.stderr and "Traceback" not in result.stderr, \
+            (args, result.returncode, result.stderr[-500:])
