@@ -58,6 +58,15 @@ def check_output_path(output, suffix: str, inputs=()) -> Path:
     return path
 
 
+def check_output_folder(output) -> Path:
+    """``output`` as a folder to write into, refused (:class:`UsageError`) before any work when a file is in its
+    place (the report, written after the whole evaluation, then failed on it)."""
+    path = Path(output)
+    if path.exists() and not path.is_dir():
+        raise UsageError(f"-o {output}: a file is there; the output is a folder")
+    return path
+
+
 def _say(text: str) -> None:
     """A line on standard error, if there is one (``2>&-`` closes it)."""
     if sys.stderr is not None:

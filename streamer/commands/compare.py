@@ -49,7 +49,10 @@ def _timed_calibration(takes, method, args, neutral):
 
 
 def run(args) -> int:
+    from streamer.commands._common import check_output_folder
     from streamer.core.calibration import auto_neutral_window
+
+    check_output_folder(args.output)
     from streamer.core.methods import METHODS
     from streamer.errors import UsageError
     from streamer.formats.takes import read_take

@@ -59,7 +59,9 @@ def run_step(argv: list[str]) -> int:
 
 
 def run(args) -> int:
-    Path(args.output).mkdir(parents=True, exist_ok=True)
+    from streamer.commands._common import check_output_folder
+
+    check_output_folder(args.output).mkdir(parents=True, exist_ok=True)
     started = time.monotonic()
     for argv in steps(args):
         print(f"\n$ streamer {shlex.join(argv)}", flush=True)

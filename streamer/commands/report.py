@@ -32,7 +32,10 @@ def add_arguments(parser) -> None:
 
 
 def run(args) -> int:
+    from streamer.commands._common import check_output_folder
     from streamer.formats.calibration import load_calibration
+
+    check_output_folder(args.output)
     from streamer.formats.takes import read_take
     from streamer.report import evaluate, parse_lips, write_report
 

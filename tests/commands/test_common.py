@@ -51,18 +51,23 @@ def test_files_written_get_the_umasks_mode_or_keep_the_old_files(tmp_path):
 
 
 def test_an_output_that_cannot_be_written_is_one_line(tmp_path):
-    """``report -o`` naming a file (its output is a folder) gave a FileExistsError traceback; any file a command
-    cannot write is now one line naming it, exit 1."""
+    """``report -o`` naming a file (its output is a folder) gave a FileExistsError traceback after the whole
+    evaluation: now refused before any work, status 2. A file inside it that cannot be written (a folder in the
+    way of report.md) gave an IsADirectoryError traceback: any file a command cannot write is one line naming it,
+    status 1."""
     from live_helpers import live_files
 
     files = live_files()
     taken = tmp_path / "taken.c3d"
     taken.write_bytes(b"")
-    result = subprocess.run(streamer_command("report", str(files["take"]), "-c", str(files["calibration"]),
-                                             "--rates", "1.5", "-o", str(taken)),
-                            capture_output=True, text=True, env=child_env(), cwd=tmp_path, timeout=300)
-    assert result.returncode == 1 and "Traceback" not in result.stderr, result.stderr
-    assert "taken.c3d" in result.stderr.splitlines()[-1]
+    blocked = tmp_path / "rep"
+    (blocked / "report.md").mkdir(parents=True)
+    for output, status, says in ((taken, 2, "a file is there"), (blocked, 1, "report.md")):
+        result = subprocess.run(streamer_command("report", str(files["take"]), "-c", str(files["calibration"]),
+                                                 "--rates", "1.5", "-o", str(output)),
+                                capture_output=True, text=True, env=child_env(), cwd=tmp_path, timeout=300)
+        assert result.returncode == status and "Traceback" not in result.stderr, result.stderr
+        assert says in result.stderr.splitlines()[-1], result.stderr
 
 
 def test_calibrate_and_solve_never_write_over_their_input(tmp_path):
