@@ -9,7 +9,7 @@ import time
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
-from streamer.commands._common import existing_file, frame_range, param_value, region_rate
+from streamer.commands._common import Progress, existing_file, frame_range, param_value, region_rate
 from streamer.core.pipeline import exaggerate_take
 from streamer.errors import InputError, StreamerError, UsageError
 from streamer.formats.calibration import load_calibration
@@ -37,14 +37,18 @@ def add_arguments(p):
 
 
 def exaggerate_file(take_path, calibration_path, output_path, rate, region_rates, neutral, stats, fill_gaps,
-                    params) -> dict:
+                    params, show_progress: bool = False) -> dict:
     """One take, file to file: the unit of work ``--jobs`` spreads over processes (and what an engine such as Ray or
-    Dask would map over a take library). Returns the summary line's fields."""
+    Dask would map over a take library). Returns the summary line's fields. ``show_progress``: a line on a
+    terminal's standard error while the take is exaggerated."""
     take = read_take(take_path)
     cal = load_calibration(calibration_path)
+    progress = Progress(f"exaggerating {Path(take_path).name}", take.n_frames) if show_progress else None
     started = time.perf_counter()
     out = exaggerate_take(take, cal, rate, region_rates=region_rates, neutral=neutral, stats=stats,
-                          fill_gaps=fill_gaps, params=params)
+                          fill_gaps=fill_gaps, params=params, progress=progress)
+    if progress is not None:
+        progress.done()
     elapsed = time.perf_counter() - started
     write_take(out, output_path)
     return {"output": str(output_path), "frames": out.n_frames, "method": cal.method, "rate": rate,
@@ -70,7 +74,8 @@ def run(args) -> int:
     jobs = min(len(takes), args.jobs or os.cpu_count() or 1)
     if jobs <= 1:
         for take, output in zip(takes, outputs):
-            print(json.dumps(exaggerate_file(take, args.calibration, output, *options)), flush=True)
+            print(json.dumps(exaggerate_file(take, args.calibration, output, *options, show_progress=True)),
+                  flush=True)
         return 0
     failures = []
     # The workers leave Ctrl-C to this process (else each prints its own traceback), which cancels the takes not

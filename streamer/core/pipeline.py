@@ -34,6 +34,8 @@ STATS_TIME_CONSTANT = 30.0
 #: frame, as one with an infinite coordinate is. Finite but absurd values (a corrupt packet's 1e20) would otherwise
 #: enter the slew limit's memory and the neutral capture and bend the output for tens of seconds after.
 MAX_COORDINATE_M = 1000.0
+#: Frames between two calls of :func:`exaggerate_take`'s ``progress``.
+PROGRESS_EVERY = 1000
 
 
 def check_rate(theta, what: str = "rate") -> float:
@@ -327,6 +329,7 @@ def exaggerate_take(
     results: list | None = None,
     lip_guard: bool = True,
     counters: dict | None = None,
+    progress=None,
 ) -> Take:
     """Exaggerate a recorded take frame by frame, in order, with the live pipeline.
 
@@ -338,6 +341,7 @@ def exaggerate_take(
         results: if given, each frame's :class:`FrameResult` is appended (for contractions, weights, poses).
         lip_guard: keep the lips from crossing where the input does not (see :class:`Pipeline`).
         counters: if given, filled with ``lip_guard_frames`` (frames the guard corrected).
+        progress: if given, called as ``progress(frames_done)`` every :data:`PROGRESS_EVERY` frames and at the end.
     """
     work = working_take(take, calibration)
     neutral_positions = recaptured_neutral(work, calibration, neutral)
@@ -351,7 +355,7 @@ def exaggerate_take(
             calibration, rate=rate, region_rates=region_rates, stats=stats, solver=solver,
             neutral=neutral_positions, fill_gaps=fill_gaps, params=params, live=False, lip_guard=lip_guard,
         )
-        out = _exaggerate_frame_by_frame(work, pipeline, results, counters)
+        out = _exaggerate_frame_by_frame(work, pipeline, results, counters, progress)
     return _back_into(take, calibration, out)
 
 
@@ -399,7 +403,8 @@ def _exaggerate_whole_take(work: Take, calibration: Calibration, rate, region_ra
     return out
 
 
-def _exaggerate_frame_by_frame(work: Take, pipeline: Pipeline, results: list | None, counters: dict) -> np.ndarray:
+def _exaggerate_frame_by_frame(work: Take, pipeline: Pipeline, results: list | None, counters: dict,
+                               progress=None) -> np.ndarray:
     """(T, K, 3) the pipeline's output for each frame of ``work`` in order (each result kept in ``results``)."""
     out = np.empty_like(work.frames)
     numbers = work.frame_numbers
@@ -409,6 +414,10 @@ def _exaggerate_frame_by_frame(work: Take, pipeline: Pipeline, results: list | N
         out[i] = res.exaggerated
         if results is not None:
             results.append(res)
+        if progress is not None and i % PROGRESS_EVERY == 0:
+            progress(i)
+    if progress is not None:
+        progress(work.n_frames)
     counters["lip_guard_frames"] = pipeline.lip_guard_frames
     return out
 

@@ -50,6 +50,16 @@ def test_pipeline_frame_by_frame_equals_exaggerate_take(method, scene):
     np.testing.assert_array_equal(np.array([r.exaggerated for r in results]), offline.frames)
 
 
+def test_exaggerate_take_reports_its_progress_and_gives_the_same_take(scene):
+    from streamer.core.pipeline import PROGRESS_EVERY
+
+    s, cals = scene
+    seen = []
+    with_progress = exaggerate_take(s.take, cals["selective"], 1.5, progress=seen.append)
+    np.testing.assert_array_equal(with_progress.frames, exaggerate_take(s.take, cals["selective"], 1.5).frames)
+    assert seen == list(range(0, s.take.n_frames, PROGRESS_EVERY)) + [s.take.n_frames]
+
+
 def test_frame_result_carries_number_time_original_weights_and_head_pose(scene):
     s, cals = scene
     cal = cals["paper"]
