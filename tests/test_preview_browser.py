@@ -348,8 +348,9 @@ def test_page_takes_every_frame_of_a_120_hz_stream_and_draws_the_newest_at_its_c
 def test_page_says_which_output_cannot_send(tmp_path):
     """An output whose name does not resolve keeps trying without stopping the daemon; the page's HUD says so."""
     files = live_files()
-    daemon = DaemonProcess("-c", files["calibration"], "--rig", "none", "--stats", "frozen", "--osc-in",
-                           "127.0.0.1:0", "--ws", "127.0.0.1:0", "--osc-out", "engine-pc.invalid:9001")
+    outputs = [a for k in range(4) for a in ("--osc-out", f"engine-pc-{k}.invalid:9001")]
+    daemon = DaemonProcess("-c", files["calibration"], "--rig", "streamer-face", "--stats", "frozen", "--osc-in",
+                           "127.0.0.1:0", "--ws", "127.0.0.1:0", *outputs)
     replay = subprocess.Popen(streamer_command("replay", files["take"], "--to", daemon.osc_in, "--loop"),
                               stderr=subprocess.DEVNULL, env=child_env())
     errors = []
@@ -357,9 +358,19 @@ def test_page_says_which_output_cannot_send(tmp_path):
         with playwright.sync_playwright() as p:
             context, page = open_page(p, tmp_path, f"http://{daemon.ws}/", 900, errors)
             try:
-                page.wait_for_function("window.preview && preview.outputProblems.length > 0", timeout=20000)
+                page.wait_for_function("window.preview && preview.outputProblems.length === 4", timeout=20000)
                 page.wait_for_function("document.getElementById('hud').textContent.includes("
-                                       "'cannot send to engine-pc.invalid:9001')", timeout=5000)
+                                       "'cannot send to engine-pc-0.invalid:9001')", timeout=5000)
+                hud = page.evaluate("document.getElementById('hud').textContent")
+                assert "and 2 more outputs that cannot send" in hud and "engine-pc-3" not in hud
+                # the HUD over the view never takes a click meant for the page's controls
+                covered = page.evaluate("""[...document.querySelectorAll('input, button')]
+                    .filter((e) => e.offsetParent !== null).map((e) => {
+                      const r = e.getBoundingClientRect();
+                      const hit = document.elementFromPoint(r.left + r.width / 2, r.top + r.height / 2);
+                      return [e.id, hit === e || e.contains(hit) || (hit && hit.control === e)];
+                    }).filter(([, ok]) => !ok)""")
+                assert covered == [], covered
             finally:
                 context.close()
     finally:

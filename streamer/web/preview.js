@@ -684,6 +684,14 @@
       "triangles drawn (software WebGL; ?mesh=full for all)" : "";
   }
 
+  // At most two, then how many more: the HUD must not grow over the face with a dozen outputs down.
+  function outputProblems() {
+    const all = preview.outputProblems;
+    if (!all.length) return "";
+    const shown = all.slice(0, 2).join("\n");
+    return "\n" + shown + (all.length > 2 ? `\n…and ${all.length - 2} more outputs that cannot send` : "");
+  }
+
   setInterval(() => {
     const s = preview.stats;
     const f = preview.lastFrame;
@@ -693,7 +701,7 @@
       `to page ${s.transportMs === null ? "–" : s.transportMs.toFixed(1)} ms\n` +
       `drops: ${preview.gaps} missed, ${preview.daemonDropped} queue, ${preview.rejected} rejected input` +
       held() + lighter() +
-      (preview.outputProblems.length ? "\n" + preview.outputProblems.join("\n") : "") +
+      outputProblems() +
       (preview.lastError ? "\n" + preview.lastError : "");
   }, 250);
 
