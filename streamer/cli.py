@@ -101,4 +101,8 @@ def main(argv=None) -> int:
             return 2
         return invoke(args.command, lambda: args._run(args))
     finally:
+        # What the report left buffered goes out (or nowhere, its reader gone) through the wrapper, before the
+        # caller's stream is back: Python's own flush at exit would raise on a closed pipe.
+        if isinstance(sys.stdout, _StdoutThatOutlivesItsReader):
+            sys.stdout.flush()
         sys.stdout, sys.stderr = streams   # a caller in the same process (a test, a script) gets its own back

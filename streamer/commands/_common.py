@@ -17,8 +17,8 @@ log = logging.getLogger(__name__)
 def invoke(command: str, run) -> int:
     """``run()``'s exit status, with the package's own errors printed as one line: status 2 for bad usage, 1 for
     bad input. A file the command cannot write (a folder in the way, no permission, a full disk) is one line too,
-    status 1; standard output closed by its reader (``| head -1``) ends the command quietly, as other tools end.
-    Anything else is a bug and keeps its traceback."""
+    status 1 (standard output's reader leaving is no error at all: see ``streamer.cli``). Anything else is a bug
+    and keeps its traceback."""
     try:
         return int(run() or 0)
     except UsageError as exc:
@@ -29,16 +29,9 @@ def invoke(command: str, run) -> int:
         return 1
     except KeyboardInterrupt:
         return 130
-    except BrokenPipeError:
-        # Further writes to the closed pipe (and Python's own flush at exit) would raise again: send them nowhere.
-        try:
-            os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
-        except (OSError, AttributeError, ValueError):
-            pass
-        return 141  # 128 + SIGPIPE, what a shell reports for a command its pipe's reader left
     except OSError as exc:
         where = f"{exc.filename}: " if getattr(exc, "filename", None) else ""
-        _say(f"streamer {command}: error: {where}{exc.strerror or exc}")
+        _say(f"streamer {command}: error: {where}{exc.strerror or exc or type(exc).__name__}")
         return 1
 
 

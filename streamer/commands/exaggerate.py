@@ -70,6 +70,10 @@ def run(args) -> int:
             raise UsageError("several takes share a file name; their outputs would overwrite each other")
         folder.mkdir(parents=True, exist_ok=True)
         outputs = [folder / name for name in names]
+    inputs = {Path(t).resolve() for t in takes} | {Path(args.calibration).resolve()}
+    for output in outputs:   # ``-o`` the takes' own folder wrote every output over its take
+        if Path(output).resolve() in inputs:
+            raise UsageError(f"{output} is one of the inputs: it would be overwritten (write to another folder)")
     options = (args.rate, dict(args.region_rate), args.neutral, args.stats, args.fill_gaps, dict(args.param) or None)
     jobs = min(len(takes), args.jobs or os.cpu_count() or 1)
     if jobs <= 1:
@@ -82,16 +86,29 @@ def run(args) -> int:
     # started yet and lets the ones under way finish (each is written whole, atomically): a Ctrl-C once let every
     # queued take be written before the command ended.
     pool = ProcessPoolExecutor(max_workers=jobs, initializer=_ignore_interrupts)
+    futures = []
+    reported = set()
     try:
         futures = [pool.submit(_job, take, args.calibration, output, *options) for take, output in zip(takes, outputs)]
         for future in futures:
             summary, problem = future.result()
+            reported.add(future)
             if problem is None:
                 print(json.dumps(summary), flush=True)
             else:
                 failures.append(problem)
     except BaseException:
-        pool.shutdown(cancel_futures=True)
+        # A second Ctrl-C while the takes under way finish would leave the pool half shut (and hang the exit).
+        previous = signal.signal(signal.SIGINT, signal.SIG_IGN)
+        try:
+            pool.shutdown(cancel_futures=True)
+        finally:
+            signal.signal(signal.SIGINT, previous)
+        for future in futures:   # what was written after all is said, so the user knows which outputs exist
+            if future not in reported and future.done() and not future.cancelled() and future.exception() is None:
+                summary, problem = future.result()
+                if problem is None:
+                    print(json.dumps(summary), flush=True)
         raise
     pool.shutdown()
     if failures:

@@ -30,14 +30,18 @@ def write_atomically(path, data: bytes) -> None:
     path = Path(path)
     fd, temporary = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
-        # mkstemp makes the file 0600; the file written gets the mode a plain open() would give it (the umask's),
-        # or the mode of the file it replaces.
-        try:
-            mode = os.stat(path).st_mode & 0o7777
-        except OSError:
-            mode = 0o666 & ~_umask()
-        os.fchmod(fd, mode)
         with os.fdopen(fd, "wb") as fh:
+            # mkstemp makes the file 0600; the file written gets the mode a plain open() would give it (the
+            # umask's), or the mode of the file it replaces. A file system that has no modes (vfat, some network
+            # mounts) refuses the chmod: the file is written all the same.
+            try:
+                mode = os.stat(path).st_mode & 0o7777
+            except OSError:
+                mode = 0o666 & ~_umask()
+            try:
+                os.fchmod(fh.fileno(), mode)
+            except OSError:
+                pass
             fh.write(data)
             fh.flush()
             os.fsync(fh.fileno())

@@ -377,7 +377,8 @@ class FrameDecoder:
         are all floats, TouchDesigner's for one), and ``d`` coordinates."""
         types, address = message.types, message.address
         if len(types) < 2 or types[0] not in "ihfd" or types[1] not in "df" or types[2:].strip("fd"):
-            raise OscRejected("bad_types", f"expected ',i(d|f)f...', got ',{types}'", address)
+            raise OscRejected("bad_types", f"expected ',i(d|f)f...' (or an h, f or d frame number, d coordinates),"
+                                           f" got ',{types}'", address)
         n_floats = len(types) - 2
         if n_floats != self._n_floats:
             raise OscRejected("bad_count", f"expected {self._n_floats} coordinates "
@@ -387,7 +388,9 @@ class FrameDecoder:
         if types[0] in "fd":
             if not math.isfinite(number):
                 raise OscRejected("non_finite", f"frame number is {number}", address)
-            if number != int(number) or abs(number) > 2**63:
+            if not -2**63 <= number < 2**63:
+                raise OscRejected("bad_value", f"frame number {number} is out of range", address)
+            if number != int(number):
                 raise OscRejected("bad_value", f"frame number {number} is not a whole number", address)
         time = float(args[1])
         if not math.isfinite(time):

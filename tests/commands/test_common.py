@@ -152,3 +152,46 @@ def test_options_a_command_would_misread_are_refused_in_one_line(tmp_path):
                                 cwd=tmp_path, timeout=300)
         assert result.returncode == 2 and says in result.stderr and "Traceback" not in result.stderr, \
             (args, result.returncode, result.stderr[-500:])
+
+
+def test_exaggerate_never_writes_over_its_takes(tmp_path):
+    """``exaggerate inplace/a.c3d inplace/b.c3d -o inplace/`` replaced both takes with their outputs."""
+    import shutil
+
+    from live_helpers import live_files
+
+    files = live_files()
+    folder = tmp_path / "inplace"
+    folder.mkdir()
+    source = Path(__file__).resolve().parents[1] / "data" / "animface" / "JawMoCap.c3d"
+    takes = [folder / "a.c3d", folder / "b.c3d"]
+    for take in takes:
+        shutil.copy(source, take)
+    before = [t.read_bytes() for t in takes]
+    for args in (list(map(str, takes)) + ["-o", str(folder)], [str(takes[0]), "-o", str(takes[0])]):
+        result = subprocess.run(streamer_command("exaggerate", *args, "-c", str(files["calibration"])),
+                                capture_output=True, text=True, env=child_env(), cwd=tmp_path, timeout=120)
+        assert result.returncode == 2 and "one of the inputs" in result.stderr, result.stderr
+    assert [t.read_bytes() for t in takes] == before
+
+
+def test_a_buffered_report_to_a_reader_that_left_is_no_error(tmp_path):
+    """Without PYTHONUNBUFFERED (the usual case) the report waits in the buffer until exit, after the reader of
+    ``| true`` has gone: Python's exit flush raised BrokenPipeError (status 120)."""
+    env = {k: v for k, v in child_env().items() if k != "PYTHONUNBUFFERED"}
+    child = subprocess.Popen(streamer_command("synth", "--seconds", "1", "-o", str(tmp_path / "s.c3d")),
+                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=env, cwd=tmp_path)
+    child.stdout.close()
+    _, err = child.communicate(timeout=120)
+    assert child.returncode == 0 and b"BrokenPipeError" not in err, err.decode()
+
+
+def test_a_file_system_without_modes_still_takes_the_write(tmp_path, monkeypatch):
+    """vfat and some network mounts refuse chmod: the new mode fix must not make every write fail."""
+    def refuse(fd, mode):
+        raise PermissionError(1, "Operation not permitted")
+
+    monkeypatch.setattr(os, "fchmod", refuse)
+    target = tmp_path / "out.bin"
+    write_atomically(target, b"data")
+    assert target.read_bytes() == b"data" and not list(tmp_path.glob(".*.tmp"))

@@ -228,6 +228,7 @@ def test_frames_from_senders_of_floats_and_doubles_decode_as_the_typed_one():
     (osc.OscMessage("/mocap/frame", "idfffffff", (1, 0.0) + (1.0,) * 7), "bad_count"),
     (osc.OscMessage("/mocap/frame", "ddffffff", (1.5, 0.0) + (1.0,) * 6), "bad_value"),
     (osc.OscMessage("/mocap/frame", "ddffffff", (float("nan"), 0.0) + (1.0,) * 6), "non_finite"),
+    (osc.OscMessage("/mocap/frame", "ddffffff", (2.0 ** 63, 0.0) + (1.0,) * 6), "bad_value"),  # beyond int64
     (osc.OscMessage("/mocap/frame", "sdffffff", ("1", 0.0) + (1.0,) * 6), "bad_types"),
     (osc.OscMessage("/mocap/frame", "iiffffff", (1, 0) + (1.0,) * 6), "bad_types"),
     (osc.OscMessage("/mocap/frame", "idffiffff"[:8], (1, 0.0, 1.0, 1.0, 1, 1.0, 1.0, 1.0)), "bad_types"),
