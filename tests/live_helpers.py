@@ -290,3 +290,20 @@ class Reader:
     def close(self):
         self.connection.close()
         self.thread.join(5)
+
+
+def load_a_page(ws: str, timeout: float, performer: str | None = None):
+    """A page (a :class:`Reader`) that connects to ``ws`` and takes its face: (reader, seconds to its hello), once
+    the hello and every channel's basis arrived."""
+    query = f"?performer={performer}" if performer else ""
+    started = time.monotonic()
+    reader = Reader(f"ws://{ws}/stream{query}")
+    try:
+        wait_for(lambda: reader.of_type("hello"), timeout, what="the page's hello")
+        waited = time.monotonic() - started
+        channels = reader.of_type("hello")[0]["mesh"]["basis_channels"]
+        wait_for(lambda: len(reader.of_type("basis")) == channels, timeout, what="every channel's basis")
+    except BaseException:
+        reader.close()
+        raise
+    return reader, waited

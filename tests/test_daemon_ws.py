@@ -13,7 +13,7 @@ from websockets.exceptions import InvalidStatus
 from websockets.sync.client import connect
 
 from live_helpers import (Reader, ThreadDaemon, UdpCollector, expected_output, frame_datagram, live_files,
-                          stalled_client, wait_for)
+                          load_a_page, stalled_client, wait_for)
 from streamer.core.frames import MarkerFrame
 from streamer.core.pipeline import Pipeline
 from streamer.daemon import DaemonConfig
@@ -289,12 +289,7 @@ def test_pages_stalled_while_loading_are_closed_and_the_next_page_loads():
     reader = None
     try:
         time.sleep(0.5)                                     # both stalled in their hello and basis by now
-        started = time.monotonic()
-        reader = Reader(f"ws://{daemon.ws}/stream")
-        wait_for(lambda: reader.of_type("hello"), 20, what="the new page's hello")
-        waited = time.monotonic() - started
-        channels = reader.of_type("hello")[0]["mesh"]["basis_channels"]
-        wait_for(lambda: len(reader.of_type("basis")) == channels, 20, what="every channel's basis")
+        reader, waited = load_a_page(daemon.ws, 20)
         wait_for(lambda: daemon.status()["rejected"].get("stalled_client") == 2, 10,
                  what="both stalled pages counted")
         status = daemon.status()
@@ -413,12 +408,7 @@ def test_a_dozen_stalled_pages_do_not_hold_back_the_next_pages_face():
     reader = None
     try:
         time.sleep(0.5)
-        started = time.monotonic()
-        reader = Reader(f"ws://{daemon.ws}/stream")
-        wait_for(lambda: reader.of_type("hello"), 30, what="the honest page's hello")
-        waited = time.monotonic() - started
-        channels = reader.of_type("hello")[0]["mesh"]["basis_channels"]
-        wait_for(lambda: len(reader.of_type("basis")) == channels, 30, what="every channel's basis")
+        reader, waited = load_a_page(daemon.ws, 30)
     finally:
         for sock in stalled:
             sock.close()

@@ -323,7 +323,7 @@ def test_pages_stalled_while_loading_through_the_relay_are_closed_and_the_next_p
     """Through the front: pages that stop reading during their face's bulk messages stall their relays, which
     stall the worker's sends to them; the front closes such a page and the worker its relay after
     client_timeout, so a page after them loads."""
-    from live_helpers import stalled_client
+    from live_helpers import load_a_page, stalled_client
 
     collector = UdpCollector()
     daemon = start(collector, "--rig", "streamer-face", "--client-timeout", "1")
@@ -332,10 +332,7 @@ def test_pages_stalled_while_loading_through_the_relay_are_closed_and_the_next_p
     try:
         stalled = [stalled_client(daemon.ws) for _ in range(2)]
         time.sleep(1.0)
-        reader = Reader(f"ws://{daemon.ws}/stream?performer=alice")
-        wait_for(lambda: reader.of_type("hello"), 30, what="the new page's hello")
-        channels = reader.of_type("hello")[0]["mesh"]["basis_channels"]
-        wait_for(lambda: len(reader.of_type("basis")) == channels, 30, what="every channel's basis")
+        reader, _ = load_a_page(daemon.ws, 30, performer="alice")
         wait_for(lambda: daemon.status()["rejected"].get("stalled_client", 0) >= 2, 20,
                  what="the stalled pages counted")
         time.sleep(2.5)                 # a worker that counted them too would have done so by now

@@ -18,12 +18,11 @@ from __future__ import annotations
 import argparse
 import asyncio
 import socket
-import threading
 import time
 
 import numpy as np
 
-from live_rig import Daemon, Receiver, calibration, frame_datagram, machine
+from live_rig import Daemon, Receiver, Stream, calibration, machine
 
 
 def crowd(ws: str, n: int, seconds: float) -> dict:
@@ -93,40 +92,22 @@ def main() -> int:
     stalled.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)
     stalled.sendall((f"GET /stream HTTP/1.1\r\nHost: {daemon.ws}\r\nUpgrade: websocket\r\nConnection: Upgrade\r\n"
                      "Sec-WebSocket-Key: dGhlIHNhbXBsZSBub25jZQ==\r\nSec-WebSocket-Version: 13\r\n\r\n").encode())
-    tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    sent_at: dict[int, float] = {}
-    stop = threading.Event()
-    n_sent = [0]
-
-    def stream():
-        interval, start, n = 1.0 / args.rate, time.perf_counter(), 0
-        while not stop.is_set():
-            due = start + n * interval
-            now = time.perf_counter()
-            if due > now:
-                time.sleep(due - now)
-            sent_at[n] = time.perf_counter()
-            tx.sendto(frame_datagram(n, n / args.rate, data[n % len(data)]), daemon.osc_in)
-            n += 1
-            n_sent[0] = n
-
-    sender = threading.Thread(target=stream, daemon=True)
-    sender.start()
+    stream = Stream(data, daemon.osc_in, args.rate)
+    sent_at = stream.sent_at
     time.sleep(2.0)
     rounds = []
     try:
         for _ in range(args.rounds):
-            first = n_sent[0]
+            first = stream.sent
             outcome = crowd_in_a_process(daemon.ws, args.clients, args.seconds)
-            last = n_sent[0]
+            last = stream.sent
             rounds.append((first, last, outcome))
             time.sleep(1.0)
-        stop.set()
-        sender.join(2)
+        stream.stop()
         time.sleep(0.5)
         status = daemon.status()
     finally:
-        stop.set()
+        stream.stop()
         stalled.close()
         daemon.stop()
         rx.close()
@@ -145,8 +126,8 @@ def main() -> int:
         print(f"| {i} | {last - first:,} | {lost} | {p50:.2f} | {p99:.2f} | {worst:.2f} | {read_p99:.2f} | "
               f"{outcome['connected']} | "
               f"{outcome['refused']} | {outcome['failed']} | {outcome['complete_basis']} |")
-    total_lost = n_sent[0] - len(rx.frames)
-    print(f"\nall rounds: {n_sent[0]:,} frames sent, {total_lost} lost; the daemon counted "
+    total_lost = stream.sent - len(rx.frames)
+    print(f"\nall rounds: {stream.sent:,} frames sent, {total_lost} lost; the daemon counted "
           f"{status['rejected']}; its end-to-end p99 {status['latency_ms']['end_to_end']['p99']} ms")
     return 0 if total_lost == 0 else 1
 

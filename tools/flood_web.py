@@ -23,12 +23,11 @@ import argparse
 import asyncio
 import json
 import multiprocessing
-import threading
 import time
 
 import numpy as np
 
-from live_rig import Daemon, Receiver, calibration, frame_datagram, machine
+from live_rig import Daemon, Receiver, Stream, calibration, machine
 
 FLOODS = ("none", "static", "status", "control", "two_hosts")
 
@@ -102,27 +101,8 @@ def main() -> int:
     data = take.reorder(cal.markers).frames
     rx = Receiver()
     daemon = Daemon(path, rx.port)
-    import socket
-
-    tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    sent_at: dict[int, float] = {}
-    stop = threading.Event()
-    n_sent = [0]
-
-    def stream():
-        interval, start, n = 1.0 / args.rate, time.perf_counter(), 0
-        while not stop.is_set():
-            due = start + n * interval
-            now = time.perf_counter()
-            if due > now:
-                time.sleep(due - now)
-            sent_at[n] = time.perf_counter()
-            tx.sendto(frame_datagram(n, n / args.rate, data[n % len(data)]), daemon.osc_in)
-            n += 1
-            n_sent[0] = n
-
-    sender = threading.Thread(target=stream, daemon=True)
-    sender.start()
+    stream = Stream(data, daemon.osc_in, args.rate)
+    sent_at = stream.sent_at
     time.sleep(2.0)
     rows = []
     try:
@@ -131,18 +111,17 @@ def main() -> int:
                 for kind in kinds:
                     pending = pool.apply_async(flood, (kind, daemon.ws, args.seconds))
                     time.sleep(0.5)                         # the flood under way
-                    first = n_sent[0]
+                    first = stream.sent
                     time.sleep(args.seconds - 1.0)
-                    last = n_sent[0]
+                    last = stream.sent
                     requests = pending.get(args.seconds + 60)
                     rows.append((kind, round_, first, last, requests))
                     time.sleep(1.0)                         # the daemon catches up between floods
-        stop.set()
-        sender.join(2)
+        stream.stop()
         time.sleep(0.5)
         status = daemon.status()
     finally:
-        stop.set()
+        stream.stop()
         daemon.stop()
         rx.close()
     print(f"# flood_web: {machine()}; OSC at {args.rate:g} Hz, each flood {args.seconds:g} s, {args.rounds} round(s)\n")

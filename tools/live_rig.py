@@ -94,6 +94,38 @@ class Daemon:
         return self.proc.returncode
 
 
+class Stream:
+    """``/mocap/frame`` datagrams of ``frames`` (looped) sent to ``address`` at ``rate`` Hz by a thread, on a
+    schedule that catches up after a stall; ``sent_at[n]`` is frame n's send time (perf_counter), ``sent`` how
+    many went. ``stop()`` ends it."""
+
+    def __init__(self, frames, address, rate: float):
+        self.sent_at: dict[int, float] = {}
+        self.sent = 0
+        self._frames, self._address, self._rate = frames, address, rate
+        self._sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._thread.start()
+
+    def _run(self):
+        interval, start, n = 1.0 / self._rate, time.perf_counter(), 0
+        while not self._stop.is_set():
+            due = start + n * interval
+            now = time.perf_counter()
+            if due > now:
+                time.sleep(due - now)
+            self.sent_at[n] = time.perf_counter()
+            self._sock.sendto(frame_datagram(n, n / self._rate, self._frames[n % len(self._frames)]), self._address)
+            n += 1
+            self.sent = n
+
+    def stop(self):
+        self._stop.set()
+        self._thread.join(2)
+        self._sock.close()
+
+
 #: Linux's socket option (and control message type) for receive times in nanoseconds; Python does not name it.
 SO_TIMESTAMPNS = getattr(socket, "SO_TIMESTAMPNS", 35)
 
