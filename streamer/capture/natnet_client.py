@@ -98,7 +98,8 @@ class NatNetClientProtocol:
         self._definitions_asked_at = now
 
     # ------------------------------------------------------------------------------------------ receiving
-    def receive(self, data: bytes, now: float, from_server: bool = True, sender: str | None = None) -> CaptureFrame | None:
+    def receive(self, data: bytes, now: float, from_server: bool = True,
+                sender: str | None = None) -> CaptureFrame | None:
         """Take one datagram; returns the frame it carried (None for anything else or a refused packet, which is
         counted in :attr:`rejected` with :attr:`last_error` saying why). ``from_server``: the datagram came from the
         server's command port (the pump knows the sender's address). Only such a datagram, and only while this

@@ -68,8 +68,9 @@ def add_arguments(parser) -> None:
                              "prefix=/ADDR, max_rate=HZ, performer=NAME)")
     parser.add_argument("--vmc-out", action="append", metavar="HOST:PORT[?OPTIONS]",
                         help="send the VMC protocol (blend shapes and the head) here (repeatable; needs a rig; "
-                             "options: max_rate=HZ, max_bundle=BYTES, names=vrm|map, performer=NAME; names=vrm, the default "
-                             "with a shipped map, capitalises the first letter as VRM expressions are named)")
+                             "options: max_rate=HZ, max_bundle=BYTES, names=vrm|map, performer=NAME; names=vrm, the "
+                             "default with a shipped map, capitalises the first letter as VRM expressions are "
+                             "named)")
     parser.add_argument("--livelink-out", action="append", metavar="HOST:PORT[?OPTIONS]",
                         help="send what Unreal's Live Link Face source reads here (repeatable; usually port 11111; "
                              "needs a rig; options: subject=NAME, fps=HZ, max_rate=HZ, performer=NAME)")

@@ -35,7 +35,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from streamer.core.take import duplicate_names
-from streamer.errors import OscRejected, UsageError  # noqa: F401  (OscRejected raised here; part of this codec's interface)
+# (OscRejected is raised here and is part of this codec's interface)
+from streamer.errors import OscRejected, UsageError  # noqa: F401
 
 #: Largest datagram the daemon sends: 1500-byte Ethernet MTU minus 20 (IPv4) and 8 (UDP) header bytes.
 MAX_DATAGRAM = 1472

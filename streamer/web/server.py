@@ -77,8 +77,9 @@ MAIN_TIMEOUT_S = 5.0
 
 #: The longest a client may go without taking a byte of what is sent to it (seconds; the default of the config's
 #: ``client_timeout``): a connection that stays stuck this long (a page stalled while loading, a tablet asleep, a
-#: peer that never reads) is closed and counted as ``stalled_client``; a slow but steady reader is not. Without it such a client would hold a bulk sender's place for ever (two of them would keep
-#: every new page from loading), and its keepalive could not end it: a ping waits for the same full buffer.
+#: peer that never reads) is closed and counted as ``stalled_client``; a slow but steady reader is not. Without it
+#: such a client would hold a bulk sender's place for ever (two of them would keep every new page from loading),
+#: and its keepalive could not end it: a ping waits for the same full buffer.
 SEND_TIMEOUT_S = 5.0
 
 #: The shortest time between two /status documents made for HTTP requests (seconds): see
