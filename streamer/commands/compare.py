@@ -67,10 +67,11 @@ def run(args) -> int:
     unknown = [m for m in methods if m not in METHODS]
     if unknown:
         raise UsageError(f"unknown methods: {', '.join(unknown)}; known: {', '.join(METHODS)}")
-    if not methods:
-        raise UsageError("--methods names no method")
     names = [n.strip() for n in args.markers.split(",") if n.strip()] if args.markers else None
     takes = [(Path(p).name, read_take(p)) for p in args.takes]
+    if names:   # checked before the calibrations, which take minutes (it failed only when the figures were drawn)
+        for _, take in takes:
+            take.marker_indices(names)
     first_markers = takes[0][1].markers
     regions = regions_for(first_markers)          # the rig's marker set, where one fits: may name the lips
     lips = parse_lips(args.lips, first_markers, [regions.get(m, "") for m in first_markers])

@@ -81,6 +81,18 @@ def test_compare_refuses_unknown_methods(takes, tmp_path, capsys):
     assert "magic" in capsys.readouterr().err
 
 
+def test_compare_refuses_unknown_markers_before_calibrating(takes, tmp_path, capsys, monkeypatch):
+    # --markers naming no marker of a take failed only when the figures were drawn, after every calibration
+    import streamer.commands.compare as compare_command
+
+    def no_calibration(*args, **kwargs):
+        raise AssertionError("calibrated before the markers were checked")
+
+    monkeypatch.setattr(compare_command, "_timed_calibration", no_calibration)
+    code = cli.main(["compare", str(takes[0]), "--markers", "Nope", "-o", str(tmp_path / "cmp")])
+    assert code == 1 and "markers not in the take: Nope" in capsys.readouterr().err
+
+
 def test_compare_marks_offline_methods_and_keeps_their_identity(takes, tmp_path):
     out = tmp_path / "cartoon"
     assert cli.main(["-q", "compare", takes[0], "--methods", "cartoon,cartoon-causal", "--rates", "1,1.5",
