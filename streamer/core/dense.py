@@ -12,6 +12,12 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
+#: Fast-math flags for the kernels' sums: LLVM may reorder them ("reassoc") and fuse multiply-adds ("contract"), so
+#: that a reduction runs on SIMD lanes; no other flag, so NaN and infinity keep their meaning. The sums' rounding
+#: then depends on the order LLVM picks for the CPU, as BLAS's does; the live and offline paths run the same
+#: kernels, so they still agree bit for bit.
+REDUCE = {"reassoc", "contract"}
+
 
 @njit(cache=True)
 def cholesky(a, u):
@@ -51,3 +57,12 @@ def cholesky_substitute(u, b, out):
         for k in range(i + 1, n):
             v -= u[i, k] * out[k]
         out[i] = v / u[i, i]
+
+
+@njit(cache=True, fastmath=REDUCE)
+def dot(a, b, n):
+    """sum(a[:n] * b[:n]) on SIMD lanes (the order of the additions is LLVM's: see REDUCE)."""
+    total = 0.0
+    for i in range(n):
+        total += a[i] * b[i]
+    return total

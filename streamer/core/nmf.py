@@ -26,7 +26,7 @@ from scipy.linalg.lapack import dposv as _dposv
 from threadpoolctl import threadpool_limits
 
 from streamer.core.cores import usable_cores
-from streamer.core.dense import cholesky, cholesky_substitute
+from streamer.core.dense import REDUCE, cholesky, cholesky_substitute, dot as _dot
 from streamer.errors import UsageError
 
 #: Floor that keeps B E away from zero where M > 0 (log and division stay finite).
@@ -461,26 +461,52 @@ def _cholesky_solve(h, g, diag, out, factor):
             out[i] = g[i] / diag[i]
 
 
+@njit(cache=True, fastmath=REDUCE)
+def _weighted_dot(a, b, w, n):
+    """sum(a[:n] * b[:n] * w[:n]) on SIMD lanes."""
+    total = 0.0
+    for i in range(n):
+        total += a[i] * b[i] * w[i]
+    return total
+
+
 @njit(cache=True)
-def _objective(bp, xp, npos, col_sums, e, y_out):
+def _fitted(bpt, npos, e, y_out):
+    """y <- B+ e over the positive rows, with B+ stored transposed ((r, n): each basis column contiguous, so
+    the loop over the rows is a vector update)."""
+    r = e.shape[0]
+    for i in range(npos):
+        y_out[i] = 0.0
+    for j in range(r):
+        ej = e[j]
+        row = bpt[j]
+        for i in range(npos):
+            y_out[i] += row[i] * ej
+
+
+@njit(cache=True)
+def _log_term(xp, y, npos):
+    """x+ . log(y) over the positive rows."""
+    total = 0.0
+    for i in range(npos):
+        total += xp[i] * np.log(y[i])
+    return total
+
+
+@njit(cache=True)
+def _objective(bpt, xp, npos, col_sums, e, y_out):
     """y <- B+ e over the positive rows, and phi = sum(B e) - x+ . log(y) (the KL divergence up to a constant);
     phi is NaN when a fitted value is not positive."""
     r = e.shape[0]
     phi = 0.0
     for j in range(r):
         phi += col_sums[j] * e[j]
-    for i in range(npos):
-        v = 0.0
-        for j in range(r):
-            v += bp[i, j] * e[j]
-        y_out[i] = v
-    for i in range(npos):
-        phi -= xp[i] * np.log(y_out[i])
-    return phi
+    _fitted(bpt, npos, e, y_out)
+    return phi - _log_term(xp, y_out, npos)
 
 
 @njit(cache=True)
-def _line_search(bp, xp, npos, col_sums, e, step, grad, phi, y, trial, y_trial):
+def _line_search(bpt, xp, npos, col_sums, e, step, grad, phi, y, trial, y_trial):
     """Armijo search along the projection arc e(a) = max(e - a step, 0); fills trial, y_trial.
     Returns (accepted, alpha, phi_trial)."""
     r = e.shape[0]
@@ -490,13 +516,10 @@ def _line_search(bp, xp, npos, col_sums, e, step, grad, phi, y, trial, y_trial):
             trial[j] = max(e[j] - alpha * step[j], 0.0)
         # Refuse steps that collapse a fitted value (more than 1000-fold at once): they land next to the log
         # barrier, where Newton crawls.
+        _fitted(bpt, npos, trial, y_trial)
         ok = True
         for i in range(npos):
-            v = 0.0
-            for j in range(r):
-                v += bp[i, j] * trial[j]
-            y_trial[i] = v
-            if not v >= 1e-3 * y[i]:
+            if not y_trial[i] >= 1e-3 * y[i]:
                 ok = False
         if ok:
             phi_trial = 0.0
@@ -504,8 +527,7 @@ def _line_search(bp, xp, npos, col_sums, e, step, grad, phi, y, trial, y_trial):
             for j in range(r):
                 phi_trial += col_sums[j] * trial[j]
                 decrease += grad[j] * (e[j] - trial[j])
-            for i in range(npos):
-                phi_trial -= xp[i] * np.log(y_trial[i])
+            phi_trial -= _log_term(xp, y_trial, npos)
             # Below phi's rounding (|phi| x 1e-16) a decrease cannot be seen: take the step on the model's word,
             # else the last Newton step near the optimum is refused and precision stalls at ~1e-8.
             if phi_trial <= phi - 1e-4 * decrease or 0.0 <= decrease <= 1e-13 * (abs(phi) + 1.0):
@@ -520,7 +542,7 @@ def _kl_project(basis, f, present, start, has_start, tol, max_iter, newton_stop,
     over the rows ``present``. Returns (iterations, converged). Same steps and tests as the description there."""
     n, r = basis.shape
     col_sums = np.zeros(r)
-    bp = np.empty((n, r))
+    bpt = np.empty((r, n))          # the positive rows of B, transposed (see _fitted)
     xp = np.empty(n)
     npos = 0
     total = 0.0
@@ -533,7 +555,7 @@ def _kl_project(basis, f, present, start, has_start, tol, max_iter, newton_stop,
             # Rows with f = 0 add only sum(B e) to the objective: they enter through col_sums, not the log terms.
             if x > 0:
                 for j in range(r):
-                    bp[npos, j] = basis[i, j]
+                    bpt[j, npos] = basis[i, j]
                 xp[npos] = x
                 npos += 1
     col_total = 0.0
@@ -562,14 +584,14 @@ def _kl_project(basis, f, present, start, has_start, tol, max_iter, newton_stop,
         for j in range(r):
             e[j] = cold
     y = np.empty(n)
-    phi = _objective(bp, xp, npos, col_sums, e, y)
+    phi = _objective(bpt, xp, npos, col_sums, e, y)
     y_min = np.inf
     for i in range(npos):
         y_min = min(y_min, y[i])
     if npos and y_min <= 0:
         for j in range(r):
             e[j] = cold
-        phi = _objective(bp, xp, npos, col_sums, e, y)
+        phi = _objective(bpt, xp, npos, col_sums, e, y)
     grad = np.empty(r)
     hess = np.empty((r, r))
     diag = np.empty(r)
@@ -578,6 +600,7 @@ def _kl_project(basis, f, present, start, has_start, tol, max_iter, newton_stop,
     trial = np.empty(r)
     y_trial = np.empty(n)
     w = np.empty(n)
+    ratio = np.empty(n)
     free = np.empty(r, dtype=np.int64)
     h = np.empty((r, r))
     factor = np.empty((r, r))
@@ -587,21 +610,16 @@ def _kl_project(basis, f, present, start, has_start, tol, max_iter, newton_stop,
     converged = False
     it = 0
     for it in range(1, max_iter + 1):
-        for j in range(r):
-            grad[j] = col_sums[j]
-            for k in range(r):
-                hess[j, k] = 0.0
         for i in range(npos):
             q = xp[i] / y[i]
+            ratio[i] = q
             w[i] = q / y[i]
-            for j in range(r):
-                grad[j] -= q * bp[i, j]
-        for i in range(npos):
-            wi = w[i]
-            for j in range(r):
-                bij = bp[i, j] * wi
-                for k in range(j, r):
-                    hess[j, k] += bij * bp[i, k]
+        # The gradient col_sums - B+^T (x / y) and the Hessian B+^T diag(x / y^2) B+, as dot products over the
+        # positive rows (contiguous in bpt).
+        for j in range(r):
+            grad[j] = col_sums[j] - _dot(bpt[j], ratio, npos)
+            for k in range(j, r):
+                hess[j, k] = _weighted_dot(bpt[j], bpt[k], w, npos)
         for j in range(r):
             for k in range(j):
                 hess[j, k] = hess[k, j]
@@ -644,9 +662,9 @@ def _kl_project(basis, f, present, start, has_start, tol, max_iter, newton_stop,
                 step[free[a]] = s_free[a]
         # Armijo search; if the Newton direction fails (it need not descend once the projection bends it), fall
         # back to the diagonal (scaled gradient) step.
-        accepted, alpha, phi_trial = _line_search(bp, xp, npos, col_sums, e, step, grad, phi, y, trial, y_trial)
+        accepted, alpha, phi_trial = _line_search(bpt, xp, npos, col_sums, e, step, grad, phi, y, trial, y_trial)
         if not accepted:
-            accepted, alpha, phi_trial = _line_search(bp, xp, npos, col_sums, e, newton_diag, grad, phi, y, trial,
+            accepted, alpha, phi_trial = _line_search(bpt, xp, npos, col_sums, e, newton_diag, grad, phi, y, trial,
                                                       y_trial)
             alpha = 0.0  # never treat a fallback step as a converged Newton step
         if not accepted:

@@ -30,7 +30,7 @@ import numpy as np
 from numba import njit
 from scipy.linalg.lapack import dposv as _dposv
 
-from streamer.core.dense import cholesky, cholesky_substitute
+from streamer.core.dense import REDUCE, cholesky, cholesky_substitute, dot as _dot
 from streamer.core.muscles import GUARD_FLOOR, Rig
 from streamer.core.registration import DEFAULT_STIFFNESS, register
 from streamer.errors import MarkerMismatchError, UsageError
@@ -101,7 +101,7 @@ def _spd_solve_into(matrix, rhs, out, factor):
         out[:] = np.linalg.lstsq(np.ascontiguousarray(matrix), np.ascontiguousarray(rhs))[0]
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath=REDUCE)
 def _quadratic(hessian, gradient0, x):
     """1/2 x^T H x + g^T x."""
     n = x.size
@@ -114,7 +114,7 @@ def _quadratic(hessian, gradient0, x):
     return value
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath=REDUCE)
 def _symmetric_product_into(hessian, x, gradient0, out):
     """out <- hessian x + gradient0 (a plain loop: at this size a BLAS call costs more than the arithmetic)."""
     n = x.size
@@ -229,6 +229,7 @@ def _gauss_newton(targets, seen, x, lower, upper, ridge, tolerance, jaw_toleranc
     turned = np.empty((n_moving, 3))
     cos_sin = np.empty((n_moving, 2))
     row = np.empty((3, c))
+    rows_t = np.empty((c, 3 * max(n_dynamic, 1)))    # the jaw-carried markers' Jacobian rows, transposed
     p = np.empty(3)
     steps = 0
     rounds = 0
@@ -240,13 +241,9 @@ def _gauss_newton(targets, seen, x, lower, upper, ridge, tolerance, jaw_toleranc
         if n_dynamic:
             jaw_angle = jaw_low + jaw_span * x[m]
             for v in range(n_moving):
-                m0 = base_moving[v, 0]
-                m1 = base_moving[v, 1]
-                m2 = base_moving[v, 2]
-                for j in range(m):
-                    m0 += dir_moving[v, 0, j] * x[j]
-                    m1 += dir_moving[v, 1, j] * x[j]
-                    m2 += dir_moving[v, 2, j] * x[j]
+                m0 = base_moving[v, 0] + _dot(dir_moving[v, 0], x, m)
+                m1 = base_moving[v, 1] + _dot(dir_moving[v, 1], x, m)
+                m2 = base_moving[v, 2] + _dot(dir_moving[v, 2], x, m)
                 angle = weights_moving[v] * jaw_angle
                 cos, sin = np.cos(angle), np.sin(angle)
                 cos_sin[v, 0], cos_sin[v, 1] = cos, sin
@@ -258,11 +255,9 @@ def _gauss_newton(targets, seen, x, lower, upper, ridge, tolerance, jaw_toleranc
             i = dynamic[a]
             # The marker's position and Jacobian rows: its still vertices' share, then its jaw-moved vertices'.
             for d in range(3):
-                value = still_pos[i, d]
+                p[d] = still_pos[i, d] + _dot(still_jac[i, d], x, m)
                 for j in range(m):
-                    value += still_jac[i, d, j] * x[j]
                     row[d, j] = still_jac[i, d, j]
-                p[d] = value
             jaw1 = jaw2 = 0.0
             for entry in range(blend_ptr[i], blend_ptr[i + 1]):
                 v = blend_vertex[entry]
@@ -286,15 +281,15 @@ def _gauss_newton(targets, seen, x, lower, upper, ridge, tolerance, jaw_toleranc
                 row[1, m] = jaw1
                 row[2, m] = jaw2
             for d in range(3):
-                rest = p[d] - targets[i, d]
-                for j in range(c):
-                    rest -= row[d, j] * x[j]
+                rest = p[d] - targets[i, d] - _dot(row[d], x, c)
                 for j in range(c):
                     gradient0[j] += row[d, j] * rest
-                for j in range(c):
-                    rj = row[d, j]
-                    for q in range(j, c):
-                        hessian[j, q] += rj * row[d, q]
+                    rows_t[j, 3 * a + d] = row[d, j]
+        # Their share of the normal matrix, rows^T rows, as dot products along the rows' contiguous columns.
+        n_rows = 3 * n_dynamic
+        for j in range(c):
+            for q in range(j, c):
+                hessian[j, q] += _dot(rows_t[j], rows_t[q], n_rows)
         for j in range(c):
             hessian[j, j] += ridge
             for q in range(j):
