@@ -11,3 +11,8 @@ Layers (each imports only those below it)::
 """
 
 __version__ = "0.1.0"
+
+# Before any kernel is compiled or loaded: numba's cache, keyed by this package's sources (streamer/core/compiled.py).
+from streamer.core.compiled import use_source_keyed_cache as _use_source_keyed_cache  # noqa: E402
+
+_use_source_keyed_cache()

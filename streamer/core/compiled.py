@@ -1,23 +1,91 @@
-"""The compiled per-frame kernels' warm-up.
+"""The compiled kernels: where numba caches them, and their warm-up.
 
 The per-frame kernels (projection, selective step, head fit, lip guard, muscle solve, torn-skin test, a whole
-face's guarded muscle sums and jaw turn, the eyelids' guard) are compiled by numba on first use and cached beside
-their modules (``__pycache__``; ``NUMBA_CACHE_DIR`` moves the cache, e.g. for a read-only install). Compiling them
-all takes about a minute of CPU; loading them from the cache about a second. A live daemon must not pay either on its
-first frame: :func:`warm_up` runs every kernel once, through the real code paths (a tiny synthetic performance on
-the built-in rig, with gaps, through ``calibrate``, ``Pipeline.push`` with the muscle solve, frozen and running
-statistics, gap filling), so that every specialisation the live and offline paths use is compiled or loaded
-before it returns. Nothing is read from or written to the caller's files; the rig is the built-in one.
+face's guarded muscle sums and jaw turn, the eyelids' guard) are compiled by numba on first use and cached on disk.
+Compiling them all takes about a minute of CPU; loading them from the cache about a second. A live daemon must not
+pay either on its first frame: :func:`warm_up` runs every kernel once, through the real code paths (a tiny
+synthetic performance on the built-in rig, with gaps, through ``calibrate``, ``Pipeline.push`` with the muscle
+solve, frozen and running statistics, gap filling), so that every specialisation the live and offline paths use is
+compiled or loaded before it returns. Nothing is read from or written to the caller's files; the rig is the
+built-in one.
+
+**Where the cache lives.** numba checks a cached function against its own source file only, while a kernel's
+machine code holds the kernels it calls, compiled in: after an update that changes ``nmf.py`` but not
+``methods.py`` (a ``git pull`` does exactly that), numba's default cache beside the modules would go on running
+the old projection inside the selective step, with no error. So the package keys the cache by its sources
+(:func:`use_source_keyed_cache`, called when ``streamer`` is imported): a directory named after a hash of every
+``.py`` file of the package, under ``NUMBA_CACHE_DIR`` if that is set, else under the user's cache directory
+(``$XDG_CACHE_HOME`` or ``~/.cache``, then ``streamer/numba``). Any change to any source gives a new directory;
+the few newest are kept, older ones removed.
 """
 
 from __future__ import annotations
 
-import numpy as np
+import hashlib
+import os
+import shutil
+import sys
+from pathlib import Path
+
+#: How many source-keyed cache directories are kept under the cache's base (the newest; one each for the last few
+#: versions a machine ran, e.g. two checkouts side by side).
+KEPT_CACHES = 4
+_PACKAGE = Path(__file__).resolve().parents[1]
+
+
+def source_key(package: Path = _PACKAGE) -> str:
+    """A hash of every ``.py`` file under ``package`` (paths and contents), in a fixed order."""
+    digest = hashlib.sha256()
+    for path in sorted(package.rglob("*.py")):
+        relative = path.relative_to(package).as_posix()
+        if "__pycache__" in relative:
+            continue
+        digest.update(relative.encode() + b"\0" + path.read_bytes() + b"\0")
+    return digest.hexdigest()[:16]
+
+
+def use_source_keyed_cache(environ=os.environ, package: Path = _PACKAGE) -> Path | None:
+    """Point numba's cache at a directory keyed by the package's sources (see the module's docstring), through
+    ``NUMBA_CACHE_DIR`` (so the daemon's worker processes share it) and, if numba is already imported, its
+    config. Returns the directory, or None (numba's default then) if no cache directory can be made."""
+    name = f"streamer-{source_key(package)}"
+    given = environ.get("NUMBA_CACHE_DIR", "")
+    if given and Path(given).name == name:
+        directory = Path(given)                      # set by the process that started this one
+    else:
+        user_cache = Path(environ.get("XDG_CACHE_HOME") or Path.home() / ".cache")
+        base = Path(given) if given else user_cache / "streamer" / "numba"
+        directory = base / name
+    try:
+        fresh = not directory.exists()
+        directory.mkdir(parents=True, exist_ok=True)
+    except OSError:
+        return None
+    if fresh:
+        _remove_old_caches(directory)
+    environ["NUMBA_CACHE_DIR"] = str(directory)
+    config = sys.modules.get("numba.core.config")
+    if config is not None:
+        config.CACHE_DIR = str(directory)
+    return directory
+
+
+def _remove_old_caches(current: Path) -> None:
+    """Remove all but the newest :data:`KEPT_CACHES` source-keyed directories beside ``current``."""
+    try:
+        others = [p for p in current.parent.iterdir() if p.name.startswith("streamer-") and p != current]
+        others.sort(key=lambda p: p.stat().st_mtime, reverse=True)
+    except OSError:
+        return
+    for old in others[KEPT_CACHES - 1:]:
+        shutil.rmtree(old, ignore_errors=True)
 
 
 def warm_up() -> float:
     """Compile (or load from the cache) every per-frame kernel; returns the seconds it took."""
     import time
+
+    import numpy as np
 
     from streamer.core.calibration import calibrate
     from streamer.core.frames import MarkerFrame
