@@ -17,6 +17,7 @@ import numpy as np
 from streamer.core.take import Take
 from streamer.errors import UsageError
 from streamer.formats import osc
+from streamer.formats.osc_layouts import DEFAULT_PREFIX
 from streamer.live.config import format_hostport, parse_hostport  # noqa: F401  (re-exported: one parser of addresses)
 
 log = logging.getLogger(__name__)
@@ -197,11 +198,33 @@ class UdpSender:
 MAX_OUTPUT_ELEMENTS = 65536
 
 
+class OutputFrame(NamedTuple):
+    """A frame :class:`OutputAssembler` put together: ``kind`` "markers" (values (K, 3)) or "muscles" ((C,)), and
+    the performer whose address it came on (None: the only performer's, ``PREFIX/markers``)."""
+
+    kind: str
+    number: int
+    time: float
+    values: np.ndarray
+    performer: str | None = None
+
+
+#: What follows ``PREFIX/`` (or ``PREFIX/NAME/``) in the daemon's OSC output: (kind, part).
+_OUTPUT_PARTS = {
+    f"{kind}{tail}": (kind, part)
+    for kind in ("markers", "muscles")
+    for tail, part in (("", "frame"), (osc.CHUNK_SUFFIX, "chunk"), ("/names", "names"),
+                       ("/names" + osc.CHUNK_SUFFIX, "names chunk"))
+}
+
+
 class OutputAssembler:
     """Reads what the daemon sends on ``--osc-out`` back into frames (for ``streamer record`` and tests).
 
-    Feed it datagrams; it assembles ``/streamer/markers`` (whole or in chunks) into (K, 3) frames, and keeps the
-    latest marker and channel names. ``/streamer/muscles`` frames are kept the same way.
+    Feed it datagrams; it assembles ``PREFIX/markers`` (whole or in chunks) into (K, 3) frames, and keeps the
+    latest marker and channel names; ``PREFIX/muscles`` frames the same way. With several performers the daemon
+    sends each on ``PREFIX/NAME/...``: each performer's frames and names are assembled on their own, and each
+    :class:`OutputFrame` says whose it is. ``prefix``: the output's ``?prefix=`` (default ``/streamer``).
 
     Everything read from the network is checked before it is used: argument types, ``0 <= first < total <=``
     :data:`MAX_OUTPUT_ELEMENTS`, chunks that fit inside ``total`` and agree with the frame's earlier chunks. A chunk
@@ -209,52 +232,81 @@ class OutputAssembler:
     element has come once. A refused message raises :class:`~streamer.formats.osc.OscRejected` and changes nothing.
     """
 
-    def __init__(self):
-        self.marker_names: tuple[str, ...] | None = None
-        self.channel_names: tuple[str, ...] | None = None
-        self._partial: dict[tuple[str, int], dict] = {}
-        self._names_partial: dict[str, dict] = {}
+    def __init__(self, prefix: str = DEFAULT_PREFIX):
+        self.prefix = prefix.rstrip("/")
+        self._names: dict[tuple[str | None, str], tuple[str, ...]] = {}
+        self._partial: dict[tuple[str | None, str, int], dict] = {}
+        self._names_partial: dict[tuple[str | None, str], dict] = {}
 
-    def feed(self, data: bytes) -> list[tuple[str, int, float, np.ndarray]]:
-        """Complete frames in this datagram: ``(kind, number, time, values)`` with kind "markers" ((K, 3)) or
-        "muscles" ((C,)). Raises :class:`~streamer.formats.osc.OscRejected` for a malformed datagram."""
+    @property
+    def marker_names(self) -> tuple[str, ...] | None:
+        """The only performer's marker names (None until announced); :meth:`names` for one of several."""
+        return self.names("markers")
+
+    @property
+    def channel_names(self) -> tuple[str, ...] | None:
+        return self.names("muscles")
+
+    def names(self, kind: str, performer: str | None = None) -> tuple[str, ...] | None:
+        """The latest ``kind`` ("markers" or "muscles") names announced for ``performer``, or None."""
+        return self._names.get((performer, kind))
+
+    def _route(self, address: str):
+        """(performer, kind, part) of one of the daemon's output addresses, or None for any other address."""
+        head = self.prefix + "/"
+        if not address.startswith(head):
+            return None
+        rest = address[len(head):]
+        known = _OUTPUT_PARTS.get(rest)
+        if known is not None:
+            return (None, *known)
+        performer, _, tail = rest.partition("/")
+        known = _OUTPUT_PARTS.get(tail)
+        return (performer, *known) if known is not None and performer else None
+
+    def feed(self, data: bytes) -> list[OutputFrame]:
+        """The frames this datagram completes. Raises :class:`~streamer.formats.osc.OscRejected` for a malformed
+        datagram."""
         out = []
         for message in osc.parse_datagram(data):
+            route = self._route(message.address)
+            if route is None:
+                continue
+            performer, kind, part = route
             address, args = message.address, message.args
-            if address in (osc.OUT_MARKERS, osc.OUT_MUSCLES):
-                kind = "markers" if address == osc.OUT_MARKERS else "muscles"
+            if part == "frame":
                 width = 3 if kind == "markers" else 1
                 _check_types(message, "id", "f")
                 values = np.array(args[2:], dtype=np.float64)
                 if len(values) % width:
                     raise osc.OscRejected("bad_count", f"{len(values)} values are not whole markers", address)
-                out.append((kind, args[0], float(args[1]), values.reshape(-1, 3) if kind == "markers" else values))
-            elif address in (osc.OUT_MARKERS + osc.CHUNK_SUFFIX, osc.OUT_MUSCLES + osc.CHUNK_SUFFIX):
-                frame = self._chunk(message)
+                out.append(OutputFrame(kind, args[0], float(args[1]),
+                                       values.reshape(-1, 3) if kind == "markers" else values, performer))
+            elif part == "chunk":
+                frame = self._chunk(message, performer, kind)
                 if frame is not None:
                     out.append(frame)
-            elif address in (osc.OUT_MARKER_NAMES, osc.OUT_MUSCLE_NAMES):
+            elif part == "names":
                 _check_types(message, "", "s")
-                self._set_names(address, tuple(args))
-            elif address in (osc.OUT_MARKER_NAMES + osc.CHUNK_SUFFIX, osc.OUT_MUSCLE_NAMES + osc.CHUNK_SUFFIX):
+                self._names[(performer, kind)] = tuple(args)
+            else:
                 _check_types(message, "ii", "s")
-                base = address[:-len(osc.CHUNK_SUFFIX)]
                 first, total = args[0], args[1]
                 names = args[2:]
                 _check_span(first, total, len(names), address)
-                entry = self._names_partial.get(base)
+                key = (performer, kind)
+                entry = self._names_partial.get(key)
                 if entry is None or len(entry["names"]) != total:  # a new announcement (e.g. a restarted daemon)
-                    entry = self._names_partial[base] = {"names": [None] * total}
+                    entry = self._names_partial[key] = {"names": [None] * total}
                 entry["names"][first:first + len(names)] = names
                 if all(n is not None for n in entry["names"]):
-                    self._set_names(base, tuple(entry["names"]))
-                    del self._names_partial[base]
+                    self._names[key] = tuple(entry["names"])
+                    del self._names_partial[key]
         return out
 
-    def _chunk(self, message: osc.OscMessage):
-        """Store one frame chunk; the whole frame ``(kind, number, time, values)`` once all its elements came."""
+    def _chunk(self, message: osc.OscMessage, performer: str | None, kind: str) -> OutputFrame | None:
+        """Store one frame chunk; the whole frame once all its elements came."""
         address, args = message.address, message.args
-        kind = "markers" if address.startswith(osc.OUT_MARKERS) else "muscles"
         width = 3 if kind == "markers" else 1
         _check_types(message, "idii", "f")
         number, t, first, total = args[0], float(args[1]), args[2], args[3]
@@ -263,7 +315,7 @@ class OutputAssembler:
             raise osc.OscRejected("bad_count", f"{n_values} values are not whole markers", address)
         count = n_values // width
         _check_span(first, total, count, address)
-        key = (kind, number)
+        key = (performer, kind, number)
         entry = self._partial.get(key)
         if entry is not None and len(entry["seen"]) != total:
             raise osc.OscRejected("bad_value", f"frame {number}: chunk says {total} elements, an earlier chunk of "
@@ -281,13 +333,7 @@ class OutputAssembler:
             return None
         del self._partial[key]
         values = entry["values"]
-        return kind, number, t, values.reshape(-1, 3) if kind == "markers" else values
-
-    def _set_names(self, address: str, names: tuple[str, ...]) -> None:
-        if address == osc.OUT_MARKER_NAMES:
-            self.marker_names = names
-        else:
-            self.channel_names = names
+        return OutputFrame(kind, number, t, values.reshape(-1, 3) if kind == "markers" else values, performer)
 
 
 def _check_types(message: osc.OscMessage, head: str, rest: str) -> None:

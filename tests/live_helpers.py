@@ -212,9 +212,9 @@ class UdpCollector:
         assembler = OutputAssembler()
         out = {}
         for data in self.snapshot():
-            for k, number, t, values in assembler.feed(data):
-                if k == kind:
-                    out[number] = (t, values)
+            for frame in assembler.feed(data):
+                if frame.kind == kind:
+                    out[frame.number] = (frame.time, frame.values)
         return out
 
     def close(self):

@@ -109,6 +109,49 @@ def test_two_performers_in_one_capture_stream(kind, tmp_path):
             np.testing.assert_allclose(got[name][n], expected[i], atol=2e-3, err_msg=f"{name} frame {n}")
 
 
+def start_record(*args):
+    process = subprocess.Popen(streamer_command("record", "--from", "127.0.0.1:0", "--idle", "2", *args),
+                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=child_env())
+    match = re.match(r"listening 127\.0\.0\.1:(\d+)", process.stdout.readline())
+    assert match, process.stderr.read() if process.poll() is not None else ""
+    return process, f"127.0.0.1:{match.group(1)}"
+
+
+def test_streamer_record_takes_each_performer_of_a_daemon(tmp_path):
+    """A daemon with several performers sends each on /streamer/NAME/markers: ``record -o DIR/{subject}.c3d``
+    writes a take per performer, and ``--prefix`` with ``--subject`` one performer of an output with its own
+    ?prefix= (record listened to /streamer/markers only, and wrote nothing)."""
+    files = live_files()
+    calibration = files["calibration_obj"]
+    jaw = read_take(files["take"]).slice(0, 90)
+    other = read_take(files["take"]).slice(60, 150)
+    write_take(jaw, tmp_path / "Alice.npz")
+    write_take(other, tmp_path / "Bob.npz")
+    everyone, everyone_at = start_record("-o", str(tmp_path / "{subject}.c3d"))
+    bob, bob_at = start_record("-o", str(tmp_path / "only-bob.c3d"), "--prefix", "/studio", "--subject", "Bob")
+    replay, port = start_replay("natnet", [tmp_path / "Alice.npz", tmp_path / "Bob.npz"], "--speed", "2")
+    daemon = DaemonProcess("--performer", f"Alice={files['calibration']}", "--performer",
+                           f"Bob={files['calibration']}", "--rig", "none", "--stats", "frozen",
+                           "--input", f"natnet://127.0.0.1:{port}", "--osc-in", "127.0.0.1:0", "--ws", "off",
+                           "--osc-out", everyone_at, "--osc-out", f"{bob_at}?prefix=/studio",
+                           "--input-backlog", "256")
+    try:
+        assert everyone.wait(60) == 0, everyone.stderr.read()
+        assert bob.wait(60) == 0, bob.stderr.read()
+    finally:
+        daemon.stop()
+        daemon.close()
+        stop(replay)
+        for process in (everyone, bob):
+            stop(process)
+    for path, take in ((tmp_path / "Alice.c3d", jaw), (tmp_path / "Bob.c3d", other),
+                       (tmp_path / "only-bob.c3d", other)):
+        recorded = read_take(path)
+        assert recorded.markers == calibration.markers and recorded.n_frames == take.n_frames, path
+        np.testing.assert_allclose(recorded.frames, expected_output(take, calibration, 1.5), atol=2e-3,
+                                   err_msg=str(path))
+
+
 def test_a_capture_system_that_is_not_there_yet_is_waited_for():
     """serve starts, the page and /status stay up, the source retries, and frames flow once the server appears."""
     files = live_files()

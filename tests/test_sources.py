@@ -161,11 +161,11 @@ def test_output_assembler_whole_and_chunked():
     got = []
     for datagram in datagrams[::-1]:  # chunks may come in any order
         got += assembler.feed(datagram)
-    [(kind, number, time, frame)] = got
+    [(kind, number, time, frame, _)] = got
     assert (kind, number, time) == ("markers", 7, 0.5)
     np.testing.assert_array_equal(frame, values)
     [muscle_datagram] = TypedLayout((), ("a", "b", "c")).muscles(8, 0.6, [1, 2, 3])
-    [(kind, number, _, muscles)] = assembler.feed(muscle_datagram)
+    [(kind, number, _, muscles, _)] = assembler.feed(muscle_datagram)
     assert kind == "muscles" and number == 8 and list(muscles) == [1, 2, 3]
     names = [f"marker_{i:04d}" for i in range(200)]
     for datagram in osc.encode_names(osc.OUT_MARKER_NAMES, names):
@@ -183,7 +183,7 @@ def test_output_assembler_counts_a_repeated_chunk_once():
     assert len(chunks) == 4  # 94 + 94 + 94 + 18 markers
     for datagram in (chunks[0], chunks[0], chunks[0], chunks[1], chunks[3]):  # chunk 2 not yet: 3x94+94+18 >= 300
         assert assembler.feed(datagram) == []
-    [(kind, number, _, frame)] = assembler.feed(chunks[2])
+    [(kind, number, _, frame, _)] = assembler.feed(chunks[2])
     assert (kind, number) == ("markers", 7)
     np.testing.assert_array_equal(frame, values)
 
@@ -219,7 +219,7 @@ def test_output_assembler_refuses_what_the_network_gets_wrong(datagram, reason):
     assert info.value.reason == reason
     # a refused message changed nothing: the same frame still assembles from good chunks
     assert assembler.feed(_chunk(0, 2, [5.0])) == []
-    [(kind, number, _, frame)] = assembler.feed(_chunk(1, 2, [6.0]))
+    [(kind, number, _, frame, _)] = assembler.feed(_chunk(1, 2, [6.0]))
     assert (kind, number, list(frame)) == ("muscles", 3, [5.0, 6.0])
     assert assembler.marker_names is None
 
@@ -231,5 +231,27 @@ def test_output_assembler_refuses_a_chunk_that_disagrees_on_the_total():
         assembler.feed(_chunk(1, 2, [2.0]))
     assert info.value.reason == "bad_value"
     assert assembler.feed(_chunk(1, 3, [2.0])) == []
-    [(_, _, _, frame)] = assembler.feed(_chunk(2, 3, [3.0]))
+    [(_, _, _, frame, _)] = assembler.feed(_chunk(2, 3, [3.0]))
     assert list(frame) == [1.0, 2.0, 3.0]
+
+
+def test_output_assembler_keeps_each_performer_apart():
+    """Several performers on one output (``PREFIX/NAME/...``), under the output's own prefix: frames and names of
+    each performer assembled on their own, whole or in chunks; another prefix's messages are not read."""
+    assembler = OutputAssembler("/studio")
+    names = [f"m{i}" for i in range(200)]
+    alice = TypedLayout(names, prefix="/studio/alice")
+    bob = TypedLayout(names[:3], prefix="/studio/bob")
+    values = np.arange(600, dtype=float).reshape(200, 3)
+    got = []
+    for datagram in alice.markers(7, 0.5, values) + bob.markers(7, 0.5, values[:3]):
+        got += assembler.feed(datagram)
+    assert [(f.performer, f.kind, f.number, f.values.shape) for f in got] == [
+        ("alice", "markers", 7, (200, 3)), ("bob", "markers", 7, (3, 3))]
+    np.testing.assert_array_equal(got[0].values, values)
+    for datagram in alice.names() + bob.names():
+        assembler.feed(datagram)
+    assert assembler.names("markers", "alice") == tuple(names)
+    assert assembler.names("markers", "bob") == tuple(names[:3])
+    assert assembler.marker_names is None                          # no performer of its own
+    assert assembler.feed(TypedLayout(names[:3]).markers(8, 0.6, values[:3])[0]) == []   # /streamer/...

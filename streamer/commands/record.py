@@ -1,6 +1,7 @@
-"""``streamer record``: write a take file from what a daemon streams on OSC (``/streamer/markers``), or from a
-capture system's raw input (``--from natnet://...`` or ``qtm://...``) through the same source the live session
-uses, converted by ``--input-units`` / ``--input-axes`` into the calibration's frame; one take per subject."""
+"""``streamer record``: write a take file from what a daemon streams on OSC (``/streamer/markers``; from a daemon
+with several performers one take each, ``/streamer/NAME/markers``), or from a capture system's raw input
+(``--from natnet://...`` or ``qtm://...``) through the same source the live session uses, converted by
+``--input-units`` / ``--input-axes`` into the calibration's frame; one take per subject."""
 
 from __future__ import annotations
 
@@ -8,6 +9,7 @@ import logging
 import select
 import signal
 import time
+from pathlib import Path
 
 NAME = "record"
 HELP = ("record a take: a daemon's /streamer/markers OSC (--from HOST:PORT, its --osc-out) or a capture system's "
@@ -28,7 +30,10 @@ def add_arguments(parser) -> None:
     parser.add_argument("--input-axes", metavar="AXES", help="natnet/qtm: which source axis feeds each calibration "
                         "axis, e.g. x,-z,y (default: natnet x,y,z, qtm y,z,x)")
     parser.add_argument("--subject", action="append", metavar="NAME",
-                        help="natnet/qtm: record only this subject (marker set, label prefix); repeatable")
+                        help="record only this subject (natnet/qtm: marker set, label prefix; a daemon's OSC: "
+                             "performer); repeatable")
+    parser.add_argument("--prefix", default="/streamer", metavar="PREFIX",
+                        help="a daemon's OSC: the output's ?prefix= (default /streamer)")
     parser.add_argument("--label-separator", metavar="SEP", help="qtm: split labels NAME<SEP>MARKER into subjects")
     parser.add_argument("--frames", type=int, metavar="N", help="stop after N frames")
     parser.add_argument("--seconds", type=float, metavar="S", help="stop S seconds after the first frame")
@@ -118,11 +123,18 @@ async def _record_capture(args) -> int:
 
 
 def _record_osc(args) -> int:
-    from streamer.errors import InputError
-    from streamer.sinks import Recorder, check_record_path
+    from streamer.errors import InputError, UsageError
+    from streamer.formats.osc_layouts import check_prefix
+    from streamer.sinks import Recorder, check_record_path, output_path
     from streamer.sources import OutputAssembler, drain, format_hostport, open_udp, parse_hostport
 
-    check_record_path(args.output)  # the recorder itself starts at the first frame: refuse a bad path now
+    pattern = str(args.output)
+    # A daemon with several performers sends each on PREFIX/NAME/markers: one take each, by -o DIR/ or {subject}.
+    several = "{subject}" in pattern or pattern.endswith(("/", "\\")) or Path(pattern).is_dir()
+    # The recorders start at each performer's first frame: refuse a bad path now.
+    check_record_path(output_path(pattern, "subject", True) if several else pattern)
+    assembler = OutputAssembler(check_prefix(args.prefix))
+    wanted = set(args.subject or ())
     host, port = parse_hostport(args.source, "--from")
     sock = open_udp(host, port)
     log.info("recording from %s to %s (Ctrl-C to stop)", format_hostport(host, sock.getsockname()[1]), args.output)
@@ -130,10 +142,15 @@ def _record_osc(args) -> int:
     stopping = []
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stopping.append(True))
-    assembler = OutputAssembler()
-    recorder = None
+    recorders: dict[str | None, Recorder] = {}
+    refused: dict[str, int] = {}
     first_at = last_at = None
     bad = 0
+
+    def full() -> bool:
+        return args.frames is not None and bool(recorders) and all(r.frames >= args.frames for r in
+                                                                    recorders.values())
+
     try:
         while not stopping:
             now = time.monotonic()
@@ -150,36 +167,54 @@ def _record_osc(args) -> int:
                 except InputError:
                     bad += 1
                     continue
-                for kind, number, t, values in frames:
-                    if kind != "markers":
+                for frame in frames:
+                    performer = frame.performer
+                    if frame.kind != "markers" or (wanted and performer not in wanted):
                         continue
-                    if args.frames is not None and recorder is not None and recorder.frames >= args.frames:
-                        break
+                    recorder = recorders.get(performer)
                     if recorder is None:
-                        names = assembler.marker_names or tuple(f"M{i + 1}" for i in range(len(values)))
-                        recorder = Recorder(args.output, names, args.units)
-                        first_at = time.monotonic()
-                    if len(values) != len(recorder.markers):
+                        if recorders and not several:
+                            if performer not in refused:
+                                log.warning("performer %r not recorded: -o names one file (use DIR/ or "
+                                            "{subject})", performer)
+                            refused[performer] = refused.get(performer, 0) + 1
+                            continue
+                        names = (assembler.names("markers", performer)
+                                 or tuple(f"M{i + 1}" for i in range(len(frame.values))))
+                        recorder = recorders[performer] = Recorder(
+                            output_path(pattern, performer or "streamer", several), names, args.units)
+                        log.info("recording %s (%d markers) to %s", performer or "the performer", len(names),
+                                 recorder.path)
+                        first_at = first_at or time.monotonic()
+                    if args.frames is not None and recorder.frames >= args.frames:
+                        continue
+                    if len(frame.values) != len(recorder.markers):
                         bad += 1
                         continue
-                    recorder.write(number, t, values)
+                    recorder.write(frame.number, frame.time, frame.values)
                     last_at = time.monotonic()
-                if args.frames is not None and recorder is not None and recorder.frames >= args.frames:
+                if full():
                     stopping.append(True)
                     break
     finally:
         sock.close()
-        if recorder is not None:
-            names = assembler.marker_names
+        for performer, recorder in recorders.items():
+            names = assembler.names("markers", performer)
             if names is not None and len(names) == len(recorder.markers):
                 recorder.markers = names
             elif names is None:
-                log.warning("no /streamer/markers/names arrived: markers are named M1..M%d", len(recorder.markers))
+                log.warning("no %s/markers/names arrived: markers are named M1..M%d",
+                            assembler.prefix + (f"/{performer}" if performer else ""), len(recorder.markers))
             take = recorder.close()
             log.info("wrote %d frames (%d received) to %s", take.n_frames if take else 0, recorder.frames,
-                     args.output)
-        else:
-            log.warning("no frames arrived; nothing written")
+                     recorder.path)
+        if not recorders:
+            log.warning("no frames arrived on %s/markers or %s/NAME/markers; nothing written", assembler.prefix,
+                        assembler.prefix)
+    if refused:
+        log.warning("frames not recorded: %s", ", ".join(f"{n}: {c}" for n, c in refused.items()))
     if bad:
         log.warning("%d datagrams could not be used", bad)
+    if wanted - set(recorders) and recorders:
+        raise UsageError(f"no frames of {', '.join(sorted(wanted - set(recorders)))} came from {args.source}")
     return 0

@@ -68,7 +68,7 @@ class SessionRig:
 
     def collect(self, sends) -> None:
         for send in sends:
-            for kind, number, t, values in self.assembler.feed(send.payload):
+            for kind, number, t, values, _ in self.assembler.feed(send.payload):
                 if kind == "markers":
                     assert number not in self.out, f"frame {number} sent twice"
                     self.out[number] = (t, values)
