@@ -14,9 +14,9 @@ machine code holds the kernels it calls, compiled in: after an update that chang
 ``methods.py`` (a ``git pull`` does exactly that), numba's default cache beside the modules would go on running
 the old projection inside the selective step, with no error. So the package keys the cache by its sources
 (:func:`use_source_keyed_cache`, called when ``streamer`` is imported): a directory named after a hash of every
-``.py`` file of the package, under ``NUMBA_CACHE_DIR`` if that is set, else under the user's cache directory
-(``$XDG_CACHE_HOME`` or ``~/.cache``, then ``streamer/numba``). Any change to any source gives a new directory;
-the few newest are kept, older ones removed.
+``.py`` file of the folders that hold kernels (:data:`COMPILED_SOURCES`), under ``NUMBA_CACHE_DIR`` if that is
+set, else under the user's cache directory (``$XDG_CACHE_HOME`` or ``~/.cache``, then ``streamer/numba``). Any
+change to those sources gives a new directory; the few newest are kept, older ones removed.
 """
 
 from __future__ import annotations
@@ -31,24 +31,31 @@ from pathlib import Path
 #: versions a machine ran, e.g. two checkouts side by side).
 KEPT_CACHES = 4
 _PACKAGE = Path(__file__).resolve().parents[1]
+#: The folders whose sources key the cache: every compiled kernel is in them and uses only code and constants from
+#: them (``core`` is pure and imports nothing above it; ``formats`` holds the outputs' kernels). An edit elsewhere
+#: (the command line, the daemon) keeps the compiled kernels, which a minute of compilation at the next start
+#: would otherwise pay for.
+COMPILED_SOURCES = (_PACKAGE / "core", _PACKAGE / "formats")
 
 
-def source_key(package: Path = _PACKAGE) -> str:
-    """A hash of every ``.py`` file under ``package`` (paths and contents), in a fixed order."""
+def source_key(folders=COMPILED_SOURCES) -> str:
+    """A hash of every ``.py`` file under ``folders`` (paths and contents), in a fixed order."""
     digest = hashlib.sha256()
-    for path in sorted(package.rglob("*.py")):
-        relative = path.relative_to(package).as_posix()
-        if "__pycache__" in relative:
-            continue
-        digest.update(relative.encode() + b"\0" + path.read_bytes() + b"\0")
+    for folder in folders:
+        folder = Path(folder)
+        for path in sorted(folder.rglob("*.py")):
+            relative = path.relative_to(folder.parent).as_posix()
+            if "__pycache__" in relative:
+                continue
+            digest.update(relative.encode() + b"\0" + path.read_bytes() + b"\0")
     return digest.hexdigest()[:16]
 
 
-def use_source_keyed_cache(environ=os.environ, package: Path = _PACKAGE) -> Path | None:
-    """Point numba's cache at a directory keyed by the package's sources (see the module's docstring), through
+def use_source_keyed_cache(environ=os.environ, folders=COMPILED_SOURCES) -> Path | None:
+    """Point numba's cache at a directory keyed by the kernels' sources (see the module's docstring), through
     ``NUMBA_CACHE_DIR`` (so the daemon's worker processes share it) and, if numba is already imported, its
     config. Returns the directory, or None (numba's default then) if no cache directory can be made."""
-    name = f"streamer-{source_key(package)}"
+    name = f"streamer-{source_key(folders)}"
     given = environ.get("NUMBA_CACHE_DIR", "")
     if given and Path(given).name == name:
         directory = Path(given)                      # set by the process that started this one

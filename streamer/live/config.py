@@ -49,6 +49,22 @@ def parse_hostport(text: str, what: str = "address") -> tuple[str, int]:
     return host, number
 
 
+#: Hosts a socket bound to "every interface" answers on.
+_ANY_HOST = {"0.0.0.0", "::", ""}
+_LOOPBACK = {"localhost", "::1"}
+
+
+def _same_socket(destination: tuple[str, int], bound: tuple[str, int]) -> bool:
+    """Whether datagrams sent to ``destination`` reach the socket bound at ``bound`` on this machine (the same port,
+    and the same host, or a loopback host where the socket listens on every interface). Other names of this
+    machine (its LAN address) are not looked up."""
+    (host, port), (bound_host, bound_port) = destination, bound
+    if port != bound_port:
+        return False
+    loopback = host in _LOOPBACK or host.startswith("127.")
+    return host == bound_host or (bound_host in _ANY_HOST and (loopback or host in _ANY_HOST))
+
+
 def format_hostport(host: str, port: int) -> str:
     return f"[{host}]:{port}" if ":" in host else f"{host}:{port}"
 
@@ -101,6 +117,9 @@ def parse_destination(text: str, what: str) -> Destination:
     ``livelink_out``)."""
     address, _, query = str(text).partition("?")
     host, port = parse_hostport(address, what)
+    if port == 0:
+        # For a listening socket 0 is "any free port"; a datagram cannot be sent to port 0 at all.
+        raise UsageError(f"{what} {text!r}: port 0 is no destination; give the receiver's port")
     options = {}
     allowed = OUTPUT_OPTIONS.get(what, ())
     try:
@@ -342,12 +361,14 @@ class DaemonConfig:
         parse_networks(self.allow_from)
         if self.control_token is not None and (not isinstance(self.control_token, str) or not self.control_token):
             raise UsageError("control_token must be a non-empty string ('off' for none)")
-        for text in self.osc_out:
-            self._check_performer(parse_destination(text, "osc_out"))
-        for text in self.vmc_out:
-            self._check_performer(parse_destination(text, "vmc_out"))
-        for text in self.livelink_out:
-            self._check_performer(parse_destination(text, "livelink_out"))
+        own_input = parse_hostport(self.osc_in, "osc_in")
+        for key in ("osc_out", "vmc_out", "livelink_out"):
+            for text in getattr(self, key):
+                destination = parse_destination(text, key)
+                self._check_performer(destination)
+                if _same_socket((destination.host, destination.port), own_input):
+                    raise UsageError(f"{key} {text!r} is this daemon's own OSC input (osc_in {self.osc_in}): it "
+                                     f"would read what it sends; send to the receiver's port")
         if self.ws is not None:
             parse_hostport(self.ws, "ws")
         if self.record is not None:

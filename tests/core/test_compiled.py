@@ -28,7 +28,7 @@ import os, sys
 from pathlib import Path
 sys.path.insert(0, sys.argv[1])
 from streamer.core.compiled import use_source_keyed_cache
-os.environ["NUMBA_CACHE_DIR"] = str(use_source_keyed_cache({"XDG_CACHE_HOME": sys.argv[2]}, Path(sys.argv[1]) / "pkg"))
+os.environ["NUMBA_CACHE_DIR"] = str(use_source_keyed_cache({"XDG_CACHE_HOME": sys.argv[2]}, [Path(sys.argv[1]) / "pkg"]))
 from pkg.caller import call
 print(call())
 """
@@ -93,11 +93,11 @@ def test_only_the_newest_source_keyed_caches_are_kept(tmp_path):
     for version in range(KEPT_CACHES + 2):
         (package / "callee.py").write_text(_CALLEE.format(version))
         environ = {"XDG_CACHE_HOME": str(tmp_path / "cache")}
-        made.append(use_source_keyed_cache(environ, package))
+        made.append(use_source_keyed_cache(environ, [package]))
         assert environ["NUMBA_CACHE_DIR"] == str(made[-1])
         time.sleep(0.01)                                     # distinct modification times
     left = sorted((tmp_path / "cache" / "streamer" / "numba").iterdir())
     assert left == sorted(made[-KEPT_CACHES:])
     # A process started by one that chose the directory (a daemon's worker) keeps it, not a directory inside it.
     environ = {"NUMBA_CACHE_DIR": str(made[-1])}
-    assert use_source_keyed_cache(environ, package) == made[-1]
+    assert use_source_keyed_cache(environ, [package]) == made[-1]

@@ -16,3 +16,33 @@ def test_vmc_names_option():
         parse_destination("127.0.0.1:39539?names=upper", "vmc_out")
     with pytest.raises(UsageError, match="unknown option 'names'"):
         parse_destination("127.0.0.1:9001?names=vrm", "osc_out")
+
+
+def test_an_output_to_port_0_is_refused():
+    """Port 0 binds "any free port" for a listener; as a destination it kept a daemon retrying forever
+    ("Transport endpoint is not connected")."""
+    for key in ("osc_out", "vmc_out", "livelink_out"):
+        with pytest.raises(UsageError, match="port 0 is no destination"):
+            parse_destination("127.0.0.1:0", key)
+
+
+@pytest.mark.parametrize("osc_in, output", [
+    ("127.0.0.1:9000", "127.0.0.1:9000?max_rate=60"),      # docs/engines/unity.md's old example did this
+    ("0.0.0.0:9000", "127.0.0.1:9000"),
+    ("0.0.0.0:9000", "localhost:9000"),
+    ("[::]:9000", "[::1]:9000"),
+])
+def test_an_output_that_is_the_daemons_own_input_is_refused(tmp_path, osc_in, output):
+    from streamer.live.config import DaemonConfig
+
+    for key in ("osc_out", "vmc_out", "livelink_out"):
+        with pytest.raises(UsageError, match="own OSC input"):
+            DaemonConfig(calibration=tmp_path / "c.npz", osc_in=osc_in, **{key: (output,)})
+
+
+def test_an_output_beside_the_input_is_taken(tmp_path):
+    from streamer.live.config import DaemonConfig
+
+    for osc_in, output in (("127.0.0.1:9000", "127.0.0.1:9001"), ("127.0.0.1:9000", "10.0.0.7:9000"),
+                           ("127.0.0.2:9000", "127.0.0.1:9000")):
+        assert DaemonConfig(calibration=tmp_path / "c.npz", osc_in=osc_in, osc_out=(output,)).osc_out == (output,)
