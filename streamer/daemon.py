@@ -29,7 +29,7 @@ from streamer.live import access
 from streamer.live.config import DaemonConfig, format_hostport, parse_destination, parse_hostport
 from streamer.live.outputs import LiveLinkOutput, OscOutput, OutputKind, RecorderOutput, VmcOutput
 from streamer.live.session import LiveSession, PerformerSetup
-from streamer.formats import osc
+from streamer.formats import livelink, osc
 from streamer.formats.blendmap import ARKIT_52, BlendMap, is_shipped_map, load_vmc_map
 from streamer.sinks import RETRY_S, Recorder, UdpTransport
 from streamer.sources import drain, open_udp
@@ -456,9 +456,12 @@ def build_session(config: DaemonConfig, several: bool | None = None) -> tuple[Li
             else:
                 arkit = load_vmc_map(config.vmc_map or "arkit52", setup.channels).select(ARKIT_52)
                 device = str(uuid.uuid5(uuid.NAMESPACE_URL, f"streamer:{setup.name}"))  # stable across restarts
+                # The subject Unreal lists: "streamer" for the only performer (a name to look for that does not
+                # change with the calibration file's), the performer's name among several.
+                subject = destination.subject or (setup.name if several else livelink.DEFAULT_SUBJECT)
                 outputs.append(LiveLinkOutput(f"livelink {destination.address}", (destination.host, destination.port),
-                                              arkit, setup.name, destination.subject or setup.name, device,
-                                              destination.fps, destination.max_rate))
+                                              arkit, setup.name, subject, device, destination.fps,
+                                              destination.max_rate))
     recorders = {}
     if config.record is not None:
         for setup in setups:

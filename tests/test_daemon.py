@@ -549,3 +549,19 @@ def test_osc_datagrams_to_an_ipv6_destination_fit_one_ethernet_frame_over_ipv6()
     assert largest == {"osc [::1]:9001": {osc.MAX_DATAGRAM_IPV6}, "osc 127.0.0.1:9001": {osc.MAX_DATAGRAM},
                        "osc engine-pc:9001": {osc.MAX_DATAGRAM_IPV6}}
     assert osc.MAX_DATAGRAM_IPV6 == 1500 - 40 - 8 and osc.MAX_DATAGRAM == 1500 - 20 - 8
+
+
+def test_live_link_subject_is_streamer_for_the_only_performer_and_the_name_among_several():
+    """docs/engines/unreal.md tells the user to look for the subject ``streamer``; the daemon named it after the
+    calibration file."""
+    from streamer.daemon import DaemonConfig, build_session
+    from streamer.live.config import PerformerConfig
+
+    files = live_files()
+    session, _ = build_session(DaemonConfig(calibration=files["calibration"], ws=None,
+                                            livelink_out=("127.0.0.1:11111", "127.0.0.1:11112?subject=Face")))
+    assert [o.subject for o in session.outputs] == ["streamer", "Face"]
+    performers = (PerformerConfig("alice", files["calibration"]), PerformerConfig("bob", files["calibration"]))
+    session, _ = build_session(DaemonConfig(performers=performers, ws=None,
+                                            livelink_out=("127.0.0.1:11111?performer=bob",)))
+    assert [o.subject for o in session.outputs] == ["bob"]

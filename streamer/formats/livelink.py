@@ -92,6 +92,11 @@ def yaw_pitch_roll(rotation: np.ndarray) -> tuple[float, float, float]:
     return _yaw_pitch_roll(np.ascontiguousarray(rotation, dtype=np.float64))
 
 
+#: The subject of the only performer, unless the output names one (``?subject=``); among several performers each
+#: is its performer's name.
+DEFAULT_SUBJECT = "streamer"
+
+
 def _string(text: str, what: str) -> bytes:
     raw = str(text).encode("utf-8")
     if not raw:
