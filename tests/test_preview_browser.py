@@ -104,9 +104,9 @@ def test_page_shows_the_face_moving_and_its_slider_sets_the_rate(tmp_path):
                 assert stats["daemonMs"] is not None  # the page shows the daemon's latency
                 ARTIFACTS.mkdir(exist_ok=True)
                 page.screenshot(path=str(ARTIFACTS / "preview.png"))
-                # the slider reaches the range the daemon takes live (0 to 3); set to Θ = 1
+                # the slider reaches the range the daemon takes live (0 to 4); set to Θ = 1
                 assert page.evaluate("[document.getElementById('rate').min, document.getElementById('rate').max]") \
-                    == ["0", "3"]
+                    == ["0", "4"]
                 page.fill("#rate", "1")
                 assert page.evaluate("document.getElementById('rate').value") == "1"
                 changed_after = int(wait_for(lambda: re.search(r"rate 1.5 -> 1.0 after frame (\d+)", daemon.stderr()),
@@ -120,6 +120,17 @@ def test_page_shows_the_face_moving_and_its_slider_sets_the_rate(tmp_path):
                 neutral_after = int(re.search(r"capturing the neutral pose from the next 30 frames, after frame (\d+)",
                                               daemon.stderr()).group(1))
                 status = daemon.status()
+                # A region's own Θ, then back to following the global one with its "follow Θ" button (there was
+                # no way back once a region's slider had been touched).
+                follow = "#regions button.follow[data-region=mouth]"
+                assert page.is_hidden(follow)
+                page.fill("#regions input[data-region=mouth]", "2.5")
+                wait_for(lambda: daemon.status()["state"]["region_rates"] == {"mouth": 2.5}, 10, what="mouth's rate")
+                page.wait_for_selector(follow, state="visible", timeout=10000)
+                page.click(follow)
+                wait_for(lambda: daemon.status()["state"]["region_rates"] == {}, 10, what="mouth to follow Θ")
+                page.wait_for_selector(follow, state="hidden", timeout=10000)
+                assert page.evaluate("document.querySelector('#regions input[data-region=mouth]').value") == "1"
             finally:
                 context.close()
     finally:

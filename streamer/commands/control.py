@@ -14,6 +14,7 @@ HELP = "send control requests to a running daemon over OSC (rate, region rates, 
 EPILOG = """examples:
   streamer control 127.0.0.1:9000 --rate 1.3
   streamer control 127.0.0.1:9000 --region-rate mouth=1.6 --region-rate brows=1.0
+  streamer control 127.0.0.1:9000 --clear-region-rate mouth        # mouth follows --rate again
   streamer control 10.0.0.5:9000 --neutral 60 --performer alice --token TOKEN
 """
 
@@ -24,10 +25,13 @@ def add_arguments(parser) -> None:
     parser.add_argument("daemon", metavar="HOST:PORT", help="the daemon's OSC input (its --osc-in)")
     parser.add_argument("--rate", type=float, metavar="THETA", help="the exaggeration rate")
     parser.add_argument("--region-rate", action="append", metavar="REGION=THETA", help="one region's rate")
+    parser.add_argument("--clear-region-rate", action="append", metavar="REGION",
+                        help="the region follows the global rate again")
     parser.add_argument("--neutral", type=int, metavar="FRAMES", help="capture the neutral pose from the next frames")
     parser.add_argument("--param", action="append", metavar="NAME=VALUE", help="a method parameter")
     parser.add_argument("--output", action="append", metavar="NAME=on|off", help="switch an output on or off")
-    parser.add_argument("--performer", help="which performer (with several)")
+    parser.add_argument("--performer", help="which performer; with several, everything but --rate needs it (a rate "
+                        "without it goes to every performer)")
     parser.add_argument("--token", help="the daemon's control token (needed when it listens beyond loopback)")
 
 
@@ -43,6 +47,10 @@ def messages(args) -> list[tuple[str, list]]:
         out.append((f"{prefix}/rate", [check_rate(args.rate, "--rate")]))
     for region, value in (_pairs(args.region_rate, "--region-rate") or {}).items():
         out.append((f"{prefix}/rate/{region}", [check_rate(value, f"--region-rate {region}")]))
+    for region in args.clear_region_rate or ():
+        if not region or "/" in region:
+            raise UsageError(f"--clear-region-rate {region!r}: expected a region's name")
+        out.append((f"{prefix}/rate/{region}", []))
     if args.neutral is not None:
         if args.neutral < 1:
             raise UsageError("--neutral takes a positive number of frames")
@@ -55,13 +63,16 @@ def messages(args) -> list[tuple[str, list]]:
             raise UsageError(f"--output {text!r}: expected NAME=on or NAME=off")
         out.append((f"{prefix}/output", [name, 1 if state == "on" else 0]))
     if not out:
-        raise UsageError("nothing to send: give --rate, --region-rate, --neutral, --param or --output")
+        raise UsageError("nothing to send: give --rate, --region-rate, --clear-region-rate, --neutral, --param or "
+                         "--output")
     if args.token:
         out = [(address, [*values, args.token]) for address, values in out]
     return out
 
 
 def run(args) -> int:
+    import sys
+
     from pythonosc.udp_client import SimpleUDPClient
 
     from streamer.live.config import parse_hostport
@@ -77,5 +88,8 @@ def run(args) -> int:
     for address, values in requests:
         client.send_message(address, values)
         shown = values[:-1] if args.token else values  # the token is not for the terminal's scrollback
-        print(f"sent {address} {' '.join(map(str, shown))}")
+        print(f"sent {address} {' '.join(map(str, shown))}".rstrip())
+    # Said, because "sent" is all OSC can tell: nothing comes back over UDP, not even whether a daemon listens.
+    print("(OSC has no reply: a request the daemon refuses is logged by it and counted in its /status, "
+          "rejected.bad_control)", file=sys.stderr)
     return 0

@@ -176,6 +176,10 @@ class Pipeline:
         self._region_rates = {k: float(v) for k, v in rates.items()}
 
     def clear_region_rate(self, region: str) -> None:
+        """The region follows the global rate again (a region without a rate of its own: nothing changes)."""
+        known = self.calibration.region_names()
+        if region not in known:
+            raise UsageError(f"unknown region {region!r}; this calibration's regions: {', '.join(known) or 'none'}")
         self._region_rates.pop(region, None)
         self._update_marker_rates()
 

@@ -7,6 +7,7 @@ OSC (what a controller sends to the daemon's OSC input)::
 
     /streamer/rate                f          SetRate
     /streamer/rate/REGION         f          SetRegionRate
+    /streamer/rate/REGION                    ClearRegionRate (no value: the region follows the global rate again)
     /streamer/neutral             i          CaptureNeutral (frames; a whole float is taken too)
     /streamer/param/NAME          f          SetParam
     /streamer/output              s i        SetOutput (output name, 0 or 1)
@@ -19,6 +20,7 @@ JSON (a WebSocket client; see :mod:`streamer.formats.wire`)::
 
     {"type": "set_rate", "value": 1.3}
     {"type": "set_region_rate", "region": "mouth", "value": 1.2}
+    {"type": "clear_region_rate", "region": "mouth"}
     {"type": "capture_neutral", "frames": 30}
     {"type": "set_param", "name": NAME, "value": VALUE}
     {"type": "set_output", "name": OUTPUT NAME, "enabled": false}
@@ -31,6 +33,8 @@ from __future__ import annotations
 import json
 import math
 from dataclasses import dataclass
+
+from numpy import float32 as _float32
 
 from streamer.errors import OscRejected, WireRejected
 
@@ -57,6 +61,15 @@ class SetRegionRate:
 
 
 @dataclass(frozen=True)
+class ClearRegionRate:
+    """The region's own rate forgotten: it follows the global rate again."""
+
+    region: str
+    performer: str | None = None
+    type = "clear_region_rate"
+
+
+@dataclass(frozen=True)
 class CaptureNeutral:
     frames: int
     performer: str | None = None
@@ -79,10 +92,11 @@ class SetOutput:
     type = "set_output"
 
 
-Control = SetRate | SetRegionRate | CaptureNeutral | SetParam | SetOutput
+Control = SetRate | SetRegionRate | ClearRegionRate | CaptureNeutral | SetParam | SetOutput
 
 #: JSON ``type`` -> request class.
-CONTROL_TYPES = {cls.type: cls for cls in (SetRate, SetRegionRate, CaptureNeutral, SetParam, SetOutput)}
+CONTROL_TYPES = {cls.type: cls for cls in (SetRate, SetRegionRate, ClearRegionRate, CaptureNeutral, SetParam,
+                                           SetOutput)}
 
 
 def describe(request: Control) -> dict:
@@ -105,16 +119,24 @@ def _osc_number(message, index: int, what: str) -> float:
     value = float(message.args[index])
     if not math.isfinite(value):
         raise OscRejected("non_finite", f"{what} is {value}", message.address)
+    if tag == "f":
+        # The shortest decimal that is this float32: a sender's 1.3 is 1.2999999523162842 as a float32, and the
+        # log, /status and the page would show that instead of what was sent.
+        value = float(str(_float32(value)))
     return value
 
 
 def split_token(message) -> tuple[object, str | None]:
     """(the message without a trailing token argument, the token or None). A control message's arguments are
-    numbers except ``/streamer/output``'s first, so a trailing string beyond the expected ones is the token."""
+    numbers except ``/streamer/output``'s first, so a trailing string beyond those is the token (a region's clear
+    has no value: its token is its only argument)."""
     from streamer.formats.osc import OscMessage
 
-    expected = 2 if message.address.endswith("/output") else 1
-    if len(message.types) == expected + 1 and message.types[-1] == "s":
+    if message.address.endswith("/output"):
+        has_token = len(message.types) == 3 and message.types[-1] == "s"
+    else:
+        has_token = len(message.types) in (1, 2) and message.types[-1] == "s"
+    if has_token:
         return OscMessage(message.address, message.types[:-1], message.args[:-1]), message.args[-1]
     return message, None
 
@@ -146,6 +168,8 @@ def from_osc(message) -> Control:
         if value not in (0.0, 1.0):
             raise OscRejected("bad_value", f"enabled must be 0 or 1, got {value}", address)
         return SetOutput(message.args[0], bool(value), performer)
+    if command == "rate" and len(tail) == 1 and tail[0] and not types:
+        return ClearRegionRate(tail[0], performer)
     if len(types) != 1:
         raise OscRejected("bad_count", f"expected one value, got {len(types)} arguments", address)
     if command == "neutral":
@@ -215,6 +239,8 @@ def from_json(text) -> Control:
         return SetRate(float(_number(obj, "value")), performer)
     if kind == "set_region_rate":
         return SetRegionRate(_name(obj, "region"), float(_number(obj, "value")), performer)
+    if kind == "clear_region_rate":
+        return ClearRegionRate(_name(obj, "region"), performer)
     if kind == "capture_neutral":
         frames = _number(obj, "frames")
         if frames != int(frames) or frames < 1:

@@ -67,9 +67,9 @@ class Router:
         self.frames_in = 0
         self.rejected: collections.Counter = collections.Counter()
 
-    def reject(self, reason: str, text: str, count: int = 1) -> None:
+    def reject(self, reason: str, text: str, count: int = 1, key: str | None = None) -> None:
         self.rejected[reason] += count
-        self.kind_log(reason, text)
+        self.kind_log(reason, text, key=key)
 
     # -------------------------------------------------------------------------------------------- OSC
 
@@ -125,7 +125,7 @@ class Router:
         try:
             return self.request_workers(request)
         except UsageError as exc:
-            self.reject("bad_control", f"{request.type} from osc {_who(peer)}: {exc}")
+            self.reject("bad_control", f"{request.type} from osc {_who(peer)}: {exc}", key=f"bad_control {exc}")
             return []
 
     def request_workers(self, request) -> list[int]:

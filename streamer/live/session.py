@@ -370,11 +370,12 @@ class LiveSession:
 
     # -------------------------------------------------------------------------------------------- bookkeeping
 
-    def reject(self, reason: str, text: str, performer: Performer | None = None) -> None:
+    def reject(self, reason: str, text: str, performer: Performer | None = None, key: str | None = None) -> None:
+        """Count a refusal and log it (once per interval per ``key``, default the reason)."""
         self.rejected[reason] += 1
         if performer is not None:
             performer.rejected[reason] += 1
-        self.kind_log(reason, text)
+        self.kind_log(reason, text, key=key)
 
     def output_failed(self, output, what: str, exc: BaseException, disable: bool = False) -> None:
         """An output could not take a payload (the pump's send failed, or its encoder raised): count it by output,
@@ -744,7 +745,9 @@ class LiveSession:
                     self._apply(performer, request, who)
         except (UsageError, InputError) as exc:
             text = str(exc) or repr(exc)
-            self.reject("bad_control", f"{request.type} from {who}: {text}")
+            # Each distinct refusal is logged (a person typed it and looks for why); the same one repeated, as a
+            # slider would send it, once per interval.
+            self.reject("bad_control", f"{request.type} from {who}: {text}", key=f"bad_control {text}")
             return text
         except Exception as exc:  # a bug: counted and logged with its traceback, the stream goes on
             self.rejected["internal_error"] += 1
@@ -766,6 +769,11 @@ class LiveSession:
             p.set_region_rate(request.region, request.value)
             self.change_log(f"{performer.name} region {request.region}",
                             f"{performer.name}: rate of region {request.region} -> {request.value} {since} "
+                            f"(from {who})")
+        elif isinstance(request, controls.ClearRegionRate):
+            p.clear_region_rate(request.region)
+            self.change_log(f"{performer.name} region {request.region}",
+                            f"{performer.name}: region {request.region} follows the rate ({p.rate}) again {since} "
                             f"(from {who})")
         elif isinstance(request, controls.CaptureNeutral):
             p.capture_neutral(request.frames)

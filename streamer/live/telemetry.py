@@ -12,6 +12,10 @@ import numpy as np
 LATENCY_WINDOW = 4096
 
 
+#: Keys a :class:`KindLog` remembers before it forgets them all (each is a few dozen bytes).
+MAX_KEYS = 4096
+
+
 class KindLog:
     """Logs a fault of each kind at most once per ``interval`` seconds, then how many more came meanwhile."""
 
@@ -20,16 +24,22 @@ class KindLog:
         self._last: dict[str, float] = {}
         self._suppressed: dict[str, int] = {}
 
-    def __call__(self, kind: str, text: str, level: int = logging.WARNING, exc_info=None) -> None:
+    def __call__(self, kind: str, text: str, level: int = logging.WARNING, exc_info=None,
+                 key: str | None = None) -> None:
+        """``key``: what is limited together (default: the kind), e.g. one kind's distinct refusals apart."""
+        key = kind if key is None else key
         now = self.clock()
-        last = self._last.get(kind)
+        last = self._last.get(key)
         if last is not None and now - last < self.interval:
-            self._suppressed[kind] = self._suppressed.get(kind, 0) + 1
+            self._suppressed[key] = self._suppressed.get(key, 0) + 1
             return
-        more = self._suppressed.pop(kind, 0)
+        more = self._suppressed.pop(key, 0)
         suffix = f" (and {more} more in the last {now - last:.0f} s)" if more else ""
         self.logger.log(level, "%s: %s%s", kind, text, suffix, exc_info=exc_info)
-        self._last[kind] = now
+        if len(self._last) > MAX_KEYS:   # distinct keys from the network: bounded memory
+            self._last.clear()
+            self._suppressed.clear()
+        self._last[key] = now
 
 
 class ChangeLog:

@@ -562,11 +562,18 @@
     for (const region of Object.keys(h.regions || {})) {
       const label = document.createElement("label");
       const input = document.createElement("input");
-      Object.assign(input, { type: "range", min: "0", max: "3", step: "0.05", disabled: !h.control });
+      Object.assign(input, { type: "range", min: "0", max: "4", step: "0.05", disabled: !h.control });
       input.dataset.region = region;
       label.textContent = "Θ " + region + ": ";
       const value = document.createElement("b");
       label.appendChild(value);
+      // Shown while the region has a rate of its own: back to following the global Θ.
+      const follow = document.createElement("button");
+      Object.assign(follow, { type: "button", textContent: "follow Θ", hidden: true, disabled: !h.control });
+      follow.className = "follow";
+      follow.dataset.region = region;
+      follow.addEventListener("click", () => send({ type: "clear_region_rate", region }));
+      label.appendChild(follow);
       input.addEventListener("input", () => {
         value.textContent = Number(input.value).toFixed(2);
         send({ type: "set_region_rate", region, value: Number(input.value) });
@@ -601,7 +608,9 @@
       const theta = (state.region_rates || {})[input.dataset.region];
       const shown = theta === undefined ? state.rate : theta;
       if (document.activeElement !== input) input.value = shown;
-      input.previousSibling.lastChild.textContent = Number(shown).toFixed(2);
+      const label = input.previousSibling;
+      label.querySelector("b").textContent = Number(shown).toFixed(2);
+      label.querySelector("button.follow").hidden = theta === undefined;
     }
     if (state.capturing_neutral) message.textContent = "capturing neutral: " + state.capturing_neutral + " frames left";
   }

@@ -25,12 +25,18 @@ def test_control_sets_rates_and_starts_a_neutral_capture():
                                               "sent /streamer/neutral 30"]
         state = wait_for(lambda: (s := daemon.status()["state"])["capturing_neutral"] and s, 10,
                          what="the requests to apply")
-        assert state["rate"] == 1.25 and state["region_rates"] == {"mouth": pytest.approx(1.6)}  # (OSC's float32)
+        assert state["rate"] == 1.25 and state["region_rates"] == {"mouth": 1.6}   # not float32's 1.600000023841858
+        assert "OSC has no reply" in result.stderr      # "sent" is all it can tell
+        result = control(address, "--clear-region-rate", "mouth")
+        assert result.returncode == 0 and result.stdout.splitlines() == ["sent /streamer/rate/mouth"], result.stderr
+        wait_for(lambda: daemon.status()["state"]["region_rates"] == {}, 10, what="mouth to follow the rate again")
         result = control(address, "--rate", "9")   # out of range: refused here, as the daemon would refuse it
         assert result.returncode == 2 and "rate must be between" in result.stderr and not result.stdout
         from pythonosc.udp_client import SimpleUDPClient
         SimpleUDPClient(*daemon.osc_in).send_message("/streamer/rate", 9.0)    # sent anyway: the daemon refuses it
         wait_for(lambda: daemon.status()["rejected"].get("bad_control") == 1, 10, what="the refusal")
+        control(address, "--clear-region-rate", "mouht")                           # a typo: refused by the daemon
+        wait_for(lambda: daemon.status()["rejected"].get("bad_control") == 2, 10, what="the second refusal")
     finally:
         daemon.stop()
 

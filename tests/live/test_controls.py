@@ -5,7 +5,8 @@ import pytest
 from streamer.errors import OscRejected, WireRejected
 from streamer.formats.osc import OscMessage
 from streamer.live import controls
-from streamer.live.controls import CaptureNeutral, SetOutput, SetParam, SetRate, SetRegionRate
+from streamer.live.controls import (CaptureNeutral, ClearRegionRate, SetOutput, SetParam, SetRate,
+                                    SetRegionRate)
 
 
 @pytest.mark.parametrize("message, expected", [
@@ -19,6 +20,11 @@ from streamer.live.controls import CaptureNeutral, SetOutput, SetParam, SetRate,
     (OscMessage("/streamer/alice/rate", "f", (1.1,)), SetRate(1.1, "alice")),
     (OscMessage("/streamer/alice/rate/brows", "f", (1.0,)), SetRegionRate("brows", 1.0, "alice")),
     (OscMessage("/streamer/bob/neutral", "i", (60,)), CaptureNeutral(60, "bob")),
+    (OscMessage("/streamer/rate/mouth", "", ()), ClearRegionRate("mouth")),
+    (OscMessage("/streamer/bob/rate/mouth", "", ()), ClearRegionRate("mouth", "bob")),
+    # a float32 is read as the shortest decimal that is it (1.3, not 1.2999999523162842); a double as it is
+    (OscMessage("/streamer/rate", "f", (1.2999999523162842,)), SetRate(1.3)),
+    (OscMessage("/streamer/rate", "d", (1.2999999523162842,)), SetRate(1.2999999523162842)),
 ])
 def test_osc_controls(message, expected):
     assert controls.from_osc(message) == expected
@@ -53,6 +59,8 @@ def test_the_token_is_a_trailing_string():
     assert message.types == "si" and token == "abc"
     message, token = controls.split_token(OscMessage("/streamer/output", "si", ("osc x", 1)))
     assert message.types == "si" and token is None
+    message, token = controls.split_token(OscMessage("/streamer/rate/mouth", "s", ("abc",)))  # a clear's token
+    assert controls.from_osc(message) == ClearRegionRate("mouth") and token == "abc"
 
 
 @pytest.mark.parametrize("text, expected", [
@@ -60,6 +68,7 @@ def test_the_token_is_a_trailing_string():
     ('{"type":"set_rate","value":1}', SetRate(1.0)),
     ('{"type":"set_rate","value":1.2,"performer":"alice"}', SetRate(1.2, "alice")),
     ('{"type":"set_region_rate","region":"mouth","value":1.2}', SetRegionRate("mouth", 1.2)),
+    ('{"type":"clear_region_rate","region":"mouth","performer":"bob"}', ClearRegionRate("mouth", "bob")),
     ('{"type":"capture_neutral","frames":30}', CaptureNeutral(30)),
     ('{"type":"capture_neutral","frames":30.0}', CaptureNeutral(30)),
     ('{"type":"set_param","name":"gain_softness","value":0.5}', SetParam("gain_softness", 0.5)),
@@ -81,6 +90,7 @@ def test_json_controls(text, expected):
     ('{"type":"set_rate","value":Infinity}', "bad_value"),
     ('{"type":"set_rate","value":1,"performer":""}', "bad_value"),
     ('{"type":"set_region_rate","value":1.2}', "bad_value"),
+    ('{"type":"clear_region_rate"}', "bad_value"),
     ('{"type":"set_rate","value":1' + "0" * 400 + '}', "bad_value"),           # an int beyond a float's range
     ('{"type":"capture_neutral","frames":1' + "0" * 400 + '}', "bad_value"),
     ('{"type":"capture_neutral","frames":0}', "bad_value"),
