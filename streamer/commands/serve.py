@@ -25,7 +25,7 @@ def _pairs(values, what: str) -> dict:
 
 
 def add_arguments(parser) -> None:
-    parser.add_argument("--config", metavar="FILE.toml", help="config file (keys: see the README); flags override it")
+    parser.add_argument("--config", metavar="FILE.toml", help="config file (keys: docs/live.md); flags override it")
     parser.add_argument("-c", "--calibration", metavar="CALIB.npz", help="the performer's calibration")
     parser.add_argument("--performer", action="append", metavar="NAME=CALIB.npz",
                         help="one performer of several (repeatable): NAME is the performer's subject in the capture "
@@ -145,10 +145,13 @@ def run(args) -> int:
 
     config = config_from_args(args)
     # The per-frame kernels compile on first use (about a minute on a fresh install, a second from the cache):
-    # before listening, so the first live frame is not the one that pays for it.
+    # before listening, so the first live frame is not the one that pays for it. Said first: nothing listens yet.
+    logger = logging.getLogger("streamer.serve")
+    logger.info("loading the per-frame kernels (a second from the cache; about a minute to compile them after an "
+                "install or update); not listening yet")
     seconds = warm_up()
     outputs.warm_up()
-    logging.getLogger("streamer.serve").info("per-frame kernels ready in %.1f s", seconds)
+    logger.info("per-frame kernels ready in %.1f s", seconds)
 
     def ready(listening):
         # One machine-readable line on standard output, for scripts (and tests) that start the daemon.
