@@ -127,6 +127,9 @@ def test_page_shows_the_face_moving_and_its_slider_sets_the_rate(tmp_path):
                 page.fill("#regions input[data-region=mouth]", "2.5")
                 wait_for(lambda: daemon.status()["state"]["region_rates"] == {"mouth": 2.5}, 10, what="mouth's rate")
                 page.wait_for_selector(follow, state="visible", timeout=10000)
+                page.click("#regions label[for=rate-mouth]")       # the label's text is not the button
+                page.wait_for_timeout(300)
+                assert daemon.status()["state"]["region_rates"] == {"mouth": 2.5}
                 page.click(follow)
                 wait_for(lambda: daemon.status()["state"]["region_rates"] == {}, 10, what="mouth to follow Θ")
                 page.wait_for_selector(follow, state="hidden", timeout=10000)

@@ -17,6 +17,10 @@ HELP = ("record a take: a daemon's /streamer/markers OSC (--from HOST:PORT, its 
 
 log = logging.getLogger("streamer.record")
 
+#: With several performers and --frames, how long the recording waits for a performer it has not seen yet once
+#: every take it has is full (each performer's frames come in datagrams of their own).
+NEW_PERFORMER_GRACE_S = 1.0
+
 
 def add_arguments(parser) -> None:
     parser.add_argument("--from", dest="source", required=True, metavar="SOURCE",
@@ -35,7 +39,7 @@ def add_arguments(parser) -> None:
     parser.add_argument("--prefix", default="/streamer", metavar="PREFIX",
                         help="a daemon's OSC: the output's ?prefix= (default /streamer)")
     parser.add_argument("--label-separator", metavar="SEP", help="qtm: split labels NAME<SEP>MARKER into subjects")
-    parser.add_argument("--frames", type=int, metavar="N", help="stop after N frames")
+    parser.add_argument("--frames", type=int, metavar="N", help="stop after N frames (in each performer's take)")
     parser.add_argument("--seconds", type=float, metavar="S", help="stop S seconds after the first frame")
     parser.add_argument("--idle", type=float, metavar="S", help="stop after S seconds without frames, once started")
     parser.add_argument("--units", default="mm", help="units of the take (the calibration's; default mm)")
@@ -144,12 +148,20 @@ def _record_osc(args) -> int:
         signal.signal(sig, lambda *_: stopping.append(True))
     recorders: dict[str | None, Recorder] = {}
     refused: dict[str, int] = {}
-    first_at = last_at = None
+    first_at = last_at = None       # of any frame: --seconds and --idle run whoever's frames they are
+    newest_performer_at = None
     bad = 0
 
-    def full() -> bool:
-        return args.frames is not None and bool(recorders) and all(r.frames >= args.frames for r in
-                                                                    recorders.values())
+    def full(now: float) -> bool:
+        """--frames N reached: every take has N frames, and with several performers none is still to come (the
+        ones asked for with --subject, or none new for a second: each performer comes in datagrams of its own)."""
+        if args.frames is None or not recorders or any(r.frames < args.frames for r in recorders.values()):
+            return False
+        if not several:
+            return True
+        if wanted:
+            return wanted <= set(recorders)
+        return now - newest_performer_at >= NEW_PERFORMER_GRACE_S
 
     try:
         while not stopping:
@@ -157,6 +169,8 @@ def _record_osc(args) -> int:
             if args.seconds is not None and first_at is not None and now - first_at >= args.seconds:
                 break
             if args.idle is not None and last_at is not None and now - last_at >= args.idle:
+                break
+            if full(now):
                 break
             ready, _, _ = select.select([sock], [], [], 0.1)
             if not ready:
@@ -168,8 +182,15 @@ def _record_osc(args) -> int:
                     bad += 1
                     continue
                 for frame in frames:
+                    if frame.kind != "markers":
+                        continue
+                    now = time.monotonic()
+                    first_at = first_at or now
+                    last_at = now
                     performer = frame.performer
-                    if frame.kind != "markers" or (wanted and performer not in wanted):
+                    if wanted and performer not in wanted:
+                        refused[performer or "the only performer"] = refused.get(performer or "the only performer",
+                                                                                  0) + 1
                         continue
                     recorder = recorders.get(performer)
                     if recorder is None:
@@ -183,21 +204,18 @@ def _record_osc(args) -> int:
                                  or tuple(f"M{i + 1}" for i in range(len(frame.values))))
                         recorder = recorders[performer] = Recorder(
                             output_path(pattern, performer or "streamer", several), names, args.units)
+                        newest_performer_at = now
                         log.info("recording %s (%d markers) to %s", performer or "the performer", len(names),
                                  recorder.path)
-                        first_at = first_at or time.monotonic()
                     if args.frames is not None and recorder.frames >= args.frames:
                         continue
                     if len(frame.values) != len(recorder.markers):
                         bad += 1
                         continue
                     recorder.write(frame.number, frame.time, frame.values)
-                    last_at = time.monotonic()
-                if full():
-                    stopping.append(True)
-                    break
     finally:
         sock.close()
+        failed = []
         for performer, recorder in recorders.items():
             names = assembler.names("markers", performer)
             if names is not None and len(names) == len(recorder.markers):
@@ -205,7 +223,12 @@ def _record_osc(args) -> int:
             elif names is None:
                 log.warning("no %s/markers/names arrived: markers are named M1..M%d",
                             assembler.prefix + (f"/{performer}" if performer else ""), len(recorder.markers))
-            take = recorder.close()
+            try:
+                take = recorder.close()
+            except Exception as exc:   # the spool is kept and its path logged: close the others all the same
+                log.error("could not write %s: %s", recorder.path, exc)
+                failed.append(recorder.path)
+                continue
             log.info("wrote %d frames (%d received) to %s", take.n_frames if take else 0, recorder.frames,
                      recorder.path)
         if not recorders:
@@ -215,6 +238,11 @@ def _record_osc(args) -> int:
         log.warning("frames not recorded: %s", ", ".join(f"{n}: {c}" for n, c in refused.items()))
     if bad:
         log.warning("%d datagrams could not be used", bad)
-    if wanted - set(recorders) and recorders:
-        raise UsageError(f"no frames of {', '.join(sorted(wanted - set(recorders)))} came from {args.source}")
+    if failed:
+        raise OSError(f"could not write {', '.join(map(str, failed))} (their frames are kept in spool files, "
+                      f"logged above)")
+    if wanted - set(recorders) and first_at is not None:
+        only = (f" (the daemon streams one performer, on {assembler.prefix}/markers)"
+                if "the only performer" in refused else "")
+        raise UsageError(f"no frames of {', '.join(sorted(wanted - set(recorders)))} came from {args.source}{only}")
     return 0

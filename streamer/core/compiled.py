@@ -15,14 +15,17 @@ machine code holds the kernels it calls, compiled in: after an update that chang
 the old projection inside the selective step, with no error. So the package keys the cache by its sources
 (:func:`use_source_keyed_cache`, called when ``streamer`` is imported): a directory named after a hash of every
 ``.py`` file of the folders that hold kernels (:data:`COMPILED_SOURCES`), under ``NUMBA_CACHE_DIR`` if that is
-set, else under the user's cache directory (``$XDG_CACHE_HOME`` or ``~/.cache``, then ``streamer/numba``). Any
-change to those sources gives a new directory; the few newest are kept, older ones removed.
+set, else under the user's cache directory (``$XDG_CACHE_HOME`` or ``~/.cache``, then ``streamer/numba``; the temp
+folder if there is none). Any change to those sources gives a new directory; the few most recently used are kept,
+and older ones are removed once unused for a week. A program that imports streamer and has numba kernels of its
+own shares the setting (``NUMBA_CACHE_DIR`` is process-wide): its kernels are cached in the same directory.
 """
 
 from __future__ import annotations
 
 import hashlib
 import os
+import re
 import shutil
 import sys
 from pathlib import Path
@@ -54,22 +57,32 @@ def source_key(folders=COMPILED_SOURCES) -> str:
 def use_source_keyed_cache(environ=os.environ, folders=COMPILED_SOURCES) -> Path | None:
     """Point numba's cache at a directory keyed by the kernels' sources (see the module's docstring), through
     ``NUMBA_CACHE_DIR`` (so the daemon's worker processes share it) and, if numba is already imported, its
-    config. Returns the directory, or None (numba's default then) if no cache directory can be made."""
+    config. Returns the directory, or None if none could be made anywhere (a warning says so: numba's own cache
+    beside the modules is then used, with its stale-callee hazard)."""
     name = f"streamer-{source_key(folders)}"
     given = environ.get("NUMBA_CACHE_DIR", "")
-    if given and Path(given).name == name:
-        directory = Path(given)                      # set by the process that started this one
-    else:
-        user_cache = Path(environ.get("XDG_CACHE_HOME") or Path.home() / ".cache")
-        base = Path(given) if given else user_cache / "streamer" / "numba"
-        directory = base / name
-    try:
-        fresh = not directory.exists()
-        directory.mkdir(parents=True, exist_ok=True)
-    except OSError:
+    # A directory set by the process that started this one is that process's keyed directory (another version's,
+    # if the sources changed since): its base is the folder it is in.
+    base = None
+    if given:
+        given_path = Path(given)
+        base = given_path.parent if _KEYED.fullmatch(given_path.name) else given_path
+    directory = None
+    for candidate in ([base] if base is not None else _default_bases(environ)):
+        try:
+            (candidate / name).mkdir(parents=True, exist_ok=True)
+            os.utime(candidate / name)      # its modification time says when it was last used (see pruning)
+        except OSError:
+            continue
+        directory = candidate / name
+        break
+    if directory is None:
+        import logging
+
+        logging.getLogger(__name__).warning("no folder for the compiled kernels' cache could be made (%s): numba's "
+                                            "cache beside the modules is used", base or "user cache, temp")
         return None
-    if fresh:
-        _remove_old_caches(directory)
+    _remove_old_caches(directory)
     environ["NUMBA_CACHE_DIR"] = str(directory)
     config = sys.modules.get("numba.core.config")
     if config is not None:
@@ -77,15 +90,41 @@ def use_source_keyed_cache(environ=os.environ, folders=COMPILED_SOURCES) -> Path
     return directory
 
 
-def _remove_old_caches(current: Path) -> None:
-    """Remove all but the newest :data:`KEPT_CACHES` source-keyed directories beside ``current``."""
+#: A source-keyed directory's name (and nothing else under the base is ever removed).
+_KEYED = re.compile(r"streamer-[0-9a-f]{16}")
+#: A keyed directory is removed only once it has not been used for this long, whatever its rank (another
+#: checkout's daemon may still be running from it).
+IDLE_BEFORE_REMOVAL_S = 7 * 24 * 3600
+
+
+def _default_bases(environ) -> list[Path]:
+    """Where the cache goes when NUMBA_CACHE_DIR is not set: the user's cache folder, else the temp folder."""
+    bases = []
     try:
-        others = [p for p in current.parent.iterdir() if p.name.startswith("streamer-") and p != current]
-        others.sort(key=lambda p: p.stat().st_mtime, reverse=True)
+        bases.append(Path(environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "streamer" / "numba")
+    except (RuntimeError, KeyError):     # no home folder (a container's user without a passwd entry)
+        pass
+    import tempfile
+
+    user = os.getuid() if hasattr(os, "getuid") else "user"
+    bases.append(Path(tempfile.gettempdir()) / f"streamer-numba-{user}")
+    return bases
+
+
+def _remove_old_caches(current: Path) -> None:
+    """Remove the source-keyed directories beside ``current`` beyond the :data:`KEPT_CACHES` most recently used,
+    if they have not been used for :data:`IDLE_BEFORE_REMOVAL_S`."""
+    import time
+
+    try:
+        others = [p for p in current.parent.iterdir() if _KEYED.fullmatch(p.name) and p != current]
+        used = sorted(((p.stat().st_mtime, p) for p in others), reverse=True)
     except OSError:
         return
-    for old in others[KEPT_CACHES - 1:]:
-        shutil.rmtree(old, ignore_errors=True)
+    now = time.time()
+    for last_used, old in used[KEPT_CACHES - 1:]:
+        if now - last_used >= IDLE_BEFORE_REMOVAL_S:
+            shutil.rmtree(old, ignore_errors=True)
 
 
 def warm_up() -> float:

@@ -49,20 +49,37 @@ def parse_hostport(text: str, what: str = "address") -> tuple[str, int]:
     return host, number
 
 
-#: Hosts a socket bound to "every interface" answers on.
-_ANY_HOST = {"0.0.0.0", "::", ""}
-_LOOPBACK = {"localhost", "::1"}
+def _host_kind(host: str) -> str:
+    """"any4", "any6", "loop4", "loop6", or the host itself (lower case) for any other address or name."""
+    host = host.lower()
+    if host in ("0.0.0.0", ""):
+        return "any4"
+    if host == "::":
+        return "any6"
+    if host in ("localhost", "127.0.0.1"):
+        return "loop4"            # localhost as the outputs resolve it: IPv4 first
+    if host == "::1":
+        return "loop6"
+    return host
 
 
 def _same_socket(destination: tuple[str, int], bound: tuple[str, int]) -> bool:
-    """Whether datagrams sent to ``destination`` reach the socket bound at ``bound`` on this machine (the same port,
-    and the same host, or a loopback host where the socket listens on every interface). Other names of this
-    machine (its LAN address) are not looked up."""
+    """Whether datagrams sent to ``destination`` reach the socket bound at ``bound`` on this machine: the same port,
+    and the same host, or a loopback host (or the wildcard itself) where the socket listens on every interface (an
+    IPv4 socket on 0.0.0.0 hears IPv4 only; one on :: both). Other names of this machine (its LAN address) are not
+    looked up."""
     (host, port), (bound_host, bound_port) = destination, bound
     if port != bound_port:
         return False
-    loopback = host in _LOOPBACK or host.startswith("127.")
-    return host == bound_host or (bound_host in _ANY_HOST and (loopback or host in _ANY_HOST))
+    to, at = _host_kind(host), _host_kind(bound_host)
+    if to == at:
+        return True
+    loop4 = to in ("loop4", "any4") or to.startswith("127.")
+    if at == "any4":
+        return loop4
+    if at == "any6":
+        return loop4 or to in ("loop6", "any6")
+    return False
 
 
 def format_hostport(host: str, port: int) -> str:

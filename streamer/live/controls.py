@@ -35,6 +35,7 @@ import math
 from dataclasses import dataclass
 
 from numpy import float32 as _float32
+from numpy import format_float_scientific as _format_float_scientific
 
 from streamer.errors import OscRejected, WireRejected
 
@@ -122,23 +123,33 @@ def _osc_number(message, index: int, what: str) -> float:
     if tag == "f":
         # The shortest decimal that is this float32: a sender's 1.3 is 1.2999999523162842 as a float32, and the
         # log, /status and the page would show that instead of what was sent.
-        value = float(str(_float32(value)))
+        value = float(_format_float_scientific(_float32(value), unique=True))
     return value
 
 
-def split_token(message) -> tuple[object, str | None]:
+def split_token(message, token_required: bool = False) -> tuple[object, str | None]:
     """(the message without a trailing token argument, the token or None). A control message's arguments are
-    numbers except ``/streamer/output``'s first, so a trailing string beyond those is the token (a region's clear
-    has no value: its token is its only argument)."""
+    numbers except ``/streamer/output``'s first, so a trailing string beyond those is the token. A region's clear
+    has no value: a lone string there is its token only where the daemon requires one (``token_required``);
+    elsewhere it stays an argument and is refused as one (a rate sent as a string must not clear the region)."""
     from streamer.formats.osc import OscMessage
 
-    if message.address.endswith("/output"):
-        has_token = len(message.types) == 3 and message.types[-1] == "s"
-    else:
-        has_token = len(message.types) in (1, 2) and message.types[-1] == "s"
+    types = message.types
+    expected = 2 if message.address.endswith("/output") else 1
+    has_token = len(types) == expected + 1 and types[-1] == "s"
+    if not has_token and token_required and types == "s":
+        has_token = _is_region_rate(message.address)
     if has_token:
-        return OscMessage(message.address, message.types[:-1], message.args[:-1]), message.args[-1]
+        return OscMessage(message.address, types[:-1], message.args[:-1]), message.args[-1]
     return message, None
+
+
+def _is_region_rate(address: str) -> bool:
+    """Whether ``address`` is ``/streamer/[PERFORMER/]rate/REGION``."""
+    rest = address.split("/")[2:]
+    if rest and rest[0] not in COMMANDS:
+        rest = rest[1:]
+    return len(rest) == 2 and rest[0] == "rate" and bool(rest[1])
 
 
 def from_osc(message) -> Control:

@@ -34,7 +34,7 @@ from streamer.formats import osc
 from streamer.live import controls
 from streamer.live.access import SenderFilter, parse_networks, token_matches
 from streamer.live.config import format_hostport
-from streamer.live.telemetry import KindLog
+from streamer.live.telemetry import KindLog, fault_key
 
 log = logging.getLogger("streamer.daemon")
 
@@ -114,7 +114,7 @@ class Router:
                 self.frames_in += address.endswith("/frame")
                 raise OscRejected("unknown_address", "no performer sends here; performers send to /mocap/NAME/frame "
                                                      f"with NAME one of {', '.join(self.owners)}", address)
-            bare, token = controls.split_token(message)
+            bare, token = controls.split_token(message, self.control_token is not None)
             request = controls.from_osc(bare)
         except OscRejected as exc:
             self.reject(exc.reason, f"from {_who(peer)}: {exc}")
@@ -125,7 +125,7 @@ class Router:
         try:
             return self.request_workers(request)
         except UsageError as exc:
-            self.reject("bad_control", f"{request.type} from osc {_who(peer)}: {exc}", key=f"bad_control {exc}")
+            self.reject("bad_control", f"{request.type} from osc {_who(peer)}: {exc}", key=fault_key("bad_control", str(exc)))
             return []
 
     def request_workers(self, request) -> list[int]:

@@ -43,7 +43,7 @@ from streamer.live import controls
 from streamer.live.access import Role, SenderFilter, parse_networks, token_matches
 from streamer.live.clients import ClientQueue
 from streamer.live.config import format_hostport
-from streamer.live.telemetry import ChangeLog, KindLog, LatencyWindow
+from streamer.live.telemetry import ChangeLog, KindLog, LatencyWindow, fault_key
 
 log = logging.getLogger("streamer.daemon")
 
@@ -486,7 +486,7 @@ class LiveSession:
                 raise OscRejected("unknown_address", "no performer sends here" + (
                     f"; performers send to /mocap/NAME/frame with NAME one of {', '.join(self.performers)}"
                     if self.several else ""), address)
-            message, token = controls.split_token(message)
+            message, token = controls.split_token(message, self.control_token is not None)
             request = controls.from_osc(message)
         except OscRejected as exc:
             self.reject(exc.reason, f"from {self._who(peer)}: {exc}")
@@ -745,9 +745,9 @@ class LiveSession:
                     self._apply(performer, request, who)
         except (UsageError, InputError) as exc:
             text = str(exc) or repr(exc)
-            # Each distinct refusal is logged (a person typed it and looks for why); the same one repeated, as a
-            # slider would send it, once per interval.
-            self.reject("bad_control", f"{request.type} from {who}: {text}", key=f"bad_control {text}")
+            # Each distinct refusal is logged (a person typed it and looks for why); the same one again, or with
+            # other numbers (a slider past the end), once per interval.
+            self.reject("bad_control", f"{request.type} from {who}: {text}", key=fault_key("bad_control", text))
             return text
         except Exception as exc:  # a bug: counted and logged with its traceback, the stream goes on
             self.rejected["internal_error"] += 1

@@ -4,6 +4,7 @@ injected)."""
 from __future__ import annotations
 
 import logging
+import re
 import time
 
 import numpy as np
@@ -12,8 +13,16 @@ import numpy as np
 LATENCY_WINDOW = 4096
 
 
-#: Keys a :class:`KindLog` remembers before it forgets them all (each is a few dozen bytes).
-MAX_KEYS = 4096
+#: Keys a :class:`KindLog` limits apart at most; beyond that a new key is limited with its kind's other faults
+#: (distinct keys can come from the network: memory stays bounded, and a flood of them is still limited).
+MAX_KEYS = 1024
+_NUMBER = re.compile(r"[-+]?(?:\d+\.?\d*|\.\d+)(?:[eE][-+]?\d+)?")
+
+
+def fault_key(kind: str, text: str) -> str:
+    """A key for :class:`KindLog` that tells faults of one kind apart by their text with every number masked: a
+    typo and another typo are two faults to say, a slider past the end sending 4.05, 4.1, 4.2... is one."""
+    return f"{kind} {_NUMBER.sub('#', text)}"
 
 
 class KindLog:
@@ -26,9 +35,13 @@ class KindLog:
 
     def __call__(self, kind: str, text: str, level: int = logging.WARNING, exc_info=None,
                  key: str | None = None) -> None:
-        """``key``: what is limited together (default: the kind), e.g. one kind's distinct refusals apart."""
-        key = kind if key is None else key
+        """``key``: what is limited together (default: the kind), e.g. one kind's distinct faults apart."""
         now = self.clock()
+        key = kind if key is None else key
+        if key not in self._last and len(self._last) >= MAX_KEYS:
+            self._forget_idle(now)
+            if len(self._last) >= MAX_KEYS:
+                key = kind
         last = self._last.get(key)
         if last is not None and now - last < self.interval:
             self._suppressed[key] = self._suppressed.get(key, 0) + 1
@@ -36,10 +49,12 @@ class KindLog:
         more = self._suppressed.pop(key, 0)
         suffix = f" (and {more} more in the last {now - last:.0f} s)" if more else ""
         self.logger.log(level, "%s: %s%s", kind, text, suffix, exc_info=exc_info)
-        if len(self._last) > MAX_KEYS:   # distinct keys from the network: bounded memory
-            self._last.clear()
-            self._suppressed.clear()
         self._last[key] = now
+
+    def _forget_idle(self, now: float) -> None:
+        """Forget the keys that limit nothing now (last logged an interval ago, nothing held back)."""
+        for key in [k for k, t in self._last.items() if now - t >= self.interval and k not in self._suppressed]:
+            del self._last[key]
 
 
 class ChangeLog:

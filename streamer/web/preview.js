@@ -26,6 +26,7 @@
   const neutralButton = document.getElementById("neutral");
   const neutralFrames = document.getElementById("neutral-frames");
   const regionsBox = document.getElementById("regions");
+  const regionControls = new Map();   // region -> its value text and "follow Θ" button
   const canvas = document.getElementById("canvas");
   const captions = document.getElementById("captions");
   const gainsCanvas = document.getElementById("gains");
@@ -559,6 +560,7 @@
     for (const el of [rateInput, neutralButton, neutralFrames]) el.disabled = !h.control;
     message.textContent = h.control ? "" : "read only: this page may watch but not control the daemon";
     regionsBox.textContent = "";
+    regionControls.clear();
     for (const region of Object.keys(h.regions || {})) {
       const label = document.createElement("label");
       const input = document.createElement("input");
@@ -567,18 +569,21 @@
       label.textContent = "Θ " + region + ": ";
       const value = document.createElement("b");
       label.appendChild(value);
-      // Shown while the region has a rate of its own: back to following the global Θ.
+      // Shown while the region has a rate of its own: back to following the global Θ. Beside the label, not in
+      // it: a label without "for" hands its clicks to the first control inside it.
       const follow = document.createElement("button");
       Object.assign(follow, { type: "button", textContent: "follow Θ", hidden: true, disabled: !h.control });
       follow.className = "follow";
       follow.dataset.region = region;
       follow.addEventListener("click", () => send({ type: "clear_region_rate", region }));
-      label.appendChild(follow);
+      label.htmlFor = input.id = "rate-" + region;
       input.addEventListener("input", () => {
         value.textContent = Number(input.value).toFixed(2);
         send({ type: "set_region_rate", region, value: Number(input.value) });
       });
+      regionControls.set(region, { value, follow });
       regionsBox.appendChild(label);
+      regionsBox.appendChild(follow);
       regionsBox.appendChild(input);
     }
     // Several performers: a picker that reloads the page on the chosen one (its own stream, hello and face).
@@ -608,9 +613,9 @@
       const theta = (state.region_rates || {})[input.dataset.region];
       const shown = theta === undefined ? state.rate : theta;
       if (document.activeElement !== input) input.value = shown;
-      const label = input.previousSibling;
-      label.querySelector("b").textContent = Number(shown).toFixed(2);
-      label.querySelector("button.follow").hidden = theta === undefined;
+      const controls = regionControls.get(input.dataset.region);
+      controls.value.textContent = Number(shown).toFixed(2);
+      controls.follow.hidden = theta === undefined;
     }
     if (state.capturing_neutral) message.textContent = "capturing neutral: " + state.capturing_neutral + " frames left";
   }

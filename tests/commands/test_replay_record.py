@@ -100,3 +100,66 @@ def test_record_takes_exactly_the_frames_asked_and_checks_its_options_first(take
                                              "127.0.0.1:65535"), capture_output=True, text=True, env=child_env(),
                             timeout=30)
     assert result.returncode == 2 and "Traceback" not in result.stderr and "65535" in result.stderr
+
+
+def _start_osc_record(*args):
+    process = subprocess.Popen(streamer_command("record", "--from", "127.0.0.1:0", *map(str, args)),
+                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=child_env())
+    match = re.match(r"listening 127\.0\.0\.1:(\d+)", process.stdout.readline())
+    assert match, process.stderr.read() if process.poll() is not None else ""
+    return process, int(match.group(1))
+
+
+def _send_performers(port, names, frames=5, markers=3):
+    """What a daemon with these performers sends on one output: each performer's names and frames, performer by
+    performer within each tick, each in datagrams of its own."""
+    import socket
+    import time
+
+    from streamer.formats.osc_layouts import TypedLayout, performer_prefix
+
+    layouts = {n: TypedLayout([f"m{i}" for i in range(markers)], prefix=performer_prefix(n)) for n in names}
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        for layout in layouts.values():
+            for datagram in layout.names():
+                sock.sendto(datagram, ("127.0.0.1", port))
+        for number in range(frames):
+            for k, layout in enumerate(layouts.values()):
+                values = np.full((markers, 3), float(number + 10 * k))
+                for datagram in layout.markers(number, number / 60, values):
+                    sock.sendto(datagram, ("127.0.0.1", port))
+            time.sleep(1 / 60)
+    finally:
+        sock.close()
+
+
+def test_record_frames_from_several_performers_waits_for_each(tmp_path):
+    """``--frames 1`` stopped at the first performer's first frame: the second performer, whose frame came in the
+    next datagram, got no take."""
+    process, port = _start_osc_record("-o", tmp_path / "{subject}.csv", "--frames", "1")
+    try:
+        _send_performers(port, ["alice", "bob"])
+        assert process.wait(20) == 0, process.stderr.read()
+    finally:
+        if process.poll() is None:
+            process.kill()
+    for k, name in enumerate(("alice", "bob")):
+        take = read_take(tmp_path / f"{name}.csv")
+        assert take.markers == ("m0", "m1", "m2") and take.n_frames == 1
+        np.testing.assert_array_equal(take.frames[:, 0, 0], [10.0 * k])
+
+
+def test_record_of_a_subject_that_never_comes_ends_with_an_error(tmp_path):
+    """``--subject`` naming no performer of the stream (or any, from a daemon of one performer): the clocks never
+    started and it waited for Ctrl-C, then exited 0."""
+    for names, says in ((["alice"], "no frames of carol"), ([None], "one performer")):
+        process, port = _start_osc_record("-o", tmp_path / "x.csv", "--subject", "carol", "--seconds", "0.5")
+        try:
+            _send_performers(port, names, frames=40)
+            assert process.wait(20) == 2
+            assert says in process.stderr.read()
+        finally:
+            if process.poll() is None:
+                process.kill()
+        assert not (tmp_path / "x.csv").exists()

@@ -83,21 +83,61 @@ def test_a_kernel_whose_callee_changed_in_another_module_is_compiled_again(tmp_p
         pytest.skip("numba now compiles a caller again when its callee's module changes; the keyed cache is moot")
 
 
-def test_only_the_newest_source_keyed_caches_are_kept(tmp_path):
+def test_caches_of_other_versions_are_removed_once_unused_for_a_week(tmp_path):
+    import os
     import time
 
-    from streamer.core.compiled import KEPT_CACHES, use_source_keyed_cache
+    from streamer.core.compiled import IDLE_BEFORE_REMOVAL_S, KEPT_CACHES, use_source_keyed_cache
 
     package = _two_module_package(tmp_path)
-    made = []
-    for version in range(KEPT_CACHES + 2):
-        (package / "callee.py").write_text(_CALLEE.format(version))
-        environ = {"XDG_CACHE_HOME": str(tmp_path / "cache")}
-        made.append(use_source_keyed_cache(environ, [package]))
-        assert environ["NUMBA_CACHE_DIR"] == str(made[-1])
-        time.sleep(0.01)                                     # distinct modification times
-    left = sorted((tmp_path / "cache" / "streamer" / "numba").iterdir())
-    assert left == sorted(made[-KEPT_CACHES:])
-    # A process started by one that chose the directory (a daemon's worker) keeps it, not a directory inside it.
-    environ = {"NUMBA_CACHE_DIR": str(made[-1])}
-    assert use_source_keyed_cache(environ, [package]) == made[-1]
+    environ = {"XDG_CACHE_HOME": str(tmp_path / "cache")}
+    base = tmp_path / "cache" / "streamer" / "numba"
+
+    def version(number):
+        (package / "callee.py").write_text(_CALLEE.format(number))
+        directory = use_source_keyed_cache(dict(environ), [package])
+        assert directory.parent == base
+        return directory
+
+    made = [version(v) for v in range(KEPT_CACHES + 2)]
+    assert sorted(base.iterdir()) == sorted(made)           # all used within the week: none removed
+    now = time.time()
+    for age, directory in enumerate(reversed(made), start=1):  # the first made, the longest unused
+        os.utime(directory, (now, now - IDLE_BEFORE_REMOVAL_S - age * 3600))
+    newest = version(99)
+    # the newest and the KEPT_CACHES - 1 used most recently stay, whatever their age
+    assert sorted(base.iterdir()) == sorted([newest, *made[-(KEPT_CACHES - 1):]])
+    # using an old version again marks it used: it is not removed
+    (package / "callee.py").write_text(_CALLEE.format(KEPT_CACHES + 1))
+    assert use_source_keyed_cache(dict(environ), [package]) == made[-1]
+    (base / "streamer-not-a-key").mkdir()                   # nothing but keyed directories is ever removed
+    version(100)
+    assert (base / "streamer-not-a-key").is_dir()
+
+
+def test_the_directory_a_parent_process_chose_is_kept_or_its_base_used(tmp_path):
+    """A daemon's worker inherits NUMBA_CACHE_DIR: the same sources keep it; other sources (an update between the
+    two starts) get a directory beside it, not inside it."""
+    from streamer.core.compiled import use_source_keyed_cache
+
+    package = _two_module_package(tmp_path)
+    chosen = use_source_keyed_cache({"XDG_CACHE_HOME": str(tmp_path / "cache")}, [package])
+    assert use_source_keyed_cache({"NUMBA_CACHE_DIR": str(chosen)}, [package]) == chosen
+    (package / "callee.py").write_text(_CALLEE.format(7))
+    other = use_source_keyed_cache({"NUMBA_CACHE_DIR": str(chosen)}, [package])
+    assert other.parent == chosen.parent and other != chosen
+    # a NUMBA_CACHE_DIR of the user's own is the base
+    assert use_source_keyed_cache({"NUMBA_CACHE_DIR": str(tmp_path / "mine")}, [package]).parent == tmp_path / "mine"
+
+
+def test_without_a_user_cache_folder_the_temp_folder_is_used(tmp_path, monkeypatch):
+    import tempfile
+
+    from streamer.core.compiled import use_source_keyed_cache
+
+    package = _two_module_package(tmp_path)
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp_path / "tmp"))
+    (tmp_path / "tmp").mkdir()
+    (tmp_path / "file").write_text("")                      # a cache "folder" below a file cannot be made
+    directory = use_source_keyed_cache({"XDG_CACHE_HOME": str(tmp_path / "file")}, [package])
+    assert directory is not None and directory.parent.parent == tmp_path / "tmp"

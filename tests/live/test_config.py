@@ -30,7 +30,11 @@ def test_an_output_to_port_0_is_refused():
     ("127.0.0.1:9000", "127.0.0.1:9000?max_rate=60"),      # docs/engines/unity.md's old example did this
     ("0.0.0.0:9000", "127.0.0.1:9000"),
     ("0.0.0.0:9000", "localhost:9000"),
+    ("0.0.0.0:9000", "LOCALHOST:9000"),
+    ("localhost:9000", "127.0.0.1:9000"),
+    ("127.0.0.1:9000", "localhost:9000"),
     ("[::]:9000", "[::1]:9000"),
+    ("[::]:9000", "127.0.0.1:9000"),
 ])
 def test_an_output_that_is_the_daemons_own_input_is_refused(tmp_path, osc_in, output):
     from streamer.live.config import DaemonConfig
@@ -44,5 +48,6 @@ def test_an_output_beside_the_input_is_taken(tmp_path):
     from streamer.live.config import DaemonConfig
 
     for osc_in, output in (("127.0.0.1:9000", "127.0.0.1:9001"), ("127.0.0.1:9000", "10.0.0.7:9000"),
-                           ("127.0.0.2:9000", "127.0.0.1:9000")):
+                           ("127.0.0.2:9000", "127.0.0.1:9000"),
+                           ("0.0.0.0:9000", "[::1]:9000")):        # an IPv4 socket never hears IPv6's loopback
         assert DaemonConfig(calibration=tmp_path / "c.npz", osc_in=osc_in, osc_out=(output,)).osc_out == (output,)

@@ -59,8 +59,17 @@ def test_the_token_is_a_trailing_string():
     assert message.types == "si" and token == "abc"
     message, token = controls.split_token(OscMessage("/streamer/output", "si", ("osc x", 1)))
     assert message.types == "si" and token is None
-    message, token = controls.split_token(OscMessage("/streamer/rate/mouth", "s", ("abc",)))  # a clear's token
+    # A region's clear has no value: where the daemon requires a token, a lone string is it ...
+    message, token = controls.split_token(OscMessage("/streamer/rate/mouth", "s", ("abc",)), token_required=True)
     assert controls.from_osc(message) == ClearRegionRate("mouth") and token == "abc"
+    # ... and where it does not, a rate sent as a string is refused as one, never taken for a clear
+    message, token = controls.split_token(OscMessage("/streamer/rate/mouth", "s", ("1.6",)))
+    assert token is None
+    with pytest.raises(OscRejected) as info:
+        controls.from_osc(message)
+    assert info.value.reason == "bad_types"
+    message, token = controls.split_token(OscMessage("/streamer/rate", "s", ("1.6",)), token_required=True)
+    assert token is None                                   # the global rate has no clear: refused as bad_types
 
 
 @pytest.mark.parametrize("text, expected", [

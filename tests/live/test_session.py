@@ -96,10 +96,12 @@ def test_every_bad_input_is_counted_and_the_good_frames_are_untouched(caplog):
     assert np.isnan(rig.out[missing_number][1][5]).all() and np.isfinite(rig.out[missing_number][1][6]).all()
     status = rig.session.status()
     assert status["state"]["rate"] == 1.5 and status["frames_out"] == len(good) + 64 + 20
-    # each kind of fault logged once in the interval, not once per occurrence
+    # each kind of fault logged once in the interval, not once per occurrence; a refused control once per distinct
+    # refusal (the four here: a rate, a region, a parameter, an output), which a person typed and looks for
     warnings = [r.getMessage() for r in caplog.records if r.levelno >= logging.WARNING]
     for kind in expected_counts:
-        assert sum(w.startswith(kind + ":") for w in warnings) == 1, (kind, warnings)
+        assert sum(w.startswith(kind + ":") for w in warnings) == (4 if kind == "bad_control" else 1), (kind,
+                                                                                                        warnings)
 
 
 def test_malformed_frames_in_a_bundle_do_not_count_toward_the_burst_limit():

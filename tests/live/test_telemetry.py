@@ -61,3 +61,28 @@ def test_the_latency_window_keeps_the_last_durations_once_it_wraps():
         window.add(ns)
     summary = window.summary()
     assert summary["count"] == 6 and summary["max"] == 4.0 and summary["p50"] == 2.5
+
+
+def test_distinct_faults_are_logged_apart_and_numbers_do_not_make_them_distinct(caplog, monkeypatch):
+    """A refused control is logged per distinct refusal: two typos are two lines, a slider past the end sending
+    4.05, 4.1, 4.2... is one; however many distinct keys come from the network, memory stays bounded and a flood
+    of them is still limited, by kind."""
+    from streamer.live import telemetry
+    from streamer.live.telemetry import KindLog, fault_key
+
+    caplog.set_level(logging.WARNING)
+    clock = Clock()
+    kind_log = KindLog(logging.getLogger("t"), 10.0, clock=clock)
+    for text in ("unknown region 'mouht'", "unknown region 'brws'", "rate must be between 0.0 and 4.0, got 4.05",
+                 "rate must be between 0.0 and 4.0, got 4.1", "rate must be between 0.0 and 4.0, got 42"):
+        kind_log("bad_control", text, key=fault_key("bad_control", text))
+    assert records(caplog) == ["bad_control: unknown region 'mouht'", "bad_control: unknown region 'brws'",
+                               "bad_control: rate must be between 0.0 and 4.0, got 4.05"]
+    caplog.clear()
+    monkeypatch.setattr(telemetry, "MAX_KEYS", 8)
+    for i in range(50):
+        kind_log("bad_control", f"unknown region 'r{chr(97 + i % 26)}{i}'", key=f"bad_control r{chr(97 + i % 26)}")
+    assert len(kind_log._last) <= 8 + 1 and len(records(caplog)) < 10      # the keys, and the kind's own
+    clock.now += 11.0                       # an interval later the old keys limit nothing: they are forgotten
+    kind_log("bad_control", "unknown region 'late'", key="bad_control late")
+    assert records(caplog)[-1] == "bad_control: unknown region 'late'" and len(kind_log._last) <= 8 + 1
