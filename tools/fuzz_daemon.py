@@ -109,6 +109,8 @@ def run(n_datagrams: int, per_frame: int, seed: int) -> int:
                 time.sleep(0.0002)
                 if not daemon.alive():
                     raise SystemExit(f"the daemon died:\n{daemon.log()[-3000:]}")
+                if not rx.thread.is_alive():        # its traceback is above: a closed loop would wait forever
+                    raise SystemExit("the benchmark's receiver stopped")
             good_tx.sendto(frame_datagram(n, n / 60, data[n % len(data)]), daemon.osc_in)
             for i in range(per_frame):
                 kind, datagram = bad()

@@ -178,12 +178,12 @@ class Receiver:
             if received is None:
                 continue
             data, delivered, now = received
-            for kind, number, _, values in assembler.feed(data):
-                if kind == "markers":
-                    if number in self.frames:
+            for frame in assembler.feed(data):
+                if frame.kind == "markers":
+                    if frame.number in self.frames:
                         self.duplicates += 1
-                    self.frames[number] = (delivered, values)
-                    self.read_at[number] = now
+                    self.frames[frame.number] = (delivered, frame.values)
+                    self.read_at[frame.number] = now
 
     def close(self):
         self._running = False

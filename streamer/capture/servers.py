@@ -39,7 +39,8 @@ class ReplayFrames:
 
     Args:
         performers: ``[(name, take), ...]`` with the takes already in the units and axes to send; all at one rate.
-        loop: start again after the longest take; numbers and times keep rising.
+        loop: each take starts again at its own end (a shorter take's performer never leaves the stream); numbers
+            and times keep rising. Without it a take that ends leaves, as a performer walking off the stage.
     """
 
     def __init__(self, performers, loop: bool = False):
@@ -67,8 +68,10 @@ class ReplayFrames:
 
     def frame(self, k: int) -> tuple[int, float, list]:
         """``(number, time, [(name, (K, 3) positions), ...])`` of the ``k``-th frame sent."""
-        index = k % self.length
-        subjects = [(name, take.frames[index]) for name, take in self.performers if index < take.n_frames]
+        if self.loop:
+            subjects = [(name, take.frames[k % take.n_frames]) for name, take in self.performers]
+        else:
+            subjects = [(name, take.frames[k]) for name, take in self.performers if k < take.n_frames]
         return self.first_frame + k, k / self.rate, subjects
 
     def replace_performers(self, performers) -> None:

@@ -78,8 +78,9 @@ def _run_osc(args) -> int:
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stopping.append(True))
     replayer = Replayer(schedule, sender)
-    log.info("replaying %s: %d frames, %d markers at %.4g Hz x %.4g to %s%s", args.takes[0], take.n_frames,
-             take.n_markers, take.rate, args.speed, args.to, " (looping)" if args.loop else "")
+    # The units said: OSC carries none, and the daemon reads the numbers in its calibration's (--units converts).
+    log.info("replaying %s: %d frames, %d markers in %s at %.4g Hz x %.4g to %s%s", args.takes[0], take.n_frames,
+             take.n_markers, take.units, take.rate, args.speed, args.to, " (looping)" if args.loop else "")
     sent = replayer.run(max_frames=args.frames, stop=lambda: bool(stopping))
     sender.close()
     log.info("sent %d frames%s", sent, f" ({replayer.shifts} schedule shifts after stalls)" if replayer.shifts else "")

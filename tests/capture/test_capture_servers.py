@@ -23,6 +23,14 @@ def test_replay_frames_side_by_side(jaw_m):
     number, t, subjects = frames.frame(9)
     assert number == jaw_m.first_frame + 9 and [n for n, _ in subjects] == ["A", "B"]
     assert [n for n, _ in frames.frame(10)[2]] == ["A"]
+    # looped, each take starts again at its own end: B never leaves (it was absent for 230 frames of every 240)
+    looped = ReplayFrames([("A", jaw_m), ("B", short)], loop=True)
+    for k in (9, 10, 25, 239, 240, 250):
+        number, _, subjects = looped.frame(k)
+        assert number == jaw_m.first_frame + k
+        assert [n for n, _ in subjects] == ["A", "B"]
+        np.testing.assert_array_equal(subjects[0][1], jaw_m.frames[k % 240])
+        np.testing.assert_array_equal(subjects[1][1], short.frames[k % 10])
     with pytest.raises(UsageError, match="rates"):
         ReplayFrames([("A", jaw_m), ("B", jaw_m.replace(rate=120.0))])
     with pytest.raises(UsageError, match="share a name"):
