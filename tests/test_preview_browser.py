@@ -216,8 +216,11 @@ def test_page_shows_marker_and_muscle_views_input_beside_exaggerated(tmp_path):
                         # The page shapes its faces in float32: where the hold's result turns on a tenth of a
                         # micrometre (a new fault made by a round of it, docs/preview.md), the page's face may
                         # fairly be the other one. Those faces are counted, and not compared.
-                        if max(np.abs(faces.intact(rig, unheld + rng.normal(scale=1e-4, size=unheld.shape))
-                                      - pictured).max() for _ in range(2)) > 0.25:
+                        # Probed with the input as float32 holds it and four small perturbations (two missed a
+                        # face the page held otherwise, 3.8 mm apart, once in a CI run of 2026-12-25).
+                        probes = [unheld.astype(np.float32).astype(np.float64)] + [
+                            unheld + rng.normal(scale=1e-4, size=unheld.shape) for _ in range(4)]
+                        if max(np.abs(faces.intact(rig, probe) - pictured).max() for probe in probes) > 0.25:
                             unstable += 1
                         else:
                             mesh_gaps.append(np.abs(vertices - pictured).max())
