@@ -228,6 +228,15 @@ class Recorder:
         return take
 
 
+def check_take_pattern(pattern: str) -> bool:
+    """Whether ``-o pattern`` holds a take per subject (a ``{subject}`` pattern, or a folder: ending in a separator,
+    or one that exists), after refusing (:class:`UsageError`) a path no take could be written to. Called at start,
+    as the recorders themselves start at a subject's first frame."""
+    several = "{subject}" in pattern or pattern.endswith(("/", "\\")) or Path(pattern).is_dir()
+    check_record_path(output_path(pattern, "subject", True) if several else pattern)
+    return several
+
+
 def output_path(pattern: str, subject: str, several: bool) -> Path:
     """The take file for ``subject``: ``pattern`` with ``{subject}`` filled in, a folder (ending in ``/``) holding
     ``SUBJECT.c3d``, or the file itself for a single subject."""
@@ -250,8 +259,7 @@ class SubjectRecorders:
 
     def __init__(self, pattern: str, units: str, wanted=(), convert=None):
         self.pattern, self.units = str(pattern), units
-        self.several = "{subject}" in self.pattern or self.pattern.endswith("/") or Path(self.pattern).is_dir()
-        check_record_path(output_path(self.pattern, "subject", True) if self.several else self.pattern)
+        self.several = check_take_pattern(self.pattern)
         self.wanted = set(wanted or ())
         self.convert = convert or (lambda positions: positions)
         self.recorders: dict[str, Recorder] = {}

@@ -5,11 +5,11 @@ with several performers one take each, ``/streamer/NAME/markers``), or from a ca
 
 from __future__ import annotations
 
+import collections
 import logging
 import select
 import signal
 import time
-from pathlib import Path
 
 NAME = "record"
 HELP = ("record a take: a daemon's /streamer/markers OSC (--from HOST:PORT, its --osc-out) or a capture system's "
@@ -20,6 +20,8 @@ log = logging.getLogger("streamer.record")
 #: With several performers and --frames, how long the recording waits for a performer it has not seen yet once
 #: every take it has is full (each performer's frames come in datagrams of their own).
 NEW_PERFORMER_GRACE_S = 1.0
+#: The only performer of a daemon that streams one (on PREFIX/markers), as counts and messages name it.
+ONLY_PERFORMER = "the only performer"
 
 
 def add_arguments(parser) -> None:
@@ -129,14 +131,12 @@ async def _record_capture(args) -> int:
 def _record_osc(args) -> int:
     from streamer.errors import InputError, UsageError
     from streamer.formats.osc_layouts import check_prefix
-    from streamer.sinks import Recorder, check_record_path, output_path
+    from streamer.sinks import Recorder, check_take_pattern, output_path
     from streamer.sources import OutputAssembler, drain, format_hostport, open_udp, parse_hostport
 
     pattern = str(args.output)
     # A daemon with several performers sends each on PREFIX/NAME/markers: one take each, by -o DIR/ or {subject}.
-    several = "{subject}" in pattern or pattern.endswith(("/", "\\")) or Path(pattern).is_dir()
-    # The recorders start at each performer's first frame: refuse a bad path now.
-    check_record_path(output_path(pattern, "subject", True) if several else pattern)
+    several = check_take_pattern(pattern)
     assembler = OutputAssembler(check_prefix(args.prefix))
     wanted = set(args.subject or ())
     host, port = parse_hostport(args.source, "--from")
@@ -147,7 +147,7 @@ def _record_osc(args) -> int:
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stopping.append(True))
     recorders: dict[str | None, Recorder] = {}
-    refused: dict[str, int] = {}
+    refused: collections.Counter = collections.Counter()
     first_at = last_at = None       # of any frame: --seconds and --idle run whoever's frames they are
     newest_performer_at = None
     bad = 0
@@ -188,17 +188,16 @@ def _record_osc(args) -> int:
                     first_at = first_at or now
                     last_at = now
                     performer = frame.performer
+                    who = performer or ONLY_PERFORMER          # how the counts and messages name it
                     if wanted and performer not in wanted:
-                        refused[performer or "the only performer"] = refused.get(performer or "the only performer",
-                                                                                  0) + 1
+                        refused[who] += 1
                         continue
                     recorder = recorders.get(performer)
                     if recorder is None:
                         if recorders and not several:
-                            if performer not in refused:
-                                log.warning("performer %r not recorded: -o names one file (use DIR/ or "
-                                            "{subject})", performer)
-                            refused[performer] = refused.get(performer, 0) + 1
+                            if who not in refused:
+                                log.warning("%s not recorded: -o names one file (use DIR/ or {subject})", who)
+                            refused[who] += 1
                             continue
                         names = (assembler.names("markers", performer)
                                  or tuple(f"M{i + 1}" for i in range(len(frame.values))))
@@ -243,6 +242,6 @@ def _record_osc(args) -> int:
                       f"logged above)")
     if wanted - set(recorders) and first_at is not None:
         only = (f" (the daemon streams one performer, on {assembler.prefix}/markers)"
-                if "the only performer" in refused else "")
+                if ONLY_PERFORMER in refused else "")
         raise UsageError(f"no frames of {', '.join(sorted(wanted - set(recorders)))} came from {args.source}{only}")
     return 0

@@ -145,11 +145,14 @@ def split_token(message, token_required: bool = False) -> tuple[object, str | No
 
 
 def _is_region_rate(address: str) -> bool:
-    """Whether ``address`` is ``/streamer/[PERFORMER/]rate/REGION``."""
-    rest = address.split("/")[2:]
-    if rest and rest[0] not in COMMANDS:
-        rest = rest[1:]
-    return len(rest) == 2 and rest[0] == "rate" and bool(rest[1])
+    """Whether ``address`` is ``/streamer/[PERFORMER/]rate/REGION``: what :func:`from_osc` reads as a region's
+    clear when it comes with no value."""
+    from streamer.formats.osc import OscMessage
+
+    try:
+        return isinstance(from_osc(OscMessage(address, "", ())), ClearRegionRate)
+    except OscRejected:
+        return False
 
 
 def from_osc(message) -> Control:
