@@ -5,6 +5,8 @@ from __future__ import annotations
 
 import asyncio
 import atexit
+import contextlib
+import re
 import json
 import os
 import select
@@ -264,6 +266,27 @@ def stalled_client(ws: str) -> socket.socket:
                   "Sec-WebSocket-Key: dGhlIHNhbXBsZSBub25jZQ==\r\nSec-WebSocket-Version: 13\r\n\r\n").encode())
     assert sock.recv(12) == b"HTTP/1.1 101"
     return sock
+
+
+@contextlib.contextmanager
+def stalled_clients(ws: str, count: int):
+    """``count`` of :func:`stalled_client`, closed when the block ends."""
+    sockets = []
+    try:
+        sockets.extend(stalled_client(ws) for _ in range(count))
+        yield sockets
+    finally:
+        for sock in sockets:
+            sock.close()
+
+
+def start_record(*args) -> tuple[subprocess.Popen, int]:
+    """``streamer record --from 127.0.0.1:0 ARGS`` as a child process, and the port it listens on."""
+    process = subprocess.Popen(streamer_command("record", "--from", "127.0.0.1:0", *map(str, args)),
+                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=child_env())
+    match = re.match(r"listening 127\.0\.0\.1:(\d+)", process.stdout.readline())
+    assert match, process.stderr.read() if process.poll() is not None else ""
+    return process, int(match.group(1))
 
 
 class Reader:

@@ -10,7 +10,8 @@ import numpy as np
 import pytest
 from pythonosc.osc_message import OscMessage as PyOscMessage
 
-from live_helpers import DaemonProcess, UdpCollector, child_env, expected_output, live_files, streamer_command, wait_for
+from live_helpers import (DaemonProcess, UdpCollector, child_env, expected_output, live_files, start_record,
+                          streamer_command, wait_for)
 from streamer.formats.takes import read_take, write_take
 
 
@@ -109,14 +110,6 @@ def test_two_performers_in_one_capture_stream(kind, tmp_path):
             np.testing.assert_allclose(got[name][n], expected[i], atol=2e-3, err_msg=f"{name} frame {n}")
 
 
-def start_record(*args):
-    process = subprocess.Popen(streamer_command("record", "--from", "127.0.0.1:0", "--idle", "2", *args),
-                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=child_env())
-    match = re.match(r"listening 127\.0\.0\.1:(\d+)", process.stdout.readline())
-    assert match, process.stderr.read() if process.poll() is not None else ""
-    return process, f"127.0.0.1:{match.group(1)}"
-
-
 def test_streamer_record_takes_each_performer_of_a_daemon(tmp_path):
     """A daemon with several performers sends each on /streamer/NAME/markers: ``record -o DIR/{subject}.c3d``
     writes a take per performer, and ``--prefix`` with ``--subject`` one performer of an output with its own
@@ -127,13 +120,15 @@ def test_streamer_record_takes_each_performer_of_a_daemon(tmp_path):
     other = read_take(files["take"]).slice(60, 150)
     write_take(jaw, tmp_path / "Alice.npz")
     write_take(other, tmp_path / "Bob.npz")
-    everyone, everyone_at = start_record("-o", str(tmp_path / "{subject}.c3d"))
-    bob, bob_at = start_record("-o", str(tmp_path / "only-bob.c3d"), "--prefix", "/studio", "--subject", "Bob")
+    everyone, everyone_port = start_record("-o", tmp_path / "{subject}.c3d", "--idle", "2")
+    bob, bob_port = start_record("-o", tmp_path / "only-bob.c3d", "--prefix", "/studio", "--subject", "Bob", "--idle",
+                                 "2")
     replay, port = start_replay("natnet", [tmp_path / "Alice.npz", tmp_path / "Bob.npz"], "--speed", "2")
     daemon = DaemonProcess("--performer", f"Alice={files['calibration']}", "--performer",
                            f"Bob={files['calibration']}", "--rig", "none", "--stats", "frozen",
                            "--input", f"natnet://127.0.0.1:{port}", "--osc-in", "127.0.0.1:0", "--ws", "off",
-                           "--osc-out", everyone_at, "--osc-out", f"{bob_at}?prefix=/studio",
+                           "--osc-out", f"127.0.0.1:{everyone_port}",
+                           "--osc-out", f"127.0.0.1:{bob_port}?prefix=/studio",
                            "--input-backlog", "256")
     try:
         assert everyone.wait(60) == 0, everyone.stderr.read()

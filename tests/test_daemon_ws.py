@@ -13,7 +13,7 @@ from websockets.exceptions import InvalidStatus
 from websockets.sync.client import connect
 
 from live_helpers import (Reader, ThreadDaemon, UdpCollector, expected_output, frame_datagram, live_files,
-                          load_a_page, stalled_client, wait_for)
+                          load_a_page, stalled_client, stalled_clients, wait_for)
 from streamer.core.frames import MarkerFrame
 from streamer.core.pipeline import Pipeline
 from streamer.daemon import DaemonConfig
@@ -285,17 +285,15 @@ def test_pages_stalled_while_loading_are_closed_and_the_next_page_loads():
     could not end them: a ping waits on the same full buffer). Now a client that takes no message for
     client_timeout is closed and counted, and the next page loads."""
     daemon = make_daemon(rig="streamer-face", client_timeout=1.0)
-    stalled = [stalled_client(daemon.ws) for _ in range(2)]
     reader = None
     try:
-        time.sleep(0.5)                                     # both stalled in their hello and basis by now
-        reader, waited = load_a_page(daemon.ws, 20)
-        wait_for(lambda: daemon.status()["rejected"].get("stalled_client") == 2, 10,
-                 what="both stalled pages counted")
-        status = daemon.status()
+        with stalled_clients(daemon.ws, 2):
+            time.sleep(0.5)                                 # both stalled in their hello and basis by now
+            reader, waited = load_a_page(daemon.ws, 20)
+            wait_for(lambda: daemon.status()["rejected"].get("stalled_client") == 2, 10,
+                     what="both stalled pages counted")
+            status = daemon.status()
     finally:
-        for sock in stalled:
-            sock.close()
         if reader is not None:
             reader.close()
         daemon.stop()
@@ -404,14 +402,12 @@ def test_a_dozen_stalled_pages_do_not_hold_back_the_next_pages_face():
     """A page that takes nothing gives its bulk sender's place to the next after WATCH_S (its message waits in
     its own buffer): twelve stalled pages once made an honest page wait for six times client_timeout."""
     daemon = make_daemon(rig="streamer-face", client_timeout=60.0)
-    stalled = [stalled_client(daemon.ws) for _ in range(12)]
     reader = None
     try:
-        time.sleep(0.5)
-        reader, waited = load_a_page(daemon.ws, 30)
+        with stalled_clients(daemon.ws, 12):
+            time.sleep(0.5)
+            reader, waited = load_a_page(daemon.ws, 30)
     finally:
-        for sock in stalled:
-            sock.close()
         if reader is not None:
             reader.close()
         daemon.stop()

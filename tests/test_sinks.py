@@ -140,19 +140,24 @@ def test_udp_transport_to_a_name_that_does_not_resolve_waits_instead_of_stopping
         transport.close()
 
 
+def _engine_pc_resolves_to(monkeypatch, ipv6: str, port: int) -> None:
+    """The name ``engine-pc`` resolves to ``ipv6`` first, then to 127.0.0.1 (a resolver's answer in that order)."""
+    real = socket.getaddrinfo
+
+    def resolve(host, *args, **kwargs):
+        if host == "engine-pc":
+            return ([(socket.AF_INET6, socket.SOCK_DGRAM, 17, "", (ipv6, port, 0, 0))]
+                    + real("127.0.0.1", *args, **kwargs))
+        return real(host, *args, **kwargs)
+
+    monkeypatch.setattr(socket, "getaddrinfo", resolve)
+
+
 def test_udp_transport_prefers_ipv4_for_a_name_with_both(receiver, monkeypatch):
     """``localhost`` is ::1 and 127.0.0.1 on many systems, ::1 first: an engine listening on 0.0.0.0 never heard
     it. The resolver's answer is given here in that order; the datagram must reach the IPv4 receiver."""
     port = receiver.getsockname()[1]
-    real = socket.getaddrinfo
-
-    def both(host, *args, **kwargs):
-        if host == "engine-pc":
-            return ([(socket.AF_INET6, socket.SOCK_DGRAM, 17, "", ("::1", port, 0, 0))]
-                    + real("127.0.0.1", *args, **kwargs))
-        return real(host, *args, **kwargs)
-
-    monkeypatch.setattr(socket, "getaddrinfo", both)
+    _engine_pc_resolves_to(monkeypatch, "::1", port)
     transport = UdpTransport("engine-pc", port)
     try:
         assert transport.address == ("127.0.0.1", port)
@@ -189,15 +194,7 @@ def test_udp_transport_tries_each_address_of_a_name_until_one_has_a_route(receiv
     ever; the next address is tried. Here the first is a link-local IPv6 address without a scope, which no
     socket can be connected to."""
     port = receiver.getsockname()[1]
-    real = socket.getaddrinfo
-
-    def two(host, *args, **kwargs):
-        if host == "engine-pc":
-            return ([(socket.AF_INET6, socket.SOCK_DGRAM, 17, "", ("fe80::1", port, 0, 0))]
-                    + real("127.0.0.1", *args, **kwargs))
-        return real(host, *args, **kwargs)
-
-    monkeypatch.setattr(socket, "getaddrinfo", two)
+    _engine_pc_resolves_to(monkeypatch, "fe80::1", port)
     monkeypatch.setattr("streamer.sinks._resolve", lambda host, port: [
         (info[0], info[4]) for info in socket.getaddrinfo(host, port, type=socket.SOCK_DGRAM)])  # resolver order
     transport = UdpTransport("engine-pc", port)

@@ -323,23 +323,20 @@ def test_pages_stalled_while_loading_through_the_relay_are_closed_and_the_next_p
     """Through the front: pages that stop reading during their face's bulk messages stall their relays, which
     stall the worker's sends to them; the front closes such a page and the worker its relay after
     client_timeout, so a page after them loads."""
-    from live_helpers import load_a_page, stalled_client
+    from live_helpers import load_a_page, stalled_clients
 
     collector = UdpCollector()
     daemon = start(collector, "--rig", "streamer-face", "--client-timeout", "1")
-    stalled = []
     reader = None
     try:
-        stalled = [stalled_client(daemon.ws) for _ in range(2)]
-        time.sleep(1.0)
-        reader, _ = load_a_page(daemon.ws, 30, performer="alice")
-        wait_for(lambda: daemon.status()["rejected"].get("stalled_client", 0) >= 2, 20,
-                 what="the stalled pages counted")
-        time.sleep(2.5)                 # a worker that counted them too would have done so by now
-        status = daemon.status()
+        with stalled_clients(daemon.ws, 2):
+            time.sleep(1.0)
+            reader, _ = load_a_page(daemon.ws, 30, performer="alice")
+            wait_for(lambda: daemon.status()["rejected"].get("stalled_client", 0) >= 2, 20,
+                     what="the stalled pages counted")
+            time.sleep(2.5)             # a worker that counted them too would have done so by now
+            status = daemon.status()
     finally:
-        for sock in stalled:
-            sock.close()
         if reader is not None:
             reader.close()
         daemon.stop()

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from streamer.formats.takes import read_take, write_take
-from live_helpers import child_env, streamer_command
+from live_helpers import child_env, start_record, streamer_command
 
 
 
@@ -102,14 +102,6 @@ def test_record_takes_exactly_the_frames_asked_and_checks_its_options_first(take
     assert result.returncode == 2 and "Traceback" not in result.stderr and "65535" in result.stderr
 
 
-def _start_osc_record(*args):
-    process = subprocess.Popen(streamer_command("record", "--from", "127.0.0.1:0", *map(str, args)),
-                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=child_env())
-    match = re.match(r"listening 127\.0\.0\.1:(\d+)", process.stdout.readline())
-    assert match, process.stderr.read() if process.poll() is not None else ""
-    return process, int(match.group(1))
-
-
 def _send_performers(port, names, frames=5, markers=3):
     """What a daemon with these performers sends on one output: each performer's names and frames, performer by
     performer within each tick, each in datagrams of its own."""
@@ -137,7 +129,7 @@ def _send_performers(port, names, frames=5, markers=3):
 def test_record_frames_from_several_performers_waits_for_each(tmp_path):
     """``--frames 1`` stopped at the first performer's first frame: the second performer, whose frame came in the
     next datagram, got no take."""
-    process, port = _start_osc_record("-o", tmp_path / "{subject}.csv", "--frames", "1")
+    process, port = start_record("-o", tmp_path / "{subject}.csv", "--frames", "1")
     try:
         _send_performers(port, ["alice", "bob"])
         assert process.wait(20) == 0, process.stderr.read()
@@ -154,7 +146,7 @@ def test_record_of_a_subject_that_never_comes_ends_with_an_error(tmp_path):
     """``--subject`` naming no performer of the stream (or any, from a daemon of one performer): the clocks never
     started and it waited for Ctrl-C, then exited 0."""
     for names, says in ((["alice"], "no frames of carol"), ([None], "one performer")):
-        process, port = _start_osc_record("-o", tmp_path / "x.csv", "--subject", "carol", "--seconds", "0.5")
+        process, port = start_record("-o", tmp_path / "x.csv", "--subject", "carol", "--seconds", "0.5")
         try:
             _send_performers(port, names, frames=40)
             assert process.wait(20) == 2
