@@ -15,9 +15,9 @@ single-thread comparison.
 half-hour take of ``tools/bench_calibrate.py`` (its 16,000 spanning frames); ``--sections overrelax`` prints
 the over-relaxed step's sweeps and divergence at the stop beside Lee & Seung's own step on both shared takes.
 
-``--sections sparse`` times one sweep of the blocked dense sweep ``fit_nmf`` runs beside two compiled sweeps
-over the matrix's nonzeros only (defined below), on the Jaw selective matrix and on the half-hour take of
-``tools/bench_calibrate.py`` (246 x 216,000).
+``--sections sparse`` times one sweep of the blocked dense sweep ``fit_nmf`` runs (compiled passes), the same
+blocks through BLAS, and three compiled sweeps measured and not adopted (defined below), on the Jaw selective
+matrix and on the half-hour take of ``tools/bench_calibrate.py`` (246 x 216,000).
 
     OPENBLAS_NUM_THREADS=1 .venv/bin/python tools/bench_nmf.py [--sections fixed,calibrate,sparse,projection]
         [--runs 3] [--ranks 8,16] [--data tests/data/animface]
@@ -245,25 +245,30 @@ def _fused_sweep(b_t, col_sums, data_t, e_t, numer_b, update_e, floor):
 
 
 def sparse_rows(delta: np.ndarray, rank: int, sweeps: int) -> list[tuple[str, float, float]]:
-    """ms per sweep (median of ``sweeps``) and D after them for the dense sweep and the two nonzero-only sweeps,
-    on the sign-split matrix of ``delta`` (3K, m), all from the same NNDSVDa start."""
+    """ms per sweep (median of ``sweeps``) and D after them for the dense sweeps (compiled passes, as ``fit_nmf``
+    runs it, and BLAS), the two nonzero-only sweeps and the fused one, on the sign-split matrix of ``delta``
+    (3K, m), all from the same NNDSVDa start."""
     from streamer.core.methods import split_signs
-    from streamer.core.nmf import _Sweep
+    from streamer.core.nmf import _CompiledSweep, _Sweep
 
     m = split_signs(delta)
     b0, e0 = nndsvda_init(m, rank)
     out = []
-    # Dense, as fit_nmf runs it (float32 blocks, BLAS).
-    sweep = _Sweep(m, None, b0, e0, np.dtype(np.float32), 1 << 19)
-    sweep.first_divergence()
-    times = []
-    for _ in range(sweeps):
-        t = time.perf_counter()
-        sweep.run(False)
-        times.append(time.perf_counter() - t)
-    out.append(("dense blocks, float32 BLAS (fit_nmf)", float(np.median(times)) * 1e3,
-                kl_divergence(m, sweep.b.astype(np.float64) @ sweep.weights().astype(np.float64))))
-    del sweep
+    # Dense, as fit_nmf runs it (float32 blocks, each half one compiled pass), and the same blocks through BLAS.
+    # Each made when its turn comes, so that one is in memory at a time.
+    for name, make in (("dense blocks, compiled passes (fit_nmf)", lambda: _CompiledSweep(m, None, b0, e0, 1 << 19)),
+                       ("dense blocks, float32 BLAS (_Sweep)",
+                        lambda: _Sweep(m, None, b0, e0, np.dtype(np.float32), 1 << 19))):
+        sweep = make()
+        sweep.first_divergence()
+        times = []
+        for _ in range(sweeps):
+            t = time.perf_counter()
+            sweep.run(False)
+            times.append(time.perf_counter() - t)
+        out.append((name, float(np.median(times)) * 1e3,
+                    kl_divergence(m, sweep.b.astype(np.float64) @ sweep.weights().astype(np.float64))))
+        del sweep
     # CSC over the nonzeros.
     mt = np.ascontiguousarray(m.T)
     nz = mt != 0
@@ -464,7 +469,7 @@ def section_overrelax(args):
 
 
 def section_sparse(args):
-    print(f"\nOne sweep, ms (median of {args.sweeps}): the dense blocked sweep against the two sweeps over the "
+    print(f"\nOne sweep, ms (median of {args.sweeps}): the dense blocked sweeps against the sweeps over the "
           "nonzeros only, same start; D after those sweeps")
     print(f"{'matrix':28s} {'rank':>4s} {'sweep':42s} {'ms':>9s} {'D':>14s} {'load':>5s}")
     cases = [("Jaw selective 246 x 1590", selective_delta(args.data))]

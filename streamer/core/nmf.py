@@ -172,10 +172,11 @@ def fit_nmf(
     where W is the 0/1 mask of observed entries (all ones without a mask; then the denominators are the row sums
     of E and the column sums of B). With ``overrelax`` = w > 1 each entry's factor f above becomes f^w wherever
     that still lowers Lee & Seung's auxiliary function (:func:`_overrelaxed`), so every sweep still never
-    increases D, and the same divergence is reached in fewer sweeps. In named steps, as scikit-learn splits its own: :func:`_check_data`,
-    :func:`_initial_factors`, the sweep and its divergence (:class:`_Sweep`), :func:`_finish`. The work is done in
-    ``dtype`` (float32 by default: half the memory traffic, and these products are memory-bound); the divergence
-    is accumulated in float64.
+    increases D, and the same divergence is reached in fewer sweeps. In named steps, as scikit-learn splits its
+    own: :func:`_check_data`, :func:`_initial_factors`, the sweep and its divergence, :func:`_finish`. The sweep
+    is :class:`_CompiledSweep` (each half one compiled pass over a block) in float32 up to rank 16 without
+    overrelaxation, and :class:`_Sweep` (BLAS products) otherwise. The work is done in ``dtype`` (float32 by
+    default: half the memory traffic); the divergence is accumulated in float64.
 
     Args:
         m: (n, m) non-negative data; entries where ``mask`` is False may hold anything (NaN included).
@@ -201,18 +202,25 @@ def fit_nmf(
     check_every = max(1, int(check_every))
     if not 1.0 <= overrelax < 2.0:
         raise UsageError(f"overrelax must be in [1, 2), got {overrelax}")
-    sweep = _Sweep(observed, mask, b0, e0, np.dtype(dtype), block_bytes, overrelax)
-    n_threads = min(usable_cores() if threads is None else max(1, int(threads)), len(sweep.blocks))
+    sweep = _make_sweep(observed, mask, b0, e0, np.dtype(dtype), block_bytes, overrelax)
+    n_threads = min(usable_cores() if threads is None else max(1, int(threads)), sweep.n_blocks)
     if n_threads == 1:
         return _run_sweeps(sweep, max_iter, tol, track_divergence, check_every, progress)
-    # Each thread's products are one BLAS call on one block: a BLAS that also threaded them would put two of
-    # its threads on each core (the blocks' products are just above OpenBLAS's threshold for threading).
+    # The BLAS sweep's products are one BLAS call per block and thread: a BLAS that also threaded them would put
+    # two of its threads on each core (the blocks' products are just above OpenBLAS's threshold for threading).
     with ThreadPoolExecutor(n_threads - 1) as pool, threadpool_limits(1, user_api="blas"):
         sweep.share(pool, n_threads)
         return _run_sweeps(sweep, max_iter, tol, track_divergence, check_every, progress)
 
 
-def _run_sweeps(sweep: "_Sweep", max_iter, tol, track_divergence, check_every, progress) -> NMFResult:
+def _make_sweep(observed, mask, b0, e0, dt: np.dtype, block_bytes: int, overrelax: float):
+    """The compiled sweep where it applies (float32, rank up to 16, Lee & Seung's own step), else BLAS's."""
+    if dt == np.float32 and overrelax == 1.0 and b0.shape[1] <= _WIDTHS[-1]:
+        return _CompiledSweep(observed, mask, b0, e0, block_bytes)
+    return _Sweep(observed, mask, b0, e0, dt, block_bytes, overrelax)
+
+
+def _run_sweeps(sweep: "_Sweep | _CompiledSweep", max_iter, tol, track_divergence, check_every, progress) -> NMFResult:
     """Step 3 to 5 repeated: sweeps until the divergence stops falling or ``max_iter``."""
     history = [sweep.first_divergence()]
     sweeps_at = [0]
@@ -287,6 +295,10 @@ class _Sweep:
         self.denom_b = np.zeros_like(self.b) if w is not None else None
         self.pool = None
         self.runs = [self.blocks]
+
+    @property
+    def n_blocks(self) -> int:
+        return len(self.blocks)
 
     def share(self, pool: ThreadPoolExecutor | None, n_threads: int) -> None:
         """Splits the blocks into ``n_threads`` contiguous runs, the first for the calling thread, the rest for
@@ -436,6 +448,270 @@ class _Block:
         self.scratch = np.empty_like(self.data)
         self.numer_e = np.empty_like(self.e)
         self.numer_b = self.denom_b = None
+
+
+# ------------------------------------------------------------------------------------------------------------------
+# The compiled sweep (float32, Lee & Seung's own step, rank up to 16; with or without a mask). Each half of the sweep
+# is, row by row of a block, q_j = M_j / sum_k x_k y_kj and s_k = sum_j q_j y_kj: B E, the ratio and one numerator
+# in one pass over the block, with nothing the size of the block written (BLAS's products and numpy's division are
+# three passes, two of them writing). With a mask the same pass takes the half's denominators, sum_j W_j y_kj. The
+# sums over k are written out term by term for a width of 8 or 16 (the rank padded with zero columns): the x_k and
+# s_k are then scalars LLVM keeps in registers while it vectorises over j; a loop over k (a run-time trip count) it
+# vectorises the wrong way. Row lengths are padded to a multiple of 16 (M and W 0, y 1 there, so q is 0 and adds
+# nothing) so that no row ends in a scalar remainder on a machine with 512-bit vectors.
+
+#: The sweep's widths: the rank rounded up to one of these. Above the last, :class:`_Sweep` (BLAS) runs.
+_WIDTHS = (8, 16)
+#: Row lengths are padded to a multiple of this (the float32 lanes of a 512-bit register).
+_LANES = 16
+
+
+@njit(nogil=True, cache=True, fastmath=REDUCE, inline="always")
+def _sums8(v, y, k0, cols, out_row):
+    """out_row[k0 + k] = sum_j v[j] y[k0 + k, j] for k < 8, j < ``cols``."""
+    y0, y1, y2, y3 = y[k0], y[k0 + 1], y[k0 + 2], y[k0 + 3]
+    y4, y5, y6, y7 = y[k0 + 4], y[k0 + 5], y[k0 + 6], y[k0 + 7]
+    s0 = s1 = s2 = s3 = s4 = s5 = s6 = s7 = np.float32(0.0)
+    for j in range(cols):
+        vj = v[j]
+        s0 += vj * y0[j]
+        s1 += vj * y1[j]
+        s2 += vj * y2[j]
+        s3 += vj * y3[j]
+        s4 += vj * y4[j]
+        s5 += vj * y5[j]
+        s6 += vj * y6[j]
+        s7 += vj * y7[j]
+    out_row[k0], out_row[k0 + 1], out_row[k0 + 2], out_row[k0 + 3] = s0, s1, s2, s3
+    out_row[k0 + 4], out_row[k0 + 5], out_row[k0 + 6], out_row[k0 + 7] = s4, s5, s6, s7
+
+
+@njit(nogil=True, cache=True, fastmath=REDUCE, error_model="numpy")
+def _ratio_dots8(x, y, d, w, rows, cols, out, den, ratio):
+    """For i < ``rows``, j < ``cols``, the 8 columns of x and rows of y: out[i, k] = sum_j q_ij y[k, j] with
+    q_ij = d[i, j] / (x[i] . y[:, j]); q written to ``ratio`` unless it is None (for the divergence); with a mask
+    ``w`` (else None), den[i, k] = sum_j w[i, j] y[k, j]."""
+    y0, y1, y2, y3, y4, y5, y6, y7 = y[0], y[1], y[2], y[3], y[4], y[5], y[6], y[7]
+    for i in range(rows):
+        di = d[i]
+        x0, x1, x2, x3, x4, x5, x6, x7 = x[i, 0], x[i, 1], x[i, 2], x[i, 3], x[i, 4], x[i, 5], x[i, 6], x[i, 7]
+        s0 = s1 = s2 = s3 = s4 = s5 = s6 = s7 = np.float32(0.0)
+        for j in range(cols):
+            q = di[j] / (x0 * y0[j] + x1 * y1[j] + x2 * y2[j] + x3 * y3[j] + x4 * y4[j] + x5 * y5[j]
+                         + x6 * y6[j] + x7 * y7[j])
+            if ratio is not None:
+                ratio[i, j] = q
+            s0 += q * y0[j]
+            s1 += q * y1[j]
+            s2 += q * y2[j]
+            s3 += q * y3[j]
+            s4 += q * y4[j]
+            s5 += q * y5[j]
+            s6 += q * y6[j]
+            s7 += q * y7[j]
+        out[i, 0], out[i, 1], out[i, 2], out[i, 3] = s0, s1, s2, s3
+        out[i, 4], out[i, 5], out[i, 6], out[i, 7] = s4, s5, s6, s7
+        if w is not None:
+            _sums8(w[i], y, 0, cols, den[i])
+
+
+@njit(nogil=True, cache=True, fastmath=REDUCE, error_model="numpy")
+def _ratio_dots16(x, y, d, w, rows, cols, out, den, ratio):
+    """:func:`_ratio_dots8` for 16 columns of x and rows of y. The ratio's row is written first and the sums
+    taken over it eight at a time: sixteen weights, sixteen sums and sixteen rows of y in one loop are more than
+    the 32 vector registers, and their spills cost more than reading the row again from L1."""
+    y0, y1, y2, y3, y4, y5, y6, y7 = y[0], y[1], y[2], y[3], y[4], y[5], y[6], y[7]
+    y8, y9, y10, y11, y12, y13, y14, y15 = y[8], y[9], y[10], y[11], y[12], y[13], y[14], y[15]
+    row = np.empty(cols, dtype=d.dtype)
+    for i in range(rows):
+        di = d[i]
+        q = row if ratio is None else ratio[i]
+        x0, x1, x2, x3, x4, x5, x6, x7 = x[i, 0], x[i, 1], x[i, 2], x[i, 3], x[i, 4], x[i, 5], x[i, 6], x[i, 7]
+        x8, x9, x10, x11 = x[i, 8], x[i, 9], x[i, 10], x[i, 11]
+        x12, x13, x14, x15 = x[i, 12], x[i, 13], x[i, 14], x[i, 15]
+        for j in range(cols):
+            q[j] = di[j] / (x0 * y0[j] + x1 * y1[j] + x2 * y2[j] + x3 * y3[j] + x4 * y4[j] + x5 * y5[j]
+                            + x6 * y6[j] + x7 * y7[j] + x8 * y8[j] + x9 * y9[j] + x10 * y10[j] + x11 * y11[j]
+                            + x12 * y12[j] + x13 * y13[j] + x14 * y14[j] + x15 * y15[j])
+        _sums8(q, y, 0, cols, out[i])
+        _sums8(q, y, 8, cols, out[i])
+        if w is not None:
+            _sums8(w[i], y, 0, cols, den[i])
+            _sums8(w[i], y, 8, cols, den[i])
+
+
+@njit(nogil=True, cache=True)
+def _ratio_dots(x, y, d, w, rows, cols, out, den, ratio):
+    if x.shape[1] == 8:
+        _ratio_dots8(x, y, d, w, rows, cols, out, den, ratio)
+    else:
+        _ratio_dots16(x, y, d, w, rows, cols, out, den, ratio)
+
+
+@njit(nogil=True, cache=True)
+def _sweep_blocks(lo, hi, widths, data, data_t, w, w_t, b_pad, b_t, col_sums, e_pad, e_t, numer_e_t, denom_e_t,
+                  numer_b, denom_b, floor, rank, ratio):
+    """Blocks lo..hi-1 of a sweep after its B update: each block's E numerators by frame (over the transposed
+    block), its E update (by B's column sums, or with a mask by B^T W, floored as :class:`_Sweep` floors it), and
+    its share of the next B update's numerators from the new E (with a mask, of W E^T too; and the ratio, for the
+    divergence, unless ``ratio`` is None)."""
+    n_rows = data.shape[1]
+    for blk in range(lo, hi):
+        width = widths[blk]
+        if w is None:
+            _ratio_dots(e_t[blk], b_t, data_t[blk], None, width, data_t.shape[2], numer_e_t[blk], None, None)
+        else:
+            _ratio_dots(e_t[blk], b_t, data_t[blk], w_t[blk], width, data_t.shape[2], numer_e_t[blk],
+                        denom_e_t[blk], None)
+        for j in range(width):
+            for k in range(rank):
+                denom = col_sums[k] if w is None else max(denom_e_t[blk, j, k], floor)
+                v = max(e_t[blk, j, k] * (numer_e_t[blk, j, k] / denom), floor)
+                e_t[blk, j, k] = v
+                e_pad[blk, k, j] = v
+        _numerators_b(blk, data, w, b_pad, e_pad, numer_b, denom_b, ratio, n_rows, width)
+
+
+@njit(nogil=True, cache=True)
+def _numerators_b(blk, data, w, b_pad, e_pad, numer_b, denom_b, ratio, n_rows, width):
+    """Block blk's share of the next B update's numerators (and with a mask its denominators, and the ratio
+    unless it is None), over the block's columns padded to the lanes."""
+    cols = (width + _LANES - 1) // _LANES * _LANES
+    w_blk = None if w is None else w[blk]
+    denom = None if w is None else denom_b[blk]
+    q = None if ratio is None else ratio[blk]
+    _ratio_dots(b_pad, e_pad[blk], data[blk], w_blk, n_rows, cols, numer_b[blk], denom, q)
+
+
+@njit(nogil=True, cache=True)
+def _first_numerators_b(lo, hi, widths, data, w, b_pad, e_pad, numer_b, denom_b, ratio):
+    for blk in range(lo, hi):
+        _numerators_b(blk, data, w, b_pad, e_pad, numer_b, denom_b, ratio, data.shape[1], widths[blk])
+
+
+def _padded(length: int) -> int:
+    return -(-length // _LANES) * _LANES
+
+
+class _CompiledSweep:
+    """Steps 3 to 5 as :class:`_Sweep` runs them, each half of each block one compiled pass (above).
+
+    The blocks are stacked (block, rows, padded columns) in both orientations: by marker row for the B half
+    and by frame for the E half, whose rows are then contiguous; the mask too. E is kept in both orientations (the
+    B half reads it by row of the basis, the E half by frame). Threads share the blocks as they share
+    :class:`_Sweep`'s, each block's shares of the next B update are added in block order, and nothing here calls
+    BLAS (whose float32 sums depend on its own threads), so the result does not depend on the threads. The same
+    arithmetic as :class:`_Sweep` but for the order of each sum: the same divergence to float32 rounding (within
+    2e-6 relative over 30 sweeps, tested).
+    """
+
+    def __init__(self, observed, mask, b0, e0, block_bytes):
+        dt = np.dtype(np.float32)
+        n_rows, n_cols = observed.shape
+        self.rank = rank = b0.shape[1]
+        width = next(w for w in _WIDTHS if rank <= w)
+        self.floor = dt.type(1e-15)
+        block = min(_padded(max(64, int(block_bytes // (3 * dt.itemsize * n_rows)))), _padded(n_cols))
+        spans = [(j, min(j + block, n_cols)) for j in range(0, n_cols, block)]
+        self.n_blocks = n_blocks = len(spans)
+        self.widths = np.array([b - a for a, b in spans], dtype=np.int64)
+        rows_padded = _padded(n_rows)
+        self.data = np.zeros((n_blocks, n_rows, block), dt)
+        self.data_t = np.zeros((n_blocks, block, rows_padded), dt)
+        masked = mask is not None
+        self.w = np.zeros((n_blocks, n_rows, block), dt) if masked else None
+        self.w_t = np.zeros((n_blocks, block, rows_padded), dt) if masked else None
+        e = np.maximum(e0, self.floor).astype(dt)
+        # Padding: E's padded columns and B^T's padded columns hold 1 (a positive B E where M is 0); the rank's
+        # padding is 0 in both factors.
+        self.e_pad = np.ones((n_blocks, width, block), dt)
+        self.e_pad[:, rank:] = 0
+        self.e_t = np.zeros((n_blocks, block, width), dt)
+        for i, (a, b) in enumerate(spans):
+            self.data[i, :, :b - a] = observed[:, a:b]
+            self.data_t[i, :b - a, :n_rows] = observed[:, a:b].T
+            self.e_pad[i, :rank, :b - a] = e[:, a:b]
+            self.e_t[i, :b - a, :rank] = e[:, a:b].T
+            if masked:
+                self.w[i, :, :b - a] = mask[:, a:b]
+                self.w_t[i, :b - a, :n_rows] = mask[:, a:b].T
+        self.b = np.maximum(b0, self.floor).astype(dt)
+        self.b_pad = np.zeros((n_rows, width), dt)
+        self.b_t = np.ones((width, rows_padded), dt)
+        self.b_t[rank:] = 0
+        self.numer_e_t = np.zeros((n_blocks, block, width), dt)
+        self.denom_e_t = np.zeros((n_blocks, block, width), dt) if masked else None
+        self.numer_b = np.zeros((n_blocks, n_rows, width), dt)
+        self.denom_b = np.zeros((n_blocks, n_rows, width), dt) if masked else None
+        self.ratio = np.zeros_like(self.data)
+        # log(ratio) is taken where M > 0 only: elsewhere (padding included) 1 is added so the log is 0.
+        self.log_pad = (self.data == 0).astype(dt)
+        self.scratch = np.empty_like(self.data)
+        self.m_sum = float(observed.sum(dtype=np.float64))
+        self.pool = None
+        self.runs = [(0, n_blocks)]
+
+    def share(self, pool: ThreadPoolExecutor | None, n_threads: int) -> None:
+        """As :meth:`_Sweep.share`: ``n_threads`` contiguous runs of blocks, the first for the calling thread."""
+        self.pool = pool
+        edges = np.linspace(0, self.n_blocks, max(1, n_threads) + 1).round().astype(int)
+        self.runs = [(a, b) for a, b in zip(edges[:-1], edges[1:]) if b > a]
+
+    def _set_b(self) -> None:
+        r = self.rank
+        self.b_pad[:, :r] = self.b
+        self.b_t[:r, :self.b.shape[0]] = self.b.T
+
+    def _in_runs(self, kernel, *args) -> None:
+        others = [self.pool.submit(kernel, a, b, *args) for a, b in self.runs[1:]]
+        kernel(*self.runs[0], *args)
+        for future in others:
+            future.result()
+
+    def first_divergence(self) -> float:
+        self._set_b()
+        self._in_runs(_first_numerators_b, self.widths, self.data, self.w, self.b_pad, self.e_pad, self.numer_b,
+                      self.denom_b, self.ratio)
+        return self._divergence()
+
+    def run(self, want_d: bool) -> float:
+        """One sweep, B then E; D after it when ``want_d`` (else 0)."""
+        r, b, floor = self.rank, self.b, self.floor
+        # Step 3, B: the blocks' shares added in block order (floored denominators with a mask, as in _Sweep).
+        numer = self.numer_b.sum(axis=0)[:, :r]
+        if self.w is None:
+            denom = self.e_t.sum(axis=(0, 1))[:r]
+        else:
+            denom = np.maximum(self.denom_b.sum(axis=0)[:, :r], floor)
+        b *= numer / denom
+        np.maximum(b, floor, out=b)
+        self._set_b()
+        # Step 4, E, block by block, and the next B update's numerators from the new E.
+        self._in_runs(_sweep_blocks, self.widths, self.data, self.data_t, self.w, self.w_t, self.b_pad, self.b_t,
+                      b.sum(axis=0), self.e_pad, self.e_t, self.numer_e_t, self.denom_e_t, self.numer_b,
+                      self.denom_b, floor, r, self.ratio if want_d else None)
+        return self._divergence() if want_d else 0.0
+
+    def _divergence(self) -> float:
+        """Step 5, D = sum M log(M / BE) - sum M + sum W BE, from the ratio of the last B pass."""
+        sc = self.scratch
+        np.add(self.ratio, self.log_pad, out=sc)
+        np.log(sc, out=sc)
+        np.multiply(sc, self.data, out=sc)
+        # Column sums in the working precision, their total in float64 (as in _Sweep).
+        m_log_ratio = float(sc.sum(axis=1).sum(dtype=np.float64))
+        r = self.rank
+        if self.w is None:
+            e_sums = self.e_t[:, :, :r].sum(axis=(0, 1), dtype=np.float64)
+            approx_sum = float(self.b.sum(axis=0, dtype=np.float64) @ e_sums)
+        else:
+            # sum W BE = sum_ik B_ik (W E^T)_ik, and the last B pass left W E^T's shares.
+            w_et = self.denom_b.sum(axis=0)[:, :r]
+            approx_sum = float((self.b.astype(np.float64) * w_et).sum())
+        return m_log_ratio - self.m_sum + approx_sum
+
+    def weights(self) -> np.ndarray:
+        return np.concatenate([self.e_t[i, :w, :self.rank].T for i, w in enumerate(self.widths)], axis=1)
 
 
 def _solve(h: np.ndarray, g: np.ndarray, diag: np.ndarray) -> np.ndarray:

@@ -265,7 +265,9 @@ def test_the_sweeps_reported_are_the_sweeps_run():
 
 def test_the_jaw_calibration_is_the_one_the_code_before_the_caps_learnt(animface):
     """A take below the caps (the Jaw take, 1,590 frames) is calibrated as before they existed: the result that
-    commit d2d453d itself recorded (tools/record_calibration.py, tests/core/data), to float64 rounding. The rig
+    commit d2d453d itself recorded (tools/record_calibration.py, tests/core/data), to the float32 rounding of the
+    NMF's sums (the compiled sweep adds them in another order than d2d453d's BLAS products: the basis moved by
+    at most 1.1e-5 of its largest entry, the divergence and the statistics by under 5e-7 relative). The rig
     adaptation's corrections depend on the rig too: they are the ones recorded (same tool, same take) when the
     rig last changed (its ranges pulled in to where each channel alone leaves the face intact, and the lids closing
     along y; docs/design.md), which changed only them."""
@@ -279,12 +281,12 @@ def test_the_jaw_calibration_is_the_one_the_code_before_the_caps_learnt(animface
     cal = calibrate(take, stable="ForeHead_M,ForeHead_L,ForeHead_R,NoseTop", neutral=(0, 30),
                     rig=load_rig("streamer-face"))
     m = cal.model
-    np.testing.assert_allclose(m.basis, recorded["basis"], rtol=0, atol=1e-12)
-    np.testing.assert_allclose(m.divergence, recorded["divergence"], rtol=1e-12)
+    np.testing.assert_allclose(m.basis, recorded["basis"], rtol=0, atol=5e-5 * np.abs(recorded["basis"]).max())
+    np.testing.assert_allclose(m.divergence, recorded["divergence"], rtol=2e-6)
     for key in ("weight_mean", "weight_std"):
-        np.testing.assert_allclose(getattr(m, key), recorded[key], rtol=1e-10)
+        np.testing.assert_allclose(getattr(m, key), recorded[key], rtol=5e-6)
     for key in ("marker_scale", "stats_scale_ratio", "noise"):
-        np.testing.assert_allclose(m.extra[key], recorded[key], rtol=1e-10)
+        np.testing.assert_allclose(m.extra[key], recorded[key], rtol=5e-6)
     rig_now = np.load(Path(__file__).parent / "data" / "jaw-intact-ranges-calibration.npz")
     np.testing.assert_allclose(cal.rig_adaptation.corrections, rig_now["corrections"], rtol=0, atol=1e-9)
     assert cal.info["rig_adaptation"]["frames"] == cal.info["frames"] == 1590

@@ -257,12 +257,17 @@ def test_threads_share_the_blocks_and_give_the_same_bits(masked):
     sweep.share(None, 4)
     assert [len(run) for run in sweep.runs] == [4, 4, 3, 4]
     assert [k for run in sweep.runs for k in run] == sweep.blocks
+    compiled = nmf._CompiledSweep(m, None, *nmf.nndsvda_init(m, 5), 1)
+    assert compiled.n_blocks == 15
+    compiled.share(None, 4)
+    assert compiled.runs == [(0, 4), (4, 8), (8, 11), (11, 15)]
 
 
 def test_threads_give_the_same_bits_at_the_sizes_calibrate_runs(animface):
-    """The same at the real sizes: the Jaw take's selective rows (246 x 1,590, nine blocks of 177 columns, rank 8),
-    whose block products are large enough for the BLAS's own threading, which the single thread leaves on and
-    the shared sweep holds to one thread a block."""
+    """The same at the real sizes: the Jaw take's selective rows (246 x 1,590, ranks 8 and 16, with and without
+    a mask), on the compiled sweep calibrate runs, with the BLAS allowed two threads (the single thread leaves
+    them on, the shared sweep holds them to one a thread): a product left to the BLAS, whose float32 sums depend
+    on its threads, would differ."""
     from threadpoolctl import threadpool_limits
 
     from streamer.core.methods import split_signs
@@ -272,11 +277,61 @@ def test_threads_give_the_same_bits_at_the_sizes_calibrate_runs(animface):
     frames = take.frames - np.nanmean(take.frames[:30], axis=0)
     m = split_signs(np.nan_to_num(frames.reshape(len(frames), -1)).T)
     assert m.shape == (246, 1590)
-    with threadpool_limits(2, user_api="blas"):          # the BLAS may thread the single thread's products
-        fits = [fit_nmf(m, 8, max_iter=30, tol=0, threads=t) for t in (1, 2)]
-    np.testing.assert_array_equal(fits[1].basis, fits[0].basis)
-    np.testing.assert_array_equal(fits[1].weights, fits[0].weights)
+    mask = random_mask(m.shape, 0.1)
+    for rank in (8, 16):
+        for with_mask in (None, mask):
+            with threadpool_limits(2, user_api="blas"):  # the BLAS may thread the single thread's products
+                fits = [fit_nmf(m, rank, mask=with_mask, max_iter=20, tol=0, threads=t) for t in (1, 2)]
+            np.testing.assert_array_equal(fits[1].basis, fits[0].basis)
+            np.testing.assert_array_equal(fits[1].weights, fits[0].weights)
 
+
+
+def sweeps_of(sweep_class, m, mask, rank, sweeps, **kwargs):
+    """D after sweep 0 and after each of ``sweeps`` sweeps, and B E at the end, of one sweep implementation."""
+    from streamer.core import nmf
+
+    observed = m if mask is None else np.where(mask, m, 0.0)
+    rng = np.random.default_rng(rank)
+    b0, e0 = rng.uniform(0.1, 1.0, (m.shape[0], rank)), rng.uniform(0.1, 1.0, (rank, m.shape[1]))
+    sweep = sweep_class(observed, mask, b0, e0, **kwargs)
+    divergence = [sweep.first_divergence()] + [sweep.run(True) for _ in range(sweeps)]
+    return np.array(divergence), sweep.b.astype(np.float64) @ sweep.weights().astype(np.float64)
+
+
+@pytest.mark.parametrize("rank", [1, 3, 8, 9, 16])
+@pytest.mark.parametrize("masked", [False, True], ids=["full", "masked"])
+def test_compiled_sweep_is_the_blas_sweep_to_float32_rounding(rank, masked):
+    """The compiled sweep (each half one pass per block, the rank padded to 8 or 16, rows padded to 16 lanes) runs
+    the same updates as the BLAS sweep: the same divergence after every sweep to float32 rounding, the same
+    factorisation, and the divergence it reports is the true one of its factors. Odd sizes (columns and rows no
+    multiple of 16, a last block narrower than the others) exercise the padding."""
+    from streamer.core import nmf
+
+    m = noisy_matrix(n=37, m=301, seed=rank)
+    mask = random_mask(m.shape, 0.1, seed=rank) if masked else None
+    d_compiled, approx_compiled = sweeps_of(nmf._CompiledSweep, m, mask, rank, 30, block_bytes=1 << 15)
+    d_blas, approx_blas = sweeps_of(nmf._Sweep, m, mask, rank, 30, dt=np.dtype(np.float32), block_bytes=1 << 15)
+    np.testing.assert_allclose(d_compiled, d_blas, rtol=2e-6)
+    np.testing.assert_allclose(approx_compiled, approx_blas, rtol=2e-4, atol=1e-4 * np.abs(approx_blas).max())
+    full = np.ones(m.shape, dtype=bool) if mask is None else mask
+    assert d_compiled[-1] == pytest.approx(masked_kl(m, approx_compiled, full), rel=1e-5)
+    assert d_compiled[-1] < 0.9 * d_compiled[0]
+
+
+def test_fit_runs_the_compiled_sweep_where_it_applies():
+    """float32 up to rank 16 with Lee & Seung's own step takes the compiled sweep; float64, overrelaxation and
+    ranks above 16 the BLAS sweep."""
+    from streamer.core import nmf
+
+    m = noisy_matrix(n=40, m=150)
+
+    def kind(rank, dt=np.float32, overrelax=1.0):
+        b0, e0 = nmf.nndsvda_init(m, rank)
+        return type(nmf._make_sweep(m, None, b0, e0, np.dtype(dt), 1 << 19, overrelax)).__name__
+
+    assert [kind(5), kind(16), kind(17), kind(5, np.float64), kind(5, overrelax=1.5)] == [
+        "_CompiledSweep", "_CompiledSweep", "_Sweep", "_Sweep", "_Sweep"]
 
 # ------------------------------------------------------------------------------------------- fit: bad input
 @pytest.mark.parametrize("problem", ["negative", "nan", "inf", "rank0", "rank_high", "vector", "mask_shape",
