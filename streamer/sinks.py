@@ -228,11 +228,15 @@ class Recorder:
         return take
 
 
-def check_take_pattern(pattern: str) -> bool:
+def check_take_pattern(pattern: str, subjects=()) -> bool:
     """Whether ``-o pattern`` holds a take per subject (a ``{subject}`` pattern, or a folder: ending in a separator,
-    or one that exists), after refusing (:class:`UsageError`) a path no take could be written to. Called at start,
-    as the recorders themselves start at a subject's first frame."""
+    or one that exists), after refusing (:class:`UsageError`) a path no take could be written to, or one file for
+    several ``subjects`` asked for. Called at start, as the recorders themselves start at a subject's first
+    frame."""
     several = "{subject}" in pattern or pattern.endswith(("/", "\\")) or Path(pattern).is_dir()
+    if not several and len(set(subjects)) > 1:
+        raise UsageError(f"-o {pattern} names one file, for {len(set(subjects))} subjects: use a folder (DIR/) or a "
+                         f"{{subject}} pattern")
     check_record_path(output_path(pattern, "subject", True) if several else pattern)
     return several
 
@@ -259,7 +263,7 @@ class SubjectRecorders:
 
     def __init__(self, pattern: str, units: str, wanted=(), convert=None):
         self.pattern, self.units = str(pattern), units
-        self.several = check_take_pattern(self.pattern)
+        self.several = check_take_pattern(self.pattern, wanted or ())
         self.wanted = set(wanted or ())
         self.convert = convert or (lambda positions: positions)
         self.recorders: dict[str, Recorder] = {}

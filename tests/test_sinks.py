@@ -216,3 +216,17 @@ def test_a_closed_transport_never_takes_a_socket_again(receiver):
     assert transport.sock is None and late.fileno() == -1
     with pytest.raises(OSError):
         transport.send(b"x")
+
+
+def test_several_subjects_into_one_file_are_refused_at_start(tmp_path):
+    """``record -o ONE.c3d --subject a --subject b`` recorded a and then said b never came: refused before any
+    frame now; one subject, a folder or a {subject} pattern are taken."""
+    from streamer.sinks import SubjectRecorders, check_take_pattern
+
+    with pytest.raises(UsageError, match="names one file, for 2 subjects"):
+        check_take_pattern(str(tmp_path / "one.c3d"), ["a", "b"])
+    with pytest.raises(UsageError, match="names one file, for 2 subjects"):
+        SubjectRecorders(str(tmp_path / "one.c3d"), "mm", ["a", "b"])
+    assert check_take_pattern(str(tmp_path / "one.c3d"), ["a", "a"]) is False
+    assert check_take_pattern(str(tmp_path) + "/", ["a", "b"]) is True
+    assert check_take_pattern(str(tmp_path / "{subject}.c3d"), ["a", "b"]) is True

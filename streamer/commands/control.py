@@ -90,6 +90,6 @@ def run(args) -> int:
         shown = values[:-1] if args.token else values  # the token is not for the terminal's scrollback
         print(f"sent {address} {' '.join(map(str, shown))}".rstrip())
     # Said, because "sent" is all OSC can tell: nothing comes back over UDP, not even whether a daemon listens.
-    print("(OSC has no reply: a request the daemon refuses is logged by it and counted in its /status, "
-          "rejected.bad_control)", file=sys.stderr)
+    print("(OSC has no reply: a request the daemon refuses is logged by it and counted in its /status, under "
+          "rejected)", file=sys.stderr)
     return 0

@@ -136,7 +136,7 @@ def _record_osc(args) -> int:
 
     pattern = str(args.output)
     # A daemon with several performers sends each on PREFIX/NAME/markers: one take each, by -o DIR/ or {subject}.
-    several = check_take_pattern(pattern)
+    several = check_take_pattern(pattern, args.subject or ())
     assembler = OutputAssembler(check_prefix(args.prefix))
     wanted = set(args.subject or ())
     host, port = parse_hostport(args.source, "--from")

@@ -50,7 +50,11 @@ def source_key(folders=COMPILED_SOURCES) -> str:
             relative = path.relative_to(folder.parent).as_posix()
             if "__pycache__" in relative:
                 continue
-            digest.update(relative.encode() + b"\0" + path.read_bytes() + b"\0")
+            try:
+                content = path.read_bytes()
+            except OSError:     # an editor's lock link (.#nmf.py), a file removed while a checkout runs
+                continue
+            digest.update(relative.encode() + b"\0" + content + b"\0")
     return digest.hexdigest()[:16]
 
 
@@ -68,8 +72,10 @@ def use_source_keyed_cache(environ=os.environ, folders=COMPILED_SOURCES) -> Path
         given_path = Path(given)
         base = given_path.parent if _KEYED.fullmatch(given_path.name) else given_path
     directory = None
-    for candidate in ([base] if base is not None else _default_bases(environ)):
+    for candidate, shared in ([(base, False)] if base is not None else _default_bases(environ)):
         try:
+            if shared and not _private_folder(candidate):
+                continue
             (candidate / name).mkdir(parents=True, exist_ok=True)
             os.utime(candidate / name)      # its modification time says when it was last used (see pruning)
         except OSError:
@@ -97,18 +103,43 @@ _KEYED = re.compile(r"streamer-[0-9a-f]{16}")
 IDLE_BEFORE_REMOVAL_S = 7 * 24 * 3600
 
 
-def _default_bases(environ) -> list[Path]:
-    """Where the cache goes when NUMBA_CACHE_DIR is not set: the user's cache folder, else the temp folder."""
+def _default_bases(environ) -> list[tuple[Path, bool]]:
+    """Where the cache goes when NUMBA_CACHE_DIR is not set, each with whether the folder it is in is shared
+    with other users: the user's cache folder, else the temp folder."""
     bases = []
     try:
-        bases.append(Path(environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "streamer" / "numba")
+        home_cache = Path(environ.get("XDG_CACHE_HOME") or "")
+        if not home_cache.is_absolute():    # unset, or relative: the XDG specification says to ignore it then
+            home_cache = Path.home() / ".cache"
+        bases.append((home_cache / "streamer" / "numba", False))
     except (RuntimeError, KeyError):     # no home folder (a container's user without a passwd entry)
         pass
     import tempfile
 
     user = os.getuid() if hasattr(os, "getuid") else "user"
-    bases.append(Path(tempfile.gettempdir()) / f"streamer-numba-{user}")
+    bases.append((Path(tempfile.gettempdir()) / f"streamer-numba-{user}", True))
     return bases
+
+
+def _private_folder(folder: Path) -> bool:
+    """Makes ``folder`` (mode 0700) if it is not there; whether it is a folder of this user's that no one else
+    may write to. A cache folder in the shared temp folder is refused otherwise: numba unpickles its index files,
+    so whoever made the folder first (its name is predictable) could have planted code there."""
+    import stat
+
+    try:
+        folder.mkdir(mode=0o700)
+    except FileExistsError:
+        pass
+    info = os.lstat(folder)
+    mine = not hasattr(os, "getuid") or info.st_uid == os.getuid()
+    if stat.S_ISDIR(info.st_mode) and mine and not info.st_mode & 0o022:
+        return True
+    import logging
+
+    logging.getLogger(__name__).warning("%s is not a private folder of this user's: not used for the compiled "
+                                        "kernels' cache", folder)
+    return False
 
 
 def _remove_old_caches(current: Path) -> None:

@@ -49,37 +49,45 @@ def parse_hostport(text: str, what: str = "address") -> tuple[str, int]:
     return host, number
 
 
-def _host_kind(host: str) -> str:
-    """"any4", "any6", "loop4", "loop6", or the host itself (lower case) for any other address or name."""
+def _host_address(host: str):
+    """``host`` as an :mod:`ipaddress` address (every spelling the socket calls take: ``127.1``, ``::ffff:127.0.0.1``
+    as IPv4; ``localhost`` as the outputs resolve it, IPv4 first; an empty host as 0.0.0.0), or the name itself in
+    lower case."""
+    import ipaddress
+    import socket
+
     host = host.lower()
-    if host in ("0.0.0.0", ""):
-        return "any4"
-    if host == "::":
-        return "any6"
-    if host in ("localhost", "127.0.0.1"):
-        return "loop4"            # localhost as the outputs resolve it: IPv4 first
-    if host == "::1":
-        return "loop6"
-    return host
+    if host in ("", "localhost"):
+        return ipaddress.IPv4Address("0.0.0.0" if not host else "127.0.0.1")
+    try:
+        return ipaddress.IPv4Address(socket.inet_aton(host))
+    except OSError:
+        pass
+    try:
+        address = ipaddress.IPv6Address(host.split("%")[0])
+    except ValueError:
+        return host
+    return address.ipv4_mapped or address
 
 
 def _same_socket(destination: tuple[str, int], bound: tuple[str, int]) -> bool:
     """Whether datagrams sent to ``destination`` reach the socket bound at ``bound`` on this machine: the same port,
-    and the same host, or a loopback host (or the wildcard itself) where the socket listens on every interface (an
-    IPv4 socket on 0.0.0.0 hears IPv4 only; one on :: both). Other names of this machine (its LAN address) are not
-    looked up."""
+    and the same address (in any spelling), or a loopback address where the socket listens on every interface (an
+    IPv4 socket on 0.0.0.0 hears IPv4 only; one on :: both). A destination of 0.0.0.0 or :: is this machine: Linux
+    sends it over loopback. Other names of this machine (its LAN address) are not looked up."""
+    import ipaddress
+
     (host, port), (bound_host, bound_port) = destination, bound
     if port != bound_port:
         return False
-    to, at = _host_kind(host), _host_kind(bound_host)
-    if to == at:
-        return True
-    loop4 = to in ("loop4", "any4") or to.startswith("127.")
-    if at == "any4":
-        return loop4
-    if at == "any6":
-        return loop4 or to in ("loop6", "any6")
-    return False
+    to, at = _host_address(host), _host_address(bound_host)
+    if isinstance(to, str) or isinstance(at, str):
+        return to == at
+    if to.is_unspecified:
+        to = ipaddress.ip_address("127.0.0.1" if to.version == 4 else "::1")
+    if at.is_unspecified:
+        return to.is_loopback and (to.version == 4 or at.version == 6)
+    return to == at
 
 
 def format_hostport(host: str, port: int) -> str:

@@ -130,18 +130,27 @@ def _osc_number(message, index: int, what: str) -> float:
 def split_token(message, token_required: bool = False) -> tuple[object, str | None]:
     """(the message without a trailing token argument, the token or None). A control message's arguments are
     numbers except ``/streamer/output``'s first, so a trailing string beyond those is the token. A region's clear
-    has no value: a lone string there is its token only where the daemon requires one (``token_required``);
-    elsewhere it stays an argument and is refused as one (a rate sent as a string must not clear the region)."""
+    has no value: a lone string there is its token where the daemon requires one (``token_required``), and
+    elsewhere too unless it reads as a number, which stays an argument and is refused as one (a rate sent as a
+    string must not clear the region; a token sent to a daemon that needs none is ignored, as with any request)."""
     from streamer.formats.osc import OscMessage
 
     types = message.types
     expected = 2 if message.address.endswith("/output") else 1
     has_token = len(types) == expected + 1 and types[-1] == "s"
-    if not has_token and token_required and types == "s":
+    if not has_token and types == "s" and (token_required or not _reads_as_number(message.args[0])):
         has_token = _is_region_rate(message.address)
     if has_token:
         return OscMessage(message.address, types[:-1], message.args[:-1]), message.args[-1]
     return message, None
+
+
+def _reads_as_number(text: str) -> bool:
+    try:
+        float(text)
+    except ValueError:
+        return False
+    return True
 
 
 def _is_region_rate(address: str) -> bool:

@@ -141,3 +141,41 @@ def test_without_a_user_cache_folder_the_temp_folder_is_used(tmp_path, monkeypat
     (tmp_path / "file").write_text("")                      # a cache "folder" below a file cannot be made
     directory = use_source_keyed_cache({"XDG_CACHE_HOME": str(tmp_path / "file")}, [package])
     assert directory is not None and directory.parent.parent == tmp_path / "tmp"
+
+
+def test_a_file_that_cannot_be_read_leaves_the_key_as_it_was(tmp_path):
+    """An editor's lock link (``.#nmf.py``, a link to nowhere) or a file removed while the sources are read no
+    longer makes ``import streamer`` fail: what cannot be read is left out of the key."""
+    from streamer.core.compiled import source_key
+
+    package = _two_module_package(tmp_path)
+    before = source_key([package])
+    (package / ".#callee.py").symlink_to(tmp_path / "user@host.4242")
+    assert source_key([package]) == before
+
+
+def test_a_temp_folder_that_is_not_the_users_own_is_not_used(tmp_path, monkeypatch, caplog):
+    """With no home cache, the cache goes to the temp folder under a predictable name: a folder there that others
+    may write to (made first by someone else, who could have planted index files numba unpickles) is refused, and
+    one this process makes is private (0700)."""
+    import os
+    import stat
+    import tempfile
+
+    from streamer.core import compiled
+
+    package = _two_module_package(tmp_path)
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp_path / "tmp"))
+    (tmp_path / "tmp").mkdir()
+    monkeypatch.setattr(compiled.Path, "home", classmethod(lambda cls: (_ for _ in ()).throw(RuntimeError)))
+    shared = tmp_path / "tmp" / f"streamer-numba-{os.getuid()}"
+    shared.mkdir(mode=0o777)
+    shared.chmod(0o777)
+    assert compiled.use_source_keyed_cache({}, [package]) is None
+    assert "not a private folder" in caplog.text and not list(shared.iterdir())
+    shared.rmdir()
+    shared.symlink_to(tmp_path)                              # a link in its place: refused too
+    assert compiled.use_source_keyed_cache({}, [package]) is None
+    shared.unlink()
+    directory = compiled.use_source_keyed_cache({}, [package])
+    assert directory.parent == shared and stat.S_IMODE(shared.stat().st_mode) == 0o700

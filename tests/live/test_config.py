@@ -35,6 +35,14 @@ def test_an_output_to_port_0_is_refused():
     ("127.0.0.1:9000", "localhost:9000"),
     ("[::]:9000", "[::1]:9000"),
     ("[::]:9000", "127.0.0.1:9000"),
+    # the same address spelt otherwise, and 0.0.0.0 as a destination (Linux sends it over loopback); each of these
+    # reached a socket on 127.0.0.1 (a review's run), and the daemon read its own output
+    ("127.0.0.1:9000", "0.0.0.0:9000"),
+    ("127.0.0.1:9000", "127.1:9000"),
+    ("127.0.0.1:9000", "127.000.000.001:9000"),
+    ("127.0.0.1:9000", "[::ffff:127.0.0.1]:9000"),
+    ("0.0.0.0:9000", "127.0.0.2:9000"),
+    ("[::1]:9000", "[::]:9000"),
 ])
 def test_an_output_that_is_the_daemons_own_input_is_refused(tmp_path, osc_in, output):
     from streamer.live.config import DaemonConfig
@@ -43,6 +51,20 @@ def test_an_output_that_is_the_daemons_own_input_is_refused(tmp_path, osc_in, ou
         with pytest.raises(UsageError, match="own OSC input"):
             DaemonConfig(calibration=tmp_path / "c.npz", osc_in=osc_in, **{key: (output,)})
 
+
+
+@pytest.mark.parametrize("host", ["0.0.0.0", "127.1", "127.000.000.001"])
+def test_those_spellings_do_reach_a_socket_on_loopback(host):
+    """The premise of the refusals above, on this machine's own network stack: a datagram to each reaches a
+    socket bound to 127.0.0.1."""
+    import socket
+
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as listener, \
+            socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sender:
+        listener.bind(("127.0.0.1", 0))
+        listener.settimeout(2.0)
+        sender.sendto(b"ping", (host, listener.getsockname()[1]))
+        assert listener.recv(16) == b"ping"
 
 def test_an_output_beside_the_input_is_taken(tmp_path):
     from streamer.live.config import DaemonConfig

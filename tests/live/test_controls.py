@@ -70,6 +70,9 @@ def test_the_token_is_a_trailing_string():
     assert info.value.reason == "bad_types"
     message, token = controls.split_token(OscMessage("/streamer/rate", "s", ("1.6",)), token_required=True)
     assert token is None                                   # the global rate has no clear: refused as bad_types
+    # a token sent to a daemon that needs none is ignored, as with any request: the clear is taken
+    message, token = controls.split_token(OscMessage("/streamer/rate/mouth", "s", ("abc",)))
+    assert controls.from_osc(message) == ClearRegionRate("mouth") and token == "abc"
 
 
 @pytest.mark.parametrize("text, expected", [
