@@ -43,7 +43,7 @@ def add_arguments(parser) -> None:
     parser.add_argument("--label-separator", metavar="SEP", help="qtm: split labels NAME<SEP>MARKER into subjects")
     parser.add_argument("--frames", type=int, metavar="N", help="stop after N frames (in each performer's take)")
     parser.add_argument("--seconds", type=float, metavar="S", help="stop S seconds after the first frame")
-    parser.add_argument("--idle", type=float, metavar="S", help="stop after S seconds without frames, once started")
+    parser.add_argument("--idle", type=float, metavar="S", help="stop after S seconds without a frame recorded, once started")
     parser.add_argument("--units", default="mm", help="units of the take (the calibration's; default mm)")
 
 
@@ -148,7 +148,9 @@ def _record_osc(args) -> int:
         signal.signal(sig, lambda *_: stopping.append(True))
     recorders: dict[str | None, Recorder] = {}
     refused: collections.Counter = collections.Counter()
-    first_at = last_at = None       # of any frame: --seconds and --idle run whoever's frames they are
+    # --seconds runs from the first frame of anyone; --idle from the last frame recorded (frames of a performer
+    # whose take is full, or not asked for, do not keep it waiting for one that stopped short of --frames).
+    first_at = last_at = None
     newest_performer_at = None
     bad = 0
 
@@ -186,7 +188,6 @@ def _record_osc(args) -> int:
                         continue
                     now = time.monotonic()
                     first_at = first_at or now
-                    last_at = now
                     performer = frame.performer
                     who = performer or ONLY_PERFORMER          # how the counts and messages name it
                     if wanted and performer not in wanted:
@@ -212,6 +213,7 @@ def _record_osc(args) -> int:
                         bad += 1
                         continue
                     recorder.write(frame.number, frame.time, frame.values)
+                    last_at = now
     finally:
         sock.close()
         failed = []

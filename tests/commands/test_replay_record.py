@@ -155,3 +155,37 @@ def test_record_of_a_subject_that_never_comes_ends_with_an_error(tmp_path):
             if process.poll() is None:
                 process.kill()
         assert not (tmp_path / "x.csv").exists()
+
+
+def test_record_idle_stops_once_no_frame_is_recorded_though_a_full_performer_streams_on(tmp_path):
+    """``record --frames 30 --idle 1`` from a daemon with two performers: a stops after 10 frames, b keeps
+    streaming past its 30. Nothing more is recorded, so the recording stops a second later; b's frames, which go
+    into no take, kept it waiting as long as b streamed."""
+    import socket
+    import time
+
+    from streamer.formats.osc_layouts import TypedLayout, performer_prefix
+
+    process, port = start_record("-o", tmp_path / "{subject}.c3d", "--frames", "30", "--idle", "1")
+    layouts = {name: TypedLayout(("A", "B"), prefix=performer_prefix(name)) for name in ("a", "b")}
+    started = time.monotonic()
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sender:
+        for layout in layouts.values():
+            for datagram in layout.names():
+                sender.sendto(datagram, ("127.0.0.1", port))
+        number = 0
+        while process.poll() is None and time.monotonic() - started < 10:
+            number += 1
+            values = np.full((2, 3), float(number))
+            for name, layout in layouts.items():
+                if name == "b" or number <= 10:
+                    for datagram in layout.markers(number, number / 60, values):
+                        sender.sendto(datagram, ("127.0.0.1", port))
+            time.sleep(0.02)
+    stopped_after = time.monotonic() - started
+    assert process.wait(10) == 0, process.stderr.read()
+    process.stdout.close()
+    process.stderr.close()
+    assert stopped_after < 5, stopped_after               # b streamed for 10 s: it stopped on a's idle second
+    assert read_take(tmp_path / "a.c3d").n_frames == 10
+    assert read_take(tmp_path / "b.c3d").n_frames == 30
