@@ -278,6 +278,18 @@ def test_page_shows_marker_and_muscle_views_input_beside_exaggerated(tmp_path):
                 assert np.mean(np.abs(two - before) > 8) > 0.02
                 page.click("#show-muscles")
                 page.wait_for_function("preview.views.every(v => v.visible)", timeout=5000)
+                # ?views= opens the page with only the faces it names (a stage machine's bookmark).
+                page.goto(f"http://{daemon.ws}/?views=markers")
+                page.wait_for_function(BULK_RECEIVED, timeout=60000)
+                page.wait_for_function("preview.views.some(v => v.drawn > 0)", timeout=10000)
+                assert page.evaluate("preview.views.map(v => v.name + ':' + v.visible)") == \
+                    ["input:false", "markers:true", "muscles:false"]
+                assert page.evaluate("['input', 'markers', 'muscles'].map(n => "
+                                     "document.getElementById('show-' + n).checked)") == [False, True, False]
+                assert page.evaluate("preview.views.map(v => v.drawn > 0)") == [False, True, False]
+                page.goto(f"http://{daemon.ws}/")
+                page.wait_for_function(BULK_RECEIVED, timeout=60000)
+                page.wait_for_function("preview.views.every(v => v.visible)", timeout=10000)
                 # Orbiting: a drag turns every view together (one camera), the wheel zooms, a double-click resets.
                 box = page.locator("#canvas").bounding_box()
                 page.mouse.move(box["x"] + 200, box["y"] + 200)

@@ -134,7 +134,15 @@
     { name: "markers", drive: "markers", source: "exag", caption: "exaggerated · markers", show: "show-markers" },
     { name: "muscles", drive: "muscles", source: "exag", caption: "exaggerated · muscles", show: "show-muscles" },
   ];
-  preview.views = VIEWS.map((v) => ({ name: v.name, visible: true, drawn: 0 }));
+  // `?views=markers` (names, comma-separated) shows only those faces when the page opens, as if the other check
+  // boxes had been cleared: a stage machine's bookmark of the one face its performer watches (one face is a third
+  // of a software rasteriser's work: docs/preview.md, Drawing at the stream's rate).
+  const viewsAsked = new URLSearchParams(location.search).get("views");
+  if (viewsAsked !== null) {
+    const asked = new Set(viewsAsked.split(",").map((name) => name.trim()));
+    for (const v of VIEWS) document.getElementById(v.show).checked = asked.has(v.name);
+  }
+  preview.views = VIEWS.map((v) => ({ name: v.name, visible: document.getElementById(v.show).checked, drawn: 0 }));
   preview.camera = camera;
 
   function setupMesh(m) {
