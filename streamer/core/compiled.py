@@ -165,6 +165,7 @@ def warm_up() -> float:
     import numpy as np
 
     from streamer.core.calibration import calibrate
+    from streamer.core.nmf import fit_nmf
     from streamer.core.frames import MarkerFrame
     from streamer.core.meshcheck import MeshChecker, _mark_inside
     from streamer.core.muscles import _channel_sum, _guarded_row_sums, _turn_about_hinge
@@ -180,6 +181,9 @@ def warm_up() -> float:
     synth = synthesize(rig, SynthConfig(seconds=2.0, fps=30.0, gaps_per_marker_minute=300.0, neutral_seconds=0.5))
     take = Take(markers=tuple(synth.markers), frames=synth.frames, rate=synth.rate)
     cal = calibrate(take, components=2, neutral=(0, 10), max_iter=3)
+    # The take has gaps, so its NMF ran masked: the sweep's unmasked specialisations too, each with the sweeps whose
+    # divergence is evaluated and those whose is not.
+    fit_nmf(np.linspace(0.1, 1.0, 12 * 40).reshape(12, 40), 2, max_iter=3, check_every=2)
     solver = ContractionSolver(rig, cal.markers, cal.neutral)
     frames = np.ascontiguousarray(take.frames, dtype=np.float64)
     for stats, fill_gaps in (("frozen", False), ("running", True)):

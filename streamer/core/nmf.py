@@ -205,7 +205,10 @@ def fit_nmf(
     sweep = _make_sweep(observed, mask, b0, e0, np.dtype(dtype), block_bytes, overrelax)
     n_threads = min(usable_cores() if threads is None else max(1, int(threads)), sweep.n_blocks)
     if n_threads == 1:
-        return _run_sweeps(sweep, max_iter, tol, track_divergence, check_every, progress)
+        # BLAS held to one thread here too: its float32 sums depend on its thread count, and the BLAS sweep's
+        # factorisation must not depend on ``threads``.
+        with threadpool_limits(1, user_api="blas"):
+            return _run_sweeps(sweep, max_iter, tol, track_divergence, check_every, progress)
     # The BLAS sweep's products are one BLAS call per block and thread: a BLAS that also threaded them would put
     # two of its threads on each core (the blocks' products are just above OpenBLAS's threshold for threading).
     with ThreadPoolExecutor(n_threads - 1) as pool, threadpool_limits(1, user_api="blas"):
@@ -453,8 +456,9 @@ class _Block:
 # ------------------------------------------------------------------------------------------------------------------
 # The compiled sweep (float32, Lee & Seung's own step, rank up to 16; with or without a mask). Each half of the sweep
 # is, row by row of a block, q_j = M_j / sum_k x_k y_kj and s_k = sum_j q_j y_kj: B E, the ratio and one numerator
-# in one pass over the block, with nothing the size of the block written (BLAS's products and numpy's division are
-# three passes, two of them writing). With a mask the same pass takes the half's denominators, sum_j W_j y_kj. The
+# in one pass over the block, with nothing the size of the block written but on the sweeps whose divergence is
+# evaluated, where the ratio is kept for it (BLAS's products and numpy's division are three passes, two of them
+# writing). With a mask the same pass takes the half's denominators, sum_j W_j y_kj. The
 # sums over k are written out term by term for a width of 8 or 16 (the rank padded with zero columns): the x_k and
 # s_k are then scalars LLVM keeps in registers while it vectorises over j; a loop over k (a run-time trip count) it
 # vectorises the wrong way. Row lengths are padded to a multiple of 16 (M and W 0, y 1 there, so q is 0 and adds
@@ -577,10 +581,17 @@ def _numerators_b(blk, data, w, b_pad, e_pad, numer_b, denom_b, ratio, n_rows, w
     """Block blk's share of the next B update's numerators (and with a mask its denominators, and the ratio
     unless it is None), over the block's columns padded to the lanes."""
     cols = (width + _LANES - 1) // _LANES * _LANES
-    w_blk = None if w is None else w[blk]
-    denom = None if w is None else denom_b[blk]
-    q = None if ratio is None else ratio[blk]
-    _ratio_dots(b_pad, e_pad[blk], data[blk], w_blk, n_rows, cols, numer_b[blk], denom, q)
+    # Each case its own call: an expression that is None or an array would reach the kernel as an optional type,
+    # tested for None at every entry of its inner loop.
+    if w is None:
+        if ratio is None:
+            _ratio_dots(b_pad, e_pad[blk], data[blk], None, n_rows, cols, numer_b[blk], None, None)
+        else:
+            _ratio_dots(b_pad, e_pad[blk], data[blk], None, n_rows, cols, numer_b[blk], None, ratio[blk])
+    elif ratio is None:
+        _ratio_dots(b_pad, e_pad[blk], data[blk], w[blk], n_rows, cols, numer_b[blk], denom_b[blk], None)
+    else:
+        _ratio_dots(b_pad, e_pad[blk], data[blk], w[blk], n_rows, cols, numer_b[blk], denom_b[blk], ratio[blk])
 
 
 @njit(nogil=True, cache=True)
@@ -602,7 +613,7 @@ class _CompiledSweep:
     :class:`_Sweep`'s, each block's shares of the next B update are added in block order, and nothing here calls
     BLAS (whose float32 sums depend on its own threads), so the result does not depend on the threads. The same
     arithmetic as :class:`_Sweep` but for the order of each sum: the same divergence to float32 rounding (within
-    2e-6 relative over 30 sweeps, tested).
+    2e-6 relative over 30 sweeps on the test's matrices; nearer float64 than the BLAS sweep where they differ).
     """
 
     def __init__(self, observed, mask, b0, e0, block_bytes):

@@ -264,10 +264,9 @@ def test_threads_share_the_blocks_and_give_the_same_bits(masked):
 
 
 def test_threads_give_the_same_bits_at_the_sizes_calibrate_runs(animface):
-    """The same at the real sizes: the Jaw take's selective rows (246 x 1,590, ranks 8 and 16, with and without
-    a mask), on the compiled sweep calibrate runs, with the BLAS allowed two threads (the single thread leaves
-    them on, the shared sweep holds them to one a thread): a product left to the BLAS, whose float32 sums depend
-    on its threads, would differ."""
+    """The same at the real sizes: the Jaw take's selective rows (246 x 1,590, with and without a mask), on the
+    compiled sweep calibrate runs (ranks 8 and 16) and on the BLAS sweep (17), with the BLAS allowed two threads:
+    a product the BLAS runs on its own threads, whose float32 sums depend on their number, would differ."""
     from threadpoolctl import threadpool_limits
 
     from streamer.core.methods import split_signs
@@ -278,7 +277,7 @@ def test_threads_give_the_same_bits_at_the_sizes_calibrate_runs(animface):
     m = split_signs(np.nan_to_num(frames.reshape(len(frames), -1)).T)
     assert m.shape == (246, 1590)
     mask = random_mask(m.shape, 0.1)
-    for rank in (8, 16):
+    for rank in (8, 16, 17):                              # 17: the BLAS sweep
         for with_mask in (None, mask):
             with threadpool_limits(2, user_api="blas"):  # the BLAS may thread the single thread's products
                 fits = [fit_nmf(m, rank, mask=with_mask, max_iter=20, tol=0, threads=t) for t in (1, 2)]
