@@ -43,7 +43,8 @@ def add_arguments(parser) -> None:
     parser.add_argument("--label-separator", metavar="SEP", help="qtm: split labels NAME<SEP>MARKER into subjects")
     parser.add_argument("--frames", type=int, metavar="N", help="stop after N frames (in each performer's take)")
     parser.add_argument("--seconds", type=float, metavar="S", help="stop S seconds after the first frame")
-    parser.add_argument("--idle", type=float, metavar="S", help="stop after S seconds without a frame recorded, once started")
+    parser.add_argument("--idle", type=float, metavar="S",
+                        help="stop after S seconds without a frame recorded, once started")
     parser.add_argument("--units", default="mm", help="units of the take (the calibration's; default mm)")
 
 
