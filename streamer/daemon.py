@@ -490,10 +490,18 @@ def _one_performer(destination, setups, text: str, kind: str) -> PerformerSetup:
 
 def build_performer(config: DaemonConfig, performer) -> PerformerSetup:
     """One performer's pipeline (with the rig's solver when it has a rig), preview mesh, regions and units."""
-    from streamer.core.pipeline import Pipeline
+    from streamer.core.pipeline import Pipeline, check_region
+    from streamer.errors import UsageError
     from streamer.formats.calibration import load_calibration
 
     calibration = load_calibration(performer.calibration)
+    region_rates = {**config.region_rates, **performer.region_rates}
+    for region in region_rates:       # checked before the rig loads: a typo is said at once, with where it was set
+        try:
+            check_region(calibration, region)
+        except UsageError as exc:
+            raise UsageError(f"{performer.name}: region_rates (--region-rate or the config's region_rates): "
+                             f"{exc}") from None
     rig_name = performer.rig or config.rig
     if rig_name is None and calibration.rig_adaptation is not None:
         rig_name = calibration.rig_adaptation.rig  # the rig the calibration was adapted for
@@ -504,7 +512,6 @@ def build_performer(config: DaemonConfig, performer) -> PerformerSetup:
     if rig_name is not None:
         solver, mesh = build_solver(rig_name, calibration, intact=config.intact)
     rate = config.rate if performer.rate is None else performer.rate
-    region_rates = {**config.region_rates, **performer.region_rates}
     pipeline = Pipeline(calibration, rate=rate, region_rates=region_rates or None, stats=config.stats,
                         stats_time_constant=config.stats_time_constant, solver=solver)
     for name, value in {**config.params, **performer.params}.items():

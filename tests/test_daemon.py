@@ -565,3 +565,24 @@ def test_live_link_subject_is_streamer_for_the_only_performer_and_the_name_among
     session, _ = build_session(DaemonConfig(performers=performers, ws=None,
                                             livelink_out=("127.0.0.1:11111?performer=bob",)))
     assert [o.subject for o in session.outputs] == ["bob"]
+
+
+def test_an_unknown_region_is_refused_before_the_rig_loads_naming_the_performer(tmp_path, monkeypatch):
+    """A typo in region_rates is said at once (it came after the rig's few seconds of loading), naming the performer
+    and where region rates are set; a known region builds."""
+    from streamer import daemon
+    from streamer.errors import UsageError
+    from streamer.live.config import load_config, make_config
+
+    files = live_files()
+    config = tmp_path / "c.toml"
+    config.write_text(f'[performers.alice]\ncalibration = "{files["calibration"]}"\nregion_rates = {{ mouht = 2.0 }}\n')
+    made = make_config(load_config(config), {})
+    loaded = []
+    monkeypatch.setattr(daemon, "build_solver", lambda *a, **k: loaded.append(a) or (None, None))
+    with pytest.raises(UsageError, match=r"alice: region_rates .*unknown region 'mouht'; this calibration's regions"):
+        daemon.build_performer(made, made.performer_configs()[0])
+    assert loaded == []
+    config.write_text(f'[performers.alice]\ncalibration = "{files["calibration"]}"\nregion_rates = {{ mouth = 2.0 }}\n')
+    made = make_config(load_config(config), {})
+    assert daemon.build_performer(made, made.performer_configs()[0]).pipeline.state()["region_rates"] == {"mouth": 2.0}

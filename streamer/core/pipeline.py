@@ -61,15 +61,20 @@ def check_param(name: str, value) -> float:
     return number
 
 
+def check_region(calibration: Calibration, region: str) -> str:
+    """``region``, refused (:class:`UsageError`, naming the calibration's regions) unless the calibration has it."""
+    known = calibration.region_names()
+    if region not in known:
+        raise UsageError(f"unknown region {region!r}; this calibration's regions: {', '.join(known) or 'none'}")
+    return region
+
+
 def marker_rates(calibration: Calibration, rate: float, region_rates: dict) -> np.ndarray:
     """(K,) the rate of each marker: the global ``rate``, or its region's from ``region_rates``."""
     regions = np.array(calibration.regions or ("",) * len(calibration.markers))
-    known = calibration.region_names()
     rates = np.full(len(calibration.markers), float(rate))
     for region, theta in region_rates.items():
-        if region not in known:
-            raise UsageError(f"unknown region {region!r}; this calibration's regions: {', '.join(known) or 'none'}")
-        rates[regions == region] = check_rate(theta, f"rate of region {region!r}")
+        rates[regions == check_region(calibration, region)] = check_rate(theta, f"rate of region {region!r}")
     return rates
 
 
@@ -177,10 +182,7 @@ class Pipeline:
 
     def clear_region_rate(self, region: str) -> None:
         """The region follows the global rate again (a region without a rate of its own: nothing changes)."""
-        known = self.calibration.region_names()
-        if region not in known:
-            raise UsageError(f"unknown region {region!r}; this calibration's regions: {', '.join(known) or 'none'}")
-        self._region_rates.pop(region, None)
+        self._region_rates.pop(check_region(self.calibration, region), None)
         self._update_marker_rates()
 
     def _update_marker_rates(self) -> None:
