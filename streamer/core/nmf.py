@@ -204,16 +204,15 @@ def fit_nmf(
         raise UsageError(f"overrelax must be in [1, 2), got {overrelax}")
     sweep = _make_sweep(observed, mask, b0, e0, np.dtype(dtype), block_bytes, overrelax)
     n_threads = min(usable_cores() if threads is None else max(1, int(threads)), sweep.n_blocks)
-    if n_threads == 1:
-        # BLAS held to one thread here too: its float32 sums depend on its thread count, and the BLAS sweep's
-        # factorisation must not depend on ``threads``.
-        with threadpool_limits(1, user_api="blas"):
+    # BLAS held to one thread whatever ``threads``: the BLAS sweep's products are one BLAS call per block and
+    # thread (a BLAS that also threaded them would put two of its threads on each core), and its float32 sums
+    # depend on its thread count, which the factorisation must not.
+    with threadpool_limits(1, user_api="blas"):
+        if n_threads == 1:
             return _run_sweeps(sweep, max_iter, tol, track_divergence, check_every, progress)
-    # The BLAS sweep's products are one BLAS call per block and thread: a BLAS that also threaded them would put
-    # two of its threads on each core (the blocks' products are just above OpenBLAS's threshold for threading).
-    with ThreadPoolExecutor(n_threads - 1) as pool, threadpool_limits(1, user_api="blas"):
-        sweep.share(pool, n_threads)
-        return _run_sweeps(sweep, max_iter, tol, track_divergence, check_every, progress)
+        with ThreadPoolExecutor(n_threads - 1) as pool:
+            sweep.share(pool, n_threads)
+            return _run_sweeps(sweep, max_iter, tol, track_divergence, check_every, progress)
 
 
 def _make_sweep(observed, mask, b0, e0, dt: np.dtype, block_bytes: int, overrelax: float):
@@ -245,6 +244,12 @@ def _run_sweeps(sweep: "_Sweep | _CompiledSweep", max_iter, tol, track_divergenc
                 converged = True
                 break
     return _finish(sweep.b, sweep.weights(), history, sweeps_at, sweeps, converged)
+
+
+def _block_runs(n_blocks: int, n_threads: int) -> list[tuple[int, int]]:
+    """(first, end) of ``n_threads`` contiguous runs of blocks as even as the count allows, none empty."""
+    edges = np.linspace(0, n_blocks, max(1, n_threads) + 1).round().astype(int)
+    return [(int(a), int(b)) for a, b in zip(edges[:-1], edges[1:]) if b > a]
 
 
 def _finish(b, e, history, sweeps_at, sweeps, converged) -> NMFResult:
@@ -307,8 +312,7 @@ class _Sweep:
         """Splits the blocks into ``n_threads`` contiguous runs, the first for the calling thread, the rest for
         ``pool``."""
         self.pool = pool
-        edges = np.linspace(0, len(self.blocks), max(1, n_threads) + 1).round().astype(int)
-        self.runs = [self.blocks[a:b] for a, b in zip(edges[:-1], edges[1:]) if b > a]
+        self.runs = [self.blocks[a:b] for a, b in _block_runs(len(self.blocks), n_threads)]
 
     def first_divergence(self) -> float:
         """D at the start (and the first B update's numerators)."""
@@ -665,8 +669,7 @@ class _CompiledSweep:
     def share(self, pool: ThreadPoolExecutor | None, n_threads: int) -> None:
         """As :meth:`_Sweep.share`: ``n_threads`` contiguous runs of blocks, the first for the calling thread."""
         self.pool = pool
-        edges = np.linspace(0, self.n_blocks, max(1, n_threads) + 1).round().astype(int)
-        self.runs = [(a, b) for a, b in zip(edges[:-1], edges[1:]) if b > a]
+        self.runs = _block_runs(self.n_blocks, n_threads)
 
     def _set_b(self) -> None:
         r = self.rank
